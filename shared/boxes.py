@@ -1,0 +1,305 @@
+"""Vectorised geometry of gravity-aligned 3D boxes.
+
+Box convention (the Contracts): ``(x, y, z, l, w, h, yaw)`` in metres and radians, ``z`` is the box
+centre, ``l`` runs along the heading, ``yaw`` is about +z counter-clockwise from +x. Arrays of boxes have
+shape (N, 7).
+
+Everything here is numpy only and vectorised over boxes and box pairs:
+
+* :func:`bev_corners` / :func:`corners_3d`: corner coordinates.
+* :func:`bev_intersection_area`: the area of the intersection of two rotated rectangles, element-wise
+  over pairs, by collecting the candidate vertices of the convex intersection polygon (corners of one box
+  inside the other and edge-edge crossings), ordering them by angle about their mean and applying the
+  shoelace formula.
+* :func:`bev_hull_area`: the area of the convex hull of two rectangles (all hull edges at once).
+* :func:`iou3d`, :func:`giou3d`, :func:`bev_iou` and their pairwise ``*_matrix`` forms.
+* :func:`nms_bev`: greedy non-maximum suppression on BEV IoU.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+_EPS = 1e-9
+
+# Unit rectangle corners in counter-clockwise order (length along local x, width along local y).
+_UNIT_CORNERS = np.array([[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5]], dtype=np.float64)
+
+
+def _as_boxes(boxes: npt.ArrayLike, name: str = "boxes") -> FloatArray:
+    arr = np.asarray(boxes, dtype=np.float64)
+    if arr.ndim == 1 and arr.shape[0] == 7:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 7:
+        raise ValueError(f"{name} must have shape (N, 7), got {arr.shape}")
+    return arr
+
+
+def bev_corners(boxes: npt.ArrayLike) -> FloatArray:
+    """Bird's-eye-view corners of boxes, counter-clockwise.
+
+    Args:
+        boxes: (N, 7) boxes ``(x, y, z, l, w, h, yaw)``.
+
+    Returns:
+        (N, 4, 2) corner coordinates ``(x, y)`` in metres.
+    """
+    b = _as_boxes(boxes)
+    local = _UNIT_CORNERS[None, :, :] * np.stack([b[:, 3], b[:, 4]], axis=1)[:, None, :]
+    c, s = np.cos(b[:, 6])[:, None], np.sin(b[:, 6])[:, None]
+    x = c * local[:, :, 0] - s * local[:, :, 1] + b[:, 0:1]
+    y = s * local[:, :, 0] + c * local[:, :, 1] + b[:, 1:2]
+    return np.stack([x, y], axis=2)
+
+
+def corners_3d(boxes: npt.ArrayLike) -> FloatArray:
+    """All eight corners of boxes.
+
+    Args:
+        boxes: (N, 7) boxes ``(x, y, z, l, w, h, yaw)``.
+
+    Returns:
+        (N, 8, 3) corners: indices 0-3 the bottom face (counter-clockwise seen from above), 4-7 the top face
+        in the same order.
+    """
+    b = _as_boxes(boxes)
+    bev = bev_corners(b)
+    z_bottom = (b[:, 2] - 0.5 * b[:, 5])[:, None, None] * np.ones((1, 4, 1))
+    z_top = (b[:, 2] + 0.5 * b[:, 5])[:, None, None] * np.ones((1, 4, 1))
+    bottom = np.concatenate([bev, z_bottom], axis=2)
+    top = np.concatenate([bev, z_top], axis=2)
+    return np.concatenate([bottom, top], axis=1)
+
+
+def _cross2(a: FloatArray, b: FloatArray) -> FloatArray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _points_in_convex(points: FloatArray, poly: FloatArray) -> npt.NDArray[np.bool_]:
+    """(K, P, 2) points inside (or on) the (K, 4, 2) counter-clockwise convex quads: (K, P) booleans."""
+    edges = np.roll(poly, -1, axis=1) - poly  # (K, 4, 2)
+    rel = points[:, :, None, :] - poly[:, None, :, :]  # (K, P, 4, 2)
+    cr = _cross2(edges[:, None, :, :], rel)  # (K, P, 4)
+    scale = np.maximum(np.abs(edges).max(axis=(1, 2)), 1.0)[:, None, None]
+    return np.all(cr >= -1e-9 * scale * scale, axis=2)
+
+
+def bev_intersection_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatArray:
+    """Intersection area of pairs of convex quadrilaterals, element-wise.
+
+    Args:
+        corners_a: (K, 4, 2) counter-clockwise corners (e.g. from :func:`bev_corners`).
+        corners_b: (K, 4, 2) counter-clockwise corners.
+
+    Returns:
+        (K,) intersection areas in square metres.
+    """
+    pa = np.asarray(corners_a, dtype=np.float64)
+    pb = np.asarray(corners_b, dtype=np.float64)
+    if pa.shape != pb.shape or pa.ndim != 3 or pa.shape[1:] != (4, 2):
+        raise ValueError(f"corner arrays must both have shape (K, 4, 2), got {pa.shape} and {pb.shape}")
+    k = pa.shape[0]
+    if k == 0:
+        return np.zeros(0, dtype=np.float64)
+    a_in_b = _points_in_convex(pa, pb)  # (K, 4)
+    b_in_a = _points_in_convex(pb, pa)  # (K, 4)
+
+    # Edge-edge crossings: edge i of a against edge j of b.
+    a0 = pa[:, :, None, :]
+    a1 = np.roll(pa, -1, axis=1)[:, :, None, :]
+    b0 = pb[:, None, :, :]
+    b1 = np.roll(pb, -1, axis=1)[:, None, :, :]
+    da = a1 - a0  # (K, 4, 1, 2)
+    db = b1 - b0  # (K, 1, 4, 2)
+    denom = _cross2(da, db)  # (K, 4, 4)
+    diff = b0 - a0  # (K, 4, 4, 2)
+    ok_denom = np.abs(denom) > _EPS
+    safe = np.where(ok_denom, denom, 1.0)
+    t = _cross2(diff, db) / safe
+    u = _cross2(diff, da) / safe
+    tol = 1e-9
+    crossing = ok_denom & (t >= -tol) & (t <= 1 + tol) & (u >= -tol) & (u <= 1 + tol)
+    pts_x = a0 + t[..., None] * da  # (K, 4, 4, 2)
+
+    cand = np.concatenate([pa, pb, pts_x.reshape(k, 16, 2)], axis=1)  # (K, 24, 2)
+    mask = np.concatenate([a_in_b, b_in_a, crossing.reshape(k, 16)], axis=1)  # (K, 24)
+    count = mask.sum(axis=1)
+    w = mask.astype(np.float64)
+    centre = (cand * w[:, :, None]).sum(axis=1) / np.maximum(count, 1)[:, None]
+    rel = cand - centre[:, None, :]
+    ang = np.arctan2(rel[:, :, 1], rel[:, :, 0])
+    ang = np.where(mask, ang, np.inf)
+    order = np.argsort(ang, axis=1)
+    srt = np.take_along_axis(rel, order[:, :, None], axis=1)
+    smask = np.take_along_axis(mask, order, axis=1)
+    # Invalid slots (sorted last) repeat the first valid vertex, so they add zero-area edges.
+    srt = np.where(smask[:, :, None], srt, srt[:, :1, :])
+    area = 0.5 * _cross2(srt, np.roll(srt, -1, axis=1)).sum(axis=1)
+    return np.where(count >= 3, np.abs(area), 0.0)
+
+
+def bev_hull_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatArray:
+    """Area of the convex hull of each pair of quadrilaterals (the GIoU enclosing area), element-wise.
+
+    Args:
+        corners_a: (K, 4, 2) corners.
+        corners_b: (K, 4, 2) corners.
+
+    Returns:
+        (K,) hull areas in square metres.
+    """
+    pa = np.asarray(corners_a, dtype=np.float64)
+    pb = np.asarray(corners_b, dtype=np.float64)
+    if pa.shape != pb.shape or pa.ndim != 3 or pa.shape[1:] != (4, 2):
+        raise ValueError(f"corner arrays must both have shape (K, 4, 2), got {pa.shape} and {pb.shape}")
+    k = pa.shape[0]
+    if k == 0:
+        return np.zeros(0, dtype=np.float64)
+    pts = np.concatenate([pa, pb], axis=1)  # (K, 8, 2)
+    pts = pts - pts.mean(axis=1, keepdims=True)
+    n = pts.shape[1]
+    scale2 = np.maximum((pts * pts).sum(axis=2).max(axis=1), 1e-12)[:, None, None]
+    # Repeated positions (identical boxes) keep only their first index.
+    d2 = ((pts[:, :, None, :] - pts[:, None, :, :]) ** 2).sum(axis=3)  # (K, 8, 8)
+    same = d2 <= 1e-18 * scale2
+    earlier = np.tril(np.ones((n, n), dtype=bool), -1)[None]  # [i, j] true when j < i
+    dup = np.any(same & earlier, axis=2)  # (K, 8)
+    # Directed edge i -> j lies on the counter-clockwise hull when every point is on its left (or on the
+    # segment itself): the maximal collinear segment only, so collinear hull points are not counted twice.
+    x, y = pts[:, :, 0], pts[:, :, 1]
+    ex = x[:, None, :] - x[:, :, None]  # (K, i, j): x_j - x_i (also x_k - x_i with k in place of j)
+    ey = y[:, None, :] - y[:, :, None]
+    cr = ex[:, :, :, None] * ey[:, :, None, :] - ey[:, :, :, None] * ex[:, :, None, :]  # (K, i, j, k)
+    dot = ex[:, :, :, None] * ex[:, :, None, :] + ey[:, :, :, None] * ey[:, :, None, :]
+    len2 = ex * ex + ey * ey  # (K, i, j)
+    tol = 1e-9 * scale2[..., None]
+    left = cr >= -tol
+    proj = dot / np.maximum(len2, 1e-300)[..., None]
+    collinear_outside = (np.abs(cr) <= tol) & ((proj < -1e-9) | (proj > 1 + 1e-9))
+    ok = np.all(left & ~collinear_outside, axis=3)
+    ok &= len2 > 1e-18 * scale2
+    ok &= ~dup[:, :, None] & ~dup[:, None, :]
+    contrib = x[:, :, None] * y[:, None, :] - y[:, :, None] * x[:, None, :]
+    return 0.5 * np.abs(np.where(ok, contrib, 0.0).sum(axis=(1, 2)))
+
+
+def _z_overlap(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Height overlap and enclosing height of element-wise box pairs."""
+    a_lo, a_hi = a[:, 2] - 0.5 * a[:, 5], a[:, 2] + 0.5 * a[:, 5]
+    b_lo, b_hi = b[:, 2] - 0.5 * b[:, 5], b[:, 2] + 0.5 * b[:, 5]
+    overlap = np.maximum(0.0, np.minimum(a_hi, b_hi) - np.maximum(a_lo, b_lo))
+    enclosing = np.maximum(a_hi, b_hi) - np.minimum(a_lo, b_lo)
+    return overlap, enclosing
+
+
+def bev_iou(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """BEV IoU of element-wise box pairs: (K, 7) and (K, 7) -> (K,)."""
+    ba, bb = _as_boxes(a, "a"), _as_boxes(b, "b")
+    if ba.shape != bb.shape:
+        raise ValueError(f"a and b must have the same shape, got {ba.shape} and {bb.shape}")
+    inter = bev_intersection_area(bev_corners(ba), bev_corners(bb))
+    union = ba[:, 3] * ba[:, 4] + bb[:, 3] * bb[:, 4] - inter
+    return np.where(union > _EPS, inter / np.maximum(union, _EPS), 0.0)
+
+
+def iou3d(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """3D IoU of element-wise box pairs: (K, 7) and (K, 7) -> (K,) in [0, 1]."""
+    ba, bb = _as_boxes(a, "a"), _as_boxes(b, "b")
+    if ba.shape != bb.shape:
+        raise ValueError(f"a and b must have the same shape, got {ba.shape} and {bb.shape}")
+    inter_bev = bev_intersection_area(bev_corners(ba), bev_corners(bb))
+    overlap_h, _ = _z_overlap(ba, bb)
+    inter = inter_bev * overlap_h
+    union = ba[:, 3] * ba[:, 4] * ba[:, 5] + bb[:, 3] * bb[:, 4] * bb[:, 5] - inter
+    return np.where(union > _EPS, inter / np.maximum(union, _EPS), 0.0)
+
+
+def giou3d(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """3D generalised IoU of element-wise box pairs: (K, 7) and (K, 7) -> (K,) in [-1, 1].
+
+    ``GIoU = IoU - (C - U) / C`` with ``U`` the union volume and ``C`` the enclosing volume: the BEV
+    convex hull area of both boxes times the enclosing height.
+    """
+    ba, bb = _as_boxes(a, "a"), _as_boxes(b, "b")
+    if ba.shape != bb.shape:
+        raise ValueError(f"a and b must have the same shape, got {ba.shape} and {bb.shape}")
+    ca, cb = bev_corners(ba), bev_corners(bb)
+    inter_bev = bev_intersection_area(ca, cb)
+    overlap_h, enclosing_h = _z_overlap(ba, bb)
+    inter = inter_bev * overlap_h
+    union = ba[:, 3] * ba[:, 4] * ba[:, 5] + bb[:, 3] * bb[:, 4] * bb[:, 5] - inter
+    hull = bev_hull_area(ca, cb) * enclosing_h
+    iou = np.where(union > _EPS, inter / np.maximum(union, _EPS), 0.0)
+    return np.where(hull > _EPS, iou - (hull - union) / np.maximum(hull, _EPS), iou)
+
+
+def _pairs(a: npt.ArrayLike, b: npt.ArrayLike) -> tuple[FloatArray, FloatArray, int, int]:
+    ba, bb = _as_boxes(a, "a"), _as_boxes(b, "b")
+    n, m = ba.shape[0], bb.shape[0]
+    ia = np.repeat(np.arange(n), m)
+    ib = np.tile(np.arange(m), n)
+    return ba[ia], bb[ib], n, m
+
+
+def iou3d_matrix(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """Pairwise 3D IoU: (N, 7) and (M, 7) -> (N, M)."""
+    pa, pb, n, m = _pairs(a, b)
+    return iou3d(pa, pb).reshape(n, m)
+
+
+def giou3d_matrix(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """Pairwise 3D GIoU: (N, 7) and (M, 7) -> (N, M)."""
+    pa, pb, n, m = _pairs(a, b)
+    return giou3d(pa, pb).reshape(n, m)
+
+
+def bev_iou_matrix(a: npt.ArrayLike, b: npt.ArrayLike) -> FloatArray:
+    """Pairwise BEV IoU: (N, 7) and (M, 7) -> (N, M)."""
+    pa, pb, n, m = _pairs(a, b)
+    return bev_iou(pa, pb).reshape(n, m)
+
+
+def nms_bev(boxes: npt.ArrayLike, scores: npt.ArrayLike, iou_threshold: float) -> IntArray:
+    """Greedy non-maximum suppression on BEV IoU.
+
+    Args:
+        boxes: (N, 7) boxes.
+        scores: (N,) scores; higher wins.
+        iou_threshold: a box is suppressed when its BEV IoU with a kept, higher-scoring box exceeds this
+            (0..1).
+
+    Returns:
+        Indices of the kept boxes, by descending score.
+    """
+    b = _as_boxes(boxes)
+    s = np.asarray(scores, dtype=np.float64).reshape(-1)
+    if s.shape[0] != b.shape[0]:
+        raise ValueError(f"scores must have shape ({b.shape[0]},), got {s.shape}")
+    if not 0.0 <= iou_threshold <= 1.0:
+        raise ValueError(f"iou_threshold must be in [0, 1], got {iou_threshold}")
+    n = b.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    order = np.argsort(-s, kind="stable")
+    # Only pairs whose centres are close enough can overlap: compute IoU for those only.
+    radius = 0.5 * np.hypot(b[:, 3], b[:, 4])
+    dxy = b[:, None, :2] - b[None, :, :2]
+    near = np.hypot(dxy[..., 0], dxy[..., 1]) <= radius[:, None] + radius[None, :]
+    ii, jj = np.nonzero(np.triu(near, 1))
+    iou = np.zeros((n, n), dtype=np.float64)
+    if ii.size:
+        vals = bev_iou(b[ii], b[jj])
+        iou[ii, jj] = vals
+        iou[jj, ii] = vals
+    suppressed = np.zeros(n, dtype=bool)
+    kept: list[int] = []
+    for idx in order:
+        if suppressed[idx]:
+            continue
+        kept.append(int(idx))
+        suppressed |= iou[idx] > iou_threshold
+    return np.asarray(kept, dtype=np.int64)
