@@ -38,7 +38,8 @@ def _pack_array(arr: np.ndarray) -> dict[str, Any]:
     dtype = a.dtype.str
     if dtype not in ALLOWED_DTYPES:
         raise CodecError(f"arrays of dtype {a.dtype} cannot be encoded")
-    return {"__nd__": True, "dtype": dtype, "shape": list(a.shape), "data": memoryview(a).cast("B")}
+    data = memoryview(a.reshape(-1)).cast("B") if a.size else b""
+    return {"__nd__": True, "dtype": dtype, "shape": list(a.shape), "data": data}
 
 
 def _to_wire(value: Any) -> Any:
