@@ -43,9 +43,13 @@ def main() -> None:
     dec_ms = timeit(lambda: decode(payload, PointFrame), 50)
     lst = pts.tolist()
     base_enc_ms = timeit(lambda: msgpack.packb(lst), 3)
-    print(f"PointFrame {args.points}x4 float32: {len(payload) / 1e6:.2f} MB, encode {enc_ms:.2f} ms, "
-          f"decode {dec_ms:.2f} ms (validation included)")
-    print(f"baseline list-of-floats msgpack encode: {base_enc_ms:.1f} ms ({base_enc_ms / enc_ms:.0f}x slower)")
+    print(
+        f"PointFrame {args.points}x4 float32: {len(payload) / 1e6:.2f} MB, encode {enc_ms:.2f} ms, "
+        f"decode {dec_ms:.2f} ms (validation included)"
+    )
+    print(
+        f"baseline list-of-floats msgpack encode: {base_enc_ms:.1f} ms ({base_enc_ms / enc_ms:.0f}x slower)"
+    )
 
     for shm in (False, True):
         with open_router(["tcp/127.0.0.1:0"]) as r:
@@ -58,7 +62,7 @@ def main() -> None:
                 got = 0
                 done = threading.Event()
 
-                def consume() -> None:
+                def consume(sub=sub, done=done) -> None:  # type: ignore[no-untyped-def]
                     nonlocal got
                     while got < args.frames:
                         s = sub.recv(timeout_s=5.0)
@@ -76,9 +80,11 @@ def main() -> None:
                 done.wait(30)
                 dt = time.perf_counter() - t0
                 th.join()
-                print(f"pub/sub through a router (shared memory {'on' if shm else 'off'}): {got}/{args.frames} "
-                      f"frames in {dt:.2f} s = {got / dt:.0f} frames/s ({got * len(payload) / dt / 1e6:.0f} MB/s), "
-                      f"encode and decode included, dropped {sub.dropped}")
+                print(
+                    f"pub/sub through a router (shared memory {'on' if shm else 'off'}): {got}/{args.frames} "
+                    f"frames in {dt:.2f} s = {got / dt:.0f} frames/s ({got * len(payload) / dt / 1e6:.0f} MB/s), "
+                    f"encode and decode included, dropped {sub.dropped}"
+                )
 
 
 if __name__ == "__main__":

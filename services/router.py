@@ -29,9 +29,12 @@ class RouterConfig(ServiceSettings, env_prefix="SPB_ROUTER__"):
     """Config of the in-process router."""
 
     listen: list[str] = Field(
-        default_factory=lambda: ["tcp/127.0.0.1:7447"], description="Endpoints to listen on (port 0 = any free)"
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Endpoints to listen on (port 0 = any free)",
     )
-    connect: list[str] = Field(default_factory=list, description="Other routers to link with (other buildings)")
+    connect: list[str] = Field(
+        default_factory=list, description="Other routers to link with (other buildings)"
+    )
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
 
 
@@ -89,7 +92,12 @@ def round_trip(endpoint: str | None = None, frames: int = 20, points: int = 115_
             for seq in range(frames):
                 now = time.time_ns()
                 msg = PointFrame(
-                    site="demo", sensor="lidar1", seq=seq, stamp_ns=now, received_ns=now, model="qt128",
+                    site="demo",
+                    sensor="lidar1",
+                    seq=seq,
+                    stamp_ns=now,
+                    received_ns=now,
+                    model="qt128",
                     points=cloud,
                 )
                 pub.put(encode(msg))
@@ -102,8 +110,16 @@ def round_trip(endpoint: str | None = None, frames: int = 20, points: int = 115_
                 latencies.append((time.time_ns() - now) / 1e6)
             elapsed = time.perf_counter() - t0
             track = Track(
-                id=1, state=TrackState.ACTIVE, box=(1.0, 2.0, 0.9, 0.6, 0.5, 1.75, 0.0), velocity_mps=(1.2, 0.0),
-                acceleration_mps2=(0.0, 0.0), score=0.9, age_s=3.0, hits=30, since_update_s=0.0, sensors=["lidar1"],
+                id=1,
+                state=TrackState.ACTIVE,
+                box=(1.0, 2.0, 0.9, 0.6, 0.5, 1.75, 0.0),
+                velocity_mps=(1.2, 0.0),
+                acceleration_mps2=(0.0, 0.0),
+                score=0.9,
+                age_s=3.0,
+                hits=30,
+                since_update_s=0.0,
+                sensors=["lidar1"],
             )
             tpub.put(encode(TrackFrame(site="demo", stamp_ns=time.time_ns(), tracks=[track])))
             ts = tsub.recv(timeout_s=5.0)
@@ -136,14 +152,16 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``router`` and ``check``."""
     p = subparsers.add_parser("router", help="run a Zenoh router in this process (the embedded default)")
     p.add_argument("--config", type=Path, help="router config YAML (see deploy/config/router.yaml)")
     p.add_argument("--listen", nargs="+", help="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", nargs="+", help="other routers to link with")
     p.set_defaults(func=_cmd_router)
-    c = subparsers.add_parser("check", help="check an installation: a round trip of messages through a router")
+    c = subparsers.add_parser(
+        "check", help="check an installation: a round trip of messages through a router"
+    )
     c.add_argument("--endpoint", help="use this running router instead of starting one")
     c.add_argument("--frames", type=int, default=20, help="PointFrames to send (115k points each)")
     c.set_defaults(func=_cmd_check)
@@ -158,7 +176,7 @@ def _cmd_schemas(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_tools(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register_tools(subparsers: argparse._SubParsersAction) -> None:
     """Add ``schemas``."""
     s = subparsers.add_parser("schemas", help="write the JSON Schemas of the messages and configs")
     s.add_argument("--out", type=Path, default=Path("docs/schemas"), help="output folder")

@@ -38,7 +38,7 @@ def _pack_array(arr: np.ndarray) -> dict[str, Any]:
     dtype = a.dtype.str
     if dtype not in ALLOWED_DTYPES:
         raise CodecError(f"arrays of dtype {a.dtype} cannot be encoded")
-    data = memoryview(a.reshape(-1)).cast("B") if a.size else b""
+    data = a.reshape(-1).view(np.uint8).data if a.size else b""
     return {"__nd__": True, "dtype": dtype, "shape": list(a.shape), "data": data}
 
 
@@ -64,7 +64,7 @@ def encode(message: Message) -> bytes:
     body = _to_wire(_dump(fields))
     body["type"] = type(message).__name__
     try:
-        return msgpack.packb(body, use_bin_type=True)  # type: ignore[no-any-return]
+        return msgpack.packb(body, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as exc:
         raise CodecError(f"cannot encode {type(message).__name__}: {exc}") from exc
 
@@ -101,7 +101,9 @@ def _unpack_array(obj: dict[str, Any]) -> np.ndarray:
         raise CodecError(f"array of {count} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     dt = np.dtype(dtype)
     if count * dt.itemsize != len(data):
-        raise CodecError(f"array data has {len(data)} bytes, shape {shape} of {dtype} needs {count * dt.itemsize}")
+        raise CodecError(
+            f"array data has {len(data)} bytes, shape {shape} of {dtype} needs {count * dt.itemsize}"
+        )
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 

@@ -109,7 +109,7 @@ class Pose:
         p = np.asarray(xyz, dtype=np.float32)
         r = self.rotation.astype(np.float32)
         t = self.translation_m.astype(np.float32)
-        out: npt.NDArray[np.float32] = (p - t) @ r
+        out = ((p - t) @ r).astype(np.float32, copy=False)
         return out
 
 

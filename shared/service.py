@@ -41,7 +41,8 @@ class JsonFormatter(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {
-            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
+            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
             "level": record.levelname.lower(),
             "logger": record.name,
             "service": self.service,
@@ -104,7 +105,9 @@ class HealthPublisher:
         self.site, self.service, self.instance = site, service, instance
         self.period_s = period_s
         self._collect = collect
-        self._pub: Publisher = transport.publisher(keys.health_key(site, service, instance), congestion="drop")
+        self._pub: Publisher = transport.publisher(
+            keys.health_key(site, service, instance), congestion="drop"
+        )
         self._state: dict[str, Any] = {"status": HealthStatus.OK}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -210,10 +213,15 @@ class ServiceContext:
         self.stop = threading.Event()
         self.registry = CollectorRegistry()
         self.metrics_address = start_metrics(metrics or MetricsConfig(), self.registry)
-        self.up = Gauge("spb_service_up", "1 while the service runs", ["site", "service"], registry=self.registry)
+        self.up = Gauge(
+            "spb_service_up", "1 while the service runs", ["site", "service"], registry=self.registry
+        )
         self.up.labels(site, service).set(1)
         self.errors = Counter(
-            "spb_service_errors", "Errors handled without stopping, by reason", ["reason"], registry=self.registry
+            "spb_service_errors",
+            "Errors handled without stopping, by reason",
+            ["reason"],
+            registry=self.registry,
         )
         self._token: Closeable = transport.liveliness_token(keys.liveliness_key(site, service, self.instance))
         self.health = HealthPublisher(

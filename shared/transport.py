@@ -238,9 +238,7 @@ def zenoh_config(cfg: TransportConfig) -> Any:
     put("scouting/multicast/enabled", False)
     put("scouting/gossip/enabled", cfg.mode != "client")
     put("scouting/delay", 0)
-    if cfg.connect and cfg.mode != "router":
-        put("connect/endpoints", cfg.connect)
-    elif cfg.connect:
+    if (cfg.connect and cfg.mode != "router") or cfg.connect:
         put("connect/endpoints", cfg.connect)
     if cfg.listen:
         put("listen/endpoints", cfg.listen)
@@ -323,7 +321,7 @@ class ZenohTransport(Transport):
             raise ValueError(f"congestion must be 'block' or 'drop', got {congestion!r}")
         cc = zenoh.CongestionControl.BLOCK if congestion == "block" else zenoh.CongestionControl.DROP
         pub = self._session.declare_publisher(key, congestion_control=cc)
-        return self._track(_ZenohPublisher(pub, key))  # type: ignore[no-any-return]
+        return self._track(_ZenohPublisher(pub, key))
 
     def subscribe(self, key_expr: str, channel: ChannelKind = "fifo", capacity: int = 64) -> Subscription:
         sub = Subscription(key_expr, channel, capacity)
@@ -331,16 +329,21 @@ class ZenohTransport(Transport):
         def on_sample(s: Any) -> None:
             att = s.attachment
             sub._deliver(
-                Sample(str(s.key_expr), s.payload.to_bytes(), att.to_bytes() if att is not None else None, _now_ns())
+                Sample(
+                    str(s.key_expr),
+                    s.payload.to_bytes(),
+                    att.to_bytes() if att is not None else None,
+                    _now_ns(),
+                )
             )
 
         zsub = self._session.declare_subscriber(key_expr, on_sample)
         sub._undeclare = zsub.undeclare
-        return self._track(sub)  # type: ignore[no-any-return]
+        return self._track(sub)
 
     def liveliness_token(self, key: str) -> Closeable:
         token = self._session.liveliness().declare_token(key)
-        return self._track(_Undeclarer(token))  # type: ignore[no-any-return]
+        return self._track(_Undeclarer(token))
 
     def liveliness_watch(self, key_expr: str) -> LivelinessWatch:
         import zenoh
@@ -352,7 +355,7 @@ class ZenohTransport(Transport):
 
         zsub = self._session.liveliness().declare_subscriber(key_expr, on_sample, history=True)
         watch._undeclare = zsub.undeclare
-        return self._track(watch)  # type: ignore[no-any-return]
+        return self._track(watch)
 
     def queryable(self, key: str, handler: QueryHandler) -> Closeable:
         def on_query(q: Any) -> None:
@@ -365,7 +368,7 @@ class ZenohTransport(Transport):
                 q.reply(key, reply)
 
         zq = self._session.declare_queryable(key, on_query)
-        return self._track(_Undeclarer(zq))  # type: ignore[no-any-return]
+        return self._track(_Undeclarer(zq))
 
     def get(self, key: str, timeout_s: float = 2.0) -> list[bytes]:
         out = []

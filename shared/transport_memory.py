@@ -43,8 +43,11 @@ def _match(pattern: list[str], chunks: list[str]) -> bool:
     if "*" in head:
         prefix, _, suffix = head.partition("*")
         c = chunks[0]
-        return c.startswith(prefix) and c.endswith(suffix) and len(c) >= len(prefix) + len(suffix) and _match(
-            pattern[1:], chunks[1:]
+        return (
+            c.startswith(prefix)
+            and c.endswith(suffix)
+            and len(c) >= len(prefix) + len(suffix)
+            and _match(pattern[1:], chunks[1:])
         )
     return False
 

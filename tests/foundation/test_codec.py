@@ -33,8 +33,14 @@ def point_frames(draw: st.DrawFn) -> PointFrame:
     pts = draw(hnp.arrays(np.float32, (n, 4), elements=finite32))
     with_extra = draw(st.booleans())
     return PointFrame(
-        site=draw(names), sensor=draw(names), seq=draw(st.integers(0, 2**40)), stamp_ns=draw(stamps),
-        received_ns=draw(stamps), replay=draw(st.booleans()), model="qt128", points=pts,
+        site=draw(names),
+        sensor=draw(names),
+        seq=draw(st.integers(0, 2**40)),
+        stamp_ns=draw(stamps),
+        received_ns=draw(stamps),
+        replay=draw(st.booleans()),
+        model="qt128",
+        points=pts,
         time_offset_ns=draw(hnp.arrays(np.uint32, (n,))) if with_extra else None,
         ring=draw(hnp.arrays(np.uint16, (n,))) if with_extra else None,
         return_id=draw(hnp.arrays(np.uint8, (n,))) if with_extra else None,
@@ -49,8 +55,15 @@ def detection_frames(draw: st.DrawFn) -> DetectionFrame:
     d = draw(st.sampled_from([None, 8, 32]))
     feats = None if d is None else draw(hnp.arrays(np.float32, (m, d), elements=finite32))
     return DetectionFrame(
-        site=draw(names), sensor=draw(names), seq=draw(st.integers(0, 10**9)), stamp_ns=draw(stamps),
-        detector="geometric", boxes=boxes, scores=scores, features=feats, received_ns=draw(stamps),
+        site=draw(names),
+        sensor=draw(names),
+        seq=draw(st.integers(0, 10**9)),
+        stamp_ns=draw(stamps),
+        detector="geometric",
+        boxes=boxes,
+        scores=scores,
+        features=feats,
+        received_ns=draw(stamps),
         inference_ms=draw(st.floats(0, 1e4)),
     )
 
@@ -68,18 +81,38 @@ tracks = st.builds(
     since_update_s=st.floats(0, 1e3),
     sensors=st.lists(names, max_size=3),
 )
-track_frames = st.builds(TrackFrame, site=names, stamp_ns=stamps, seq=st.integers(0, 10**9),
-                         tracks=st.lists(tracks, max_size=10))
-occupancies = st.builds(Occupancy, site=names, stamp_ns=stamps, zone=names, count=st.integers(0, 1000),
-                        track_ids=st.lists(st.integers(0, 10**6), max_size=5))
-events = st.builds(Event, site=names, stamp_ns=stamps, kind=st.sampled_from(["zone_enter", "line_cross"]),
-                   line=st.one_of(st.none(), names), direction=st.sampled_from([None, "in", "out"]))
-healths = st.builds(Health, site=names, stamp_ns=stamps, service=names, instance=names,
-                    status=st.sampled_from(["ok", "degraded", "down"]),
-                    rates=st.dictionaries(names, st.floats(0, 1e6), max_size=3),
-                    drops=st.dictionaries(names, st.integers(0, 10**6), max_size=3),
-                    sensors=st.dictionaries(names, st.builds(SensorHealth, fault_codes=st.lists(st.integers(0, 255))),
-                                            max_size=2))
+track_frames = st.builds(
+    TrackFrame, site=names, stamp_ns=stamps, seq=st.integers(0, 10**9), tracks=st.lists(tracks, max_size=10)
+)
+occupancies = st.builds(
+    Occupancy,
+    site=names,
+    stamp_ns=stamps,
+    zone=names,
+    count=st.integers(0, 1000),
+    track_ids=st.lists(st.integers(0, 10**6), max_size=5),
+)
+events = st.builds(
+    Event,
+    site=names,
+    stamp_ns=stamps,
+    kind=st.sampled_from(["zone_enter", "line_cross"]),
+    line=st.one_of(st.none(), names),
+    direction=st.sampled_from([None, "in", "out"]),
+)
+healths = st.builds(
+    Health,
+    site=names,
+    stamp_ns=stamps,
+    service=names,
+    instance=names,
+    status=st.sampled_from(["ok", "degraded", "down"]),
+    rates=st.dictionaries(names, st.floats(0, 1e6), max_size=3),
+    drops=st.dictionaries(names, st.integers(0, 10**6), max_size=3),
+    sensors=st.dictionaries(
+        names, st.builds(SensorHealth, fault_codes=st.lists(st.integers(0, 255))), max_size=2
+    ),
+)
 any_message = st.one_of(point_frames(), detection_frames(), track_frames, occupancies, events, healths)
 
 
@@ -138,8 +171,15 @@ def test_garbage_is_rejected(blob: bytes) -> None:
 
 
 def _frame(n: int = 10) -> PointFrame:
-    return PointFrame(site="hq", sensor="s1", seq=0, stamp_ns=1, received_ns=1, model="qt128",
-                      points=np.zeros((n, 4), np.float32))
+    return PointFrame(
+        site="hq",
+        sensor="s1",
+        seq=0,
+        stamp_ns=1,
+        received_ns=1,
+        model="qt128",
+        points=np.zeros((n, 4), np.float32),
+    )
 
 
 def _body(msg: PointFrame) -> dict:
@@ -192,15 +232,25 @@ def test_object_dtype_and_pickles_are_refused() -> None:
     body["points"]["dtype"] = "|O"
     with pytest.raises(CodecError, match="not allowed"):
         decode(msgpack.packb(body, use_bin_type=True), PointFrame)
-    ext = msgpack.packb({"type": "PointFrame", "x": msgpack.ExtType(42, b"\x80\x04pickle")}, use_bin_type=True)
+    ext = msgpack.packb(
+        {"type": "PointFrame", "x": msgpack.ExtType(42, b"\x80\x04pickle")}, use_bin_type=True
+    )
     with pytest.raises(CodecError, match="extension"):
         decode_any(ext)
 
 
 def test_nan_boxes_are_rejected() -> None:
-    det = DetectionFrame(site="hq", sensor="s1", seq=0, stamp_ns=1, detector="g",
-                         boxes=np.zeros((2, 7), np.float32), scores=np.zeros(2, np.float32), received_ns=1,
-                         inference_ms=1.0)
+    det = DetectionFrame(
+        site="hq",
+        sensor="s1",
+        seq=0,
+        stamp_ns=1,
+        detector="g",
+        boxes=np.zeros((2, 7), np.float32),
+        scores=np.zeros(2, np.float32),
+        received_ns=1,
+        inference_ms=1.0,
+    )
     body = msgpack.unpackb(encode(det), raw=False)
     bad = np.zeros((2, 7), np.float32)
     bad[1, 2] = np.nan
@@ -211,9 +261,17 @@ def test_nan_boxes_are_rejected() -> None:
 
 def test_scores_must_be_probabilities() -> None:
     with pytest.raises(ValueError, match="probabilities"):
-        DetectionFrame(site="hq", sensor="s1", seq=0, stamp_ns=1, detector="g",
-                       boxes=np.zeros((1, 7), np.float32), scores=np.array([3.5], np.float32), received_ns=1,
-                       inference_ms=1.0)
+        DetectionFrame(
+            site="hq",
+            sensor="s1",
+            seq=0,
+            stamp_ns=1,
+            detector="g",
+            boxes=np.zeros((1, 7), np.float32),
+            scores=np.array([3.5], np.float32),
+            received_ns=1,
+            inference_ms=1.0,
+        )
 
 
 def test_big_frame_round_trips_as_raw_bytes() -> None:

@@ -6,6 +6,7 @@ import importlib
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from services.cli import SERVICE_CONFIGS
 from services.router import RouterConfig
@@ -26,7 +27,7 @@ def test_yaml_then_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert cfg.listen == ["tcp/127.0.0.1:7001"] and cfg.log.level == "DEBUG"
     monkeypatch.setenv("SPB_ROUTER__LOG__LEVEL", "ERROR")
     assert load_config(RouterConfig, f).log.level == "ERROR"
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError):
         cfg.listen = []  # type: ignore[misc]
 
 
@@ -44,8 +45,11 @@ def test_unknown_field_is_named(tmp_path: Path) -> None:
         ("site: hq\nzones: [{id: z, polygon: [[0, 0], [0, 1], [1, 1]]}]\n", "counter-clockwise"),
         ("site: 'bad site'\n", "site"),
         ("site: hq\nlines: [{id: l1, a: [0, 0], b: [0, 0]}]\n", "must differ"),
-        ("site: hq\nsensors: [{id: s1, model: qt128, source: {kind: pcap, path: a.pcap}, "
-         "pose: {position_m: [0, 0, .nan]}}]\n", "finite"),
+        (
+            "site: hq\nsensors: [{id: s1, model: qt128, source: {kind: pcap, path: a.pcap}, "
+            "pose: {position_m: [0, 0, .nan]}}]\n",
+            "finite",
+        ),
         ("site: hq\ntimezone: Mars/Olympus\n", "time zone"),
         ("[1, 2]\n", "mapping"),
         ("site: hq\n  bad: [\n", "YAML"),

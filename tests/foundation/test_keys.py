@@ -37,8 +37,17 @@ def test_bad_names_are_rejected(bad: str) -> None:
         keys.points_key("hq", bad)
 
 
-@pytest.mark.parametrize("bad", ["other/hq/tracks", "spb/hq", "spb/hq/events/nope", "spb/hq/s1/pointz",
-                                 "spb/@live/hq/detector", "spb/hq/zones/z1/count"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "other/hq/tracks",
+        "spb/hq",
+        "spb/hq/events/nope",
+        "spb/hq/s1/pointz",
+        "spb/@live/hq/detector",
+        "spb/hq/zones/z1/count",
+    ],
+)
 def test_unknown_keys_are_rejected(bad: str) -> None:
     with pytest.raises(ValueError):
         keys.parse_key(bad)
@@ -51,4 +60,6 @@ def test_wildcards_match_what_they_should() -> None:
     assert not key_matches(keys.all_sites_key("tracks"), keys.snapshot_key("b2"))
     assert key_matches(keys.all_sites_key("health"), keys.health_key("hq", "ingestor", "i1"))
     assert key_matches(keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "detector", "w1"))
-    assert not key_matches(keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "tracker", "t"))
+    assert not key_matches(
+        keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "tracker", "t")
+    )
