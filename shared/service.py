@@ -75,14 +75,28 @@ def default_instance() -> str:
     return f"{host}-{os.getpid()}"
 
 
-def start_metrics(cfg: MetricsConfig, registry: CollectorRegistry) -> tuple[str, int] | None:
-    """Serve ``registry`` over HTTP per ``cfg``; returns the bound (host, port), or None when disabled."""
+class MetricsServer:
+    """A running Prometheus HTTP endpoint."""
+
+    def __init__(self, server: Any) -> None:
+        self._server = server
+        host, port = server.server_address[:2]
+        self.address: tuple[str, int] = (str(host), int(port))
+
+    def close(self) -> None:
+        """Stop serving."""
+        self._server.shutdown()
+        self._server.server_close()
+
+
+def start_metrics(cfg: MetricsConfig, registry: CollectorRegistry) -> MetricsServer | None:
+    """Serve ``registry`` over HTTP per ``cfg``; returns the running server, or None when disabled."""
     if not cfg.enabled:
         return None
     server, _thread = start_http_server(cfg.port, addr=cfg.host, registry=registry)
-    host, port = server.server_address[:2]
-    log.info("metrics on http://%s:%d/metrics", host, port, extra={"metrics_port": port})
-    return str(host), int(port)
+    ms = MetricsServer(server)
+    log.info("metrics on http://%s:%d/metrics", *ms.address, extra={"metrics_port": ms.address[1]})
+    return ms
 
 
 class HealthPublisher:
@@ -212,7 +226,8 @@ class ServiceContext:
         self.instance = instance or default_instance()
         self.stop = threading.Event()
         self.registry = CollectorRegistry()
-        self.metrics_address = start_metrics(metrics or MetricsConfig(), self.registry)
+        self._metrics = start_metrics(metrics or MetricsConfig(), self.registry)
+        self.metrics_address: tuple[str, int] | None = self._metrics.address if self._metrics else None
         self.up = Gauge(
             "spb_service_up", "1 while the service runs", ["site", "service"], registry=self.registry
         )
@@ -233,3 +248,5 @@ class ServiceContext:
         self.up.labels(self.site, self.service).set(0)
         self.health.close()
         self._token.close()
+        if self._metrics is not None:
+            self._metrics.close()
