@@ -1,0 +1,507 @@
+"""Counting core: zones (occupancy, enter/exit, dwell, limits) and counting lines (in/out with hysteresis).
+
+Pure: no transport, no metrics. :class:`SiteCounter` consumes one site's TrackFrames in stamp order and returns the
+events they cause; its whole state (totals and the per-track memory) is a JSON-able dict, so a restart mid-way
+neither loses nor double-counts a crossing.
+
+Rules (see ``docs/site.md``):
+
+* Only ``active`` tracks count. Candidate and lost tracks neither cross lines nor enter zones.
+* A line ``a -> b`` has a hysteresis band of ``line_band_m`` on each side. A track commits to a side only once it is
+  farther than the band from the line; a crossing is counted when it commits to the side opposite the one it last
+  committed to and its path crossed the line between ``a`` and ``b``. Right of ``a -> b`` to left is ``in``.
+  Lingering or zig-zagging inside the band therefore counts once at most.
+* A track enters a zone when its BEV centre is inside the polygon and exits when it is outside by more than
+  ``zone_exit_margin_m``, or when it has not been seen active for ``absent_exit_s``.
+* Occupancy above a zone's ``limit`` raises one ``occupancy_limit`` event ("exceeded"); dropping back to the limit
+  raises one more ("cleared").
+* Totals reset when the :class:`ResetSchedule` period changes (daily at local midnight by default), judged on the
+  frames' stamps in the site's time zone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from typing import Any, Literal
+from zoneinfo import ZoneInfo
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from shared.config import LineConfig, SiteConfig, ZoneConfig
+from shared.geometry import points_in_polygon
+from shared.messages import Event, EventKind, Occupancy, TrackFrame, TrackState
+
+#: Version of :meth:`SiteCounter.state_dict`; :meth:`SiteCounter.load_state` rejects others.
+STATE_VERSION = 1
+
+
+class CountingOptions(BaseModel):
+    """Options of the counting rules."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    line_band_m: float = Field(
+        0.3, ge=0.0, le=5.0, description="Hysteresis half-width of a counting line, metres (0 = no hysteresis)"
+    )
+    zone_exit_margin_m: float = Field(
+        0.3, ge=0.0, le=5.0, description="A track exits a zone once it is this far outside the polygon, metres"
+    )
+    absent_exit_s: float = Field(
+        2.0, gt=0.0, le=600.0, description="A track not seen active for this long leaves every zone, seconds"
+    )
+    forget_s: float = Field(
+        30.0, gt=0.0, le=86_400.0, description="Per-track memory is dropped after this long unseen, seconds"
+    )
+    max_tracks: int = Field(
+        20_000, ge=1, le=1_000_000, description="Cap of remembered tracks per site (oldest forgotten first)"
+    )
+
+
+class ResetSchedule(BaseModel):
+    """When counters go back to zero: a period boundary in the site's local time."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    period: Literal["daily", "hourly", "never"] = Field(
+        "daily", description="Reset period: daily (at 'at' local time), hourly (at minute of 'at'), or never"
+    )
+    at: str = Field("00:00", description="Local time of the daily reset as HH:MM (hourly uses the minute only)")
+
+    @field_validator("at")
+    @classmethod
+    def _check_at(cls, value: str) -> str:
+        hh, sep, mm = value.partition(":")
+        if not sep or not hh.isdigit() or not mm.isdigit() or not (0 <= int(hh) < 24 and 0 <= int(mm) < 60):
+            raise ValueError(f"reset time {value!r} must be HH:MM (00:00 to 23:59)")
+        return value
+
+    def period_id(self, stamp_ns: int, tz: ZoneInfo) -> str:
+        """A label that changes exactly at each reset boundary (e.g. the local date for daily resets)."""
+        if self.period == "never":
+            return "all"
+        hh, mm = (int(p) for p in self.at.split(":"))
+        local = datetime.fromtimestamp(stamp_ns / 1e9, tz=UTC).astimezone(tz)
+        if self.period == "daily":
+            return (local - timedelta(hours=hh, minutes=mm)).strftime("%Y-%m-%d")
+        return (local - timedelta(minutes=mm)).strftime("%Y-%m-%dT%H")
+
+
+@dataclass
+class _LineMemory:
+    side: int = 0  # committed side: +1 left, -1 right, 0 none yet
+    last_d: float | None = None
+    last_t: float | None = None
+    cross_t: float | None = None
+
+
+@dataclass
+class _ZoneMemory:
+    enter_ns: int
+
+
+@dataclass
+class _TrackMemory:
+    last_seen_ns: int
+    last_active_ns: int | None = None
+    lines: dict[str, _LineMemory] = field(default_factory=dict)
+    zones: dict[str, _ZoneMemory] = field(default_factory=dict)
+
+
+@dataclass
+class LineTotals:
+    """Crossings of one line since the last reset."""
+
+    n_in: int = 0
+    n_out: int = 0
+
+
+@dataclass
+class ZoneTotals:
+    """Zone figures since the last reset."""
+
+    enters: int = 0
+    exits: int = 0
+    dwell_total_s: float = 0.0
+    max_occupancy: int = 0
+
+
+class _Line:
+    def __init__(self, cfg: LineConfig) -> None:
+        self.id = cfg.id
+        self.a = np.asarray(cfg.a, dtype=np.float64)
+        b = np.asarray(cfg.b, dtype=np.float64)
+        d = b - self.a
+        self.length_m = float(np.hypot(*d))
+        self.u = d / self.length_m
+        self.n_left = np.array([-self.u[1], self.u[0]])
+
+    def coords(self, xy: npt.NDArray[np.float64]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Signed distance (left positive, metres) and fraction along a -> b of each point."""
+        rel = xy - self.a
+        return rel @ self.n_left, (rel @ self.u) / self.length_m
+
+
+class _Zone:
+    def __init__(self, cfg: ZoneConfig) -> None:
+        self.id = cfg.id
+        self.polygon = np.asarray(cfg.polygon, dtype=np.float64)
+        self.limit = cfg.limit
+
+    def inside(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        return points_in_polygon(xy, self.polygon)
+
+    def distance_m(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Distance of each point to the polygon's boundary, metres."""
+        a = self.polygon
+        b = np.roll(a, -1, axis=0)
+        ab = b - a  # (K, 2)
+        rel = xy[:, None, :] - a[None, :, :]  # (N, K, 2)
+        denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
+        t = np.clip((rel * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)
+        closest = a[None] + t[..., None] * ab[None]
+        dist: npt.NDArray[np.float64] = np.linalg.norm(xy[:, None, :] - closest, axis=2).min(axis=1)
+        return dist
+
+
+class SiteCounter:
+    """Zones and counting lines of one site, fed with its TrackFrames in stamp order.
+
+    Args:
+        site: the site config (zones, lines, time zone).
+        options: counting rules.
+        schedule: when totals reset.
+    """
+
+    def __init__(
+        self, site: SiteConfig, options: CountingOptions | None = None, schedule: ResetSchedule | None = None
+    ) -> None:
+        self.site = site.site
+        self.options = options or CountingOptions()
+        self.schedule = schedule or ResetSchedule()
+        self.tz = ZoneInfo(site.timezone)
+        self.lines = [_Line(c) for c in site.lines]
+        self.zones = [_Zone(c) for c in site.zones]
+        self.line_totals: dict[str, LineTotals] = {ln.id: LineTotals() for ln in self.lines}
+        self.zone_totals: dict[str, ZoneTotals] = {z.id: ZoneTotals() for z in self.zones}
+        self.period: str | None = None
+        self.last_stamp_ns: int | None = None
+        self.active_tracks = 0
+        self._tracks: dict[int, _TrackMemory] = {}
+        self._over_limit: dict[str, bool] = {z.id: False for z in self.zones}
+        self.frames = 0
+        self.out_of_order = 0
+
+    # ----------------------------------------------------------------------------------------------- queries
+    def occupancy_ids(self, zone_id: str) -> list[int]:
+        """Ids of the tracks inside ``zone_id`` now, sorted."""
+        return sorted(tid for tid, m in self._tracks.items() if zone_id in m.zones)
+
+    def occupancy(self, stamp_ns: int | None = None) -> list[Occupancy]:
+        """The Occupancy message of every zone."""
+        stamp = stamp_ns if stamp_ns is not None else (self.last_stamp_ns or 0)
+        out = []
+        for z in self.zones:
+            ids = self.occupancy_ids(z.id)
+            out.append(
+                Occupancy(site=self.site, zone=z.id, stamp_ns=stamp, count=len(ids), track_ids=ids, limit=z.limit)
+            )
+        return out
+
+    def dwell_now_s(self, zone_id: str) -> list[float]:
+        """Time spent so far by each track inside ``zone_id``, seconds."""
+        if self.last_stamp_ns is None:
+            return []
+        return [
+            (self.last_stamp_ns - m.zones[zone_id].enter_ns) / 1e9 for m in self._tracks.values() if zone_id in m.zones
+        ]
+
+    @property
+    def remembered_tracks(self) -> int:
+        """Tracks with per-track memory (bounded by ``max_tracks``)."""
+        return len(self._tracks)
+
+    # ----------------------------------------------------------------------------------------------- update
+    def reset_totals(self) -> None:
+        """Set every total to zero (occupancy and per-track memory are kept)."""
+        self.line_totals = {ln.id: LineTotals() for ln in self.lines}
+        self.zone_totals = {z.id: ZoneTotals() for z in self.zones}
+        for z in self.zones:
+            self.zone_totals[z.id].max_occupancy = len(self.occupancy_ids(z.id))
+
+    def check_reset(self, stamp_ns: int) -> bool:
+        """Reset totals when ``stamp_ns`` falls in a new schedule period; True when it did."""
+        period = self.schedule.period_id(stamp_ns, self.tz)
+        if self.period is None:
+            self.period = period
+            return False
+        if period != self.period:
+            self.period = period
+            self.reset_totals()
+            return True
+        return False
+
+    def process(self, frame: TrackFrame) -> list[Event]:
+        """Apply one TrackFrame; returns the events it causes, in order.
+
+        Frames older than the last one processed are ignored (counted in ``out_of_order``).
+        """
+        if frame.site != self.site:
+            raise ValueError(f"frame of site {frame.site!r} given to the counter of site {self.site!r}")
+        stamp = frame.stamp_ns
+        if self.last_stamp_ns is not None and stamp < self.last_stamp_ns:
+            self.out_of_order += 1
+            return []
+        self.check_reset(stamp)
+        self.last_stamp_ns = stamp
+        self.frames += 1
+        events: list[Event] = []
+
+        active = [t for t in frame.tracks if t.state == TrackState.ACTIVE]
+        self.active_tracks = len(active)
+        for t in frame.tracks:
+            mem = self._tracks.get(t.id)
+            if mem is None:
+                mem = self._tracks[t.id] = _TrackMemory(last_seen_ns=stamp)
+            mem.last_seen_ns = stamp
+        if active:
+            ids = [t.id for t in active]
+            xy = np.array([(t.box[0], t.box[1]) for t in active], dtype=np.float64)
+            for t_id in ids:
+                self._tracks[t_id].last_active_ns = stamp
+            for line in self.lines:
+                events.extend(self._update_line(line, ids, xy, stamp))
+            for zone in self.zones:
+                events.extend(self._update_zone(zone, ids, xy, stamp))
+        events.extend(self._expire(stamp))
+        events.extend(self._check_limits(stamp))
+        return events
+
+    def _update_line(self, line: _Line, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
+        band = self.options.line_band_m
+        d_all, t_all = line.coords(xy)
+        events = []
+        for t_id, d, t in zip(ids, d_all.tolist(), t_all.tolist(), strict=True):
+            mem = self._tracks[t_id].lines.setdefault(line.id, _LineMemory())
+            if (
+                mem.last_d is not None
+                and mem.last_t is not None
+                and ((mem.last_d < 0.0 <= d) or (d < 0.0 <= mem.last_d))
+            ):
+                span = mem.last_d - d
+                frac = mem.last_d / span if span != 0.0 else 0.0
+                mem.cross_t = mem.last_t + (t - mem.last_t) * frac
+            mem.last_d, mem.last_t = d, t
+            if abs(d) <= band and band > 0.0:
+                continue
+            if band == 0.0 and d == 0.0:
+                continue
+            side = 1 if d > 0.0 else -1
+            if mem.side != 0 and side != mem.side and mem.cross_t is not None and 0.0 <= mem.cross_t <= 1.0:
+                direction: Literal["in", "out"] = "in" if side > 0 else "out"
+                totals = self.line_totals[line.id]
+                if direction == "in":
+                    totals.n_in += 1
+                    total = totals.n_in
+                else:
+                    totals.n_out += 1
+                    total = totals.n_out
+                events.append(
+                    Event(
+                        site=self.site,
+                        stamp_ns=stamp,
+                        kind=EventKind.LINE_CROSS,
+                        line=line.id,
+                        track_id=t_id,
+                        direction=direction,
+                        count=total,
+                        detail=f"track {t_id} crossed {line.id} {direction}",
+                    )
+                )
+            if side != mem.side:
+                mem.cross_t = None
+            mem.side = side
+        return events
+
+    def _update_zone(self, zone: _Zone, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
+        inside = zone.inside(xy)
+        outside_far = ~inside
+        if self.options.zone_exit_margin_m > 0.0 and (~inside).any():
+            dist = zone.distance_m(xy)
+            outside_far = (~inside) & (dist > self.options.zone_exit_margin_m)
+        events = []
+        for t_id, is_in, is_far in zip(ids, inside.tolist(), outside_far.tolist(), strict=True):
+            mem = self._tracks[t_id]
+            if is_in and zone.id not in mem.zones:
+                mem.zones[zone.id] = _ZoneMemory(enter_ns=stamp)
+                events.append(self._enter_event(zone, t_id, stamp))
+            elif is_far and zone.id in mem.zones:
+                events.append(self._exit_event(zone, t_id, stamp, "left the zone"))
+        return events
+
+    def _enter_event(self, zone: _Zone, t_id: int, stamp: int) -> Event:
+        totals = self.zone_totals[zone.id]
+        totals.enters += 1
+        count = len(self.occupancy_ids(zone.id))
+        totals.max_occupancy = max(totals.max_occupancy, count)
+        return Event(
+            site=self.site,
+            stamp_ns=stamp,
+            kind=EventKind.ZONE_ENTER,
+            zone=zone.id,
+            track_id=t_id,
+            count=count,
+            detail=f"track {t_id} entered {zone.id}",
+        )
+
+    def _exit_event(self, zone: _Zone, t_id: int, stamp: int, why: str) -> Event:
+        mem = self._tracks[t_id]
+        entered = mem.zones.pop(zone.id)
+        dwell_s = max(0.0, (stamp - entered.enter_ns) / 1e9)
+        totals = self.zone_totals[zone.id]
+        totals.exits += 1
+        totals.dwell_total_s += dwell_s
+        count = len(self.occupancy_ids(zone.id))
+        return Event(
+            site=self.site,
+            stamp_ns=stamp,
+            kind=EventKind.ZONE_EXIT,
+            zone=zone.id,
+            track_id=t_id,
+            count=count,
+            dwell_s=dwell_s,
+            detail=f"track {t_id} {why} {zone.id} after {dwell_s:.1f} s",
+        )
+
+    def _expire(self, stamp: int) -> list[Event]:
+        events = []
+        absent_ns = int(self.options.absent_exit_s * 1e9)
+        forget_ns = int(self.options.forget_s * 1e9)
+        zones = {z.id: z for z in self.zones}
+        for t_id in list(self._tracks):
+            mem = self._tracks[t_id]
+            last_active = mem.last_active_ns if mem.last_active_ns is not None else mem.last_seen_ns
+            if mem.zones and stamp - last_active > absent_ns:
+                for zone_id in sorted(mem.zones):
+                    if zone_id in zones:
+                        events.append(self._exit_event(zones[zone_id], t_id, stamp, "was lost in"))
+                    else:
+                        mem.zones.pop(zone_id)
+            if stamp - mem.last_seen_ns > forget_ns and not mem.zones:
+                del self._tracks[t_id]
+        if len(self._tracks) > self.options.max_tracks:
+            oldest = sorted(self._tracks, key=lambda k: self._tracks[k].last_seen_ns)
+            for t_id in oldest[: len(self._tracks) - self.options.max_tracks]:
+                mem = self._tracks[t_id]
+                for zone_id in sorted(mem.zones):
+                    if zone_id in zones:
+                        events.append(self._exit_event(zones[zone_id], t_id, stamp, "was forgotten in"))
+                del self._tracks[t_id]
+        return events
+
+    def _check_limits(self, stamp: int) -> list[Event]:
+        events = []
+        for z in self.zones:
+            count = len(self.occupancy_ids(z.id))
+            totals = self.zone_totals[z.id]
+            totals.max_occupancy = max(totals.max_occupancy, count)
+            if z.limit is None:
+                continue
+            over = count > z.limit
+            if over != self._over_limit[z.id]:
+                self._over_limit[z.id] = over
+                what = "exceeded" if over else "cleared"
+                events.append(
+                    Event(
+                        site=self.site,
+                        stamp_ns=stamp,
+                        kind=EventKind.OCCUPANCY_LIMIT,
+                        zone=z.id,
+                        count=count,
+                        detail=f"{what}: {count} in {z.id}, limit {z.limit}",
+                    )
+                )
+        return events
+
+    def over_limit(self, zone_id: str) -> bool:
+        """True while the zone's occupancy is above its limit."""
+        return self._over_limit.get(zone_id, False)
+
+    # ----------------------------------------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue after a restart, as JSON-able values."""
+        return {
+            "version": STATE_VERSION,
+            "site": self.site,
+            "period": self.period,
+            "last_stamp_ns": self.last_stamp_ns,
+            "lines": {k: [v.n_in, v.n_out] for k, v in self.line_totals.items()},
+            "zones": {k: [v.enters, v.exits, v.dwell_total_s, v.max_occupancy] for k, v in self.zone_totals.items()},
+            "over_limit": dict(self._over_limit),
+            "tracks": {
+                str(t_id): {
+                    "seen": m.last_seen_ns,
+                    "active": m.last_active_ns,
+                    "lines": {k: [v.side, v.last_d, v.last_t, v.cross_t] for k, v in m.lines.items()},
+                    "zones": {k: v.enter_ns for k, v in m.zones.items()},
+                }
+                for t_id, m in self._tracks.items()
+            },
+        }
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored.
+
+        Raises:
+            ValueError: when the state is of another version or site, or malformed.
+        """
+        if state.get("version") != STATE_VERSION:
+            raise ValueError(f"counter state version {state.get('version')!r} is not {STATE_VERSION}")
+        if state.get("site") != self.site:
+            raise ValueError(f"counter state of site {state.get('site')!r}, expected {self.site!r}")
+        try:
+            self.period = state["period"]
+            self.last_stamp_ns = state["last_stamp_ns"]
+            for k, (n_in, n_out) in state["lines"].items():
+                if k in self.line_totals:
+                    self.line_totals[k] = LineTotals(int(n_in), int(n_out))
+            for k, (enters, exits, dwell, max_occ) in state["zones"].items():
+                if k in self.zone_totals:
+                    self.zone_totals[k] = ZoneTotals(int(enters), int(exits), float(dwell), int(max_occ))
+            for k, v in state["over_limit"].items():
+                if k in self._over_limit:
+                    self._over_limit[k] = bool(v)
+            lines = set(self.line_totals)
+            zones = set(self.zone_totals)
+            self._tracks = {}
+            for t_key, m in state["tracks"].items():
+                self._tracks[int(t_key)] = _TrackMemory(
+                    last_seen_ns=int(m["seen"]),
+                    last_active_ns=None if m["active"] is None else int(m["active"]),
+                    lines={k: _LineMemory(int(s), d, t, c) for k, (s, d, t, c) in m["lines"].items() if k in lines},
+                    zones={k: _ZoneMemory(int(v)) for k, v in m["zones"].items() if k in zones},
+                )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"malformed counter state: {exc}") from exc
+
+
+@dataclass
+class RollUp:
+    """Figures summed over every site a counting consumer follows (people in all buildings)."""
+
+    people: int
+    occupancy: int
+    n_in: int
+    n_out: int
+    sites: int
+
+
+def roll_up(counters: dict[str, SiteCounter]) -> RollUp:
+    """Sum active tracks, zone occupancy and line crossings over ``counters``."""
+    people = sum(c.active_tracks for c in counters.values())
+    occupancy = sum(len(c.occupancy_ids(z.id)) for c in counters.values() for z in c.zones)
+    n_in = sum(t.n_in for c in counters.values() for t in c.line_totals.values())
+    n_out = sum(t.n_out for c in counters.values() for t in c.line_totals.values())
+    return RollUp(people=people, occupancy=occupancy, n_in=n_in, n_out=n_out, sites=len(counters))
