@@ -1,0 +1,195 @@
+"""The tracker's configuration: every choice of the method is a named, documented option."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class FilterConfig(BaseModel):
+    """Motion filter options (constant-acceleration model, 11-D state)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str = Field("dukf", description="Motion filter by registry name: 'kf', 'ukf' or 'dukf'.")
+    q_jerk_mps3: float = Field(
+        4.0, gt=0, description="Spectral density of the white jerk driving x/y acceleration, (m/s^3)^2 * s."
+    )
+    q_z_m: float = Field(0.05, gt=0, description="Random-walk std of z per sqrt(second), metres.")
+    q_yaw_rad: float = Field(
+        0.5, gt=0, description="Random-walk std of the heading per sqrt(second), radians."
+    )
+    q_size_m: float = Field(0.02, gt=0, description="Random-walk std of w, l, h per sqrt(second), metres.")
+    accel_tau_s: float = Field(
+        0.5,
+        gt=0,
+        description="Time constant (s) of the acceleration's decay towards zero (a *= exp(-dt/tau)); "
+        "large values give pure constant acceleration.",
+    )
+    r_pos_m: float = Field(0.15, gt=0, description="Initial measurement noise std of x, y, z, metres.")
+    r_yaw_rad: float = Field(0.6, gt=0, description="Initial measurement noise std of the heading, radians.")
+    r_size_m: float = Field(0.1, gt=0, description="Initial measurement noise std of w, l, h, metres.")
+    p0_vel_mps: float = Field(2.0, gt=0, description="Initial velocity std of a new track, m/s.")
+    p0_acc_mps2: float = Field(2.0, gt=0, description="Initial acceleration std of a new track, m/s^2.")
+    max_substep_s: float = Field(
+        0.1, gt=0, description="Longest single prediction step, seconds; longer dt is split into sub-steps."
+    )
+    max_substeps: int = Field(
+        20, ge=1, description="Cap on the sub-steps of one prediction (bounds the cost)."
+    )
+    ukf_alpha: float = Field(1.0, gt=0, le=1, description="UKF sigma-point spread alpha (scaled UT), (0, 1].")
+    ukf_beta: float = Field(0.0, ge=0, description="UKF prior-knowledge beta (2 is optimal for Gaussians).")
+    ukf_kappa: float = Field(
+        0.0, description="UKF kappa (lambda = alpha^2 (n + kappa) - n; n + lambda must stay > 0)."
+    )
+    dukf_forgetting: float = Field(
+        0.1,
+        gt=0,
+        lt=1,
+        description="D-UKF forgetting factor alpha of the adaptive measurement noise, (0, 1).",
+    )
+    dukf_r_floor: float = Field(
+        0.5,
+        gt=0,
+        description="D-UKF eigenvalue floor of the adaptive R, as a fraction of the smallest initial R variance.",
+    )
+    dukf_r_ceiling: float = Field(
+        25.0,
+        gt=1,
+        description="D-UKF eigenvalue ceiling of the adaptive R, as a multiple of the largest R_init.",
+    )
+    dukf_min_confidence: float = Field(
+        0.1,
+        gt=0,
+        le=1,
+        description="Floor of the detection confidence used to scale R (R / confidence), (0, 1].",
+    )
+
+
+AffinityName = Literal["giou", "mciou_printed", "mciou_ciou", "iou"]
+
+
+class AssociationConfig(BaseModel):
+    """Two-stage association options."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    metric: AffinityName = Field(
+        "mciou_ciou",
+        description="Stage-1 geometric affinity: 'giou' (3D GIoU), 'mciou_printed' (MCIoU as printed: GIoU + "
+        "alpha with unsquared v), 'mciou_ciou' (CIoU-consistent: GIoU - alpha' v^2) or 'iou' (3D IoU).",
+    )
+    omega_affinity: float = Field(
+        0.8,
+        gt=0,
+        lt=1,
+        description="Weight of the geometric affinity against feature similarity FS when features exist; "
+        "without features the geometric affinity is used alone.",
+    )
+    stage1_min_affinity: float = Field(
+        -0.5, ge=-2, le=1, description="Lowest stage-1 affinity accepted as a match (GIoU scale, -1..1)."
+    )
+    gate_m: float = Field(
+        2.0,
+        gt=0,
+        description="Stage-1 gate: largest BEV centre distance between prediction and detection, m.",
+    )
+    gate_growth_mps: float = Field(
+        1.5, ge=0, description="Stage-1 gate growth per second since the track's last update, m/s."
+    )
+    stage2_enabled: bool = Field(True, description="Run stage 2 (re-identification against the memory).")
+    stage2_min_similarity: float = Field(
+        1.8,
+        ge=0.3,
+        le=2.8,
+        description="Lowest feature similarity FS = exp(cos) accepted in stage 2 ([1/e, e]).",
+    )
+    memory_gate_m: float = Field(
+        1.5,
+        gt=0,
+        description="Stage-2 gate: BEV distance between a memory track's prediction and a detection, m.",
+    )
+    memory_gate_growth_mps: float = Field(
+        0.5, ge=0, description="Stage-2 gate growth per second since the memory track's last update, m/s."
+    )
+    memory_predict_max_s: float = Field(
+        1.0, ge=0, description="Memory tracks are moved by their velocity for at most this long, s."
+    )
+    feature_momentum: float = Field(
+        0.9, ge=0, lt=1, description="EMA momentum of a track's appearance feature (0 = last detection only)."
+    )
+
+
+class LifeCycleConfig(BaseModel):
+    """Track life-cycle options (scores are probabilities in [0, 1])."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    omega_lpf: float = Field(
+        0.5, gt=0, lt=1, description="LPF weight of the track score: score = w T_score + (1 - w) D_score."
+    )
+    f1_threshold: float = Field(
+        0.6, ge=0, le=1, description="Smoothed score at or above which a track is active (else candidate)."
+    )
+    birth_min_score: float = Field(
+        0.3, ge=0, le=1, description="Unmatched detections below this score start no track at all."
+    )
+    death_threshold: float = Field(
+        0.2, ge=0, le=1, description="A track whose score falls below this leaves the live pool."
+    )
+    decay_per_frame: float = Field(
+        0.1, ge=0, description="Score decay of an unmatched track per 0.1 s, independent of distance."
+    )
+    cdd_weight: float = Field(
+        0.1, ge=0, description="Weight of the distance decay CDD = |p_track - p_ego| / max_range_m per 0.1 s."
+    )
+    max_range_m: float = Field(80.0, gt=0, description="MAX_RANGE of the distance decay, metres.")
+    max_coast_s: float = Field(
+        0.45,
+        gt=0,
+        description="An unmatched track leaves the live pool after this long without an update, s.",
+    )
+    active_coast_s: float = Field(
+        0.0,
+        ge=0,
+        description="An unmatched track stays 'active' (published) for this long after its update, s.",
+    )
+    min_hits_active: int = Field(
+        1, ge=1, description="Matched detections needed before a track can be active."
+    )
+    memory_enabled: bool = Field(True, description="Park tracks leaving the live pool in memory for stage 2.")
+    memory_max_s: float = Field(3.0, ge=0, description="Longest time a track stays in memory, seconds.")
+    memory_max_tracks: int = Field(
+        256, ge=0, description="Most tracks held in memory (oldest dropped first)."
+    )
+    memory_min_hits: int = Field(
+        3, ge=1, description="Only tracks with at least this many hits are memorised."
+    )
+    max_live_tracks: int = Field(
+        2048, ge=1, description="Cap of the live pool (lowest scores dropped first)."
+    )
+
+
+class TrackerConfig(BaseModel):
+    """Configuration of :class:`services.tracker.core.Tracker`."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    filter: FilterConfig = Field(default_factory=FilterConfig, description="Motion filter options.")
+    association: AssociationConfig = Field(
+        default_factory=AssociationConfig, description="Association options."
+    )
+    life: LifeCycleConfig = Field(default_factory=LifeCycleConfig, description="Life-cycle options.")
+    nms_iou_threshold: float | None = Field(
+        None, ge=0, le=1, description="BEV NMS of incoming detections at this IoU (None: no NMS), 0..1."
+    )
+    ego_xy_m: tuple[float, float] = Field(
+        (0.0, 0.0), description="Default ego / sensor position for CDD when a step passes none, metres."
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> TrackerConfig:
+        if self.life.death_threshold > self.life.f1_threshold:
+            raise ValueError("life.death_threshold must not exceed life.f1_threshold")
+        return self

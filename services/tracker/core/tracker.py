@@ -1,0 +1,564 @@
+"""The SpbTrack tracker: predict -> associate (two stages) -> update -> life cycle, over all tracks at once."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from services.tracker.core.affinity import feature_similarity, get_affinity
+from services.tracker.core.association import assign, gated_pairs
+from services.tracker.core.config import TrackerConfig
+from services.tracker.core.filters import (
+    IAX,
+    IAY,
+    ITH,
+    IVX,
+    IVY,
+    MEAS_DIM,
+    STATE_DIM,
+    FilterState,
+    boxes_to_measurements,
+    correct_yaw,
+    make_filter,
+    states_to_boxes,
+)
+from shared.boxes import nms_bev
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+TrackStateName = Literal["candidate", "active", "lost"]
+STATE_DICT_VERSION = 1
+_REFERENCE_DT_S = 0.1  # the paper's per-frame constants are per 0.1 s (10 Hz)
+
+
+class StaleFrameError(ValueError):
+    """A frame older than the tracker's current time (the caller should drop and count it)."""
+
+
+@dataclass(frozen=True)
+class TrackOutput:
+    """One track after a step (site frame, SI units)."""
+
+    id: int
+    state: TrackStateName
+    box: tuple[float, float, float, float, float, float, float]
+    velocity_mps: tuple[float, float]
+    acceleration_mps2: tuple[float, float]
+    score: float
+    age_s: float
+    hits: int
+    since_update_s: float
+    sensors: list[str] = field(default_factory=list)
+    detection_index: int | None = None  # index of the input detection that updated it in this step
+
+
+@dataclass
+class _Pool:
+    """Struct-of-arrays of all tracks (live and memory)."""
+
+    ids: IntArray
+    fs: FilterState
+    score: FloatArray
+    score_at_update: FloatArray
+    hits: IntArray
+    born_ns: IntArray
+    updated_ns: IntArray
+    ever_active: BoolArray
+    in_memory: BoolArray
+    feature: FloatArray | None
+    sensors: list[list[str]]
+    det: IntArray  # input detection index that updated the track in the current step, else -1
+
+    @staticmethod
+    def empty(feature_dim: int | None) -> _Pool:
+        z = np.zeros
+        return _Pool(
+            ids=z(0, np.int64),
+            fs=FilterState(z((0, STATE_DIM)), z((0, STATE_DIM, STATE_DIM)), z((0, MEAS_DIM, MEAS_DIM))),
+            score=z(0),
+            score_at_update=z(0),
+            hits=z(0, np.int64),
+            born_ns=z(0, np.int64),
+            updated_ns=z(0, np.int64),
+            ever_active=z(0, bool),
+            in_memory=z(0, bool),
+            feature=None if feature_dim is None else z((0, feature_dim)),
+            sensors=[],
+            det=z(0, np.int64),
+        )
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def select(self, keep: BoolArray | IntArray) -> _Pool:
+        idx = np.nonzero(keep)[0] if keep.dtype == bool else keep
+        return _Pool(
+            ids=self.ids[idx],
+            fs=FilterState(self.fs.x[idx], self.fs.p[idx], self.fs.r[idx]),
+            score=self.score[idx],
+            score_at_update=self.score_at_update[idx],
+            hits=self.hits[idx],
+            born_ns=self.born_ns[idx],
+            updated_ns=self.updated_ns[idx],
+            ever_active=self.ever_active[idx],
+            in_memory=self.in_memory[idx],
+            feature=None if self.feature is None else self.feature[idx],
+            sensors=[self.sensors[i] for i in idx.tolist()],
+            det=self.det[idx],
+        )
+
+    def extend(self, other: _Pool) -> _Pool:
+        if self.feature is None and other.feature is not None and len(self) == 0:
+            feat: FloatArray | None = other.feature
+        elif self.feature is None or other.feature is None:
+            feat = (
+                None if self.feature is None else np.concatenate([self.feature, other.feature_or_zeros(self)])
+            )
+        else:
+            feat = np.concatenate([self.feature, other.feature])
+        return _Pool(
+            ids=np.concatenate([self.ids, other.ids]),
+            fs=FilterState(
+                np.concatenate([self.fs.x, other.fs.x]),
+                np.concatenate([self.fs.p, other.fs.p]),
+                np.concatenate([self.fs.r, other.fs.r]),
+            ),
+            score=np.concatenate([self.score, other.score]),
+            score_at_update=np.concatenate([self.score_at_update, other.score_at_update]),
+            hits=np.concatenate([self.hits, other.hits]),
+            born_ns=np.concatenate([self.born_ns, other.born_ns]),
+            updated_ns=np.concatenate([self.updated_ns, other.updated_ns]),
+            ever_active=np.concatenate([self.ever_active, other.ever_active]),
+            in_memory=np.concatenate([self.in_memory, other.in_memory]),
+            feature=feat,
+            sensors=self.sensors + other.sensors,
+            det=np.concatenate([self.det, other.det]),
+        )
+
+    def feature_or_zeros(self, like: _Pool) -> FloatArray:
+        assert like.feature is not None
+        if self.feature is not None:
+            return self.feature
+        return np.zeros((len(self), like.feature.shape[1]))
+
+
+class Tracker:
+    """Multi-object tracker over 3D boxes (one instance per site; state bounded; IDs never reused).
+
+    Per step: optional NMS of the detections; prediction of every track to the frame's timestamp; stage 1
+    (geometric + appearance affinity of live tracks against all detections, gated Hungarian); stage 2 (unmatched
+    detections against tracks in memory, by feature similarity or, without features, by a gated distance);
+    filter update and LPF score smoothing of the matched tracks; CDD score decay, retirement to memory and deletion
+    of the unmatched ones; births from the remaining detections.
+    """
+
+    def __init__(self, config: TrackerConfig | None = None) -> None:
+        self.config = config or TrackerConfig()
+        self._filter = make_filter(self.config.filter)
+        self._affinity = get_affinity(self.config.association.metric)
+        self._pool = _Pool.empty(None)
+        self._next_id = 1
+        self._stamp_ns: int | None = None
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def stamp_ns(self) -> int | None:
+        """Timestamp of the last processed frame (None before the first)."""
+        return self._stamp_ns
+
+    @property
+    def num_live(self) -> int:
+        """Tracks in the live pool."""
+        return int(np.count_nonzero(~self._pool.in_memory))
+
+    @property
+    def num_memory(self) -> int:
+        """Tracks parked in memory."""
+        return int(np.count_nonzero(self._pool.in_memory))
+
+    def step(
+        self,
+        stamp_ns: int,
+        boxes: npt.ArrayLike,
+        scores: npt.ArrayLike,
+        features: npt.ArrayLike | None = None,
+        sensor_ids: list[str] | None = None,
+        ego_xy_m: npt.ArrayLike | None = None,
+    ) -> list[TrackOutput]:
+        """Process one frame of detections.
+
+        Args:
+            stamp_ns: frame time, integer nanoseconds; must not go back in time.
+            boxes: (M, 7) boxes ``(x, y, z, l, w, h, yaw)`` in the site frame.
+            scores: (M,) detection probabilities in [0, 1].
+            features: optional (M, D) appearance embeddings (D fixed per tracker instance).
+            sensor_ids: optional per-detection sensor ids (length M).
+            ego_xy_m: optional (2,) ego / sensor position for the distance decay (else the configured default).
+
+        Returns:
+            The live tracks (candidate, active and lost), in ID order.
+
+        Raises:
+            StaleFrameError: ``stamp_ns`` is older than the previous frame.
+            ValueError: malformed inputs.
+        """
+        b, s, f, sens, ego = self._validate(boxes, scores, features, sensor_ids, ego_xy_m)
+        stamp_ns = int(stamp_ns)
+        if self._stamp_ns is not None and stamp_ns < self._stamp_ns:
+            raise StaleFrameError(
+                f"frame at {stamp_ns} ns is older than the tracker time {self._stamp_ns} ns"
+            )
+        dt_s = 0.0 if self._stamp_ns is None else (stamp_ns - self._stamp_ns) * 1e-9
+        self._stamp_ns = stamp_ns
+
+        det_index = np.arange(b.shape[0])
+        nms_thr = self.config.nms_iou_threshold
+        if nms_thr is not None and b.shape[0] > 1:
+            keep = np.sort(nms_bev(b, s, nms_thr))
+            b, s, det_index = b[keep], s[keep], det_index[keep]
+            f = None if f is None else f[keep]
+            sens = [sens[i] for i in keep.tolist()]
+
+        self._predict(dt_s, stamp_ns)
+        track_det = np.full(len(self._pool), -1, dtype=np.int64)
+        det_used = np.zeros(b.shape[0], dtype=bool)
+        self._stage1(b, f, stamp_ns, track_det, det_used)
+        if self.config.association.stage2_enabled:
+            self._stage2(b, f, stamp_ns, track_det, det_used)
+        self._update_matched(b, s, f, sens, stamp_ns, track_det, det_index)
+        self._age_unmatched(dt_s, stamp_ns, ego)
+        self._birth(b, s, f, stamp_ns, det_used, sens, det_index)
+        self._enforce_caps()
+        return self._outputs(stamp_ns)
+
+    # ------------------------------------------------------------------ steps
+    def _validate(
+        self,
+        boxes: npt.ArrayLike,
+        scores: npt.ArrayLike,
+        features: npt.ArrayLike | None,
+        sensor_ids: list[str] | None,
+        ego_xy_m: npt.ArrayLike | None,
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None, list[str], FloatArray]:
+        b = np.asarray(boxes, dtype=np.float64)
+        if b.size == 0:
+            b = b.reshape(0, 7)
+        if b.ndim != 2 or b.shape[1] != 7:
+            raise ValueError(f"boxes must have shape (M, 7), got {b.shape}")
+        s = np.asarray(scores, dtype=np.float64).reshape(-1)
+        if s.shape[0] != b.shape[0]:
+            raise ValueError(f"scores must have shape ({b.shape[0]},), got {s.shape}")
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(s))):
+            raise ValueError("boxes and scores must be finite")
+        if np.any((s < 0) | (s > 1)):
+            raise ValueError("scores must be probabilities in [0, 1]")
+        if np.any(b[:, 3:6] <= 0):
+            raise ValueError("box sizes l, w, h must be positive")
+        f: FloatArray | None = None
+        if features is not None:
+            f = np.asarray(features, dtype=np.float64)
+            if f.ndim != 2 or f.shape[0] != b.shape[0]:
+                raise ValueError(f"features must have shape ({b.shape[0]}, D), got {f.shape}")
+            if self._pool.feature is not None and f.shape[1] != self._pool.feature.shape[1]:
+                raise ValueError(
+                    f"feature dimension {f.shape[1]} != {self._pool.feature.shape[1]} seen before"
+                )
+            if not np.all(np.isfinite(f)):
+                raise ValueError("features must be finite")
+        sens = list(sensor_ids) if sensor_ids is not None else [""] * b.shape[0]
+        if len(sens) != b.shape[0]:
+            raise ValueError(f"sensor_ids must have length {b.shape[0]}, got {len(sens)}")
+        ego = np.asarray(self.config.ego_xy_m if ego_xy_m is None else ego_xy_m, dtype=np.float64).reshape(-1)
+        if ego.shape != (2,):
+            raise ValueError(f"ego_xy_m must have shape (2,), got {ego.shape}")
+        return b, s, f, sens, ego
+
+    def _since_update_s(self, stamp_ns: int) -> FloatArray:
+        return (stamp_ns - self._pool.updated_ns) * 1e-9
+
+    def _predict(self, dt_s: float, stamp_ns: int) -> None:
+        pool = self._pool
+        if len(pool) == 0 or dt_s <= 0:
+            return
+        pool.fs = self._filter.predict(pool.fs, dt_s)
+        # Tracks unseen for long stop moving: extrapolating a stale velocity only spreads them out.
+        stale = self._since_update_s(stamp_ns) > self.config.association.memory_predict_max_s
+        if np.any(stale):
+            pool.fs.x[np.ix_(stale, [IVX, IVY, IAX, IAY])] = 0.0
+
+    def _stage1(
+        self, b: FloatArray, f: FloatArray | None, stamp_ns: int, track_det: IntArray, det_used: BoolArray
+    ) -> None:
+        ac = self.config.association
+        pool = self._pool
+        live = np.nonzero(~pool.in_memory)[0]
+        if live.size == 0 or b.shape[0] == 0:
+            return
+        pred = states_to_boxes(pool.fs.x[live])
+        gate = ac.gate_m + ac.gate_growth_mps * self._since_update_s(stamp_ns)[live]
+        ti, di, _ = gated_pairs(pred[:, :2], b[:, :2], gate)
+        if ti.size == 0:
+            return
+        aff = self._affinity(pred[ti], b[di])
+        if f is not None and pool.feature is not None:
+            fs = feature_similarity(pool.feature[live[ti]], f[di])
+            aff = ac.omega_affinity * aff + (1 - ac.omega_affinity) * fs
+        rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity)
+        track_det[live[rows]] = cols
+        det_used[cols] = True
+
+    def _stage2(
+        self, b: FloatArray, f: FloatArray | None, stamp_ns: int, track_det: IntArray, det_used: BoolArray
+    ) -> None:
+        ac = self.config.association
+        pool = self._pool
+        mem = np.nonzero(pool.in_memory)[0]
+        free = np.nonzero(~det_used)[0]
+        if mem.size == 0 or free.size == 0:
+            return
+        pred_xy = pool.fs.x[mem][:, :2]
+        gate = ac.memory_gate_m + ac.memory_gate_growth_mps * self._since_update_s(stamp_ns)[mem]
+        ti, di, dist = gated_pairs(pred_xy, b[free, :2], gate)
+        if ti.size == 0:
+            return
+        if f is not None and pool.feature is not None:
+            aff = feature_similarity(pool.feature[mem[ti]], f[free[di]])
+            min_aff = ac.stage2_min_similarity
+        else:
+            # Geometric fallback without appearance: nearest in the (time-growing) gate wins.
+            aff = 1.0 - dist / gate[ti]
+            min_aff = 0.0
+        rows, cols = assign(mem.size, free.size, ti, di, aff, min_aff)
+        track_det[mem[rows]] = free[cols]
+        det_used[free[cols]] = True
+
+    def _update_matched(
+        self,
+        b: FloatArray,
+        s: FloatArray,
+        f: FloatArray | None,
+        sens: list[str],
+        stamp_ns: int,
+        track_det: IntArray,
+        det_index: IntArray,
+    ) -> None:
+        pool = self._pool
+        pool.det[:] = -1
+        ti = np.nonzero(track_det >= 0)[0]
+        if ti.size == 0:
+            return
+        di = track_det[ti]
+        z = boxes_to_measurements(b[di])
+        z[:, 3] = correct_yaw(z[:, 3], pool.fs.x[ti, ITH])
+        sub = FilterState(pool.fs.x[ti], pool.fs.p[ti], pool.fs.r[ti])
+        upd = self._filter.update(sub, z, s[di])
+        pool.fs.x[ti], pool.fs.p[ti], pool.fs.r[ti] = upd.x, upd.p, upd.r
+        w = self.config.life.omega_lpf
+        prior = np.where(pool.in_memory[ti], pool.score_at_update[ti], pool.score[ti])
+        new_score = w * prior + (1 - w) * s[di]
+        pool.score[ti] = new_score
+        pool.score_at_update[ti] = new_score
+        pool.hits[ti] += 1
+        pool.det[ti] = det_index[di]
+        pool.updated_ns[ti] = stamp_ns
+        pool.in_memory[ti] = False
+        if f is not None:
+            if pool.feature is None:
+                pool.feature = np.zeros((len(pool), f.shape[1]))
+            mom = self.config.association.feature_momentum
+            fn = f[di] / np.maximum(np.linalg.norm(f[di], axis=1, keepdims=True), 1e-12)
+            old = pool.feature[ti]
+            fresh = np.linalg.norm(old, axis=1) < 1e-12
+            mixed = np.where(fresh[:, None], fn, mom * old + (1 - mom) * fn)
+            pool.feature[ti] = mixed / np.maximum(np.linalg.norm(mixed, axis=1, keepdims=True), 1e-12)
+        for t, d in zip(ti.tolist(), di.tolist(), strict=True):
+            pool.sensors[t] = [sens[d]] if sens[d] else []
+        life = self.config.life
+        pool.ever_active[ti] |= (new_score >= life.f1_threshold) & (pool.hits[ti] >= life.min_hits_active)
+
+    def _age_unmatched(self, dt_s: float, stamp_ns: int, ego: FloatArray) -> None:
+        life = self.config.life
+        pool = self._pool
+        unmatched = (pool.det < 0) & ~pool.in_memory
+        if dt_s > 0 and np.any(unmatched):
+            xy = pool.fs.x[unmatched, :2]
+            cdd = np.hypot(xy[:, 0] - ego[0], xy[:, 1] - ego[1]) / life.max_range_m
+            pool.score[unmatched] -= (life.decay_per_frame + life.cdd_weight * cdd) * (dt_s / _REFERENCE_DT_S)
+        since = self._since_update_s(stamp_ns)
+        leaving = unmatched & ((pool.score < life.death_threshold) | (since > life.max_coast_s))
+        memorise = leaving & life.memory_enabled & (pool.hits >= life.memory_min_hits) & pool.ever_active
+        pool.in_memory |= memorise
+        expired = pool.in_memory & (since > life.memory_max_s)
+        drop = (leaving & ~memorise) | expired
+        if np.any(drop):
+            self._pool = pool.select(~drop)
+
+    def _birth(
+        self,
+        b: FloatArray,
+        s: FloatArray,
+        f: FloatArray | None,
+        stamp_ns: int,
+        det_used: BoolArray,
+        sens: list[str],
+        det_index: IntArray,
+    ) -> None:
+        life = self.config.life
+        free_idx = np.nonzero(~det_used & (s >= life.birth_min_score))[0]
+        if free_idx.size == 0:
+            return
+        b, s = b[free_idx], s[free_idx]
+        k = b.shape[0]
+        fs = self._filter.initiate(boxes_to_measurements(b))
+        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        self._next_id += k
+        feat: FloatArray | None = None
+        if f is not None:
+            fo = f[free_idx]
+            feat = fo / np.maximum(np.linalg.norm(fo, axis=1, keepdims=True), 1e-12)
+        elif self._pool.feature is not None:
+            feat = np.zeros((k, self._pool.feature.shape[1]))
+        new = _Pool(
+            ids=ids,
+            fs=fs,
+            score=s.copy(),
+            score_at_update=s.copy(),
+            hits=np.ones(k, dtype=np.int64),
+            born_ns=np.full(k, stamp_ns, dtype=np.int64),
+            updated_ns=np.full(k, stamp_ns, dtype=np.int64),
+            ever_active=(s >= life.f1_threshold) & (life.min_hits_active <= 1),
+            in_memory=np.zeros(k, dtype=bool),
+            feature=feat,
+            sensors=[[sens[i]] if sens[i] else [] for i in free_idx.tolist()],
+            det=det_index[free_idx].astype(np.int64),
+        )
+        if self._pool.feature is None and feat is not None and len(self._pool):
+            self._pool.feature = np.zeros((len(self._pool), feat.shape[1]))
+        self._pool = self._pool.extend(new)
+
+    def _enforce_caps(self) -> None:
+        life = self.config.life
+        pool = self._pool
+        drop = np.zeros(len(pool), dtype=bool)
+        mem = np.nonzero(pool.in_memory)[0]
+        if mem.size > life.memory_max_tracks:
+            oldest = mem[np.argsort(pool.updated_ns[mem], kind="stable")]
+            drop[oldest[: mem.size - life.memory_max_tracks]] = True
+        live = np.nonzero(~pool.in_memory)[0]
+        if live.size > life.max_live_tracks:
+            weakest = live[np.argsort(pool.score[live], kind="stable")]
+            drop[weakest[: live.size - life.max_live_tracks]] = True
+        if np.any(drop):
+            self._pool = pool.select(~drop)
+
+    def _states(self, stamp_ns: int) -> list[TrackStateName]:
+        life = self.config.life
+        pool = self._pool
+        since = self._since_update_s(stamp_ns)
+        active = (
+            ~pool.in_memory
+            & (pool.score >= life.f1_threshold)
+            & (pool.hits >= life.min_hits_active)
+            & (since <= life.active_coast_s + 1e-9)
+        )
+        lost = pool.in_memory | (~active & pool.ever_active & (since > 1e-9))
+        out: list[TrackStateName] = []
+        for a, lo in zip(active.tolist(), lost.tolist(), strict=True):
+            out.append("active" if a else ("lost" if lo else "candidate"))
+        return out
+
+    def _outputs(self, stamp_ns: int) -> list[TrackOutput]:
+        pool = self._pool
+        states = self._states(stamp_ns)
+        boxes = states_to_boxes(pool.fs.x)
+        since = self._since_update_s(stamp_ns)
+        age = (stamp_ns - pool.born_ns) * 1e-9
+        outs: list[TrackOutput] = []
+        for i in np.nonzero(~pool.in_memory)[0].tolist():
+            x = pool.fs.x[i]
+            d = int(pool.det[i])
+            outs.append(
+                TrackOutput(
+                    id=int(pool.ids[i]),
+                    state=states[i],
+                    box=tuple(float(v) for v in boxes[i]),  # type: ignore[arg-type]
+                    velocity_mps=(float(x[IVX]), float(x[IVY])),
+                    acceleration_mps2=(float(x[IAX]), float(x[IAY])),
+                    score=float(np.clip(pool.score[i], 0.0, 1.0)),
+                    age_s=float(age[i]),
+                    hits=int(pool.hits[i]),
+                    since_update_s=float(since[i]),
+                    sensors=list(pool.sensors[i]),
+                    detection_index=None if d < 0 else d,
+                )
+            )
+        return outs
+
+    # ------------------------------------------------------------------ checkpointing
+    def state_dict(self) -> dict[str, Any]:
+        """The full tracker state as plain python / numpy values (versioned)."""
+        p = self._pool
+        return {
+            "version": STATE_DICT_VERSION,
+            "config": self.config.model_dump(mode="json"),
+            "next_id": self._next_id,
+            "stamp_ns": self._stamp_ns,
+            "ids": p.ids.copy(),
+            "x": p.fs.x.copy(),
+            "p": p.fs.p.copy(),
+            "r": p.fs.r.copy(),
+            "score": p.score.copy(),
+            "score_at_update": p.score_at_update.copy(),
+            "hits": p.hits.copy(),
+            "born_ns": p.born_ns.copy(),
+            "updated_ns": p.updated_ns.copy(),
+            "ever_active": p.ever_active.copy(),
+            "in_memory": p.in_memory.copy(),
+            "feature": None if p.feature is None else p.feature.copy(),
+            "sensors": [list(s) for s in p.sensors],
+        }
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any]) -> Tracker:
+        """Rebuild a tracker from :meth:`state_dict` output; raises ``ValueError`` on a bad or newer version."""
+        version = state.get("version")
+        if version != STATE_DICT_VERSION:
+            raise ValueError(f"unsupported tracker state version {version!r} (expected {STATE_DICT_VERSION})")
+        try:
+            tr = cls(TrackerConfig.model_validate(state["config"]))
+            n = len(state["ids"])
+            feat = state["feature"]
+            pool = _Pool(
+                ids=np.asarray(state["ids"], dtype=np.int64).reshape(n),
+                fs=FilterState(
+                    np.asarray(state["x"], dtype=np.float64).reshape(n, STATE_DIM),
+                    np.asarray(state["p"], dtype=np.float64).reshape(n, STATE_DIM, STATE_DIM),
+                    np.asarray(state["r"], dtype=np.float64).reshape(n, MEAS_DIM, MEAS_DIM),
+                ),
+                score=np.asarray(state["score"], dtype=np.float64).reshape(n),
+                score_at_update=np.asarray(state["score_at_update"], dtype=np.float64).reshape(n),
+                hits=np.asarray(state["hits"], dtype=np.int64).reshape(n),
+                born_ns=np.asarray(state["born_ns"], dtype=np.int64).reshape(n),
+                updated_ns=np.asarray(state["updated_ns"], dtype=np.int64).reshape(n),
+                ever_active=np.asarray(state["ever_active"], dtype=bool).reshape(n),
+                in_memory=np.asarray(state["in_memory"], dtype=bool).reshape(n),
+                feature=None if feat is None else np.asarray(feat, dtype=np.float64).reshape(n, -1),
+                sensors=[[str(x) for x in s] for s in state["sensors"]],
+                det=np.full(n, -1, dtype=np.int64),
+            )
+            if len(pool.sensors) != n:
+                raise ValueError("sensors length does not match the track count")
+            next_id = int(state["next_id"])
+            if n and next_id <= int(pool.ids.max()):
+                raise ValueError("next_id must exceed every track id")
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"malformed tracker state: {exc}") from exc
+        tr._pool = pool
+        tr._next_id = next_id
+        tr._stamp_ns = None if state["stamp_ns"] is None else int(state["stamp_ns"])
+        return tr
