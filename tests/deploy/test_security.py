@@ -1,0 +1,385 @@
+"""The production router config enforces mutual TLS and per-service access control.
+
+Certificates come from ``deploy/certs/make-certs.py``; the router runs ``deploy/zenoh/router.json5`` itself (only
+the certificate paths and the listen port substituted) in this process on loopback; services connect as clients
+through ``shared.transport`` with their own certificates. Zenoh drops denied messages silently, so a denial shows as
+non-delivery: every denied message is published *before* allowed control messages from the same client on the
+same link, so once the controls have arrived the denied ones would have too.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import socket
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager, ExitStack
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+from shared import keys
+from shared.config import TransportConfig
+from shared.transport import Publisher, Subscription, TransportError, ZenohTransport, open_transport
+
+json5 = pytest.importorskip("json5", reason="json5 is in the dev extras: pip install -e '.[dev]'")
+pytest.importorskip("cryptography", reason="cryptography is in the dev extras: pip install -e '.[dev]'")
+zenoh = pytest.importorskip("zenoh")
+
+pytestmark = pytest.mark.integration
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+ROUTER_CONFIG = REPO_ROOT / "deploy" / "zenoh" / "router.json5"
+MAKE_CERTS = REPO_ROOT / "deploy" / "certs" / "make-certs.py"
+SITE = "hq"
+SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard")
+
+#: What each service may publish (ingress ``put`` at the router), as concrete keys of the test.
+POINTS = keys.points_key(SITE, "lidar1")
+DETECTIONS = keys.detections_key(SITE, "lidar1")
+TRACKS = keys.tracks_key(SITE)
+OCCUPANCY = keys.occupancy_key(SITE, "lobby")
+EVENT = keys.event_key(SITE, "line_cross")
+HEALTH = {svc: keys.health_key(SITE, svc, "t1") for svc in SERVICES}
+ALL_KEYS = (POINTS, DETECTIONS, TRACKS, OCCUPANCY, EVENT, *HEALTH.values())
+ALLOWED_PUT: dict[str, set[str]] = {
+    "ingestor": {POINTS, HEALTH["ingestor"]},
+    "detector": {DETECTIONS, HEALTH["detector"]},
+    "tracker": {TRACKS, HEALTH["tracker"]},
+    "counting": {OCCUPANCY, EVENT, HEALTH["counting"]},
+    "dashboard": {HEALTH["dashboard"]},
+}
+
+
+def load_make_certs() -> ModuleType:
+    """The production certificate script, imported as a module."""
+    spec = importlib.util.spec_from_file_location("spb_make_certs", MAKE_CERTS)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve the module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def production_router_config() -> dict[str, Any]:
+    """``deploy/zenoh/router.json5`` as a dict."""
+    data = json5.loads(ROUTER_CONFIG.read_text(encoding="utf-8"))
+    assert isinstance(data, dict)
+    return data
+
+
+def router_config_for_test(certs: dict[str, tuple[Path, Path]], port: int) -> dict[str, Any]:
+    """The production router config with this test's certificates and a loopback port; nothing else changed."""
+    cfg = production_router_config()
+    cfg["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]
+    tls = cfg["transport"]["link"]["tls"]
+    router_cert, router_key = certs["router"]
+    tls["root_ca_certificate"] = str(certs["ca"][0])
+    tls["listen_certificate"] = str(router_cert)
+    tls["listen_private_key"] = str(router_key)
+    tls["connect_certificate"] = str(router_cert)
+    tls["connect_private_key"] = str(router_key)
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path]]:
+    """A deployment's certificates (CA, router for 127.0.0.1/localhost, one per service), from make-certs."""
+    out = tmp_path_factory.mktemp("certs")
+    written: dict[str, tuple[Path, Path]] = load_make_certs().generate(
+        out, SITE, router_dns=["localhost"], router_ips=["127.0.0.1"]
+    )
+    return written
+
+
+@pytest.fixture(scope="module")
+def rogue_pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path]]:
+    """Certificates from another CA, with the same common names as the real ones."""
+    out = tmp_path_factory.mktemp("rogue")
+    written: dict[str, tuple[Path, Path]] = load_make_certs().generate(
+        out, SITE, router_dns=["localhost"], router_ips=["127.0.0.1"], services=("tracker",)
+    )
+    return written
+
+
+@pytest.fixture
+def secure_router(pki: dict[str, tuple[Path, Path]]) -> Iterator[str]:
+    """The production router config running in this process on a free loopback port; yields its endpoint."""
+    port = free_port()
+    conf = zenoh.Config.from_json5(json.dumps(router_config_for_test(pki, port)))
+    session = zenoh.open(conf)
+    try:
+        yield f"tls/127.0.0.1:{port}"
+    finally:
+        session.close()
+
+
+def tls_client(endpoint: str, ca: Path, cert: Path | None, key: Path | None, timeout_ms: int = 5000) -> TransportConfig:
+    """A client transport config with mutual TLS."""
+    return TransportConfig(
+        mode="client",
+        connect=[endpoint],
+        connect_timeout_ms=timeout_ms,
+        connect_retry_ms=100,
+        lease_ms=1000,
+        tls_root_ca=ca,
+        tls_cert=cert,
+        tls_key=key,
+    )
+
+
+Connect = Callable[[str], ZenohTransport]
+
+
+@pytest.fixture
+def connect(secure_router: str, pki: dict[str, tuple[Path, Path]]) -> Iterator[Connect]:
+    """Opens a client session as ``<service>-hq``; every session is closed in teardown (before the router)."""
+    with ExitStack() as stack:
+
+        def open_as(service: str) -> ZenohTransport:
+            cert, key = pki[f"{service}-{SITE}"]
+            cm: AbstractContextManager[ZenohTransport] = open_transport(
+                tls_client(secure_router, pki["ca"][0], cert, key)
+            )
+            return stack.enter_context(cm)
+
+        yield open_as
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, period_s: float = 0.02) -> bool:
+    """Poll ``predicate`` until it holds or ``timeout_s`` passes; returns its last value."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return predicate()
+        time.sleep(period_s)
+
+
+class Collector:
+    """Gathers ``(publisher, key)`` pairs from the payloads received by several subscriptions."""
+
+    def __init__(self, subs: list[Subscription]) -> None:
+        self.subs = subs
+        self.seen: set[tuple[str, str]] = set()
+        self.keys_seen: set[str] = set()
+
+    def poll(self) -> set[tuple[str, str]]:
+        for sub in self.subs:
+            for sample in sub.drain():
+                publisher, key, _round = sample.payload.decode().split("|")
+                assert key == sample.key
+                self.seen.add((publisher, key))
+                self.keys_seen.add(sample.key)
+        return self.seen
+
+
+def test_each_service_publishes_only_its_own_keys(connect: Connect) -> None:
+    """Every service publishes on every topic; only its own topics reach the (authorised) subscribers."""
+    # Publishers and readers are separate sessions: a session delivers its own publications to its own
+    # subscribers locally, without the router.
+    clients = {svc: connect(svc) for svc in SERVICES}
+    # Authorised readers: the detector reads points, the tracker detections, the dashboard the results and health.
+    detector_r, tracker_r, dashboard_r = connect("detector"), connect("tracker"), connect("dashboard")
+    readers = Collector(
+        [
+            detector_r.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
+            tracker_r.subscribe(keys.all_sensors_key(SITE, "detections"), capacity=1024),
+            dashboard_r.subscribe(keys.all_sites_key("tracks"), capacity=1024),
+            dashboard_r.subscribe(keys.all_sites_key("occupancy"), capacity=1024),
+            dashboard_r.subscribe(keys.all_sites_key("events"), capacity=1024),
+            dashboard_r.subscribe(keys.all_sites_key("health"), capacity=1024),
+        ]
+    )
+    # Unauthorised readers: raw points are not for the dashboard or counting; tracks are not for the ingestor.
+    dashboard_s, counting_s, ingestor_s = connect("dashboard"), connect("counting"), connect("ingestor")
+    snoopers = Collector(
+        [
+            dashboard_s.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
+            counting_s.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
+            ingestor_s.subscribe(TRACKS, capacity=1024),
+            ingestor_s.subscribe(DETECTIONS, capacity=1024),
+        ]
+    )
+    pubs: dict[tuple[str, str], Publisher] = {
+        (svc, key): clients[svc].publisher(key, congestion="block") for svc in SERVICES for key in ALL_KEYS
+    }
+    # Every publisher, allowed or not, learns that a subscriber matches its key, so its client does send: a missing
+    # message below was dropped by the router, not filtered at the writer.
+    assert wait_until(lambda: all(p.has_subscribers() for p in pubs.values()), 5.0), [
+        k for k, p in pubs.items() if not p.has_subscribers()
+    ]
+    rounds = 3
+    for r in range(rounds):
+        for (svc, key), pub in pubs.items():
+            pub.put(f"{svc}|{key}|{r}".encode())
+
+    expected = {(svc, key) for svc, allowed in ALLOWED_PUT.items() for key in allowed}
+    assert wait_until(lambda: readers.poll() >= expected, 5.0), sorted(expected - readers.seen)
+    time.sleep(0.3)  # grace for anything (wrongly) still in flight
+    assert readers.poll() == expected, sorted(readers.seen - expected)
+    assert snoopers.poll() == set()
+    for sub in readers.subs:
+        assert sub.dropped == 0
+
+
+def test_an_ingestor_cannot_publish_tracks(connect: Connect) -> None:
+    """The issue's example: the tracker's tracks arrive, the ingestor's are dropped, its points still arrive."""
+    ingestor, tracker, detector, dashboard = (connect(s) for s in ("ingestor", "tracker", "detector", "dashboard"))
+    # (readers are other sessions than the publishers: a session delivers to its own subscribers locally)
+    tracks_sub = dashboard.subscribe(keys.all_sites_key("tracks"))
+    points_sub = detector.subscribe(keys.all_sensors_key(SITE, "points"))
+    forged = ingestor.publisher(TRACKS)
+    points = ingestor.publisher(POINTS)
+    genuine = tracker.publisher(TRACKS)
+    assert wait_until(lambda: forged.has_subscribers() and points.has_subscribers() and genuine.has_subscribers(), 5)
+
+    forged.put(b"forged")
+    points.put(b"control")  # same client, same link, published after the forged tracks
+    genuine.put(b"genuine")
+    got_points = points_sub.recv(timeout_s=5.0)
+    assert got_points is not None and got_points.payload == b"control"
+    got = tracks_sub.recv(timeout_s=5.0)
+    assert got is not None and got.payload == b"genuine"
+    assert tracks_sub.recv(timeout_s=0.5) is None
+
+
+def test_snapshot_queries_reach_only_the_tracker(connect: Connect) -> None:
+    """Counting and the dashboard query the tracker's snapshot; an ingestor can neither answer nor ask."""
+    tracker, counting, dashboard, ingestor = (connect(s) for s in ("tracker", "counting", "dashboard", "ingestor"))
+    tracker.queryable(keys.snapshot_key(SITE), lambda key, params: b"tracker-snapshot")
+    ingestor.queryable(keys.snapshot_key(SITE), lambda key, params: b"forged-snapshot")
+    time.sleep(0.3)  # queryable declarations reach the router
+    assert counting.get(keys.snapshot_key(SITE), timeout_s=2.0) == [b"tracker-snapshot"]
+    assert dashboard.get(keys.snapshot_key(SITE), timeout_s=2.0) == [b"tracker-snapshot"]
+    # Another ingestor session (a session answers its own queries locally).
+    assert connect("ingestor").get(keys.snapshot_key(SITE), timeout_s=1.0) == []
+
+
+def test_liveliness_tokens_only_under_the_own_service(connect: Connect) -> None:
+    """Detectors see each other's tokens (the worker pool); a token claiming another service is dropped."""
+    det_a, det_b, dashboard, ingestor = (connect(s) for s in ("detector", "detector", "dashboard", "ingestor"))
+    pool = det_a.liveliness_watch(keys.liveliness_pattern(SITE, "detector"))
+    everyone = dashboard.liveliness_watch("spb/@live/**")
+    det_b.liveliness_token(keys.liveliness_key(SITE, "detector", "w2"))
+    ingestor.liveliness_token(keys.liveliness_key(SITE, "ingestor", "i1"))
+    ingestor.liveliness_token(keys.liveliness_key(SITE, "tracker", "fake"))  # impersonation: must not show
+    want_all = {keys.liveliness_key(SITE, "detector", "w2"), keys.liveliness_key(SITE, "ingestor", "i1")}
+    assert wait_until(lambda: want_all <= everyone.alive(), 5.0), everyone.alive()
+    assert wait_until(lambda: keys.liveliness_key(SITE, "detector", "w2") in pool.alive(), 5.0)
+    time.sleep(0.3)
+    assert everyone.alive() == want_all
+    assert pool.alive() == {keys.liveliness_key(SITE, "detector", "w2")}
+
+
+def test_a_certificate_from_another_ca_is_refused(
+    secure_router: str, pki: dict[str, tuple[Path, Path]], rogue_pki: dict[str, tuple[Path, Path]]
+) -> None:
+    """Mutual TLS: a client certificate with a valid-looking name but signed by another CA cannot connect."""
+    cert, key = rogue_pki[f"tracker-{SITE}"]
+    with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], cert, key, 1500)):
+        pass
+
+
+def test_a_client_without_certificate_is_refused(secure_router: str, pki: dict[str, tuple[Path, Path]]) -> None:
+    """Mutual TLS: knowing the CA is not enough, a client must present its own certificate."""
+    with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], None, None, 1500)):
+        pass
+
+
+def test_a_client_that_does_not_trust_the_router_is_refused(
+    secure_router: str, pki: dict[str, tuple[Path, Path]], rogue_pki: dict[str, tuple[Path, Path]]
+) -> None:
+    """The client checks the router too: with another CA as its root it refuses the router's certificate."""
+    cert, key = pki[f"tracker-{SITE}"]
+    with pytest.raises(TransportError), open_transport(tls_client(secure_router, rogue_pki["ca"][0], cert, key, 1500)):
+        pass
+
+
+def test_plain_tcp_is_not_accepted(pki: dict[str, tuple[Path, Path]]) -> None:
+    """The router config whitelists TLS only: a plain TCP listener cannot be added by mistake."""
+    cfg = router_config_for_test(pki, free_port())
+    cfg["listen"]["endpoints"].append(f"tcp/127.0.0.1:{free_port()}")
+    with pytest.raises(Exception):  # noqa: B017 - zenoh raises its own ZError type
+        session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
+        session.close()
+
+
+# ---- the file's structure, without a network ----
+
+
+def _rules_by_subject(acl: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    rules = {r["id"]: r for r in acl["rules"]}
+    cns = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    out: dict[str, list[dict[str, Any]]] = {}
+    for policy in acl["policies"]:
+        for subject in policy["subjects"]:
+            for cn in cns[subject]:
+                out.setdefault(cn, []).extend(rules[r] for r in policy["rules"])
+    return out
+
+
+def test_router_config_is_tls_only_with_mtls_and_default_deny() -> None:
+    """The production file: router mode, TLS-only listener and links, mTLS, no multicast, ACL on, default deny."""
+    cfg = production_router_config()
+    assert cfg["mode"] == "router"
+    assert cfg["listen"]["endpoints"] and all(ep.startswith("tls/") for ep in cfg["listen"]["endpoints"])
+    assert all(ep.startswith("tls/") for ep in cfg["connect"]["endpoints"])
+    link = cfg["transport"]["link"]
+    assert link["protocols"] == ["tls"]
+    assert link["tls"]["enable_mtls"] is True
+    assert link["tls"]["verify_name_on_connect"] is True
+    assert cfg["scouting"]["multicast"]["enabled"] is False
+    assert link["rx"]["max_message_size"] == TransportConfig().max_message_size_bytes
+    acl = cfg["access_control"]
+    assert acl["enabled"] is True
+    assert acl["default_permission"] == "deny"
+    # zenoh itself accepts the file as it is (unknown keys or bad values are errors).
+    zenoh.Config.from_json5(ROUTER_CONFIG.read_text(encoding="utf-8"))
+
+
+def test_router_acl_ids_and_references_are_consistent() -> None:
+    """Rule, subject and policy ids are unique; policies name existing ones; every rule is used; allow-only."""
+    acl = production_router_config()["access_control"]
+    rule_ids = [r["id"] for r in acl["rules"]]
+    subject_ids = [s["id"] for s in acl["subjects"]]
+    assert len(rule_ids) == len(set(rule_ids))
+    assert len(subject_ids) == len(set(subject_ids))
+    used_rules = {r for p in acl["policies"] for r in p["rules"]}
+    used_subjects = {s for p in acl["policies"] for s in p["subjects"]}
+    assert used_rules == set(rule_ids)
+    assert used_subjects == set(subject_ids)
+    for rule in acl["rules"]:
+        assert rule["permission"] == "allow", rule["id"]  # default deny: rules only open what a service needs
+        assert rule["flows"], rule["id"]
+        for ke in rule["key_exprs"]:
+            assert ke.startswith("spb/"), (rule["id"], ke)
+            zenoh.KeyExpr(ke)  # a valid key expression
+    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]} == {svc: [f"{svc}-{SITE}"] for svc in SERVICES}
+
+
+def test_router_acl_grants_publications_exactly_as_the_security_test_expects() -> None:
+    """Ingress ``put`` per certificate name in the file equals the table the network tests check, key by key."""
+    by_cn = _rules_by_subject(production_router_config()["access_control"])
+    for svc in SERVICES:
+        granted = [
+            ke
+            for rule in by_cn[f"{svc}-{SITE}"]
+            if "put" in rule["messages"] and "ingress" in rule["flows"]
+            for ke in rule["key_exprs"]
+        ]
+        for key in ALL_KEYS:
+            matched = any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted)
+            assert matched == (key in ALLOWED_PUT[svc]), (svc, key)
