@@ -199,7 +199,7 @@ def test_reset_schedule_validation() -> None:
     with pytest.raises(ValueError):
         ResetSchedule(at="25:00")
     with pytest.raises(ValueError):
-        ResetSchedule(period="weekly")  # type: ignore[arg-type]
+        ResetSchedule.model_validate({"period": "weekly"})
 
 
 def test_history_aggregates_match_events(tmp_path) -> None:  # type: ignore[no-untyped-def]
