@@ -1,0 +1,190 @@
+"""Detection metrics on labelled frames: recall, precision, false positives per frame and AP (pure numpy).
+
+Matching per frame, for one ground-truth class at a time: detections in descending score order each take the best
+unmatched ground-truth box that satisfies the criterion (BEV centre distance, or 3D IoU). Optionally a detection
+that matches no box of the class but does match a box of a related person class (for pedestrians: cyclists and
+sitting persons, and the other way round) is ignored, neither true nor false (the detector finds people and has no
+class). Everything else is a false positive. AP is the area under the
+precision-recall curve with the precision envelope (all-point interpolation). Only boxes inside the camera field of
+view count (the ground truth exists only there).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from shared.boxes import corners_3d, iou3d_matrix
+
+F64 = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """A match criterion: ``kind`` "centre" (BEV distance <= threshold m) or "iou3d" (3D IoU >= threshold)."""
+
+    kind: str
+    threshold: float
+
+    @property
+    def label(self) -> str:
+        """A short name for reports."""
+        return f"centre {self.threshold:g} m" if self.kind == "centre" else f"3D IoU {self.threshold:g}"
+
+
+CENTRE_05 = Criterion("centre", 0.5)
+IOU3D_025 = Criterion("iou3d", 0.25)
+
+
+def _affinity(det: F64, gt: F64, criterion: Criterion) -> tuple[F64, npt.NDArray[np.bool_]]:
+    """Pairwise ``(quality, ok)``: higher quality is a better match; ok = satisfies the criterion."""
+    if len(det) == 0 or len(gt) == 0:
+        z = np.zeros((len(det), len(gt)))
+        return z, z.astype(bool)
+    if criterion.kind == "centre":
+        d = np.hypot(det[:, None, 0] - gt[None, :, 0], det[:, None, 1] - gt[None, :, 1])
+        return -d, d <= criterion.threshold
+    if criterion.kind == "iou3d":
+        iou = iou3d_matrix(det, gt)
+        return iou, iou >= criterion.threshold
+    raise ValueError(f"unknown criterion kind {criterion.kind!r}; valid: centre, iou3d")
+
+
+def match_frame(
+    det_boxes: F64, det_scores: F64, gt_boxes: F64, related_boxes: F64, criterion: Criterion
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """Greedy matching of one frame: per detection ``(true_positive, ignored)`` flags."""
+    m = len(det_boxes)
+    tp = np.zeros(m, dtype=bool)
+    ignored = np.zeros(m, dtype=bool)
+    if m == 0:
+        return tp, ignored
+    quality, ok = _affinity(det_boxes, gt_boxes, criterion)
+    _, ok_related = _affinity(det_boxes, related_boxes, criterion)
+    taken = np.zeros(len(gt_boxes), dtype=bool)
+    for i in np.argsort(-det_scores, kind="stable"):
+        cand = ok[i] & ~taken
+        if cand.any():
+            j = int(np.argmax(np.where(cand, quality[i], -np.inf)))
+            taken[j] = True
+            tp[i] = True
+        elif ok_related[i].any():
+            ignored[i] = True
+    return tp, ignored
+
+
+@dataclass
+class Accumulator:
+    """Per-detection outcomes over many frames, for one class and criterion."""
+
+    scores: list[float] = field(default_factory=list)
+    true_positive: list[bool] = field(default_factory=list)
+    n_gt: int = 0
+    n_frames: int = 0
+
+    def add(self, scores: F64, tp: npt.NDArray[np.bool_], ignored: npt.NDArray[np.bool_], n_gt: int) -> None:
+        """Add one frame's outcomes."""
+        keep = ~ignored
+        self.scores.extend(float(s) for s in scores[keep])
+        self.true_positive.extend(bool(t) for t in tp[keep])
+        self.n_gt += n_gt
+        self.n_frames += 1
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    """Figures at one score threshold (fractions; fp per frame)."""
+
+    threshold: float
+    recall: float
+    precision: float
+    fp_per_frame: float
+    f1: float
+    tp: int
+    fp: int
+
+
+@dataclass(frozen=True)
+class ClassResult:
+    """Results of one class and criterion."""
+
+    criterion: str
+    n_gt: int
+    n_frames: int
+    ap: float
+    best_f1: OperatingPoint
+    points: list[OperatingPoint]
+    max_recall_at_3_fp: float
+
+    def as_dict(self) -> dict[str, object]:
+        """A JSON-ready form."""
+        return {
+            "criterion": self.criterion,
+            "n_gt": self.n_gt,
+            "n_frames": self.n_frames,
+            "ap": self.ap,
+            "best_f1": self.best_f1.__dict__,
+            "max_recall_at_3_fp_per_frame": self.max_recall_at_3_fp,
+            "thresholds": [p.__dict__ for p in self.points],
+        }
+
+
+def _operating_point(scores: F64, tp: npt.NDArray[np.bool_], n_gt: int, n_frames: int, t: float) -> OperatingPoint:
+    sel = scores >= t
+    n_tp = int(tp[sel].sum())
+    n_fp = int(sel.sum()) - n_tp
+    recall = n_tp / n_gt if n_gt else 0.0
+    precision = n_tp / (n_tp + n_fp) if (n_tp + n_fp) else 0.0
+    f1 = 2 * recall * precision / (recall + precision) if (recall + precision) else 0.0
+    return OperatingPoint(t, recall, precision, n_fp / max(n_frames, 1), f1, n_tp, n_fp)
+
+
+def summarise(acc: Accumulator, criterion: Criterion, thresholds: Iterable[float]) -> ClassResult:
+    """AP, the best-F1 operating point and the figures at the given thresholds."""
+    scores = np.asarray(acc.scores, dtype=np.float64)
+    tp = np.asarray(acc.true_positive, dtype=bool)
+    order = np.argsort(-scores, kind="stable")
+    s_sorted, tp_sorted = scores[order], tp[order]
+    ctp = np.cumsum(tp_sorted)
+    cfp = np.cumsum(~tp_sorted)
+    recall = ctp / acc.n_gt if acc.n_gt else np.zeros_like(ctp, dtype=np.float64)
+    precision = ctp / np.maximum(ctp + cfp, 1)
+    if len(recall):
+        envelope = np.maximum.accumulate(precision[::-1])[::-1]
+        r_prev = np.concatenate([[0.0], recall[:-1]])
+        ap = float(np.sum((recall - r_prev) * envelope))
+    else:
+        ap = 0.0
+    best = OperatingPoint(1.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
+    max_recall_3fp = 0.0
+    for t in np.unique(s_sorted):
+        p = _operating_point(scores, tp, acc.n_gt, acc.n_frames, float(t))
+        if p.f1 > best.f1:
+            best = p
+        if p.fp_per_frame <= 3.0:
+            max_recall_3fp = max(max_recall_3fp, p.recall)
+    points = [_operating_point(scores, tp, acc.n_gt, acc.n_frames, float(t)) for t in thresholds]
+    return ClassResult(criterion.label, acc.n_gt, acc.n_frames, ap, best, points, max_recall_3fp)
+
+
+def in_camera_fov(
+    boxes: F64, to_rect: Callable[[F64], F64], project: Callable[[F64], F64], image_wh: tuple[int, int]
+) -> npt.NDArray[np.bool_]:
+    """Boxes (LiDAR frame) whose projected corners overlap the image and whose centre is in front of the camera."""
+    if len(boxes) == 0:
+        return np.zeros(0, dtype=bool)
+    corners = corners_3d(boxes).reshape(-1, 3)
+    rect = to_rect(corners)
+    centre_depth = to_rect(boxes[:, :3])[:, 2]
+    uv = project(rect).reshape(len(boxes), 8, 2)
+    depth = rect[:, 2].reshape(len(boxes), 8)
+    front = depth > 0.1
+    u = np.where(front, uv[..., 0], np.nan)
+    u_min, u_max = np.nanmin(np.where(front.any(1)[:, None], u, 0.0), axis=1), np.nanmax(
+        np.where(front.any(1)[:, None], u, 0.0), axis=1
+    )
+    w, _h = image_wh
+    return (centre_depth > 0.1) & (u_max >= 0.0) & (u_min < w)

@@ -1,0 +1,189 @@
+"""The geometric person detector: floor, background, clusters, person boxes, scores and re-ID descriptors.
+
+No learned weights. Per frame: points to the site frame with the sensor pose; drop points in exclusion polygons and
+beyond ``max_range_m``; estimate the floor; for a static sensor, drop background voxels; cluster the rest in BEV
+(splitting groups of people and people beside walls); fit a person box and score every cluster; compute a
+descriptor per box; BEV NMS. Every box is returned with its score (no score cut).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.detector.background import BackgroundConfig, BackgroundModel
+from services.detector.base import Detections, validate_points
+from services.detector.clusters import ClusterConfig, cluster_points
+from services.detector.features import FeatureConfig, describe
+from services.detector.ground import GroundConfig, estimate_ground
+from services.detector.shape import BoxConfig, ScoreConfig, cluster_shapes, person_score
+from shared.boxes import nms_bev
+from shared.geometry import Pose, points_in_polygon
+
+F32 = npt.NDArray[np.float32]
+
+DETECTOR_NAME = "geometric"
+DETECTOR_VERSION = "1.0.0"
+
+
+class GeometricConfig(BaseModel):
+    """Options of the geometric detector (composed of the options of each stage)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    static_sensor: bool = Field(
+        False, description="The sensor does not move (building sensors): enables the background model."
+    )
+    max_range_m: float = Field(60.0, gt=0.5, le=500.0, description="Points further from the sensor are ignored, m.")
+    exclusion_polygons: tuple[tuple[tuple[float, float], ...], ...] = Field(
+        (), description="Site-frame polygons (x, y vertices, metres) whose points are ignored (doors, mirrors)."
+    )
+    nms_iou: float = Field(0.3, ge=0.0, le=1.0, description="BEV IoU above which the lower-scored box is dropped.")
+    max_boxes: int = Field(256, ge=1, le=10000, description="Most boxes per frame (highest scores kept).")
+    ground: GroundConfig = Field(default_factory=GroundConfig, description="Floor estimation.")
+    background: BackgroundConfig = Field(default_factory=BackgroundConfig, description="Static background model.")
+    cluster: ClusterConfig = Field(default_factory=ClusterConfig, description="BEV clustering.")
+    box: BoxConfig = Field(default_factory=BoxConfig, description="Person box fit.")
+    score: ScoreConfig = Field(default_factory=ScoreConfig, description="Person score.")
+    features: FeatureConfig = Field(default_factory=FeatureConfig, description="Re-ID descriptor.")
+
+
+class GeometricDetector:
+    """Geometric person detector for one sensor (the background model is per sensor).
+
+    Args:
+        config: detector options; a ``dict`` is validated into :class:`GeometricConfig`.
+    """
+
+    name = DETECTOR_NAME
+    version = DETECTOR_VERSION
+
+    def __init__(self, config: GeometricConfig | dict[str, Any] | None = None) -> None:
+        if config is None:
+            config = GeometricConfig()
+        elif isinstance(config, dict):
+            config = GeometricConfig.model_validate(config)
+        self.config = config
+        self._background: BackgroundModel | None = None
+        self._background_xy: tuple[float, float] | None = None
+        self._closed = False
+
+    @property
+    def background(self) -> BackgroundModel | None:
+        """The background model (created at the first frame of a static sensor), or None."""
+        return self._background
+
+    def relearn_background(self) -> None:
+        """Start a new background learning period (no-op without a background model)."""
+        if self._background is not None:
+            self._background.relearn()
+
+    def _background_for(self, pose: Pose) -> BackgroundModel | None:
+        cfg = self.config
+        if not (cfg.static_sensor and cfg.background.enabled):
+            return None
+        xy = (float(pose.position_m[0]), float(pose.position_m[1]))
+        if self._background is None or self._background_xy != xy:
+            if self._background is not None:
+                self._background.close()
+            self._background = BackgroundModel(cfg.background, xy)
+            self._background_xy = xy
+        return self._background
+
+    def detect(self, points: F32, pose: Pose, stamp_ns: int) -> Detections:
+        """Detect people in one frame (see the module notes)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        pts, n_bad = validate_points(points)
+        rng2 = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
+        pts = pts[rng2 <= cfg.max_range_m * cfg.max_range_m]
+        xyz = pose.apply(pts[:, :3])
+        intensity = pts[:, 3]
+        if cfg.exclusion_polygons and len(xyz):
+            keep = np.ones(len(xyz), dtype=bool)
+            for poly in cfg.exclusion_polygons:
+                keep &= ~points_in_polygon(xyz[:, :2], np.asarray(poly, dtype=np.float64))
+            xyz, intensity = xyz[keep], intensity[keep]
+        sensor_xy = (float(pose.position_m[0]), float(pose.position_m[1]))
+        feature_dim = cfg.features.dim if cfg.features.enabled else None
+        ground = estimate_ground(xyz, cfg.ground)
+        floor = ground.height_at(xyz[:, :2])
+        height = xyz[:, 2] - floor
+        band = (height >= cfg.cluster.min_height_m) & (height <= cfg.cluster.max_height_m)
+        bxyz, bh, bint = xyz[band], height[band], intensity[band]
+        background = self._background_for(pose)
+        if background is not None:
+            fg = background.foreground_mask(bxyz)
+            fxyz, fh, fint = bxyz[fg], bh[fg], bint[fg]
+        else:
+            fxyz, fh, fint = bxyz, bh, bint
+        extras: dict[str, float] = {
+            "points_in": float(len(points)),
+            "points_dropped_nonfinite": float(n_bad),
+            "points_band": float(len(bxyz)),
+            "points_foreground": float(len(fxyz)),
+        }
+        clusters = cluster_points(fxyz[:, :2], fh, cfg.cluster)
+        extras["clusters"] = float(clusters.count)
+        if clusters.count == 0:
+            self._finish_background(background, bxyz, np.zeros((0, 7), np.float32), stamp_ns)
+            extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
+            empty = Detections.empty(feature_dim)
+            return Detections(empty.boxes, empty.scores, empty.features, extras)
+        k = clusters.count
+        cxy = fxyz[clusters.point_index, :2]
+        ch = fh[clusters.point_index]
+        lab = clusters.labels
+        counts = np.maximum(np.bincount(lab, minlength=k), 1)
+        centroid = np.stack(
+            [np.bincount(lab, cxy[:, 0], k) / counts, np.bincount(lab, cxy[:, 1], k) / counts], axis=1
+        )
+        floor_z = ground.height_at(centroid)
+        shapes = cluster_shapes(cxy, ch, lab, k, floor_z, sensor_xy, cfg.box, clusters.near_tall)
+        scores = person_score(shapes, cfg.score)
+        features: F32 | None = None
+        if cfg.features.enabled:
+            dims = np.stack([shapes.top_m, shapes.major_m, shapes.minor_m], axis=1)
+            features = describe(cxy, ch, fint[clusters.point_index], lab, k, dims, cfg.features)
+        cand = np.flatnonzero(shapes.candidate)
+        boxes, scores = shapes.boxes[cand], scores[cand]
+        if features is not None:
+            features = features[cand]
+        keep = nms_bev(boxes, scores, cfg.nms_iou)[: cfg.max_boxes]
+        boxes, scores = boxes[keep].astype(np.float32), scores[keep].astype(np.float32)
+        if features is not None:
+            features = features[keep].astype(np.float32)
+        self._finish_background(background, bxyz, boxes[scores >= cfg.background.protect_score], stamp_ns)
+        extras["candidates"] = float(len(cand))
+        extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
+        return Detections(boxes, scores, features, extras)
+
+    @staticmethod
+    def _finish_background(
+        background: BackgroundModel | None, xyz: F32, confirmed: F32, stamp_ns: int
+    ) -> None:
+        if background is None:
+            return
+        background.freeze_boxes(confirmed)
+        background.observe(xyz, stamp_ns)
+
+    def close(self) -> None:
+        """Persist the background (if any); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._background is not None:
+            self._background.close()
+
+
+def create(**options: Any) -> GeometricDetector:
+    """Registry factory: ``create(config=GeometricConfig | dict)`` or the config fields as keywords."""
+    if "config" in options:
+        if len(options) > 1:
+            raise ValueError("pass either config=... or the config fields, not both")
+        return GeometricDetector(options["config"])
+    return GeometricDetector(GeometricConfig.model_validate(options) if options else None)
