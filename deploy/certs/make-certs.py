@@ -196,6 +196,12 @@ def generate(
     Returns:
         ``{"ca": (cert, key), "router": (cert, key), "<service>-<site>": (cert, key), ...}``.
     """
+    names = ["ca", "router", *(common_name(svc, site) for svc in services)]
+    if not force:
+        # Check everything first: never leave a half-replaced set (a new CA with old leaf certificates).
+        existing = [p for n in names for p in (out_dir / f"{n}.pem", out_dir / f"{n}-key.pem") if p.exists()]
+        if existing:
+            raise FileExistsError(f"{existing[0]} exists (use --force to replace the set)")
     out_dir.mkdir(parents=True, exist_ok=True)
     ca = make_ca(f"SpbTrack CA {site}")
     written = {"ca": ca.write(out_dir, "ca", key_mode, force)}

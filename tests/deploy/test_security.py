@@ -20,15 +20,13 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import json5
 import pytest
+import zenoh
 
 from shared import keys
 from shared.config import TransportConfig
 from shared.transport import Publisher, Subscription, TransportError, ZenohTransport, open_transport
-
-json5 = pytest.importorskip("json5", reason="json5 is in the dev extras: pip install -e '.[dev]'")
-pytest.importorskip("cryptography", reason="cryptography is in the dev extras: pip install -e '.[dev]'")
-zenoh = pytest.importorskip("zenoh")
 
 pytestmark = pytest.mark.integration
 
