@@ -31,6 +31,14 @@ class FilterConfig(BaseModel):
     r_yaw_rad: float = Field(0.6, gt=0, description="Initial measurement noise std of the heading, radians.")
     r_size_m: float = Field(0.1, gt=0, description="Initial measurement noise std of w, l, h, metres.")
     p0_vel_mps: float = Field(2.0, gt=0, description="Initial velocity std of a new track, m/s.")
+    init_velocity: Literal["zero", "scene_median"] = Field(
+        "scene_median",
+        description="Velocity of a new track: zero, or the median velocity of the established tracks "
+        "(a moving sensor makes every static object appear to move alike).",
+    )
+    init_velocity_min_hits: int = Field(
+        3, ge=1, description="Tracks with at least this many hits count as established for scene_median."
+    )
     p0_acc_mps2: float = Field(2.0, gt=0, description="Initial acceleration std of a new track, m/s^2.")
     max_substep_s: float = Field(
         0.1, gt=0, description="Longest single prediction step, seconds; longer dt is split into sub-steps."
@@ -94,6 +102,12 @@ class AssociationConfig(BaseModel):
         2.0,
         gt=0,
         description="Stage-1 gate: largest BEV centre distance between prediction and detection, m.",
+    )
+    gate_sigma: float = Field(
+        3.0,
+        ge=0,
+        description="Stage-1 gate in standard deviations of the predicted BEV position (largest axis of the "
+        "position covariance plus R); the gate is the larger of this and gate_m (0 disables).",
     )
     gate_growth_mps: float = Field(
         1.5, ge=0, description="Stage-1 gate growth per second since the track's last update, m/s."
@@ -183,6 +197,11 @@ class TrackerConfig(BaseModel):
     life: LifeCycleConfig = Field(default_factory=LifeCycleConfig, description="Life-cycle options.")
     nms_iou_threshold: float | None = Field(
         None, ge=0, le=1, description="BEV NMS of incoming detections at this IoU (None: no NMS), 0..1."
+    )
+    publish_box: Literal["filtered", "detection"] = Field(
+        "detection",
+        description="Box published for a track updated in this step: the filter posterior ('filtered') or the "
+        "matched detection's box ('detection'); tracks not updated always publish the prediction.",
     )
     ego_xy_m: tuple[float, float] = Field(
         (0.0, 0.0), description="Default ego / sensor position for CDD when a step passes none, metres."

@@ -24,6 +24,7 @@ from services.tracker.core.filters import (
     correct_yaw,
     make_filter,
     states_to_boxes,
+    wrap_pi,
 )
 from shared.boxes import nms_bev
 
@@ -164,6 +165,7 @@ class Tracker:
         self._pool = _Pool.empty(None)
         self._next_id = 1
         self._stamp_ns: int | None = None
+        self._input_boxes: FloatArray = np.zeros((0, 7))
 
     # ------------------------------------------------------------------ public API
     @property
@@ -217,6 +219,7 @@ class Tracker:
         self._stamp_ns = stamp_ns
 
         det_index = np.arange(b.shape[0])
+        self._input_boxes = b
         nms_thr = self.config.nms_iou_threshold
         if nms_thr is not None and b.shape[0] > 1:
             keep = np.sort(nms_bev(b, s, nms_thr))
@@ -300,7 +303,14 @@ class Tracker:
         if live.size == 0 or b.shape[0] == 0:
             return
         pred = states_to_boxes(pool.fs.x[live])
-        gate = ac.gate_m + ac.gate_growth_mps * self._since_update_s(stamp_ns)[live]
+        gate = np.full(live.size, ac.gate_m)
+        if ac.gate_sigma > 0:
+            pxy = pool.fs.p[live][:, :2, :2] + pool.fs.r[live][:, :2, :2]
+            tr = pxy[:, 0, 0] + pxy[:, 1, 1]
+            det = pxy[:, 0, 0] * pxy[:, 1, 1] - pxy[:, 0, 1] ** 2
+            lam_max = 0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
+            gate = np.maximum(gate, ac.gate_sigma * np.sqrt(lam_max))
+        gate = gate + ac.gate_growth_mps * self._since_update_s(stamp_ns)[live]
         ti, di, _ = gated_pairs(pred[:, :2], b[:, :2], gate)
         if ti.size == 0:
             return
@@ -415,6 +425,11 @@ class Tracker:
         b, s = b[free_idx], s[free_idx]
         k = b.shape[0]
         fs = self._filter.initiate(boxes_to_measurements(b))
+        fc = self.config.filter
+        if fc.init_velocity == "scene_median" and len(self._pool):
+            est = ~self._pool.in_memory & (self._pool.hits >= fc.init_velocity_min_hits)
+            if np.any(est):
+                fs.x[:, [IVX, IVY]] = np.median(self._pool.fs.x[est][:, [IVX, IVY]], axis=0)
         ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
         self._next_id += k
         feat: FloatArray | None = None
@@ -476,6 +491,10 @@ class Tracker:
         pool = self._pool
         states = self._states(stamp_ns)
         boxes = states_to_boxes(pool.fs.x)
+        if self.config.publish_box == "detection":
+            upd = pool.det >= 0
+            boxes[upd] = self._input_boxes[pool.det[upd]]
+            boxes[upd, 6] = wrap_pi(boxes[upd, 6])
         since = self._since_update_s(stamp_ns)
         age = (stamp_ns - pool.born_ns) * 1e-9
         outs: list[TrackOutput] = []
