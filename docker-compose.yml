@@ -1,0 +1,156 @@
+# SpbTrack for one building (site "hq"): a TLS-only Zenoh router with access control, the services as clients,
+# and Prometheus. See docs/deploy.md. Before the first start, generate the certificates once:
+#
+#   python deploy/certs/make-certs.py --site hq --out deploy/certs/out --router-dns zenoh-router --router-dns localhost
+#   sudo chown 10001:10001 deploy/certs/out/*-hq-key.pem      # the services run as uid 10001
+#   docker compose up --build
+#
+# Each service reads its config from deploy/config/ (mounted at /etc/spbtrack); the environment below only adds what
+# differs inside containers: the router endpoint, the service's own certificate, and 0.0.0.0 binds for metrics and
+# web endpoints (reachable on the compose network; only the dashboard and Prometheus UIs are published, on
+# localhost).
+
+x-spbtrack: &spbtrack
+  image: spbtrack:latest
+  build: .
+  init: true
+  restart: unless-stopped
+  read_only: true
+  tmpfs: [/tmp]
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+  depends_on: [zenoh-router]
+
+services:
+  zenoh-router:
+    image: eclipse/zenoh:1.10.2
+    command: ["-c", "/etc/zenoh/router.json5"]
+    restart: unless-stopped
+    environment:
+      RUST_LOG: info
+    ports:
+      # TLS with client certificates only: other buildings' routers and integrators connect here.
+      - "7447:7447"
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+      - ./deploy/certs/out/ca.pem:/etc/zenoh/certs/ca.pem:ro
+      - ./deploy/certs/out/router.pem:/etc/zenoh/certs/router.pem:ro
+      - ./deploy/certs/out/router-key.pem:/etc/zenoh/certs/router-key.pem:ro
+
+  ingestor:
+    <<: *spbtrack
+    command: ["spbtrack", "ingest", "--config", "/etc/spbtrack/ingestor.yaml"]
+    environment:
+      SPB_INGEST__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_INGEST__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_INGEST__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_INGEST__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_INGEST__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_INGEST__METRICS__HOST: 0.0.0.0
+      SPB_INGEST__METRICS__PORT: "9101"
+    ports:
+      # The sensors' UDP streams (see the sensors' source ports in deploy/config/site-hq.yaml).
+      - "2368:2368/udp"
+      - "2369:2369/udp"
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/ingestor-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/ingestor-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+
+  detector:
+    <<: *spbtrack
+    command: ["spbtrack", "detect", "--config", "/etc/spbtrack/detector.yaml"]
+    # Workers share the site's sensors by rendezvous hashing over their liveliness tokens: scale freely.
+    deploy:
+      replicas: 2
+    environment:
+      SPB_DETECT__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_DETECT__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_DETECT__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_DETECT__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_DETECT__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_DETECT__METRICS__HOST: 0.0.0.0
+      SPB_DETECT__METRICS__PORT: "9102"
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/detector-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/detector-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+
+  tracker:
+    <<: *spbtrack
+    command: ["spbtrack", "track", "--config", "/etc/spbtrack/tracker.yaml"]
+    environment:
+      SPB_TRACK__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_TRACK__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_TRACK__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_TRACK__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_TRACK__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_TRACK__METRICS__HOST: 0.0.0.0
+      SPB_TRACK__METRICS__PORT: "9103"
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/tracker-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/tracker-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+      - tracker-state:/var/lib/spbtrack
+
+  counting:
+    <<: *spbtrack
+    command: ["spbtrack", "count", "--config", "/etc/spbtrack/counting.yaml"]
+    environment:
+      SPB_COUNT__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_COUNT__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_COUNT__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_COUNT__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_COUNT__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_COUNT__METRICS__HOST: 0.0.0.0
+      SPB_COUNT__METRICS__PORT: "9104"
+      # The count history API, for the dashboard and integrators on the compose network.
+      SPB_COUNT__API__HOST: 0.0.0.0
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/counting-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/counting-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+      - counting-state:/var/lib/spbtrack
+
+  dashboard:
+    <<: *spbtrack
+    command: ["spbtrack", "dashboard", "--config", "/etc/spbtrack/dashboard.yaml"]
+    environment:
+      SPB_DASHBOARD__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_DASHBOARD__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_DASHBOARD__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_DASHBOARD__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_DASHBOARD__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_DASHBOARD__METRICS__HOST: 0.0.0.0
+      SPB_DASHBOARD__METRICS__PORT: "9105"
+      SPB_DASHBOARD__WEB__HOST: 0.0.0.0
+      SPB_DASHBOARD__WEB__PORT: "8080"
+    ports:
+      - "127.0.0.1:8080:8080"
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/dashboard-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/dashboard-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=30d
+    restart: unless-stopped
+    ports:
+      - "127.0.0.1:9090:9090"
+    volumes:
+      - ./deploy/prometheus:/etc/prometheus:ro
+      - prometheus-data:/prometheus
+
+volumes:
+  tracker-state:
+  counting-state:
+  prometheus-data:
