@@ -1,0 +1,75 @@
+"""Commands of the ingestor: ``spbtrack decode`` (offline capture decoding) and ``spbtrack ingest`` (the service)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from services.ingestor.decode_tool import DecodeToolError, decode_capture, write_frames
+from services.ingestor.hesai.calibration import CalibrationError
+from services.ingestor.pcap import PcapError
+from services.ingestor.profiles import PROFILES
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``decode`` and ``ingest`` commands."""
+    p = subparsers.add_parser(
+        "decode",
+        help="decode a Hesai pcap capture to .npz (one array per frame) or .pcd files",
+        description="Decode a classic pcap of Hesai QT128/XT32/QT64 packets into frames. --profile nebula|sdk "
+        "presets every option to reproduce that driver's output (frame cut, firing-time correction, range "
+        "limits, dual-return filtering, its native axes); 'default' is the ingest service's settings "
+        "(x forward, y left, z up).",
+    )
+    p.add_argument("pcap", help="classic pcap file")
+    p.add_argument("--out", required=True, help="output: FILE.npz (frame_0000, ...) or FILE.pcd (FILE_0000.pcd...)")
+    p.add_argument("--profile", choices=PROFILES, default="default", help="option preset (default: default)")
+    p.add_argument("--model", choices=("qt128", "xt32", "qt64"), help="sensor model (default: detect)")
+    p.add_argument("--port", type=int, help="keep only UDP datagrams to this destination port")
+    p.add_argument("--source", help="keep only datagrams from this source address")
+    ft = p.add_mutually_exclusive_group()
+    ft.add_argument("--firetime", dest="firetime", action="store_true", default=None, help="firing-time correction on")
+    ft.add_argument("--no-firetime", dest="firetime", action="store_false", help="firing-time correction off")
+    p.add_argument("--cut", choices=("channel", "packet"), help="frame cut rule (overrides the profile)")
+    p.add_argument("--cut-angle", type=float, help="cut / frame start azimuth in degrees")
+    p.add_argument("--min-range", type=float, help="minimum range, m")
+    p.add_argument("--max-range", type=float, help="maximum range, m")
+    p.add_argument("--zero-slots", action="store_true", help="emit empty slots as (0, 0, 0) (the SDK's habit)")
+    p.add_argument("--calibration", help="the unit's angle correction CSV (default: the nominal file)")
+    p.add_argument("--firetime-file", help="firetime CSV (default: the nominal file)")
+    p.add_argument("--complete-only", action="store_true", help="write only complete frames")
+    p.set_defaults(func=_decode_main)
+
+
+def _decode_main(args: argparse.Namespace) -> int:
+    overrides: dict[str, Any] = {}
+    if args.firetime is not None:
+        overrides["firetime_correction"] = args.firetime
+    for key, value in (
+        ("cut", args.cut),
+        ("cut_angle_deg", args.cut_angle),
+        ("min_range_m", args.min_range),
+        ("max_range_m", args.max_range),
+        ("angle_calibration_path", args.calibration),
+        ("firetime_path", args.firetime_file),
+    ):
+        if value is not None:
+            overrides[key] = value
+    if args.zero_slots:
+        overrides["emit_zero_slots"] = True
+    try:
+        frames, ingestor = decode_capture(args.pcap, args.profile, args.model, args.port, args.source, **overrides)
+        if args.complete_only:
+            frames = [f for f in frames if f.complete]
+        written = write_frames(args.out, frames)
+    except (DecodeToolError, PcapError, CalibrationError, ValueError, OSError) as exc:
+        print(f"spbtrack decode: {exc}", file=sys.stderr)
+        return 1
+    c = ingestor.counters
+    drops = ", ".join(f"{k}={v}" for k, v in sorted(c.drops.items())) or "none"
+    print(
+        f"{len(frames)} frames ({sum(f.complete for f in frames)} complete), {c.packets} packets decoded, "
+        f"drops: {drops}; lost packets {c.lost_packets}; wrote {len(written)} file(s) to {args.out}"
+    )
+    return 0

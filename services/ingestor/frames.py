@@ -1,0 +1,289 @@
+"""Frame (scan) assembly from decoded Hesai batches.
+
+Two cut rules, chosen by ``AssemblerConfig.cut``:
+
+* ``"channel"`` (nebula): every channel moves to the next scan when its own corrected azimuth wraps past the
+  cut angle (an azimuth exactly at the cut belongs to the scan before); a scan is complete once every channel
+  has crossed. Every point of a scan then has a corrected azimuth within one turn starting at the cut angle.
+* ``"packet"`` (Hesai SDK): a new frame starts at the packet whose first block's raw azimuth crosses the start
+  angle; whole packets belong to one frame.
+
+The sensor clock jumping forward by more than ``max_gap_s`` or backward by more than ``max_backward_s`` ends
+all pending frames (flushed as incomplete) and restarts the cutter, so a jump never stalls output. The first
+frame of a stream and frames flushed at a jump or at end of input are marked ``complete=False``.
+State is bounded: at most ``max_pending_frames`` frames are held open.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.ingestor.hesai.decoder import DecodedBatch
+
+
+class AssemblerConfig(BaseModel):
+    """Options of the frame assembler."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    cut: Literal["channel", "packet"] = Field(
+        "channel", description="'channel': per-channel cut on the corrected azimuth (nebula); "
+        "'packet': cut when a packet's raw azimuth crosses the start angle (Hesai SDK)."
+    )  # fmt: skip
+    cut_angle_deg: float = Field(0.0, ge=0.0, lt=360.0, description="Cut / frame start azimuth, Hesai degrees.")
+    max_gap_s: float = Field(0.5, gt=0.0, description="A forward sensor-time jump above this ends the frame, s.")
+    max_backward_s: float = Field(0.05, gt=0.0, description="A backward sensor-time jump above this ends the frame, s.")
+    max_pending_frames: int = Field(3, ge=1, le=16, description="Frames held open at most (older are flushed).")
+
+
+@dataclass
+class AssembledFrame:
+    """One scan of points (arrays share length N, in decoder output order).
+
+    Attributes:
+        xyz: float32 (N, 3) metres.
+        intensity: uint8 (N,).
+        ring: uint16 (N,) 0-based channel.
+        return_id: uint8 (N,) ``ReturnKind``.
+        time_ns: int64 (N,) absolute sensor time of each point.
+        stamp_ns: sensor time of the scan start: the earliest point time (first packet time if empty).
+        first_recv_ns: host receive time of the first packet that contributed.
+        first_packet_stamp_ns: sensor time of that packet.
+        last_recv_ns: host receive time of the last packet that contributed.
+        n_packets: packets that contributed at least one firing to the scan.
+        complete: the scan began and ended at a cut (not the stream's first, not flushed early).
+        index: running index of the frame within this assembler.
+    """
+
+    xyz: npt.NDArray[np.float32]
+    intensity: npt.NDArray[np.uint8]
+    ring: npt.NDArray[np.uint16]
+    return_id: npt.NDArray[np.uint8]
+    time_ns: npt.NDArray[np.int64]
+    stamp_ns: int
+    first_recv_ns: int
+    first_packet_stamp_ns: int
+    last_recv_ns: int
+    n_packets: int
+    complete: bool
+    index: int = 0
+
+    @property
+    def n_points(self) -> int:
+        """Number of points."""
+        return int(self.xyz.shape[0])
+
+    def xyzi(self) -> npt.NDArray[np.float32]:
+        """(N, 4) float32 x, y, z, intensity."""
+        out = np.empty((self.n_points, 4), np.float32)
+        out[:, :3] = self.xyz
+        out[:, 3] = self.intensity
+        return out
+
+
+@dataclass
+class _Pending:
+    chunks: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+    first_recv_ns: int = -1
+    first_stamp_ns: int = -1
+    last_recv_ns: int = -1
+    n_packets: int = 0
+    starts_at_cut: bool = True
+
+
+class FrameAssembler:
+    """Cuts a stream of decoded batches into frames (see the module docstring).
+
+    Args:
+        n_channels: channels of the sensor.
+        config: assembler options.
+    """
+
+    def __init__(self, n_channels: int, config: AssemblerConfig | None = None) -> None:
+        self.config = config or AssemblerConfig()
+        self.n_channels = n_channels
+        self._max_gap_ns = int(self.config.max_gap_s * 1e9)
+        self._max_back_ns = int(self.config.max_backward_s * 1e9)
+        self._frames_out = 0
+        self.incomplete_frames = 0
+        self.time_jumps = 0
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        self._last_a: npt.NDArray[np.float64] | None = None
+        self._chan_scan = np.zeros(self.n_channels, np.int64)
+        self._seg_first_scan = 0
+        self._pending: dict[int, _Pending] = {}
+        self._last_stamp: int | None = None
+
+    # ------------------------------------------------------------------ public
+    def push(self, batch: DecodedBatch) -> list[AssembledFrame]:
+        """Add a decoded batch; returns the frames it completes (oldest first)."""
+        P = batch.packets.count
+        if P == 0:
+            return []
+        stamps = batch.packets.stamp_ns
+        prev = np.empty(P, np.int64)
+        prev[1:] = stamps[:-1]
+        prev[0] = stamps[0] if self._last_stamp is None else self._last_stamp
+        step = stamps - prev
+        jumps = np.flatnonzero((step > self._max_gap_ns) | (step < -self._max_back_ns))
+        out: list[AssembledFrame] = []
+        bounds = [0, *jumps.tolist(), P]
+        for k in range(len(bounds) - 1):
+            i0, i1 = bounds[k], bounds[k + 1]
+            if k > 0:  # this segment starts at a clock jump
+                self.time_jumps += 1
+                out.extend(self.flush())
+            if i1 > i0:
+                out.extend(self._push_segment(batch, i0, i1))
+        self._last_stamp = int(stamps[-1])
+        return out
+
+    def flush(self) -> list[AssembledFrame]:
+        """Emit every pending frame (as incomplete) and restart the cutter."""
+        out = [self._emit(s, complete=False) for s in sorted(self._pending)]
+        self._reset_state()
+        return out
+
+    # ------------------------------------------------------------------ cutting
+    def _crossings(self, batch: DecodedBatch, i0: int, i1: int) -> tuple[npt.NDArray[np.int64], ...]:
+        """Rows (firing groups from packet i0) and channels where a channel crosses the cut; updates state.
+
+        Returns (rows, channels, start) where ``start`` is the scan id of every channel before the first row.
+        """
+        cut = self.config.cut_angle_deg
+        G = batch.firing_azimuth_deg.shape[1]
+        C = self.n_channels
+        if self.config.cut == "channel":
+            a = batch.firing_azimuth_deg[i0:i1].reshape(-1, C)
+            if cut != 0.0:
+                a = a - cut
+                np.add(a, 360.0, out=a, where=a < 0.0)
+            zero = a == 0.0
+            if zero.any():  # the cut itself belongs to the scan before
+                a = np.where(zero, 360.0, a)
+        else:
+            raw = batch.packets.azimuth_cdeg[i0:i1, 0].astype(np.float64) / 100.0 - cut
+            np.add(raw, 360.0, out=raw, where=raw < 0.0)
+            a = np.repeat(raw, G)[:, None]
+        if self._last_a is None:
+            first = a[0] if a.shape[1] == C else np.repeat(a[0], C)
+            if self.config.cut == "channel":
+                near_cut = (first <= 90.0) | (first >= 270.0)
+                after = first <= 180.0
+                if near_cut.all() and after.any() and not after.all():
+                    self._chan_scan = self._chan_scan + after.astype(np.int64)
+            self._last_a = first.copy()
+            self._seg_first_scan = int(self._chan_scan.min())
+        start = self._chan_scan.copy()
+        head = (self._last_a - a[0]) > 180.0
+        inner = (a[:-1] - a[1:]) > 180.0
+        rows_i, chans_i = np.nonzero(inner)
+        rows_h = np.flatnonzero(head) if a.shape[1] == C else (np.arange(C) if head[0] else np.zeros(0, np.int64))
+        if a.shape[1] != C:  # packet cut: every channel crosses together
+            rows_i = np.repeat(rows_i, C)
+            chans_i = np.tile(np.arange(C), rows_i.shape[0] // C)
+        rows = np.concatenate([np.zeros(rows_h.shape[0], np.int64), rows_i + 1])
+        chans = np.concatenate([rows_h, chans_i]).astype(np.int64)
+        np.add.at(self._chan_scan, chans, 1)
+        last = a[-1]
+        self._last_a = last.copy() if a.shape[1] == C else np.repeat(last, C)
+        return rows, chans, start
+
+    def _push_segment(self, batch: DecodedBatch, i0: int, i1: int) -> list[AssembledFrame]:
+        G = batch.firing_azimuth_deg.shape[1]
+        C = self.n_channels
+        done_before = int(self._chan_scan.min())
+        rows, chans, start = self._crossings(batch, i0, i1)
+        lo, hi = np.searchsorted(batch.packet, [i0, i1])
+        ring = batch.ring[lo:hi]
+        sid = start[ring]
+        if rows.size:
+            row = (batch.packet[lo:hi].astype(np.int64) - i0) * G + batch.group[lo:hi]
+            per_chan = np.bincount(chans, minlength=C)
+            if per_chan.max() <= 1:  # each channel crosses at most once in this segment
+                cross_row = np.full(C, np.iinfo(np.int64).max, np.int64)
+                cross_row[chans] = rows
+                sid = sid + (row >= cross_row[ring])
+            else:
+                order = np.lexsort((rows, chans))
+                rows_s, chans_s = rows[order], chans[order]
+                first = np.searchsorted(chans_s, np.arange(C))
+                # per point: crossings of its channel at or before its row
+                key = chans_s * (1 << 40) + rows_s
+                sid = sid + (np.searchsorted(key, ring.astype(np.int64) * (1 << 40) + row, side="right") - first[ring])
+        recv = batch.packets.recv_ns
+        stamps = batch.packets.stamp_ns
+        if sid.size:
+            s_lo, s_hi = int(sid.min()), int(sid.max())
+        else:
+            s_lo, s_hi = 0, -1
+        for s in range(s_lo, s_hi + 1):
+            if s_lo == s_hi:
+                sel: slice | npt.NDArray[np.int64] = slice(lo, hi)
+                pk = batch.packet[lo:hi]
+            else:
+                picked = np.flatnonzero(sid == s) + lo
+                if picked.size == 0:
+                    continue
+                sel = picked
+                pk = batch.packet[picked]
+            pend = self._pending.get(s)
+            if pend is None:
+                pend = _Pending(starts_at_cut=s > self._seg_first_scan)
+                pend.first_recv_ns = int(recv[pk[0]])
+                pend.first_stamp_ns = int(stamps[pk[0]])
+                self._pending[s] = pend
+            pend.last_recv_ns = int(recv[pk[-1]])
+            pend.n_packets += int(np.count_nonzero(pk[1:] != pk[:-1])) + 1
+            pend.chunks.append(
+                (batch.xyz[sel], batch.intensity[sel], batch.ring[sel], batch.return_id[sel], batch.time_ns[sel])
+            )
+        out: list[AssembledFrame] = []
+        done_below = int(self._chan_scan.min())
+        for s in range(min(done_before, *self._pending) if self._pending else done_before, done_below):
+            if s not in self._pending:  # a scan with no points at all: still a frame
+                self._pending[s] = _Pending(
+                    first_recv_ns=int(recv[i0]), first_stamp_ns=int(stamps[i0]), last_recv_ns=int(recv[i1 - 1]),
+                    starts_at_cut=s > self._seg_first_scan,
+                )  # fmt: skip
+            out.append(self._emit(s, complete=self._pending[s].starts_at_cut))
+        while len(self._pending) > self.config.max_pending_frames:
+            out.append(self._emit(min(self._pending), complete=False))
+        return out
+
+    def _emit(self, s: int, complete: bool) -> AssembledFrame:
+        pend = self._pending.pop(s)
+        if pend.chunks:
+            xyz, inten, ring, ret, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
+        else:
+            xyz = np.zeros((0, 3), np.float32)
+            inten = np.zeros(0, np.uint8)
+            ring = np.zeros(0, np.uint16)
+            ret = np.zeros(0, np.uint8)
+            t = np.zeros(0, np.int64)
+        stamp = int(t.min()) if t.size else pend.first_stamp_ns
+        if not complete:
+            self.incomplete_frames += 1
+        frame = AssembledFrame(
+            xyz=xyz,
+            intensity=inten,
+            ring=ring,
+            return_id=ret,
+            time_ns=t,
+            stamp_ns=stamp,
+            first_recv_ns=pend.first_recv_ns,
+            first_packet_stamp_ns=pend.first_stamp_ns,
+            last_recv_ns=pend.last_recv_ns,
+            n_packets=pend.n_packets,
+            complete=complete,
+            index=self._frames_out,
+        )
+        self._frames_out += 1
+        return frame

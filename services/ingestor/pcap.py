@@ -1,0 +1,312 @@
+"""Classic libpcap files: a reader of UDP datagrams and a writer.
+
+Reader: both byte orders, microsecond and nanosecond magics, link types Ethernet (with 802.1Q / 802.1ad VLAN
+tags), raw IP and BSD loopback; IPv4 with options (fragments other than complete datagrams are skipped) and
+IPv6 (with hop-by-hop, routing and destination-option extension headers). Packets can be picked by UDP
+destination port and source address. Records that cannot be used are counted by reason in
+``PcapReader.skipped``; a truncated file ends the iteration (counted as ``truncated``) instead of raising.
+pcapng is not supported (a clear ``PcapError``).
+
+Writer: ``PcapWriter(path).write_udp(payload, ts_ns, src=(ip, port), dst=(ip, port))`` writes Ethernet + IPv4
+(or IPv6 when the addresses are) + UDP records with a nanosecond-resolution header.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import struct
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import BinaryIO
+
+LINKTYPE_NULL = 0
+LINKTYPE_ETHERNET = 1
+LINKTYPE_RAW = 101
+
+_MAGICS: dict[bytes, tuple[str, int]] = {
+    b"\xd4\xc3\xb2\xa1": ("<", 1000),  # microseconds, little-endian
+    b"\xa1\xb2\xc3\xd4": (">", 1000),
+    b"\x4d\x3c\xb2\xa1": ("<", 1),  # nanoseconds
+    b"\xa1\xb2\x3c\x4d": (">", 1),
+}
+_PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
+_MAX_RECORD = 262_144
+
+
+class PcapError(ValueError):
+    """The file is not a classic pcap file this reader understands."""
+
+
+@dataclass(frozen=True)
+class UdpRecord:
+    """One UDP datagram from a capture.
+
+    Attributes:
+        ts_ns: capture time, ns since the Unix epoch.
+        payload: the UDP payload.
+        src: (source address, source port).
+        dst: (destination address, destination port).
+    """
+
+    ts_ns: int
+    payload: bytes
+    src: tuple[str, int]
+    dst: tuple[str, int]
+
+
+class PcapReader:
+    """Iterates the UDP datagrams of a classic pcap file.
+
+    Args:
+        path: the capture.
+        udp_port: keep only datagrams to this destination port (None keeps all).
+        src_addr: keep only datagrams from this source address (None keeps all).
+
+    Raises:
+        PcapError: on opening, when the global header is not a supported pcap header.
+    """
+
+    def __init__(self, path: str | Path, udp_port: int | None = None, src_addr: str | None = None) -> None:
+        self.path = Path(path)
+        self.udp_port = udp_port
+        self.src_addr = str(ipaddress.ip_address(src_addr)) if src_addr else None
+        self.skipped: Counter[str] = Counter()
+        self.records = 0
+        with self.path.open("rb") as fh:
+            header = fh.read(24)
+        self._endian, self._ts_scale, self.linktype = self._parse_header(header)
+
+    @staticmethod
+    def _parse_header(header: bytes) -> tuple[str, int, int]:
+        if len(header) < 24:
+            raise PcapError("file shorter than a pcap global header")
+        magic = header[:4]
+        if magic == _PCAPNG_MAGIC:
+            raise PcapError("pcapng files are not supported; convert with `editcap -F pcap`")
+        if magic not in _MAGICS:
+            raise PcapError(f"not a pcap file (magic {magic.hex()})")
+        endian, scale = _MAGICS[magic]
+        linktype = struct.unpack(endian + "I", header[20:24])[0] & 0x0FFFFFFF
+        if linktype not in (LINKTYPE_ETHERNET, LINKTYPE_RAW, LINKTYPE_NULL):
+            raise PcapError(f"unsupported link type {linktype} (Ethernet, raw IP and loopback are)")
+        return endian, scale, linktype
+
+    def __iter__(self) -> Iterator[UdpRecord]:
+        rec_hdr = struct.Struct(self._endian + "IIII")
+        with self.path.open("rb") as fh:
+            fh.seek(24)
+            yield from self._iter_records(fh, rec_hdr)
+
+    def _iter_records(self, fh: BinaryIO, rec_hdr: struct.Struct) -> Iterator[UdpRecord]:
+        while True:
+            head = fh.read(16)
+            if not head:
+                return
+            if len(head) < 16:
+                self.skipped["truncated"] += 1
+                return
+            ts_s, ts_frac, incl_len, _orig_len = rec_hdr.unpack(head)
+            if incl_len > _MAX_RECORD:
+                self.skipped["truncated"] += 1  # corrupt length: nothing after it can be trusted
+                return
+            data = fh.read(incl_len)
+            if len(data) < incl_len:
+                self.skipped["truncated"] += 1
+                return
+            self.records += 1
+            rec = self._parse_frame(data, ts_s * 1_000_000_000 + ts_frac * self._ts_scale)
+            if rec is not None:
+                yield rec
+
+    def _parse_frame(self, data: bytes, ts_ns: int) -> UdpRecord | None:
+        off = 0
+        if self.linktype == LINKTYPE_ETHERNET:
+            if len(data) < 14:
+                self.skipped["short_link"] += 1
+                return None
+            ethertype = int.from_bytes(data[12:14], "big")
+            off = 14
+            while ethertype in (0x8100, 0x88A8, 0x9100):
+                if len(data) < off + 4:
+                    self.skipped["short_link"] += 1
+                    return None
+                ethertype = int.from_bytes(data[off + 2 : off + 4], "big")
+                off += 4
+            if ethertype == 0x0800:
+                return self._parse_ipv4(data, off, ts_ns)
+            if ethertype == 0x86DD:
+                return self._parse_ipv6(data, off, ts_ns)
+            self.skipped["not_ip"] += 1
+            return None
+        if self.linktype == LINKTYPE_NULL:
+            off = 4
+        if len(data) <= off:
+            self.skipped["short_link"] += 1
+            return None
+        version = data[off] >> 4
+        if version == 4:
+            return self._parse_ipv4(data, off, ts_ns)
+        if version == 6:
+            return self._parse_ipv6(data, off, ts_ns)
+        self.skipped["not_ip"] += 1
+        return None
+
+    def _parse_ipv4(self, data: bytes, off: int, ts_ns: int) -> UdpRecord | None:
+        if len(data) < off + 20:
+            self.skipped["short_ip"] += 1
+            return None
+        ihl = (data[off] & 0x0F) * 4
+        total = int.from_bytes(data[off + 2 : off + 4], "big")
+        if ihl < 20 or len(data) < off + ihl:
+            self.skipped["short_ip"] += 1
+            return None
+        frag = int.from_bytes(data[off + 6 : off + 8], "big")
+        if frag & 0x3FFF:  # more-fragments flag or non-zero offset
+            self.skipped["ip_fragment"] += 1
+            return None
+        if data[off + 9] != 17:
+            self.skipped["not_udp"] += 1
+            return None
+        src = str(ipaddress.IPv4Address(data[off + 12 : off + 16]))
+        dst = str(ipaddress.IPv4Address(data[off + 16 : off + 20]))
+        end = min(len(data), off + total) if total >= ihl else len(data)
+        return self._parse_udp(data, off + ihl, end, src, dst, ts_ns)
+
+    def _parse_ipv6(self, data: bytes, off: int, ts_ns: int) -> UdpRecord | None:
+        if len(data) < off + 40:
+            self.skipped["short_ip"] += 1
+            return None
+        payload_len = int.from_bytes(data[off + 4 : off + 6], "big")
+        nxt = data[off + 6]
+        src = str(ipaddress.IPv6Address(data[off + 8 : off + 24]))
+        dst = str(ipaddress.IPv6Address(data[off + 24 : off + 40]))
+        end = min(len(data), off + 40 + payload_len)
+        pos = off + 40
+        for _ in range(8):  # bounded walk over extension headers
+            if nxt in (0, 43, 60):
+                if len(data) < pos + 2:
+                    self.skipped["short_ip"] += 1
+                    return None
+                nxt, pos = data[pos], pos + (data[pos + 1] + 1) * 8
+            elif nxt == 44:
+                self.skipped["ip_fragment"] += 1
+                return None
+            else:
+                break
+        if nxt != 17:
+            self.skipped["not_udp"] += 1
+            return None
+        return self._parse_udp(data, pos, end, src, dst, ts_ns)
+
+    def _parse_udp(self, data: bytes, off: int, end: int, src: str, dst: str, ts_ns: int) -> UdpRecord | None:
+        if end < off + 8:
+            self.skipped["short_udp"] += 1
+            return None
+        sport = int.from_bytes(data[off : off + 2], "big")
+        dport = int.from_bytes(data[off + 2 : off + 4], "big")
+        length = int.from_bytes(data[off + 4 : off + 6], "big")
+        if self.udp_port is not None and dport != self.udp_port:
+            self.skipped["port_filtered"] += 1
+            return None
+        if self.src_addr is not None and src != self.src_addr:
+            self.skipped["source_filtered"] += 1
+            return None
+        stop = off + length if 8 <= length <= end - off else end
+        if length > end - off:
+            self.skipped["udp_truncated"] += 1
+        return UdpRecord(ts_ns, bytes(data[off + 8 : stop]), (src, sport), (dst, dport))
+
+
+def read_udp_payloads(
+    path: str | Path, udp_port: int | None = None, src_addr: str | None = None
+) -> tuple[list[bytes], list[int]]:
+    """All UDP payloads of a capture with their capture times (ns)."""
+    payloads: list[bytes] = []
+    stamps: list[int] = []
+    for rec in PcapReader(path, udp_port, src_addr):
+        payloads.append(rec.payload)
+        stamps.append(rec.ts_ns)
+    return payloads, stamps
+
+
+def _checksum16(data: bytes) -> int:
+    if len(data) % 2:
+        data += b"\0"
+    total = sum(struct.unpack(f"!{len(data) // 2}H", data))
+    while total >> 16:
+        total = (total & 0xFFFF) + (total >> 16)
+    return ~total & 0xFFFF
+
+
+class PcapWriter:
+    """Writes UDP datagrams to a classic pcap file (nanosecond timestamps, little-endian).
+
+    Args:
+        path: the output file (created or truncated).
+        linktype: ``LINKTYPE_ETHERNET`` (default) or ``LINKTYPE_RAW``.
+
+    Use as a context manager, or call ``close()``.
+    """
+
+    def __init__(self, path: str | Path, linktype: int = LINKTYPE_ETHERNET) -> None:
+        if linktype not in (LINKTYPE_ETHERNET, LINKTYPE_RAW):
+            raise ValueError(f"linktype must be {LINKTYPE_ETHERNET} (Ethernet) or {LINKTYPE_RAW} (raw IP)")
+        self.linktype = linktype
+        self._fh: BinaryIO = Path(path).open("wb")  # noqa: SIM115 (closed by close() / __exit__)
+        self._fh.write(struct.pack("<IHHiIII", 0xA1B23C4D, 2, 4, 0, 0, 65535, linktype))
+        self._ip_id = 0
+        self.records = 0
+
+    def write_udp(
+        self,
+        payload: bytes,
+        ts_ns: int,
+        src: tuple[str, int] = ("192.168.1.201", 10000),
+        dst: tuple[str, int] = ("192.168.1.100", 2368),
+    ) -> None:
+        """Append one UDP datagram captured at ``ts_ns`` (ns since the Unix epoch)."""
+        if len(payload) > 65_000:
+            raise ValueError(f"UDP payload of {len(payload)} bytes is too large")
+        src_ip, dst_ip = ipaddress.ip_address(src[0]), ipaddress.ip_address(dst[0])
+        if src_ip.version != dst_ip.version:
+            raise ValueError("source and destination must both be IPv4 or both IPv6")
+        udp_len = 8 + len(payload)
+        if src_ip.version == 4:
+            pseudo = src_ip.packed + dst_ip.packed + struct.pack("!BBH", 0, 17, udp_len)
+        else:
+            pseudo = src_ip.packed + dst_ip.packed + struct.pack("!IxxxB", udp_len, 17)
+        udp = struct.pack("!HHHH", src[1], dst[1], udp_len, 0) + payload
+        checksum = _checksum16(pseudo + udp) or 0xFFFF
+        udp = udp[:6] + struct.pack("!H", checksum) + udp[8:]
+        if src_ip.version == 4:
+            self._ip_id = (self._ip_id + 1) & 0xFFFF
+            ip = struct.pack("!BBHHHBBH4s4s", 0x45, 0, 20 + udp_len, self._ip_id, 0x4000, 64, 17, 0,
+                             src_ip.packed, dst_ip.packed)  # fmt: skip
+            ip = ip[:10] + struct.pack("!H", _checksum16(ip)) + ip[12:]
+            ethertype = 0x0800
+        else:
+            ip = struct.pack("!IHBB16s16s", 6 << 28, udp_len, 17, 64, src_ip.packed, dst_ip.packed)
+            ethertype = 0x86DD
+        frame = ip + udp
+        if self.linktype == LINKTYPE_ETHERNET:
+            frame = b"\xff\xff\xff\xff\xff\xff" + b"\x00\x11\x22\x33\x44\x55" + struct.pack("!H", ethertype) + frame
+        sec, nsec = divmod(int(ts_ns), 1_000_000_000)
+        self._fh.write(struct.pack("<IIII", sec, nsec, len(frame), len(frame)))
+        self._fh.write(frame)
+        self.records += 1
+
+    def close(self) -> None:
+        """Flush and close the file."""
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> PcapWriter:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

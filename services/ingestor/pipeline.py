@@ -1,0 +1,285 @@
+"""The pure ingest pipeline of one sensor: datagrams in, stamped frames out, with counters for health.
+
+``Ingestor.feed(payload, recv_ns)`` buffers datagrams and decodes them in batches (``batch_packets``), so the
+vectorised decoder runs over many packets at once; ``poll(now_ns)`` decodes a partial batch once it is
+``batch_max_delay_s`` old and flushes the pending frames after ``idle_flush_s`` without packets, so a
+stalled sensor never holds a frame back. Stamps follow the Contracts: ``clock="sensor"`` uses the scan's
+sensor time, ``clock="host"`` maps it onto the host receive time of its first packet; with ``replay=True``
+sensor stamps are shifted to the present (re-anchored after every clock jump, e.g. a looped capture).
+Packet loss is counted from the u32 UDP sequence, which wraps.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.ingestor.frames import AssembledFrame, AssemblerConfig, FrameAssembler
+from services.ingestor.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
+
+_U32 = 1 << 32
+_MAX_FAULT_CODES = 64
+
+
+class IngestorConfig(BaseModel):
+    """Options of the pure pipeline of one sensor."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    decoder: DecoderConfig = Field(default_factory=DecoderConfig, description="Packet decoder options.")
+    assembler: AssemblerConfig = Field(default_factory=AssemblerConfig, description="Frame cutting options.")
+    clock: Literal["sensor", "host"] = Field(
+        "host", description="Frame stamps from the sensor clock (trusted, e.g. PTP) or the host receive time."
+    )
+    replay: bool = Field(False, description="Input is a recording: shift sensor stamps to the present.")
+    batch_packets: int = Field(256, ge=1, le=8192, description="Datagrams decoded together (latency vs. cost).")
+    batch_max_delay_s: float = Field(
+        0.02, gt=0.0, le=1.0, description="poll() decodes a partial batch once its oldest datagram is this old, s."
+    )
+    idle_flush_s: float = Field(
+        0.5, gt=0.0, le=60.0, description="poll() flushes pending frames after this long without datagrams, s."
+    )
+    max_sequence_jump: int = Field(
+        100_000, ge=2, description="A UDP sequence step above this is a sensor restart, not packet loss."
+    )
+
+
+@dataclass
+class IngestFrame:
+    """A frame ready to publish.
+
+    Attributes:
+        seq: running frame number of this pipeline.
+        stamp_ns: scan start per the clock policy (replay-shifted when replaying), ns since the epoch.
+        sensor_stamp_ns: the unshifted sensor time of the scan start.
+        received_ns: host time the frame's last packet arrived.
+        replay: the frame comes from a recording.
+        clock: which clock ``stamp_ns`` follows.
+        points: float32 (N, 4) x, y, z, intensity.
+        time_offset_ns: uint32 (N,) point time minus the scan's sensor start time.
+        ring: uint16 (N,).
+        return_id: uint8 (N,).
+        complete: the scan began and ended at a cut.
+        n_packets: packets that contributed.
+    """
+
+    seq: int
+    stamp_ns: int
+    sensor_stamp_ns: int
+    received_ns: int
+    replay: bool
+    clock: str
+    points: npt.NDArray[np.float32]
+    time_offset_ns: npt.NDArray[np.uint32]
+    ring: npt.NDArray[np.uint16]
+    return_id: npt.NDArray[np.uint8]
+    complete: bool
+    n_packets: int
+
+
+@dataclass
+class IngestCounters:
+    """Running totals of one pipeline (read by the service for metrics and health)."""
+
+    datagrams: int = 0
+    packets: int = 0
+    drops: Counter[str] = field(default_factory=Counter)
+    frames: int = 0
+    incomplete_frames: int = 0
+    points_last_frame: int = 0
+    lost_packets: int = 0
+    duplicate_packets: int = 0
+    reordered_packets: int = 0
+    sequence_resets: int = 0
+    time_jumps: int = 0
+    decode_s_total: float = 0.0
+    decode_ms_last_batch: float = 0.0
+    lidar_state: int = -1
+    fault_packets: int = 0
+    fault_codes: Counter[int] = field(default_factory=Counter)
+    last_datagram_ns: int = 0
+    last_frame_ns: int = 0
+    clock_offset_ns: int = 0
+
+
+class Ingestor:
+    """Decode -> assemble -> stamp for one sensor (see the module docstring).
+
+    Args:
+        config: pipeline options.
+        decoder: a decoder to use instead of building one from ``config.decoder``.
+    """
+
+    def __init__(self, config: IngestorConfig | None = None, decoder: HesaiDecoder | None = None) -> None:
+        self.config = config or IngestorConfig()
+        self.decoder = decoder or HesaiDecoder(self.config.decoder)
+        self.assembler = FrameAssembler(self.decoder.spec.n_channels, self.config.assembler)
+        self.counters = IngestCounters()
+        self._buf: list[bytes] = []
+        self._buf_recv: list[int] = []
+        self._last_seq: int | None = None
+        self._replay_offset_ns: int | None = None
+        self._seq = 0
+
+    # ------------------------------------------------------------------ input
+    def feed(self, payload: bytes, recv_ns: int) -> list[IngestFrame]:
+        """Add one datagram received at host time ``recv_ns``; returns any frames it completes."""
+        self._buf.append(payload)
+        self._buf_recv.append(recv_ns)
+        self.counters.datagrams += 1
+        self.counters.last_datagram_ns = recv_ns
+        if len(self._buf) >= self.config.batch_packets:
+            return self._process()
+        return []
+
+    def feed_many(self, payloads: list[bytes], recv_ns: list[int] | npt.NDArray[np.int64]) -> list[IngestFrame]:
+        """Add many datagrams at once; returns the frames they complete."""
+        out: list[IngestFrame] = []
+        n = self.config.batch_packets
+        recv = list(recv_ns)
+        for i in range(0, len(payloads), n):
+            self._buf.extend(payloads[i : i + n])
+            self._buf_recv.extend(recv[i : i + n])
+            self.counters.datagrams += len(payloads[i : i + n])
+            if len(self._buf) >= n:
+                out.extend(self._process())
+        if recv:
+            self.counters.last_datagram_ns = int(recv[-1])
+        return out
+
+    def poll(self, now_ns: int | None = None) -> list[IngestFrame]:
+        """Decode a stale partial batch and flush frames after an idle period; call regularly when live."""
+        now = time.time_ns() if now_ns is None else now_ns
+        out: list[IngestFrame] = []
+        if self._buf and now - self._buf_recv[0] >= self.config.batch_max_delay_s * 1e9:
+            out.extend(self._process())
+        last = self.counters.last_datagram_ns
+        if last and now - last >= self.config.idle_flush_s * 1e9 and not self._buf:
+            out.extend(self._stamp_all(self.assembler.flush()))
+        return out
+
+    def flush(self) -> list[IngestFrame]:
+        """Decode everything buffered and emit every pending frame (end of input)."""
+        out = self._process() if self._buf else []
+        out.extend(self._stamp_all(self.assembler.flush()))
+        return out
+
+    def restart(self) -> list[IngestFrame]:
+        """Flush, then forget the sequence and replay anchors (e.g. before a looped capture starts again)."""
+        out = self.flush()
+        self._last_seq = None
+        self._replay_offset_ns = None
+        return out
+
+    # ------------------------------------------------------------------ internals
+    def _process(self) -> list[IngestFrame]:
+        payloads, recv = self._buf, self._buf_recv
+        self._buf, self._buf_recv = [], []
+        t0 = time.perf_counter()
+        batch = self.decoder.decode(payloads, np.asarray(recv, np.int64))
+        frames = self.assembler.push(batch)
+        elapsed = time.perf_counter() - t0
+        c = self.counters
+        c.decode_s_total += elapsed
+        c.decode_ms_last_batch = elapsed * 1e3
+        c.drops.update(batch.drops)
+        c.packets += batch.packets.count
+        self._track_sequence(batch)
+        self._track_safety(batch)
+        if batch.packets.count:
+            c.clock_offset_ns = int(batch.packets.recv_ns[-1] - batch.packets.stamp_ns[-1])
+        return self._stamp_all(frames)
+
+    def _track_sequence(self, batch: DecodedBatch) -> None:
+        seq = batch.packets.udp_sequence
+        seq = seq[seq >= 0]
+        if seq.size == 0:
+            return
+        c = self.counters
+        prev = np.empty_like(seq)
+        prev[1:] = seq[:-1]
+        prev[0] = seq[0] - 1 if self._last_seq is None else self._last_seq
+        step = (seq - prev) % _U32
+        if ((step >= 1) & (step <= self.config.max_sequence_jump)).all():
+            c.lost_packets += int((step - 1).sum())
+            self._last_seq = int(seq[-1])
+            return
+        last = self._last_seq
+        for value in seq.tolist():  # rare: duplicates, reordering or a restart in this batch
+            if last is None:
+                last = value
+                continue
+            d = (value - last) % _U32
+            if d == 0:
+                c.duplicate_packets += 1
+            elif d <= self.config.max_sequence_jump:
+                c.lost_packets += d - 1
+                last = value
+            elif d >= _U32 - self.config.max_sequence_jump:
+                c.reordered_packets += 1  # a late packet: it was counted lost when the gap opened
+                c.lost_packets = max(0, c.lost_packets - 1)
+            else:
+                c.sequence_resets += 1
+                last = value
+        self._last_seq = last
+
+    def _track_safety(self, batch: DecodedBatch) -> None:
+        pk = batch.packets
+        if pk.count == 0:
+            return
+        c = self.counters
+        c.lidar_state = int(pk.lidar_state[-1])
+        faulty = pk.fault_code > 0
+        if faulty.any():
+            c.fault_packets += int(faulty.sum())
+            codes, counts = np.unique(pk.fault_code[faulty], return_counts=True)
+            for code, count in zip(codes.tolist(), counts.tolist(), strict=True):
+                if code in c.fault_codes or len(c.fault_codes) < _MAX_FAULT_CODES:
+                    c.fault_codes[code] += count
+
+    def _stamp_all(self, frames: list[AssembledFrame]) -> list[IngestFrame]:
+        self.counters.time_jumps = self.assembler.time_jumps
+        return [self._stamp(f) for f in frames]
+
+    def _stamp(self, frame: AssembledFrame) -> IngestFrame:
+        cfg, c = self.config, self.counters
+        sensor_stamp = frame.stamp_ns
+        packet_offset = frame.stamp_ns - frame.first_packet_stamp_ns
+        if cfg.clock == "host":
+            stamp = frame.first_recv_ns + packet_offset
+        elif cfg.replay:
+            # keep one anchor while the recording plays on; re-anchor when it drifts (a loop, a jump)
+            candidate = frame.first_recv_ns - frame.first_packet_stamp_ns
+            anchor = self._replay_offset_ns
+            if anchor is None or abs(candidate - anchor) > cfg.assembler.max_gap_s * 1e9:
+                anchor = self._replay_offset_ns = candidate
+            stamp = sensor_stamp + anchor
+        else:
+            stamp = sensor_stamp
+        offsets = np.clip(frame.time_ns - sensor_stamp, 0, _U32 - 1).astype(np.uint32)
+        c.frames += 1
+        c.incomplete_frames += 0 if frame.complete else 1
+        c.points_last_frame = frame.n_points
+        c.last_frame_ns = frame.last_recv_ns
+        out = IngestFrame(
+            seq=self._seq,
+            stamp_ns=int(stamp),
+            sensor_stamp_ns=int(sensor_stamp),
+            received_ns=int(frame.last_recv_ns),
+            replay=cfg.replay,
+            clock=cfg.clock,
+            points=frame.xyzi(),
+            time_offset_ns=offsets,
+            ring=frame.ring,
+            return_id=frame.return_id,
+            complete=frame.complete,
+            n_packets=frame.n_packets,
+        )
+        self._seq += 1
+        return out
