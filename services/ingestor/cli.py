@@ -12,7 +12,7 @@ from services.ingestor.pcap import PcapError
 from services.ingestor.profiles import PROFILES
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``decode`` and ``ingest`` commands."""
     p = subparsers.add_parser(
         "decode",
