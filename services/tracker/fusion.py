@@ -1,0 +1,241 @@
+"""Multi-sensor fusion ahead of the tracker: slots, a bounded reorder buffer, and cross-sensor duplicate merging.
+
+Pure (numpy and scipy only). The service groups the detections of every sensor of a site into **slots** of one
+output period (``period_ns``, aligned to the epoch): slot ``k`` holds frames with ``k * period_ns <= stamp_ns <
+(k + 1) * period_ns``. A slot is released (fused, tracked, published) as soon as every expected sensor has delivered a
+frame in that slot or a later one, or at the latest ``window_ns`` after a frame of a later slot arrived (the
+bounded reorder window: stragglers get that long; nothing ever waits for a dead sensor). A frame for a slot that
+was already released is **late**: counted and dropped, since the tracker cannot go back in time.
+
+Boxes of the same person seen by two overlapping sensors are merged by BEV centre distance (at most one box per
+sensor in each fused detection, so two people close together seen by one sensor stay two), so the tracker sees one
+detection per person and keeps one identity across the overlap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from scipy.optimize import linear_sum_assignment
+
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SensorFrame:
+    """One sensor's detections, as received.
+
+    Attributes:
+        sensor: sensor id.
+        seq: the source frame's sequence number.
+        stamp_ns: scan time of the source frame.
+        received_ns: host time the tracker received it.
+        boxes: (M, 7) float boxes in the site frame.
+        scores: (M,) probabilities.
+        features: (M, D) embeddings or None.
+    """
+
+    sensor: str
+    seq: int
+    stamp_ns: int
+    received_ns: int
+    boxes: npt.NDArray[np.floating]
+    scores: npt.NDArray[np.floating]
+    features: npt.NDArray[np.floating] | None = None
+
+
+@dataclass
+class Fused:
+    """The merged detections of one slot.
+
+    Attributes:
+        stamp_ns: time of the fused step (the newest frame's stamp).
+        boxes: (K, 7) float64.
+        scores: (K,) float64.
+        features: (K, D) float64 L2-normalised, or None when any frame of the slot lacks them.
+        sensors: per fused detection, the sensors that saw it.
+        frames: the frames that went in.
+        merged: number of boxes absorbed into another sensor's box.
+    """
+
+    stamp_ns: int
+    boxes: FloatArray
+    scores: FloatArray
+    features: FloatArray | None
+    sensors: list[list[str]]
+    frames: list[SensorFrame] = field(default_factory=list)
+    merged: int = 0
+
+
+def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
+    """Merge the frames of one slot into one set of detections.
+
+    Frames are taken in sensor-id order. For each sensor's boxes, a minimum-cost assignment (BEV centre distance)
+    against the fused set so far pairs each box with at most one fused detection not yet holding a box of that
+    sensor, within ``merge_distance_m``; paired boxes merge (score-weighted centre, size and yaw of the more
+    confident box, the larger score), the rest are appended.
+
+    Raises:
+        ValueError: when ``merge_distance_m`` is negative or a frame's arrays disagree in length.
+    """
+    if merge_distance_m < 0:
+        raise ValueError(f"merge_distance_m must be >= 0, got {merge_distance_m}")
+    frames = sorted(frames, key=lambda f: (f.sensor, f.stamp_ns))
+    stamp = max((f.stamp_ns for f in frames), default=0)
+    dims = {f.features.shape[1] for f in frames if f.features is not None}
+    use_features = bool(frames) and all(f.features is not None for f in frames) and len(dims) == 1
+    dim = dims.pop() if use_features else 0
+    boxes = np.zeros((0, 7))
+    scores = np.zeros(0)
+    feats = np.zeros((0, dim))
+    sensors: list[list[str]] = []
+    merged = 0
+    for f in frames:
+        b = np.asarray(f.boxes, dtype=np.float64).reshape(-1, 7)
+        s = np.asarray(f.scores, dtype=np.float64).reshape(-1)
+        if s.shape[0] != b.shape[0]:
+            raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {s.shape[0]} scores")
+        fe = np.asarray(f.features, dtype=np.float64) if use_features and f.features is not None else None
+        if fe is not None and fe.shape[0] != b.shape[0]:
+            raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {fe.shape[0]} features")
+        fe = fe if fe is not None else np.zeros((b.shape[0], dim))
+        taken = np.zeros(b.shape[0], dtype=bool)
+        if len(boxes) and b.shape[0] and merge_distance_m > 0:
+            d = np.hypot(boxes[:, None, 0] - b[None, :, 0], boxes[:, None, 1] - b[None, :, 1])
+            has_sensor = np.array([f.sensor in ss for ss in sensors])
+            d[has_sensor, :] = np.inf
+            big = 1e6
+            cost = np.where(d <= merge_distance_m, d, big)
+            rows, cols = linear_sum_assignment(cost)
+            for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
+                if cost[r, c] >= big:
+                    continue
+                w0, w1 = max(scores[r], 1e-6), max(s[c], 1e-6)
+                centre = (boxes[r, :3] * w0 + b[c, :3] * w1) / (w0 + w1)
+                if s[c] > scores[r]:
+                    boxes[r, 3:] = b[c, 3:]
+                boxes[r, :3] = centre
+                scores[r] = max(scores[r], s[c])
+                if use_features:
+                    mix = feats[r] * w0 + fe[c] * w1
+                    feats[r] = mix / max(float(np.linalg.norm(mix)), 1e-12)
+                sensors[r] = sorted({*sensors[r], f.sensor})
+                taken[c] = True
+                merged += 1
+        keep = ~taken
+        boxes = np.concatenate([boxes, b[keep]])
+        scores = np.concatenate([scores, s[keep]])
+        if use_features:
+            fk = fe[keep]
+            feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])
+        sensors.extend([[f.sensor] for _ in range(int(keep.sum()))])
+    return Fused(
+        stamp_ns=stamp,
+        boxes=boxes,
+        scores=scores,
+        features=feats if use_features else None,
+        sensors=sensors,
+        frames=frames,
+        merged=merged,
+    )
+
+
+@dataclass
+class _Slot:
+    frames: dict[str, SensorFrame] = field(default_factory=dict)
+    first_arrival_ns: int = 0
+
+
+class SlotBuffer:
+    """Bounded reorder buffer that groups frames into output slots (see the module docstring).
+
+    Args:
+        period_ns: slot length (the output period), ns.
+        window_ns: how long stragglers of a slot are waited for once a later slot has begun to arrive, ns.
+        max_slots: cap on buffered slots (the oldest is released early when exceeded).
+    """
+
+    def __init__(self, period_ns: int, window_ns: int, max_slots: int = 64) -> None:
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        if window_ns < 0:
+            raise ValueError(f"window_ns must be >= 0, got {window_ns}")
+        if max_slots < 1:
+            raise ValueError(f"max_slots must be >= 1, got {max_slots}")
+        self.period_ns = period_ns
+        self.window_ns = window_ns
+        self.max_slots = max_slots
+        self._slots: dict[int, _Slot] = {}
+        self.released_slot: int | None = None
+        self.late = 0
+        self.superseded = 0
+        self._latest_slot_of: dict[str, int] = {}
+
+    def slot_of(self, stamp_ns: int) -> int:
+        """The slot index of a stamp."""
+        return stamp_ns // self.period_ns
+
+    def __len__(self) -> int:
+        return len(self._slots)
+
+    def push(self, frame: SensorFrame) -> bool:
+        """Buffer a frame; False (and counted in ``late``) when its slot was already released.
+
+        A second frame of the same sensor in one slot replaces the first (counted in ``superseded``).
+        """
+        k = self.slot_of(frame.stamp_ns)
+        if self.released_slot is not None and k <= self.released_slot:
+            self.late += 1
+            return False
+        slot = self._slots.get(k)
+        if slot is None:
+            slot = self._slots[k] = _Slot(first_arrival_ns=frame.received_ns)
+        if frame.sensor in slot.frames:
+            self.superseded += 1
+        slot.frames[frame.sensor] = frame
+        self._latest_slot_of[frame.sensor] = max(k, self._latest_slot_of.get(frame.sensor, k))
+        return True
+
+    def forget_sensor(self, sensor: str) -> None:
+        """Stop remembering a sensor's progress (it timed out)."""
+        self._latest_slot_of.pop(sensor, None)
+
+    def pop_ready(self, now_ns: int, expected: set[str]) -> list[list[SensorFrame]]:
+        """Release every slot that is complete or whose reorder window has expired, oldest first."""
+        out: list[list[SensorFrame]] = []
+        while self._slots:
+            k = min(self._slots)
+            slot = self._slots[k]
+            later = [s for kk, s in self._slots.items() if kk > k]
+            complete = bool(expected) and all(self._latest_slot_of.get(s, -1) >= k for s in expected)
+            window_over = bool(later) and now_ns - min(s.first_arrival_ns for s in later) >= self.window_ns
+            # With no later slot yet: give up on missing sensors one period plus the window after the first frame.
+            timed_out = now_ns - slot.first_arrival_ns >= self.period_ns + self.window_ns
+            overflow = len(self._slots) > self.max_slots
+            if not (complete or window_over or timed_out or overflow):
+                break
+            del self._slots[k]
+            self.released_slot = k
+            out.append(list(slot.frames.values()))
+        return out
+
+    def next_deadline_ns(self) -> int | None:
+        """The earliest time at which :meth:`pop_ready` may release a slot without new input."""
+        if not self._slots:
+            return None
+        k = min(self._slots)
+        slot = self._slots[k]
+        deadlines = [slot.first_arrival_ns + self.period_ns + self.window_ns]
+        later = [s.first_arrival_ns for kk, s in self._slots.items() if kk > k]
+        if later:
+            deadlines.append(min(later) + self.window_ns)
+        return min(deadlines)
+
+    def mark_released(self, slot: int) -> None:
+        """Declare every slot up to ``slot`` done (an idle step or a restored checkpoint); their frames are late."""
+        if self.released_slot is None or slot > self.released_slot:
+            self.released_slot = slot
+        for k in [k for k in self._slots if k <= slot]:
+            self.late += len(self._slots.pop(k).frames)

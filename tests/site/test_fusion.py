@@ -1,0 +1,126 @@
+"""Cross-sensor fusion, the slot reorder buffer and tracker checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.tracker.checkpoint import (
+    CheckpointError,
+    decode_checkpoint,
+    encode_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from services.tracker.core import Tracker
+from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+
+MS = 1_000_000
+
+
+def frame(
+    sensor: str,
+    xy: list[tuple[float, float]],
+    stamp_ns: int = 0,
+    received_ns: int = 0,
+    scores: list[float] | None = None,
+) -> SensorFrame:
+    boxes = np.array([[x, y, 0.85, 0.5, 0.6, 1.7, 0.0] for x, y in xy], dtype=np.float32).reshape(-1, 7)
+    s = np.array(scores if scores is not None else [0.8] * len(xy), dtype=np.float32)
+    return SensorFrame(sensor, 0, stamp_ns, received_ns, boxes, s)
+
+
+def test_duplicates_across_sensors_merge_but_neighbours_of_one_sensor_do_not() -> None:
+    a = frame("a", [(0.0, 0.0), (0.4, 0.0), (5.0, 5.0)], scores=[0.9, 0.6, 0.7])
+    b = frame("b", [(0.05, 0.02), (0.45, -0.03), (9.0, 9.0)], scores=[0.5, 0.8, 0.7])
+    f = fuse([b, a], merge_distance_m=0.3)
+    assert f.boxes.shape == (4, 7) and f.merged == 2
+    by_x = {round(float(x), 1): s for x, s in zip(f.boxes[:, 0], f.sensors, strict=True)}
+    assert by_x[0.0] == ["a", "b"] and by_x[0.4] == ["a", "b"]
+    assert by_x[5.0] == ["a"] and by_x[9.0] == ["b"]
+    # Score-weighted centre, larger score kept.
+    first = int(np.argmin(np.abs(f.boxes[:, 0])))
+    assert f.boxes[first, 0] == pytest.approx((0.0 * 0.9 + 0.05 * 0.5) / 1.4, abs=1e-6)
+    assert f.scores[first] == pytest.approx(0.9, abs=1e-6)
+
+
+def test_no_merge_with_zero_distance_and_bad_input() -> None:
+    f = fuse([frame("a", [(0.0, 0.0)]), frame("b", [(0.0, 0.0)])], merge_distance_m=0.0)
+    assert f.boxes.shape[0] == 2
+    with pytest.raises(ValueError, match="merge_distance_m"):
+        fuse([], -1.0)
+    assert fuse([], 0.5).boxes.shape == (0, 7)
+
+
+def test_features_kept_only_when_every_frame_has_them() -> None:
+    a = frame("a", [(0.0, 0.0)])
+    b = frame("b", [(0.1, 0.0)])
+    fa = SensorFrame("a", 0, 0, 0, a.boxes, a.scores, np.array([[1.0, 0.0]], dtype=np.float32))
+    fb = SensorFrame("b", 0, 0, 0, b.boxes, b.scores, np.array([[0.0, 1.0]], dtype=np.float32))
+    both = fuse([fa, fb], 0.5)
+    assert both.features is not None and np.allclose(np.linalg.norm(both.features, axis=1), 1.0)
+    assert fuse([fa, b], 0.5).features is None
+
+
+def test_slot_released_when_every_expected_sensor_delivered() -> None:
+    buf = SlotBuffer(period_ns=100 * MS, window_ns=30 * MS)
+    buf.push(frame("a", [], stamp_ns=1000 * MS + 5 * MS, received_ns=0))
+    assert buf.pop_ready(1 * MS, {"a", "b"}) == []
+    buf.push(frame("b", [], stamp_ns=1000 * MS + 40 * MS, received_ns=2 * MS))
+    out = buf.pop_ready(2 * MS, {"a", "b"})
+    assert [sorted(f.sensor for f in slot) for slot in out] == [["a", "b"]]
+
+
+def test_window_bounds_the_wait_and_late_frames_are_counted() -> None:
+    buf = SlotBuffer(period_ns=100 * MS, window_ns=30 * MS)
+    buf.push(frame("a", [], stamp_ns=1000 * MS, received_ns=0))
+    buf.push(frame("a", [], stamp_ns=1100 * MS, received_ns=100 * MS))  # next slot begins
+    assert buf.pop_ready(110 * MS, {"a", "b"}) == []  # b may still come for slot 10
+    out = buf.pop_ready(131 * MS, {"a", "b"})  # window over: slot 10 goes without b
+    assert len(out) == 1 and [f.sensor for f in out[0]] == ["a"]
+    assert not buf.push(frame("b", [], stamp_ns=1050 * MS, received_ns=140 * MS))
+    assert buf.late == 1
+    # A dead sensor never blocks: the lone slot times out after one period plus the window.
+    assert buf.pop_ready(229 * MS, {"a", "b"}) == []
+    assert len(buf.pop_ready(231 * MS, {"a", "b"})) == 1
+
+
+def test_slot_buffer_is_bounded_and_supersedes() -> None:
+    buf = SlotBuffer(period_ns=100 * MS, window_ns=10**12, max_slots=3)
+    for k in range(5):
+        buf.push(frame("a", [], stamp_ns=k * 100 * MS, received_ns=0))
+    buf.push(frame("a", [], stamp_ns=4 * 100 * MS + 1, received_ns=0))
+    assert buf.superseded == 1
+    out = buf.pop_ready(0, {"a", "b"})
+    assert len(out) == 2 and len(buf) == 3
+
+
+def test_checkpoint_round_trip_keeps_ids(tmp_path: Path) -> None:
+    tr = Tracker()
+    rng = np.random.default_rng(1)
+    for k in range(10):
+        xy = np.array([[k * 0.1, 0.0], [5.0, k * 0.1]])
+        boxes = np.column_stack(
+            [xy, np.full(2, 0.85), np.full(2, 0.5), np.full(2, 0.6), np.full(2, 1.7), np.zeros(2)]
+        ) + rng.normal(0, 0.01, (2, 7))
+        out = tr.step(k * 100 * MS, boxes, np.full(2, 0.9))
+    path = tmp_path / "ckpt.msgpack"
+    save_checkpoint(path, "hq", 123, tr.state_dict(), {"seq": 7})
+    body = load_checkpoint(path, "hq")
+    assert body is not None and body["service"] == {"seq": 7}
+    restored = Tracker.from_state_dict(body["tracker"])
+    boxes = np.array([[1.0, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0], [5.0, 1.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
+    a = tr.step(1000 * MS, boxes, np.full(2, 0.9))
+    b = restored.step(1000 * MS, boxes, np.full(2, 0.9))
+    assert [o.id for o in a] == [o.id for o in b] == [o.id for o in out]
+    assert [o.box for o in a] == [o.box for o in b]
+    with pytest.raises(CheckpointError, match="site"):
+        load_checkpoint(path, "other")
+    data = encode_checkpoint("hq", 1, {"x": np.zeros(3)}, {})
+    with pytest.raises(CheckpointError):
+        decode_checkpoint(data[:-3], "hq")
+    with pytest.raises(CheckpointError, match="not a tracker checkpoint"):
+        decode_checkpoint(b"\x81\xa1a\x01", "hq")
+    assert load_checkpoint(tmp_path / "none", "hq") is None
