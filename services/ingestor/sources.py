@@ -1,0 +1,229 @@
+"""Packet and frame sources: live UDP, pcap replay with pacing, folders of KITTI ``.bin`` frames.
+
+Each source is pure Python + sockets/files (no transport); the service drives them. Replay pacing:
+``speed=1`` plays at the recorded rate, ``speed=k`` k times faster, ``speed=0`` as fast as possible; with
+``loop=True`` the recording starts again at its end (``Datagram.loop`` counts the passes, so the consumer
+can restart its pipeline between passes). Receive times are host times (``time.time_ns``) at the moment a
+datagram is handed out, so a replay looks live.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import select
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+import numpy.typing as npt
+
+from services.ingestor.pcap import PcapReader
+
+
+@dataclass(frozen=True)
+class Datagram:
+    """One received (or replayed) UDP payload.
+
+    Attributes:
+        payload: the UDP payload.
+        recv_ns: host time it was handed out, ns since the epoch.
+        loop: replay pass (0 for live data and the first pass).
+    """
+
+    payload: bytes
+    recv_ns: int
+    loop: int = 0
+
+
+class UdpReceiver:
+    """A bound UDP socket with a large receive buffer and an optional source-address filter.
+
+    Args:
+        bind_host: local address to bind ("0.0.0.0" for all interfaces).
+        port: local UDP port (0 picks a free one; see ``port``).
+        source_ip: accept only datagrams from this address (others are counted in ``filtered``).
+        receive_buffer_bytes: requested SO_RCVBUF (the kernel may cap it; ``buffer_bytes`` is the granted size).
+        max_datagram_bytes: largest datagram read.
+    """
+
+    def __init__(
+        self,
+        bind_host: str = "0.0.0.0",
+        port: int = 2368,
+        source_ip: str | None = None,
+        receive_buffer_bytes: int = 8 * 1024 * 1024,
+        max_datagram_bytes: int = 65_535,
+    ) -> None:
+        family = socket.AF_INET6 if ipaddress.ip_address(bind_host).version == 6 else socket.AF_INET
+        self._sock = socket.socket(family, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
+        self._sock.bind((bind_host, port))
+        self._sock.setblocking(False)
+        self.buffer_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        self.port: int = self._sock.getsockname()[1]
+        self.source_ip = str(ipaddress.ip_address(source_ip)) if source_ip else None
+        self._max = max_datagram_bytes
+        self.filtered = 0
+        self.received = 0
+
+    def receive(self, timeout_s: float, max_datagrams: int = 512) -> list[Datagram]:
+        """Wait up to ``timeout_s`` for data, then drain up to ``max_datagrams`` without blocking."""
+        out: list[Datagram] = []
+        ready, _, _ = select.select([self._sock], [], [], max(timeout_s, 0.0))
+        if not ready:
+            return out
+        while len(out) < max_datagrams:
+            try:
+                data, addr = self._sock.recvfrom(self._max)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break  # e.g. an ICMP error surfaced on the socket: nothing to read now
+            now = time.time_ns()
+            if self.source_ip is not None and addr[0] != self.source_ip:
+                self.filtered += 1
+                continue
+            self.received += 1
+            out.append(Datagram(data, now))
+        return out
+
+    def close(self) -> None:
+        """Close the socket."""
+        self._sock.close()
+
+    def __enter__(self) -> UdpReceiver:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def _pace(speed: float, stop: threading.Event | None, sleep: Callable[[float], None]) -> Callable[[int, int], bool]:
+    """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn."""
+    start = time.monotonic_ns()
+
+    def wait(first_ts_ns: int, ts_ns: int) -> bool:
+        if stop is not None and stop.is_set():
+            return False
+        if speed <= 0:
+            return True
+        target = start + max(0, ts_ns - first_ts_ns) / speed
+        delay = (target - time.monotonic_ns()) / 1e9
+        if delay > 0:
+            if stop is not None:
+                return not stop.wait(delay)
+            sleep(delay)
+        return True
+
+    return wait
+
+
+def replay_pcap(
+    path: str | Path,
+    udp_port: int | None = None,
+    source_ip: str | None = None,
+    speed: float = 1.0,
+    loop: bool = False,
+    max_loops: int | None = None,
+    stop: threading.Event | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Iterator[Datagram]:
+    """Replay a capture's UDP payloads with pacing (see the module docstring).
+
+    Args:
+        path: classic pcap file.
+        udp_port: keep only datagrams to this port.
+        source_ip: keep only datagrams from this address.
+        speed: 1 = recorded rate, k = k times faster, 0 = as fast as possible.
+        loop: start again at the end.
+        max_loops: stop after this many passes (None = no limit while looping).
+        stop: set to end the replay early.
+        sleep: the sleep function (tests may pass a fake).
+    """
+    passes = 0
+    while True:
+        wait = _pace(speed, stop, sleep)
+        first: int | None = None
+        for rec in PcapReader(path, udp_port, source_ip):
+            if first is None:
+                first = rec.ts_ns
+            if not wait(first, rec.ts_ns):
+                return
+            yield Datagram(rec.payload, time.time_ns(), passes)
+        passes += 1
+        if not loop or first is None or (max_loops is not None and passes >= max_loops):
+            return
+
+
+@dataclass(frozen=True)
+class KittiFrame:
+    """One KITTI frame: points float32 (N, 4) x, y, z, reflectance (the Velodyne frame is x forward)."""
+
+    index: int
+    path: Path
+    points: npt.NDArray[np.float32]
+    stamp_ns: int
+    loop: int = 0
+
+
+def kitti_bin_files(folder: str | Path) -> list[Path]:
+    """The ``.bin`` files of a folder, in name order; raises FileNotFoundError if there are none."""
+    files = sorted(Path(folder).glob("*.bin"))
+    if not files:
+        raise FileNotFoundError(f"no .bin files in {folder}")
+    return files
+
+
+def read_kitti_bin(path: str | Path) -> npt.NDArray[np.float32]:
+    """Read one KITTI Velodyne ``.bin`` (float32 x, y, z, reflectance); raises ValueError on a bad size."""
+    raw = np.fromfile(path, dtype="<f4")
+    if raw.size % 4:
+        raise ValueError(f"{path}: size {raw.size * 4} B is not a whole number of 16-byte points")
+    return raw.reshape(-1, 4).astype(np.float32, copy=False)
+
+
+def replay_kitti(
+    folder: str | Path,
+    rate_hz: float = 10.0,
+    speed: float = 1.0,
+    loop: bool = False,
+    max_loops: int | None = None,
+    stop: threading.Event | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Iterator[KittiFrame]:
+    """Frames of a KITTI folder at ``rate_hz`` (times ``speed``; 0 = as fast as possible), stamped now.
+
+    Files that cannot be read are skipped (the error is raised only if no file is readable in a pass).
+    """
+    files = kitti_bin_files(folder)
+    period_ns = int(1e9 / rate_hz)
+    passes = 0
+    index = 0
+    while True:
+        wait = _pace(speed, stop, sleep)
+        good = 0
+        last_error: Exception | None = None
+        for k, path in enumerate(files):
+            if not wait(0, k * period_ns):
+                return
+            try:
+                points = read_kitti_bin(path)
+            except (OSError, ValueError) as exc:
+                last_error = exc
+                continue
+            good += 1
+            yield KittiFrame(index, path, points, time.time_ns(), passes)
+            index += 1
+        if good == 0 and last_error is not None:
+            raise last_error
+        passes += 1
+        if not loop or (max_loops is not None and passes >= max_loops):
+            return
