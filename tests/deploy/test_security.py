@@ -23,6 +23,8 @@ from typing import Any
 import json5
 import pytest
 import zenoh
+from cryptography import x509
+from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
 from shared import keys
 from shared.config import TransportConfig
@@ -280,6 +282,35 @@ def test_liveliness_tokens_only_under_the_own_service(connect: Connect) -> None:
     time.sleep(0.3)
     assert everyone.alive() == want_all
     assert pool.alive() == {keys.liveliness_key(SITE, "detector", "w2")}
+
+
+def test_a_valid_certificate_with_an_unknown_name_gets_nothing_through(
+    connect: Connect, secure_router: str, pki: dict[str, tuple[Path, Path]], tmp_path: Path
+) -> None:
+    """A certificate of the right CA whose common name is in no subject connects, but default deny stops it all.
+
+    This is also how one certificate is revoked without a new CA: remove its name from the router's subjects.
+    """
+    make_certs = load_make_certs()
+    ca_cert, ca_key = pki["ca"]
+    ca = make_certs.Issued(
+        load_pem_private_key(ca_key.read_bytes(), None), x509.load_pem_x509_certificate(ca_cert.read_bytes())
+    )
+    cert, key = make_certs.issue(ca, f"intruder-{SITE}", server=False).write(tmp_path, "intruder")
+    detector, ingestor = connect("detector"), connect("ingestor")
+    points_sub = detector.subscribe(keys.all_sensors_key(SITE, "points"))
+    intruder_cfg = tls_client(secure_router, ca_cert, cert, key)
+    with open_transport(intruder_cfg) as intruder, open_transport(intruder_cfg) as spy_session:
+        spy = spy_session.subscribe(keys.all_sensors_key(SITE, "points"))
+        forged = intruder.publisher(POINTS)
+        genuine = ingestor.publisher(POINTS)
+        assert wait_until(genuine.has_subscribers, 5.0)
+        forged.put(b"forged")
+        genuine.put(b"genuine")
+        got = points_sub.recv(timeout_s=5.0)
+        assert got is not None and got.payload == b"genuine"
+        assert points_sub.recv(timeout_s=0.5) is None
+        assert spy.recv(timeout_s=0.2) is None  # and it cannot read either
 
 
 def test_a_certificate_from_another_ca_is_refused(
