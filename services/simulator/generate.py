@@ -1,0 +1,346 @@
+"""Scene generation: walkers, rendering, QT128 packets in one pcap per sensor, ground truth and site config.
+
+Output folder layout (all paths relative to the output folder)::
+
+    site.yaml                  site config: sensors (pcap source, pose, clock: sensor), zones, counting lines
+    pcap/<sensor>.pcap         QT128 UDP packets of one sensor (Ethernet/IPv4/UDP to port 2368, ns timestamps)
+    ground_truth/scene.json    what was generated: options, sensors, frame count, first stamp, generation figures
+    ground_truth/people.json   every person: id, height, build, group and group size
+    ground_truth/frames.jsonl  one line per frame: stamp_ns, people (id, box, zones, hits per sensor), occupancy
+    ground_truth/crossings.jsonl  one line per counting-line crossing: frame, stamp_ns, line, id, direction
+
+Frame ``k`` starts at ``start_ns + k * period``: every sensor's rotation ``k`` starts at block azimuth 0 at that
+time, and the ground truth of frame ``k`` is the state of the people at that instant. Boxes follow the Contracts:
+``(x, y, z, l, w, h, yaw)`` in the site frame, z the box centre, yaw the walking heading. A crossing is detected
+between consecutive frames from the box centres: from the right of ``a -> b`` to its left is ``in``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal, TextIO
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.simulator.beams import Qt128Calibration, rotation_schedule
+from services.simulator.pcap_batch import BatchPcapWriter
+from services.simulator.people import BodyArrays, WalkerOptions, WalkerSimulation, pose_bodies, posed_boxes
+from services.simulator.qt128_encoder import Qt128PacketEncoder
+from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
+from services.simulator.scenes import SCENES, CountingLine, Scene, build_scene
+from shared.config import LineConfig, PcapSource, PoseConfig, SensorConfig, SiteConfig, ZoneConfig
+from shared.geometry import points_in_polygon
+
+FloatArray = npt.NDArray[np.float64]
+
+GENERATOR_VERSION = 1
+DEFAULT_START_NS = 1_767_258_000_000_000_000  # 2026-01-01T09:00:00Z
+SENSOR_BASE_IP = "192.168.1."
+SENSOR_FIRST_HOST = 201
+HOST_ADDRESS = ("192.168.1.100", 2368)
+SENSOR_SOURCE_PORT = 10000
+
+
+class SimulationOptions(BaseModel):
+    """What to generate."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scene: str = Field("office", description=f"Scene name: one of {sorted(SCENES)}")
+    people: int = Field(20, ge=0, le=500, description="Number of people kept in the scene")
+    duration_s: float = Field(60.0, gt=0.0, le=3600.0, description="Length of the recording, seconds")
+    seed: int = Field(0, ge=0, description="Random seed: the same seed gives byte-identical output")
+    rotation_hz: Literal[5, 10, 20] = Field(10, description="Sensor rotation rate = frame rate, Hz")
+    dual: bool = Field(False, description="Dual-return packets (last + strongest) instead of single (strongest)")
+    start_ns: int = Field(DEFAULT_START_NS, ge=0, description="Time of the first frame, ns since the Unix epoch")
+    sweep_motion: bool = Field(
+        True, description="Pose each person at the moment the beams sweep past it (not at the frame start)"
+    )
+    firetime_correction: bool = Field(
+        True, description="Beam azimuths include the per-channel firing delay (as the decoder assumes by default)"
+    )
+    site: str | None = Field(None, description="Site id in the generated config; the scene name if unset")
+    noise: NoiseOptions = Field(default_factory=NoiseOptions, description="Measurement effects")
+    walkers: dict[str, Any] = Field(
+        default_factory=dict, description="Overrides of the walker behaviour (WalkerOptions fields)"
+    )
+
+
+@dataclass
+class GenerationReport:
+    """Figures of one generation run."""
+
+    out_dir: Path
+    n_frames: int
+    n_sensors: int
+    n_persons: int
+    n_crossings: int
+    wall_s: float
+    walkers_s: float
+    render_s: float
+
+    @property
+    def frames_per_s(self) -> float:
+        """Scene frames (all sensors) generated per wall-clock second, walker simulation included."""
+        return self.n_frames / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def site_config(scene: Scene, site_id: str, pcap_paths: dict[str, str]) -> SiteConfig:
+    """The site config of a generated scene (pcap paths relative to the config's folder)."""
+    sensors = [
+        SensorConfig(
+            id=s.id,
+            model="qt128",
+            source=PcapSource(path=Path(pcap_paths[s.id]), udp_port=HOST_ADDRESS[1]),
+            pose=PoseConfig(position_m=s.position_m, rotation_deg=s.rotation_deg),
+            clock="sensor",
+        )
+        for s in scene.sensors
+    ]
+    zones = [ZoneConfig(id=z.id, polygon=list(z.polygon), limit=z.limit) for z in scene.zones]
+    lines = [LineConfig(id=ln.id, a=ln.a, b=ln.b) for ln in scene.lines]
+    return SiteConfig(site=site_id, sensors=sensors, zones=zones, lines=lines)
+
+
+def line_side(line: CountingLine, xy: FloatArray) -> FloatArray:
+    """Signed side of points relative to ``a -> b``: > 0 left, < 0 right."""
+    a, b = np.asarray(line.a), np.asarray(line.b)
+    d = b - a
+    rel = np.asarray(xy, dtype=np.float64).reshape(-1, 2) - a
+    return np.asarray(d[0] * rel[:, 1] - d[1] * rel[:, 0])
+
+
+def crossing_direction(line: CountingLine, p0: FloatArray, p1: FloatArray) -> str | None:
+    """``in``/``out`` when the step ``p0 -> p1`` crosses the line segment, else None."""
+    s0, s1 = float(line_side(line, p0)[0]), float(line_side(line, p1)[0])
+    if (s0 < 0.0) == (s1 < 0.0):
+        return None
+    a, b = np.asarray(line.a), np.asarray(line.b)
+    # Where the step meets the line's supporting line, as a fraction along a -> b.
+    w = s0 / (s0 - s1)
+    hit = np.asarray(p0) + w * (np.asarray(p1) - np.asarray(p0))
+    d = b - a
+    u = float(np.dot(hit - a, d) / np.dot(d, d))
+    if not 0.0 <= u <= 1.0:
+        return None
+    return "in" if s0 < 0.0 else "out"
+
+
+class _Progress:
+    """A one-line progress bar on a terminal, a few plain lines otherwise."""
+
+    def __init__(self, total: int, stream: TextIO | None, label: str) -> None:
+        self.total = max(total, 1)
+        self.stream = stream
+        self.label = label
+        self.t0 = time.perf_counter()
+        self.tty = bool(stream is not None and stream.isatty())
+        self._last_decile = -1
+
+    def update(self, done: int) -> None:
+        if self.stream is None:
+            return
+        elapsed = time.perf_counter() - self.t0
+        fps = done / elapsed if elapsed > 0 else 0.0
+        frac = done / self.total
+        if self.tty:
+            bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+            self.stream.write(f"\r{self.label} [{bar}] {done}/{self.total} frames {fps:6.1f} fps")
+            if done >= self.total:
+                self.stream.write("\n")
+            self.stream.flush()
+        else:
+            decile = int(10 * frac)
+            if decile > self._last_decile:
+                self._last_decile = decile
+                self.stream.write(f"{self.label}: {done}/{self.total} frames, {fps:.1f} fps\n")
+                self.stream.flush()
+
+
+def generate(
+    options: SimulationOptions,
+    out_dir: Path,
+    progress: TextIO | None = sys.stderr,
+    on_frame: Callable[[int], None] | None = None,
+) -> GenerationReport:
+    """Generate a scene into ``out_dir`` (created; existing generated files are overwritten).
+
+    Args:
+        options: what to generate.
+        out_dir: output folder (see the module docstring for its layout).
+        progress: stream for the progress bar, None for silence.
+        on_frame: called with each finished frame index (for callers that show their own progress).
+    """
+    t_start = time.perf_counter()
+    scene = build_scene(options.scene)
+    site_id = options.site or scene.name
+    out_dir = Path(out_dir)
+    (out_dir / "pcap").mkdir(parents=True, exist_ok=True)
+    (out_dir / "ground_truth").mkdir(parents=True, exist_ok=True)
+
+    seeds = np.random.SeedSequence(options.seed).spawn(1 + len(scene.sensors))
+    walker_opts = WalkerOptions(**options.walkers) if options.walkers else WalkerOptions()
+    traj = WalkerSimulation(
+        scene, options.people, options.duration_s + 1.0, np.random.default_rng(seeds[0]), walker_opts
+    ).run()
+    t_walkers = time.perf_counter() - t_start
+
+    calib = Qt128Calibration.load()
+    schedule = rotation_schedule(calib, options.rotation_hz, options.firetime_correction)
+    renderers = [SensorRenderer(scene, s, schedule, options.dual, options.noise) for s in scene.sensors]
+    encoders = [Qt128PacketEncoder(options.dual, options.rotation_hz) for _ in scene.sensors]
+    noise_rngs = [np.random.default_rng(s) for s in seeds[1:]]
+    pcap_paths = {s.id: f"pcap/{s.id}.pcap" for s in scene.sensors}
+    period_ns = schedule.period_ns
+    period_s = period_ns / 1e9
+    n_frames = max(1, round(options.duration_s * options.rotation_hz))
+    n_persons = len(traj.ids)
+    body_arrays = BodyArrays.of(traj.bodies)
+
+    writers = [BatchPcapWriter(out_dir / pcap_paths[s.id]) for s in scene.sensors]
+    frames_fh = (out_dir / "ground_truth" / "frames.jsonl").open("w", encoding="utf-8")
+    crossings_fh = (out_dir / "ground_truth" / "crossings.jsonl").open("w", encoding="utf-8")
+    bar = _Progress(n_frames, progress, f"simulate {scene.name}")
+    prev_centre: dict[int, FloatArray] = {}
+    n_crossings = 0
+    t_render0 = time.perf_counter()
+    try:
+        for k in range(n_frames):
+            t_k = k * period_s
+            stamp_ns = options.start_ns + k * period_ns
+            everyone = np.arange(n_persons)
+            now = traj.sample_many(t_k, everyone)
+            present = everyone[now[0]]
+            state0 = [a[present] for a in now[1:]]
+            bodies_now = body_arrays.take(present)
+            hits = np.zeros((len(scene.sensors), n_persons), dtype=np.int64)
+            for j, (renderer, encoder, writer) in enumerate(zip(renderers, encoders, writers, strict=True)):
+                state = state0
+                if options.sweep_motion and len(present):
+                    frac = renderer.azimuth_fractions(state0[0], state0[1], bodies_now.height_m)
+                    swept = traj.sample_many(t_k + frac * period_s, present)
+                    state = [np.where(swept[0], a, b) for a, b in zip(swept[1:], state0, strict=True)]
+                posed = pose_bodies(bodies_now, *state)
+                poses = [
+                    PersonPose(
+                        int(p),
+                        np.array([state[0][i], state[1][i]]),
+                        float(bodies_now.height_m[i]),
+                        posed.centres[i],
+                        posed.scale_rot[i],
+                        posed.reflectivity[i],
+                    )
+                    for i, p in enumerate(present)
+                ]
+                rendered = renderer.render(poses, noise_rngs[j])
+                hits[j] = rendered.person_hits(n_persons)
+                packets, times_ns = encoder.encode_rotation(schedule, rendered.range_m, rendered.intensity, stamp_ns)
+                src = (f"{SENSOR_BASE_IP}{SENSOR_FIRST_HOST + j}", SENSOR_SOURCE_PORT)
+                writer.write_batch(packets, times_ns, src=src, dst=HOST_ADDRESS)
+            boxes = posed_boxes(pose_bodies(bodies_now, *state0), state0[2]) if len(present) else np.zeros((0, 7))
+            people_gt = [(int(p), tuple(float(v) for v in boxes[i])) for i, p in enumerate(present)]
+            centres: dict[int, FloatArray] = {p: boxes[i, :2].copy() for i, p in enumerate(present)}
+            zone_members: dict[str, list[int]] = {}
+            if people_gt:
+                xy = np.array([centres[p] for p, _ in people_gt])
+                for zone in scene.zones:
+                    inside = points_in_polygon(xy, np.asarray(zone.polygon))
+                    zone_members[zone.id] = [int(traj.ids[people_gt[i][0]]) for i in np.flatnonzero(inside)]
+            else:
+                zone_members = {z.id: [] for z in scene.zones}
+            records = []
+            for p, box in people_gt:
+                pid = int(traj.ids[p])
+                records.append(
+                    {
+                        "id": pid,
+                        "box": [round(v, 4) for v in box],
+                        "zones": [z for z, ids in zone_members.items() if pid in ids],
+                        "hits": {s.id: int(hits[j, p]) for j, s in enumerate(scene.sensors)},
+                        "standing": bool(traj.standing[min(round(t_k / traj.dt_s), traj.n_steps - 1), p]),
+                    }
+                )
+            frame = {
+                "frame": k,
+                "stamp_ns": stamp_ns,
+                "people": records,
+                "occupancy": {z: len(ids) for z, ids in zone_members.items()},
+            }
+            frames_fh.write(json.dumps(frame, separators=(",", ":")) + "\n")
+            for p, c in centres.items():
+                before = prev_centre.get(p)
+                if before is None:
+                    continue
+                for line in scene.lines:
+                    direction = crossing_direction(line, before, c)
+                    if direction is not None:
+                        n_crossings += 1
+                        event = {
+                            "frame": k,
+                            "stamp_ns": stamp_ns,
+                            "line": line.id,
+                            "id": int(traj.ids[p]),
+                            "direction": direction,
+                        }
+                        crossings_fh.write(json.dumps(event, separators=(",", ":")) + "\n")
+            prev_centre = centres
+            bar.update(k + 1)
+            if on_frame is not None:
+                on_frame(k)
+    finally:
+        for w in writers:
+            w.close()
+        frames_fh.close()
+        crossings_fh.close()
+    t_render = time.perf_counter() - t_render0
+
+    site = site_config(scene, site_id, pcap_paths)
+    with (out_dir / "site.yaml").open("w", encoding="utf-8") as fh:
+        yaml.safe_dump(site.model_dump(mode="json"), fh, sort_keys=False)
+    people_meta = [
+        {
+            "id": int(traj.ids[p]),
+            "height_m": round(b.height_m, 4),
+            "build": round(b.build, 4),
+            "speed_mps": round(b.speed_mps, 4),
+            "group": int(traj.group[p]),
+            "group_size": int(traj.group_size[p]),
+        }
+        for p, b in enumerate(traj.bodies)
+    ]
+    (out_dir / "ground_truth" / "people.json").write_text(json.dumps(people_meta, indent=1), encoding="utf-8")
+    wall = time.perf_counter() - t_start
+    report = GenerationReport(
+        out_dir=out_dir,
+        n_frames=n_frames,
+        n_sensors=len(scene.sensors),
+        n_persons=n_persons,
+        n_crossings=n_crossings,
+        wall_s=wall,
+        walkers_s=t_walkers,
+        render_s=t_render,
+    )
+    meta = {
+        "generator_version": GENERATOR_VERSION,
+        "options": options.model_dump(mode="json"),
+        "site": site_id,
+        "sensors": [s.id for s in scene.sensors],
+        "pcaps": pcap_paths,
+        "n_frames": n_frames,
+        "rotation_hz": options.rotation_hz,
+        "first_stamp_ns": options.start_ns,
+        "period_ns": period_ns,
+        "n_persons": n_persons,
+        "n_crossings": n_crossings,
+        "box_convention": "x y z l w h yaw; site frame; z = box centre; yaw = heading, rad in (-pi, pi]",
+    }
+    (out_dir / "ground_truth" / "scene.json").write_text(json.dumps(meta, indent=1), encoding="utf-8")
+    return report
