@@ -163,9 +163,9 @@ class BackgroundModel:
         rel = (xyz - self.origin_m) / self.config.voxel_m
         ijk = np.floor(rel).astype(np.int64)
         nx, ny, nz = self.shape
-        inside = (
-            (ijk[:, 0] >= 0) & (ijk[:, 0] < nx) & (ijk[:, 1] >= 0) & (ijk[:, 1] < ny) & (ijk[:, 2] >= 0)
-        ) & (ijk[:, 2] < nz)
+        inside = ((ijk[:, 0] >= 0) & (ijk[:, 0] < nx) & (ijk[:, 1] >= 0) & (ijk[:, 1] < ny) & (ijk[:, 2] >= 0)) & (
+            ijk[:, 2] < nz
+        )
         flat = np.where(inside, (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2], 0)
         return flat, inside
 
@@ -232,9 +232,7 @@ class BackgroundModel:
         self.background = frac >= self.config.learn_min_fraction
         self._refresh_test_mask()
         self.learned = True
-        LOG.info(
-            "background learned: %d voxels over %d frames", self.background_voxels, self._learn_frames
-        )
+        LOG.info("background learned: %d voxels over %d frames", self.background_voxels, self._learn_frames)
         self._hits[:] = 0
         self._frozen[:] = False
         self._interval_start_ns = stamp_ns

@@ -7,7 +7,8 @@
 4. A component wider than ``split_extent_m`` (people walking side by side, a person beside a car) is split around
    its head peaks: cells whose highest point is a local maximum, at least ``seed_min_height_m`` high and at least
    ``seed_prominence_m`` above a low percentile of the occupied cells around it. Cells go to the nearest peak
-   within ``assign_radius_m``; the rest forms further clusters.
+   within ``assign_radius_m``; the rest forms further clusters. When the peaks do not explain nearly all of the
+   component (a person beside a car, or a vehicle's roof line), the parts are flagged as split residuals.
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ class ClusterConfig(BaseModel):
         "over a person, do not), metres.",
     )
     tall_margin_m: float = Field(
-        0.25, ge=0.0, le=2.0, description="Cells this close to a tall cell count as touching structure, metres."
+        0.25,
+        ge=0.0,
+        le=2.0,
+        description="Cells this close to a tall cell or another component count as touching structure, metres.",
     )
     max_grid_cells: int = Field(
         4_000_000, ge=1000, description="Cap on BEV grid cells; points beyond it (very far) are not clustered."
@@ -59,6 +63,13 @@ class ClusterConfig(BaseModel):
     min_points: int = Field(3, ge=1, le=1000, description="Fewest points in a cluster.")
     split_extent_m: float = Field(
         1.0, gt=0.2, le=10.0, description="Clusters whose BEV bounding extent exceeds this are split by peaks, m."
+    )
+    max_split_extent_m: float = Field(
+        3.0,
+        gt=0.2,
+        le=20.0,
+        description="Components larger than this (vehicles, walls, hedges) are not split; their size keeps them "
+        "from being person candidates, metres.",
     )
     seed_min_height_m: float = Field(0.9, ge=0.0, le=3.0, description="Lowest height of a head peak, metres.")
     seed_radius_m: float = Field(
@@ -77,6 +88,13 @@ class ClusterConfig(BaseModel):
         30.0, ge=0.0, le=100.0, description="Percentile of the neighbourhood heights a peak must rise above, %."
     )
     seed_separation_m: float = Field(0.4, gt=0.0, le=2.0, description="Closest distance of two head peaks, metres.")
+    group_explained_share: float = Field(
+        0.85,
+        gt=0.0,
+        le=1.0,
+        description="Share of a split component's cells near its peaks above which it is a group of people "
+        "(otherwise the parts are split residuals, scored lower).",
+    )
     assign_radius_m: float = Field(
         0.5, gt=0.0, le=2.0, description="Cells within this BEV distance of a peak join its person, metres."
     )
@@ -91,13 +109,17 @@ class Clusters:
         labels: ``(len(point_index),)`` cluster id of each of those points, ``0 .. count - 1``.
         count: number of clusters.
         near_tall: ``(len(point_index),)`` whether each point's cell lies within ``tall_margin_m`` of a tall cell
-            (fragments of walls and vehicles are mostly such points; a person beside a wall only on one side).
+            or of another component (before splitting): fragments of walls, vehicles and vegetation are mostly
+            such points; a person beside a wall only on one side.
+        split_residual: ``(count,)`` clusters cut out of a larger component that their peaks did not explain (a
+            person beside a car, or fragments of a vehicle): weaker evidence, scored lower.
     """
 
     point_index: I64
     labels: I64
     count: int
     near_tall: npt.NDArray[np.bool_]
+    split_residual: npt.NDArray[np.bool_]
 
 
 def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
@@ -108,8 +130,9 @@ def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
 
 def _split_component(
     sub_hmax: F32, sub_mask: npt.NDArray[np.bool_], config: ClusterConfig
-) -> npt.NDArray[np.int64] | None:
-    """Labels (1..K) for the cells of one oversized component split around head peaks, or None when not split."""
+) -> tuple[npt.NDArray[np.int64], bool] | None:
+    """Labels (1..K) for the cells of one oversized component split around head peaks, and whether the peaks explain
+    the whole component (a group of people); None when not split."""
     c = config.cell_m
     hmax_lo = np.where(sub_mask, sub_hmax, -np.inf)
     disk = _disk(config.seed_radius_m / c)
@@ -150,12 +173,16 @@ def _split_component(
     close = d2[np.arange(len(mi)), nearest] <= (config.assign_radius_m / c) ** 2
     out = np.zeros(sub_mask.shape, dtype=np.int64)
     out[mi[close], mj[close]] = nearest[close] + 1
+    if close.mean() >= config.group_explained_share:
+        # A group of people: the cells left over are stragglers of the nearest person.
+        out[mi[~close], mj[~close]] = nearest[~close] + 1
+        return out, True
     rest = np.zeros(sub_mask.shape, dtype=bool)
     rest[mi[~close], mj[~close]] = True
     if rest.any():
         rest_labels, n_rest = ndimage.label(rest, structure=_EIGHT)
         out[rest] = rest_labels[rest] + len(seeds)
-    return out
+    return out, False
 
 
 def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
@@ -166,7 +193,7 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
     """
     band = np.flatnonzero((height_m >= config.min_height_m) & (height_m <= config.max_height_m))
     high = (height_m > config.tall_height_m) & (height_m <= config.tall_check_m)
-    empty = Clusters(np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0, dtype=bool))
+    empty = Clusters(np.zeros(0, np.int64), np.zeros(0, np.int64), 0, np.zeros(0, dtype=bool), np.zeros(0, dtype=bool))
     if len(band) == 0:
         return empty
     c = config.cell_m
@@ -197,29 +224,48 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
         tall[hix[ok] * ny + hiy[ok]] = True
     tall_2d = tall.reshape(nx, ny) | (np.isfinite(hmax_2d) & (hmax_2d > config.tall_height_m))
     occupied = np.isfinite(hmax_2d) & ~tall_2d
-    margin = int(round(config.tall_margin_m / c))
-    near_tall_2d = ndimage.binary_dilation(tall_2d, structure=_EIGHT, iterations=margin) if margin else tall_2d
     labels_2d, n_comp = ndimage.label(occupied, structure=_EIGHT)
     if n_comp == 0:
         return empty
+    # Cells within tall_margin_m of another component or of tall structure: clutter (vegetation, vehicle and
+    # wall fragments) is mostly such cells, a person standing in free space has few.
+    margin = int(round(config.tall_margin_m / c))
+    if margin:
+        big = np.where(tall_2d, n_comp + 1, labels_2d)
+        size = 2 * margin + 1
+        near_max = ndimage.maximum_filter(big, size=size, mode="constant", cval=0)
+        near_min = ndimage.minimum_filter(
+            np.where(big > 0, big, n_comp + 2), size=size, mode="constant", cval=n_comp + 2
+        )
+        near_tall_2d = (labels_2d > 0) & (
+            (near_max != labels_2d) | ((near_min != labels_2d) & (near_min <= n_comp + 1))
+        )
+    else:
+        near_tall_2d = np.zeros_like(occupied)
     split_cells = config.split_extent_m / c
+    max_split_cells = config.max_split_extent_m / c
     next_label = n_comp + 1
+    residual_split: list[int] = []
     for comp_id, slc in enumerate(ndimage.find_objects(labels_2d), start=1):
         if slc is None:
             continue
         ext_i = slc[0].stop - slc[0].start
         ext_j = slc[1].stop - slc[1].start
-        if max(ext_i, ext_j) <= split_cells:
+        if max(ext_i, ext_j) <= split_cells or max(ext_i, ext_j) > max_split_cells:
             continue
         sub_mask = labels_2d[slc] == comp_id
-        split = _split_component(hmax_2d[slc], sub_mask, config)
-        if split is None:
+        result = _split_component(hmax_2d[slc], sub_mask, config)
+        if result is None:
             continue
+        split, group = result
         sub = labels_2d[slc]
         n_new = int(split.max())
         # Part 1 keeps the component id; the others get fresh ids.
         remap = np.concatenate([[0, comp_id], np.arange(next_label, next_label + n_new - 1)])
         sub[sub_mask] = remap[split[sub_mask]]
+        if not group:
+            residual_split.extend(range(next_label, next_label + n_new - 1))
+            residual_split.append(comp_id)
         next_label += n_new - 1
     point_labels = labels_2d.reshape(-1)[flat]
     keep = point_labels > 0
@@ -231,4 +277,8 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
     dense = np.cumsum(good) - 1
     sel = good[lab]
     near = near_tall_2d.reshape(-1)[flat[keep][sel]]
-    return Clusters(idx[sel].astype(np.int64), dense[lab[sel]].astype(np.int64), int(good.sum()), near)
+    is_residual = np.zeros(next_label, dtype=bool)
+    is_residual[residual_split] = True
+    return Clusters(
+        idx[sel].astype(np.int64), dense[lab[sel]].astype(np.int64), int(good.sum()), near, is_residual[good]
+    )

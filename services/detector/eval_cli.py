@@ -79,7 +79,11 @@ def evaluate_sequence(
                 accs[cls][kind].add(scores, tp, ign, len(gt))
     results = {c: {k: summarise(a, crits[k], THRESHOLDS) for k, a in per.items()} for c, per in accs.items()}
     n = max(len(seq.frames), 1)
-    stats = {"frames": float(len(seq.frames)), "detections_per_frame": det_total / n, "ms_per_frame": 1e3 * t_total_s / n}
+    stats = {
+        "frames": float(len(seq.frames)),
+        "detections_per_frame": det_total / n,
+        "ms_per_frame": 1e3 * t_total_s / n,
+    }
     return results, stats
 
 
@@ -183,9 +187,7 @@ def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:  # type:
     p.add_argument("--json", default=None, help="write the summary figures to this JSON file")
     p.add_argument("--backend", default="geometric", help="detector backend name (default: geometric)")
     p.add_argument("--options", default=None, help="detector options as a JSON object (merged over the preset)")
-    p.add_argument(
-        "--detections", default=None, help="score a KITTI detection file instead of running a detector"
-    )
+    p.add_argument("--detections", default=None, help="score a KITTI detection file instead of running a detector")
     p.add_argument(
         "--ignore-related",
         action="store_true",

@@ -183,8 +183,9 @@ def in_camera_fov(
     depth = rect[:, 2].reshape(len(boxes), 8)
     front = depth > 0.1
     u = np.where(front, uv[..., 0], np.nan)
-    u_min, u_max = np.nanmin(np.where(front.any(1)[:, None], u, 0.0), axis=1), np.nanmax(
-        np.where(front.any(1)[:, None], u, 0.0), axis=1
+    u_min, u_max = (
+        np.nanmin(np.where(front.any(1)[:, None], u, 0.0), axis=1),
+        np.nanmax(np.where(front.any(1)[:, None], u, 0.0), axis=1),
     )
     w, _h = image_wh
     return (centre_depth > 0.1) & (u_max >= 0.0) & (u_min < w)

@@ -139,11 +139,11 @@ class GeometricDetector:
         ch = fh[clusters.point_index]
         lab = clusters.labels
         counts = np.maximum(np.bincount(lab, minlength=k), 1)
-        centroid = np.stack(
-            [np.bincount(lab, cxy[:, 0], k) / counts, np.bincount(lab, cxy[:, 1], k) / counts], axis=1
-        )
+        centroid = np.stack([np.bincount(lab, cxy[:, 0], k) / counts, np.bincount(lab, cxy[:, 1], k) / counts], axis=1)
         floor_z = ground.height_at(centroid)
-        shapes = cluster_shapes(cxy, ch, lab, k, floor_z, sensor_xy, cfg.box, clusters.near_tall)
+        shapes = cluster_shapes(
+            cxy, ch, lab, k, floor_z, sensor_xy, cfg.box, clusters.near_tall, clusters.split_residual
+        )
         scores = person_score(shapes, cfg.score)
         features: F32 | None = None
         if cfg.features.enabled:
@@ -163,9 +163,7 @@ class GeometricDetector:
         return Detections(boxes, scores, features, extras)
 
     @staticmethod
-    def _finish_background(
-        background: BackgroundModel | None, xyz: F32, confirmed: F32, stamp_ns: int
-    ) -> None:
+    def _finish_background(background: BackgroundModel | None, xyz: F32, confirmed: F32, stamp_ns: int) -> None:
         if background is None:
             return
         background.freeze_boxes(confirmed)

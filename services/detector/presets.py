@@ -1,7 +1,7 @@
 """Per sensor-model settings of the geometric detector that follow from the sensor (not from the scene).
 
 Angular resolution drives the expected point count in the score; the intensity scale drives the descriptor's
-histogram. Values: KITTI's Velodyne HDL-64E about 0.08 deg horizontal x 0.4 deg vertical at 10 Hz, reflectance in
+histogram. Values: KITTI's Velodyne HDL-64E about 0.17 deg horizontal x 0.4 deg vertical at 10 Hz, reflectance in
 [0, 1]; Hesai QT128 0.4 deg azimuth steps and about 0.8 deg average channel spacing over its 105 deg field,
 intensity 0..255; XT32 0.18 deg x 1 deg; QT64 0.6 deg x 1.6 deg.
 """
@@ -12,7 +12,7 @@ from typing import Any
 
 SENSOR_PRESETS: dict[str, dict[str, Any]] = {
     "kitti": {
-        "score": {"horizontal_resolution_deg": 0.08, "vertical_resolution_deg": 0.4},
+        "score": {"horizontal_resolution_deg": 0.17, "vertical_resolution_deg": 0.4},
         "features": {"intensity_max": 1.0},
     },
     "qt128": {

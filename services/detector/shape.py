@@ -49,15 +49,17 @@ class ScoreConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    bias: float = Field(2.2, ge=-10.0, le=10.0, description="Logit of a cluster that fits every window.")
+    bias: float = Field(3.0, ge=-10.0, le=10.0, description="Logit of a cluster that fits every window.")
     height_window_m: tuple[float, float] = Field((1.3, 2.0), description="Person height window, metres.")
     height_scale_m: float = Field(0.25, gt=0.0, description="Soft scale of the height window, metres.")
     major_window_m: tuple[float, float] = Field(
-        (0.3, 1.1), description="Window of the BEV major extent (visible width, stride, a bicycle), metres."
+        (0.35, 0.85), description="Window of the BEV major extent (visible width or stride), metres."
     )
-    major_scale_m: float = Field(0.35, gt=0.0, description="Soft scale of the major extent window, metres.")
-    minor_window_m: tuple[float, float] = Field((0.0, 0.7), description="Window of the BEV minor extent, metres.")
-    minor_scale_m: float = Field(0.2, gt=0.0, description="Soft scale of the minor extent window, metres.")
+    major_scale_m: float = Field(0.2, gt=0.0, description="Soft scale of the major extent window, metres.")
+    minor_window_m: tuple[float, float] = Field(
+        (0.12, 0.7), description="Window of the BEV minor extent (depth of the visible body surface), metres."
+    )
+    minor_scale_m: float = Field(0.1, gt=0.0, description="Soft scale of the minor extent window, metres.")
     bottom_max_m: float = Field(
         0.6,
         ge=0.0,
@@ -78,10 +80,31 @@ class ScoreConfig(BaseModel):
         0.35, ge=0.0, le=1.0, description="Largest share of a person's points next to tall structure."
     )
     tall_share_scale: float = Field(0.15, gt=0.0, description="Soft scale of the tall-structure share.")
-    density_min_log: float = Field(
-        -2.0, le=0.0, description="Least log of (points / expected points at that range) before a penalty."
+    split_residual_penalty: float = Field(
+        2.5, ge=0.0, le=20.0, description="Logit penalty of a cluster cut from a larger, unexplained component."
     )
-    density_scale_log: float = Field(0.8, gt=0.0, description="Soft scale of the log density.")
+    typical_person: tuple[float, float, float] = Field(
+        (1.7, 0.6, -0.3), description="Typical height (m), BEV major extent (m) and log density of a person."
+    )
+    typical_weight: float = Field(
+        0.5, ge=0.0, le=5.0, description="Weight of the smooth preference for the typical person (0 disables)."
+    )
+    density_min_log: float = Field(
+        -1.6, le=0.0, description="Least log of (points / expected points at that range) before a penalty."
+    )
+    density_scale_log: float = Field(0.5, gt=0.0, description="Soft scale of the log density.")
+    density_max_log: float = Field(
+        0.6,
+        ge=0.0,
+        description="Largest log of (points / expected points) before a penalty (more points than a person "
+        "returns means a larger object).",
+    )
+    density_weight: float = Field(
+        0.0,
+        ge=0.0,
+        le=5.0,
+        description="Logit gain per unit of log density below 0 (more of the expected points, more evidence).",
+    )
     horizontal_resolution_deg: float = Field(
         0.2, gt=0.0, le=5.0, description="Sensor horizontal angular resolution, degrees (expected point counts)."
     )
@@ -104,6 +127,7 @@ class ClusterShapes:
         range_m: BEV distance from the sensor to the cluster centroid, metres.
         head_ratio: BEV extent (major axis) of the top band over that of the torso band.
         tall_share: share of points in cells next to tall structure (walls, poles, vehicles).
+        split_residual: cut out of a larger component that head peaks did not explain.
         candidate: clusters that may be a person (the others get no box).
     """
 
@@ -117,6 +141,7 @@ class ClusterShapes:
     range_m: F32
     head_ratio: F32
     tall_share: F32
+    split_residual: npt.NDArray[np.bool_]
     candidate: npt.NDArray[np.bool_]
 
 
@@ -137,6 +162,7 @@ def cluster_shapes(
     sensor_xy_m: tuple[float, float],
     config: BoxConfig,
     near_tall: npt.NDArray[np.bool_] | None = None,
+    split_residual: npt.NDArray[np.bool_] | None = None,
 ) -> ClusterShapes:
     """Statistics and boxes of ``k`` clusters.
 
@@ -149,6 +175,7 @@ def cluster_shapes(
         sensor_xy_m: sensor position in the site frame.
         config: box options.
         near_tall: ``(n,)`` whether each point touches tall structure (see the clustering), or None.
+        split_residual: ``(k,)`` clusters cut from a larger component (see the clustering), or None.
     """
     counts = np.bincount(labels, minlength=k).astype(np.int64)
     n = counts.astype(np.float64)
@@ -226,6 +253,7 @@ def cluster_shapes(
         range_m=rng.astype(np.float32),
         head_ratio=head_ratio.astype(np.float32),
         tall_share=tall_share.astype(np.float32),
+        split_residual=np.zeros(k, dtype=bool) if split_residual is None else split_residual.astype(bool),
         candidate=candidate,
     )
 
@@ -251,10 +279,25 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
     pen += _window_penalty(shapes.minor_m.astype(np.float64), *config.minor_window_m, config.minor_scale_m)
     pen += _window_penalty(shapes.bottom_m.astype(np.float64), -np.inf, config.bottom_max_m, config.bottom_scale_m)
     pen += _window_penalty(shapes.fill.astype(np.float64), config.fill_min, np.inf, config.fill_scale)
-    pen += _window_penalty(shapes.head_ratio.astype(np.float64), -np.inf, config.head_ratio_max, config.head_ratio_scale)
-    pen += _window_penalty(shapes.tall_share.astype(np.float64), -np.inf, config.tall_share_max, config.tall_share_scale)
+    pen += _window_penalty(
+        shapes.head_ratio.astype(np.float64), -np.inf, config.head_ratio_max, config.head_ratio_scale
+    )
+    pen += _window_penalty(
+        shapes.tall_share.astype(np.float64), -np.inf, config.tall_share_max, config.tall_share_scale
+    )
     log_density = np.log(np.maximum(shapes.counts, 1) / expected_points(shapes.range_m, config))
-    pen += _window_penalty(log_density, config.density_min_log, np.inf, config.density_scale_log)
+    pen += _window_penalty(log_density, config.density_min_log, config.density_max_log, config.density_scale_log)
+    pen -= config.density_weight * np.clip(log_density, -3.0, 0.0)
+    pen += config.split_residual_penalty * shapes.split_residual
+    # Smooth preference for the typical person inside the windows (ranks the many clusters that fit them all).
+    w = config.typical_weight
+    if w > 0.0:
+        h_t, maj_t, ld_t = config.typical_person
+        pen += w * ((shapes.top_m - h_t) / 0.3) ** 2
+        pen += w * ((shapes.major_m - maj_t) / 0.3) ** 2
+        pen += w * ((log_density - ld_t) / 1.0) ** 2
+        pen += w * (shapes.head_ratio / 0.6) ** 2
+        pen += 4.0 * w * shapes.tall_share
     out: F64 = config.bias - pen
     return out
 
