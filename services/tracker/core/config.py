@@ -14,7 +14,7 @@ class FilterConfig(BaseModel):
 
     name: str = Field("dukf", description="Motion filter by registry name: 'kf', 'ukf' or 'dukf'.")
     q_jerk_mps3: float = Field(
-        4.0, gt=0, description="Spectral density of the white jerk driving x/y acceleration, (m/s^3)^2 * s."
+        15.0, gt=0, description="Spectral density of the white jerk driving x/y acceleration, (m/s^3)^2 * s."
     )
     q_z_m: float = Field(0.05, gt=0, description="Random-walk std of z per sqrt(second), metres.")
     q_yaw_rad: float = Field(
@@ -22,7 +22,7 @@ class FilterConfig(BaseModel):
     )
     q_size_m: float = Field(0.02, gt=0, description="Random-walk std of w, l, h per sqrt(second), metres.")
     accel_tau_s: float = Field(
-        0.5,
+        2.0,
         gt=0,
         description="Time constant (s) of the acceleration's decay towards zero (a *= exp(-dt/tau)); "
         "large values give pure constant acceleration.",
@@ -30,7 +30,7 @@ class FilterConfig(BaseModel):
     r_pos_m: float = Field(0.15, gt=0, description="Initial measurement noise std of x, y, z, metres.")
     r_yaw_rad: float = Field(0.6, gt=0, description="Initial measurement noise std of the heading, radians.")
     r_size_m: float = Field(0.1, gt=0, description="Initial measurement noise std of w, l, h, metres.")
-    p0_vel_mps: float = Field(2.0, gt=0, description="Initial velocity std of a new track, m/s.")
+    p0_vel_mps: float = Field(3.0, gt=0, description="Initial velocity std of a new track, m/s.")
     init_velocity: Literal["zero", "scene_median"] = Field(
         "scene_median",
         description="Velocity of a new track: zero, or the median velocity of the established tracks "
@@ -96,7 +96,7 @@ class AssociationConfig(BaseModel):
         "without features the geometric affinity is used alone.",
     )
     stage1_min_affinity: float = Field(
-        -0.5, ge=-2, le=1, description="Lowest stage-1 affinity accepted as a match (GIoU scale, -1..1)."
+        -0.9, ge=-2, le=1, description="Lowest stage-1 affinity accepted as a match (GIoU scale, -1..1)."
     )
     gate_m: float = Field(
         2.0,
@@ -113,6 +113,11 @@ class AssociationConfig(BaseModel):
         1.5, ge=0, description="Stage-1 gate growth per second since the track's last update, m/s."
     )
     stage2_enabled: bool = Field(True, description="Run stage 2 (re-identification against the memory).")
+    stage2_geometric_fallback: bool = Field(
+        False,
+        description="Without appearance features, run stage 2 on distance alone (nearest memory track inside "
+        "the time-growing memory gate). Off by default: on KITTI it re-attaches wrong IDs (see docs/tracker.md).",
+    )
     stage2_min_similarity: float = Field(
         1.8,
         ge=0.3,
@@ -144,7 +149,7 @@ class LifeCycleConfig(BaseModel):
         0.5, gt=0, lt=1, description="LPF weight of the track score: score = w T_score + (1 - w) D_score."
     )
     f1_threshold: float = Field(
-        0.6, ge=0, le=1, description="Smoothed score at or above which a track is active (else candidate)."
+        0.35, ge=0, le=1, description="Smoothed score at or above which a track is active (else candidate)."
     )
     birth_min_score: float = Field(
         0.3, ge=0, le=1, description="Unmatched detections below this score start no track at all."
@@ -165,7 +170,7 @@ class LifeCycleConfig(BaseModel):
         description="An unmatched track leaves the live pool after this long without an update, s.",
     )
     active_coast_s: float = Field(
-        0.0,
+        0.25,
         ge=0,
         description="An unmatched track stays 'active' (published) for this long after its update, s.",
     )

@@ -339,10 +339,12 @@ class Tracker:
         if f is not None and pool.feature is not None:
             aff = feature_similarity(pool.feature[mem[ti]], f[free[di]])
             min_aff = ac.stage2_min_similarity
-        else:
+        elif ac.stage2_geometric_fallback:
             # Geometric fallback without appearance: nearest in the (time-growing) gate wins.
             aff = 1.0 - dist / gate[ti]
             min_aff = 0.0
+        else:
+            return
         rows, cols = assign(mem.size, free.size, ti, di, aff, min_aff)
         track_det[mem[rows]] = free[cols]
         det_used[free[cols]] = True
