@@ -16,7 +16,7 @@ from collections.abc import Sequence
 COMMAND_MODULES: tuple[str, ...] = ("services.router", "services.ingestor.cli")
 
 #: Modules that add ``spbtrack eval`` commands.
-EVAL_MODULES: tuple[str, ...] = ()
+EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command",)
 
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {
