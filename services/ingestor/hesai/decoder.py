@@ -69,6 +69,7 @@ DROP_REASONS: tuple[str, ...] = (
     "length_mismatch",
     "unknown_return_mode",
     "bad_time",
+    "bad_azimuth",
     "crc",
 )
 
@@ -305,6 +306,10 @@ class HesaiDecoder:
                     (sub[:, dt] != 0) & ((sub[:, dt + 1] < 1) | (sub[:, dt + 1] > 12) | (sub[:, dt + 2] < 1))
                 )
                 sub_codes[(sub_codes == _OK) & bad_time] = _CODE["bad_time"]
+                block_len = 2 + spec.n_channels * layout.unit_size
+                for b in range(spec.n_blocks):
+                    bad_az = _u16(sub, layout.body_offset + b * block_len) >= 36000
+                    sub_codes[(sub_codes == _OK) & bad_az] = _CODE["bad_azimuth"]
                 if self.config.verify_crc and layout.crcs:
                     ok = np.ones(sub.shape[0], bool)
                     for start, stop, at in layout.crcs:
@@ -341,6 +346,8 @@ class HesaiDecoder:
             sub_codes = self._classify(arr, length_i)
             codes[idx] = sub_codes
             ok = sub_codes == _OK
+            if not ok.any():
+                continue
             for flags in np.unique(arr[ok, 11]):
                 rows = ok & (arr[:, 11] == flags)
                 layout = spec.layout(int(flags))

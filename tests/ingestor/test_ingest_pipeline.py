@@ -1,0 +1,298 @@
+"""The pure ingest pipeline: live UDP, loss from the UDP sequence, clock jumps, faults, stamps, bad input."""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.ingestor.frames import AssemblerConfig
+from services.ingestor.hesai.crc import crc32_mpeg2, crc32_mpeg2_rows
+from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
+from services.ingestor.pcap import read_udp_payloads
+from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
+from services.ingestor.sources import UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
+QT128 = FIX / "qt128" / "qt128_dual_2scans.pcap"
+SEQ_AT, FS_AT, TS_AT = 1087, 1044, 1082
+
+
+@pytest.fixture(scope="module")
+def capture() -> tuple[list[bytes], list[int]]:
+    return read_udp_payloads(QT128)
+
+
+def _run(payloads: list[bytes], recv: list[int], **cfg: object) -> tuple[list[IngestFrame], Ingestor]:
+    ing = Ingestor(IngestorConfig(**{"clock": "sensor", **cfg}))  # type: ignore[arg-type]
+    frames = ing.feed_many(payloads, recv)
+    frames += ing.flush()
+    return frames, ing
+
+
+def _with_seq(p: bytes, seq: int) -> bytes:
+    return p[:SEQ_AT] + struct.pack("<I", seq % (1 << 32)) + p[SEQ_AT + 4 :]
+
+
+def test_live_udp_gives_the_same_frames_as_the_file(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    offline, _ = _run(payloads, stamps)
+    with UdpReceiver("127.0.0.1", 0, source_ip="127.0.0.1", receive_buffer_bytes=4 * 1024 * 1024) as rx:
+        sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        def send() -> None:
+            for i, p in enumerate(payloads):
+                sender.sendto(p, ("127.0.0.1", rx.port))
+                if i % 50 == 49:
+                    time.sleep(0.002)  # ~25x real time; stays inside the socket buffer
+
+        thread = threading.Thread(target=send)
+        ing = Ingestor(IngestorConfig(clock="sensor", batch_packets=64))
+        live: list[IngestFrame] = []
+        thread.start()
+        deadline = time.monotonic() + 20.0
+        while ing.counters.datagrams < len(payloads) and time.monotonic() < deadline:
+            for d in rx.receive(0.2):
+                live += ing.feed(d.payload, d.recv_ns)
+            live += ing.poll()
+        thread.join()
+        sender.close()
+        live += ing.flush()
+    assert ing.counters.datagrams == len(payloads)
+    assert ing.counters.lost_packets == 0
+    assert len(live) == len(offline) == 3
+    for a, b in zip(live, offline, strict=True):
+        assert a.sensor_stamp_ns == b.sensor_stamp_ns
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.time_offset_ns, b.time_offset_ns)
+
+
+def test_udp_source_filter_counts_other_senders() -> None:
+    with UdpReceiver("127.0.0.1", 0, source_ip="127.0.0.2") as rx:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            tx.sendto(b"x" * 10, ("127.0.0.1", rx.port))
+        got = rx.receive(1.0)
+        assert got == []
+        assert rx.filtered == 1
+
+
+def test_loss_is_counted_across_the_u32_wrap(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    start = (1 << 32) - 700
+    renumbered = [_with_seq(p, start + i) for i, p in enumerate(payloads)]
+    dropped = {5, 6, 7, 699, 700, 1000}  # includes the packets either side of the wrap
+    keep = [i for i in range(len(payloads)) if i not in dropped]
+    frames, ing = _run([renumbered[i] for i in keep], [stamps[i] for i in keep])
+    assert ing.counters.lost_packets == len(dropped)
+    assert ing.counters.sequence_resets == 0
+    assert len(frames) == 3
+
+
+def test_duplicates_reordering_and_restart_are_told_apart(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    p = [_with_seq(x, 100 + i) for i, x in enumerate(payloads[:20])]
+    order = [0, 1, 2, 2, 4, 3, 5, 6]  # duplicate 2, then 3 arrives after 4
+    stream = [p[i] for i in order] + [_with_seq(payloads[20], 9_000_000)]
+    _, ing = _run(stream, [stamps[i] for i in order] + [stamps[20]])
+    c = ing.counters
+    assert c.duplicate_packets == 1
+    assert c.reordered_packets == 1
+    assert c.lost_packets == 0
+    assert c.sequence_resets == 1
+
+
+def test_clock_jump_flushes_and_does_not_stall(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+
+    def shifted(p: bytes, seconds: int) -> bytes:
+        sec_at = 1076 + 5  # the 'second' byte of the date; add whole minutes via the minute byte instead
+        minute = p[1080] + seconds // 60
+        return p[:1080] + bytes([minute % 60]) + p[sec_at:]
+
+    later = [shifted(p, 120) for p in payloads]  # the sensor clock jumps two minutes ahead
+    frames, ing = _run(payloads + later, stamps + stamps)
+    assert ing.counters.time_jumps == 1
+    # 3 frames per pass: the jump flushes the pending ones instead of merging the passes
+    assert len(frames) == 6
+    assert sum(f.complete for f in frames) == 2
+    assert frames[4].sensor_stamp_ns - frames[1].sensor_stamp_ns == pytest.approx(120e9, abs=1e9)
+
+
+def test_functional_safety_faults_are_exposed(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    faulty = []
+    for i, p in enumerate(payloads):
+        if 100 <= i < 110:
+            state = (2 << 5) | (1 << 3)  # "report fault", current fault code
+            p = p[: FS_AT + 1] + bytes([state, 0x11]) + struct.pack("<H", 0x0123) + p[FS_AT + 5 :]
+        faulty.append(p)
+    _, ing = _run(faulty, stamps)
+    assert ing.counters.fault_packets == 10
+    assert ing.counters.fault_codes == {0x0123: 10}
+    assert ing.counters.lidar_state == 0  # the last packets carry the sample's own state byte (0x05: state 0)
+
+
+def test_crc_verification_drops_corrupt_packets(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    rows = np.frombuffer(b"".join(payloads[:50]), np.uint8).reshape(50, 1127)
+    stored = rows[:, 1040:1044].copy().view("<u4")[:, 0]
+    np.testing.assert_array_equal(crc32_mpeg2_rows(rows[:, 12:1040]), stored)
+    assert crc32_mpeg2(payloads[0][12:1040]) == int(stored[0])
+    bad = payloads[:50]
+    bad[7] = bad[7][:300] + bytes([bad[7][300] ^ 0xFF]) + bad[7][301:]
+    dec = HesaiDecoder(DecoderConfig(verify_crc=True))
+    assert dec.decode(bad, stamps[:50]).drops == {"crc": 1}
+    assert HesaiDecoder(DecoderConfig()).decode(bad, stamps[:50]).drops == {}
+
+
+def test_bad_and_foreign_datagrams_are_counted_and_good_frames_still_come_out(
+    capture: tuple[list[bytes], list[int]],
+) -> None:
+    payloads, stamps = capture
+    xt32, _ = read_udp_payloads(FIX / "xt32" / "xt32.pcap")
+    clean, _ = _run(payloads, stamps)
+    mixed: list[bytes] = []
+    recv: list[int] = []
+    junk = {
+        "fault_message": b"\xcd\xdc" + b"\0" * 97,
+        "too_short": b"\xee\xff\x03",
+        "bad_magic": b"\x00" * 1127,
+        "length_mismatch": payloads[0][:1100],
+        "other_protocol": xt32[0],
+        "unknown_return_mode": payloads[0][:1073] + b"\x99" + payloads[0][1074:],
+    }
+    for i, p in enumerate(payloads):
+        mixed.append(p)
+        recv.append(stamps[i])
+        if i % 100 == 0:
+            for j in junk.values():
+                mixed.append(j)
+                recv.append(stamps[i])
+    frames, ing = _run(mixed, recv)
+    assert ing.counters.drops == {reason: 18 for reason in junk}
+    assert ing.counters.packets == 1800
+    assert len(frames) == len(clean)
+    for a, b in zip(frames, clean, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_return_mode_change_inside_a_batch(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    single = [p[:1073] + b"\x37" + p[1074:] for p in payloads[:100]]  # as if switched to single strongest
+    mixed = payloads[:100] + single
+    dec = HesaiDecoder(DecoderConfig())
+    both = dec.decode(mixed, stamps[:100] + stamps[:100])
+    a = dec.decode(payloads[:100], stamps[:100])
+    b = dec.decode(single, stamps[:100])
+    assert both.n_points == a.n_points + b.n_points
+    np.testing.assert_array_equal(both.xyz, np.concatenate([a.xyz, b.xyz]))
+    assert set(np.unique(b.return_id)) == {ReturnKind.STRONGEST}
+    assert {ReturnKind.LAST, ReturnKind.STRONGEST, ReturnKind.IDENTICAL} >= set(np.unique(a.return_id).tolist())
+
+
+def test_dual_return_labels_and_duplicate_filter(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    kept = HesaiDecoder(DecoderConfig()).decode(payloads, stamps)
+    every = HesaiDecoder(DecoderConfig(dual_return_filter=False)).decode(payloads, stamps)
+    assert every.n_points > kept.n_points
+    labels = set(np.unique(kept.return_id).tolist())
+    assert labels == {ReturnKind.LAST, ReturnKind.STRONGEST, ReturnKind.IDENTICAL}
+    # no two points of one firing (packet, group, ring) lie within the 0.1 m threshold
+    key = (kept.packet.astype(np.int64) * 4 + kept.group) * 128 + kept.ring
+    dup = np.flatnonzero(key[1:] == key[:-1])
+    d = np.linalg.norm(kept.xyz, axis=1)
+    assert np.all(np.abs(d[dup + 1] - d[dup]) >= 0.1 - 1e-6)
+
+
+def test_point_times_and_rings(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    frames, _ = _run(payloads, stamps)
+    f = frames[1]
+    assert f.ring.max() == 127 and f.ring.min() == 0
+    # a full turn takes ~0.1 s at 600 rpm; point times are relative to the scan's earliest point
+    assert f.time_offset_ns.min() == 0
+    assert 0.095e9 < f.time_offset_ns.max() < 0.125e9
+    assert frames[2].sensor_stamp_ns - f.sensor_stamp_ns == pytest.approx(0.1e9, rel=0.05)
+
+
+def test_replay_stamps_are_shifted_to_the_present_and_flagged() -> None:
+    ing = Ingestor(IngestorConfig(clock="sensor", replay=True, batch_packets=100))
+    frames: list[IngestFrame] = []
+    for d in replay_pcap(QT128, speed=0):
+        frames += ing.feed(d.payload, d.recv_ns)
+    frames += ing.flush()
+    now = time.time_ns()
+    assert len(frames) == 3
+    for f in frames:
+        assert f.replay
+        assert abs(f.stamp_ns - now) < 10e9  # the recording is from 2020; stamps are now
+    # the recorded spacing between scans is kept
+    assert frames[2].stamp_ns - frames[1].stamp_ns == frames[2].sensor_stamp_ns - frames[1].sensor_stamp_ns
+
+
+def test_host_clock_stamps_follow_receive_time(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    base = 1_700_000_000_000_000_000
+    recv = [base + (s - stamps[0]) for s in stamps]
+    frames, _ = _run(payloads, recv, clock="host")
+    assert all(f.clock == "host" for f in frames)
+    assert abs(frames[1].stamp_ns - (base + 0.1e9)) < 0.02e9
+
+
+def test_replay_pacing_speed_and_loop() -> None:
+    t0 = time.monotonic()
+    n = sum(1 for _ in replay_pcap(QT128, speed=2.0))
+    paced = time.monotonic() - t0
+    assert n == 1800
+    assert 0.09 < paced < 2.0  # the capture spans 0.2 s: ~0.1 s at twice the speed
+    passes = [d.loop for d in replay_pcap(QT128, speed=0, loop=True, max_loops=2)]
+    assert len(passes) == 3600 and passes[0] == 0 and passes[-1] == 1
+    stop = threading.Event()
+    stop.set()
+    assert list(replay_pcap(QT128, speed=1.0, stop=stop)) == []
+
+
+def test_looped_replay_through_the_pipeline() -> None:
+    ing = Ingestor(IngestorConfig(clock="sensor", replay=True))
+    frames: list[IngestFrame] = []
+    current = 0
+    for d in replay_pcap(QT128, speed=0, loop=True, max_loops=3):
+        if d.loop != current:
+            frames += ing.restart()
+            current = d.loop
+        frames += ing.feed(d.payload, d.recv_ns)
+    frames += ing.flush()
+    assert len(frames) == 9
+    assert ing.counters.lost_packets == 0 and ing.counters.sequence_resets == 0
+    assert [f.seq for f in frames] == list(range(9))
+
+
+def test_kitti_folder_source(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(size=(n, 4)).astype(np.float32) for n in (10, 20, 30)]
+    for i, c in enumerate(clouds):
+        c.tofile(tmp_path / f"{i:06d}.bin")
+    (tmp_path / "000003.bin").write_bytes(b"\0" * 10)  # not whole points: skipped
+    frames = list(replay_kitti(tmp_path, rate_hz=50.0, speed=1.0))
+    assert [f.index for f in frames] == [0, 1, 2]
+    for f, c in zip(frames, clouds, strict=True):
+        np.testing.assert_array_equal(f.points, c)
+    assert frames[2].stamp_ns - frames[0].stamp_ns >= 0.03e9  # 50 Hz pacing
+    with pytest.raises(ValueError):
+        read_kitti_bin(tmp_path / "000003.bin")
+    with pytest.raises(FileNotFoundError):
+        list(replay_kitti(tmp_path / "empty"))
+
+
+def test_packet_cut_start_angle(capture: tuple[list[bytes], list[int]]) -> None:
+    payloads, stamps = capture
+    ing = Ingestor(IngestorConfig(clock="sensor", assembler=AssemblerConfig(cut="packet", cut_angle_deg=180.0)))
+    frames = ing.feed_many(payloads, stamps) + ing.flush()
+    complete = [f for f in frames if f.complete]
+    assert len(complete) == 1
+    assert complete[0].n_packets == 900
