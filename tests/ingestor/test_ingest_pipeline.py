@@ -29,7 +29,7 @@ def capture() -> tuple[list[bytes], list[int]]:
 
 
 def _run(payloads: list[bytes], recv: list[int], **cfg: object) -> tuple[list[IngestFrame], Ingestor]:
-    ing = Ingestor(IngestorConfig(**{"clock": "sensor", **cfg}))  # type: ignore[arg-type]
+    ing = Ingestor(IngestorConfig(**{"clock": "sensor", **cfg}))
     frames = ing.feed_many(payloads, recv)
     frames += ing.flush()
     return frames, ing
