@@ -341,7 +341,7 @@ def test_plain_tcp_is_not_accepted(pki: dict[str, tuple[Path, Path]]) -> None:
     """The router config whitelists TLS only: a plain TCP listener cannot be added by mistake."""
     cfg = router_config_for_test(pki, free_port())
     cfg["listen"]["endpoints"].append(f"tcp/127.0.0.1:{free_port()}")
-    with pytest.raises(Exception):  # noqa: B017 - zenoh raises its own ZError type
+    with pytest.raises(zenoh.ZError, match="Unsupported protocol: tcp"):
         session = zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
         session.close()
 
