@@ -46,7 +46,7 @@ datagrams = st.lists(st.one_of(mutated_packet(), st.binary(max_size=1500)), min_
 @FUZZ
 @given(batch=datagrams, model=st.sampled_from(["qt128", "xt32", "qt64"]), crc=st.booleans())
 def test_decoder_accounts_for_every_datagram(batch: list[bytes], model: str, crc: bool) -> None:
-    dec = HesaiDecoder(DecoderConfig(model=model, verify_crc=crc))  # type: ignore[arg-type]
+    dec = HesaiDecoder(DecoderConfig(model=model, verify_crc=crc))
     out = dec.decode(batch, np.arange(len(batch), dtype=np.int64))
     assert out.packets.count + sum(out.drops.values()) == len(batch)
     assert set(out.drops) <= set(DROP_REASONS)
