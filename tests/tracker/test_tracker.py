@@ -1,0 +1,154 @@
+"""The tracker's life cycle, IDs, bounds, time handling and checkpointing."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.tracker.core import StaleFrameError, Tracker, TrackerConfig
+
+NS = 1_000_000_000
+
+
+def people(t_s: float, n: int = 3) -> np.ndarray:
+    """n people walking in parallel lanes 2 m apart at 1.2 m/s."""
+    b = np.zeros((n, 7))
+    b[:, 0] = 1.2 * t_s
+    b[:, 1] = 2.0 * np.arange(n)
+    b[:, 2] = 0.9
+    b[:, 3:6] = [0.6, 0.7, 1.8]
+    return b
+
+
+def run(tr: Tracker, seconds: float, hz: float, n: int = 3, start_s: float = 0.0) -> list[list]:
+    outs = []
+    for k in range(int(seconds * hz)):
+        t = start_s + k / hz
+        outs.append(tr.step(int(t * NS), people(t, n), np.full(n, 0.9)))
+    return outs
+
+
+@pytest.mark.parametrize("hz", [10.0, 5.0, 2.0])
+def test_stable_ids_at_any_rate(hz: float) -> None:
+    tr = Tracker()
+    outs = run(tr, 4.0, hz)
+    active = [o for o in outs[-1] if o.state == "active"]
+    assert len(active) == 3
+    first_ids = {o.id for o in outs[0]}
+    assert {o.id for o in active} == first_ids
+    v = np.array([o.velocity_mps for o in active])
+    assert np.allclose(v[:, 0], 1.2, atol=0.2)
+
+
+def test_ids_unique_and_never_reused() -> None:
+    tr = Tracker()
+    seen: set[int] = set()
+    for k in range(30):
+        t = k * 0.1
+        # A new person every frame, each seen once: tracks die and new IDs keep coming.
+        b = people(t, 1)
+        b[:, 1] += 5.0 * k
+        outs = tr.step(int(t * NS), b, np.array([0.9]))
+        for o in outs:
+            if o.hits == 1 and o.age_s == 0.0:
+                assert o.id not in seen
+                seen.add(o.id)
+    assert len(seen) == 30
+
+
+def test_candidate_below_f1_threshold_and_death() -> None:
+    cfg = TrackerConfig()
+    tr = Tracker(cfg)
+    out = tr.step(0, people(0.0, 1), np.array([cfg.life.f1_threshold - 0.01]))
+    assert out[0].state == "candidate"
+    out = tr.step(int(0.1 * NS), people(0.1, 1), np.array([0.95]))
+    assert out[0].state == "active"
+    # Unmatched: decays, then leaves the live pool within max_coast_s.
+    t = 0.1
+    while t < 0.1 + cfg.life.max_coast_s + 0.25:
+        t += 0.1
+        out = tr.step(int(t * NS), np.zeros((0, 7)), np.zeros(0))
+    assert out == []
+
+
+def test_decay_is_per_second_not_per_frame() -> None:
+    scores = []
+    for hz in (10.0, 5.0):
+        tr = Tracker(TrackerConfig.model_validate({"life": {"max_coast_s": 5.0}}))
+        tr.step(0, people(0.0, 1), np.array([0.95]))
+        out = None
+        for k in range(1, int(0.4 * hz) + 1):
+            out = tr.step(int(k / hz * NS), np.zeros((0, 7)), np.zeros(0))
+        assert out
+        scores.append(out[0].score)
+    assert np.isclose(scores[0], scores[1])
+
+
+def test_memory_reidentifies_with_features() -> None:
+    cfg = TrackerConfig.model_validate({"life": {"memory_max_s": 5.0}})
+    tr = Tracker(cfg)
+    feats = np.eye(4)[:2]
+    for k in range(10):
+        t = k * 0.1
+        b = people(t, 2)
+        tr.step(int(t * NS), b, np.full(2, 0.9), features=feats)
+    ids = {o.id for o in tr.step(int(1.0 * NS), people(1.0, 2), np.full(2, 0.9), features=feats)}
+    # Person 1 occluded for 1.5 s, then back near where it was last heading.
+    for k in range(11, 26):
+        t = k * 0.1
+        tr.step(int(t * NS), people(t, 2)[:1], np.full(1, 0.9), features=feats[:1])
+    assert tr.num_memory >= 1
+    t = 2.6
+    back = tr.step(int(t * NS), people(1.6, 2), np.full(2, 0.9), features=feats)
+    assert {o.id for o in back} == ids
+
+
+def test_bounded_pools() -> None:
+    cfg = TrackerConfig.model_validate({"life": {"max_live_tracks": 20, "memory_max_tracks": 5}})
+    tr = Tracker(cfg)
+    rng = np.random.default_rng(0)
+    for k in range(20):
+        b = people(0.0, 50)
+        b[:, :2] = rng.uniform(-100, 100, (50, 2))
+        tr.step(k * NS // 10, b, np.full(50, 0.9))
+        assert tr.num_live <= 20 and tr.num_memory <= 5
+
+
+def test_state_dict_round_trip_continues_identically() -> None:
+    a = Tracker()
+    run(a, 1.0, 10.0)
+    state = a.state_dict()
+    b = Tracker.from_state_dict(state)
+    for k in range(10, 20):
+        t = k / 10
+        oa = a.step(int(t * NS), people(t), np.full(3, 0.9))
+        ob = b.step(int(t * NS), people(t), np.full(3, 0.9))
+        assert oa == ob
+    with pytest.raises(ValueError, match="version"):
+        Tracker.from_state_dict({**state, "version": 99})
+
+
+def test_time_and_input_validation() -> None:
+    tr = Tracker()
+    tr.step(10 * NS, people(0.0), np.full(3, 0.5))
+    with pytest.raises(StaleFrameError):
+        tr.step(9 * NS, people(0.0), np.full(3, 0.5))
+    with pytest.raises(ValueError, match="probabilities"):
+        tr.step(11 * NS, people(0.0), np.full(3, 3.5))
+    with pytest.raises(ValueError, match="shape"):
+        tr.step(11 * NS, np.zeros((2, 6)), np.zeros(2))
+    bad = people(0.0)
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        tr.step(11 * NS, bad, np.full(3, 0.5))
+    # A long gap (sensor outage) is handled in bounded sub-steps.
+    out = tr.step(3600 * NS, people(0.0), np.full(3, 0.9))
+    assert len(out) == 3
+
+
+def test_config_is_frozen_and_strict() -> None:
+    with pytest.raises(ValueError):
+        TrackerConfig.model_validate({"life": {"no_such_option": 1}})
+    cfg = TrackerConfig()
+    with pytest.raises(ValueError):
+        cfg.life.omega_lpf = 0.3  # type: ignore[misc]
