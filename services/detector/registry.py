@@ -14,6 +14,7 @@ from services.detector.base import Detector, DetectorRegistry
 
 BUILTIN_BACKENDS: dict[str, str] = {
     "geometric": "services.detector.geometric:create",
+    "pillars": "services.detector.pillars.backend:create",
 }
 
 
