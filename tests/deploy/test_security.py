@@ -9,18 +9,11 @@ same link, so once the controls have arrived the denied ones would have too.
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import socket
-import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, ExitStack
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
-import json5
 import pytest
 import zenoh
 from cryptography import x509
@@ -28,15 +21,22 @@ from cryptography.hazmat.primitives.serialization import load_pem_private_key
 
 from shared import keys
 from shared.config import TransportConfig
-from shared.transport import Publisher, Subscription, TransportError, ZenohTransport, open_transport
+from shared.transport import Publisher, Subscription, TransportError, open_transport
+from tests.deploy.secure_router import (
+    ROUTER_CONFIG,
+    SERVICES,
+    SITE,
+    Certs,
+    Connect,
+    free_port,
+    load_make_certs,
+    production_router_config,
+    router_config_for_test,
+    tls_client,
+    wait_until,
+)
 
 pytestmark = pytest.mark.integration
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-ROUTER_CONFIG = REPO_ROOT / "deploy" / "zenoh" / "router.json5"
-MAKE_CERTS = REPO_ROOT / "deploy" / "certs" / "make-certs.py"
-SITE = "hq"
-SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard")
 
 #: What each service may publish (ingress ``put`` at the router), as concrete keys of the test.
 POINTS = keys.points_key(SITE, "lidar1")
@@ -53,119 +53,6 @@ ALLOWED_PUT: dict[str, set[str]] = {
     "counting": {OCCUPANCY, EVENT, HEALTH["counting"]},
     "dashboard": {HEALTH["dashboard"]},
 }
-
-
-def load_make_certs() -> ModuleType:
-    """The production certificate script, imported as a module."""
-    spec = importlib.util.spec_from_file_location("spb_make_certs", MAKE_CERTS)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses resolve the module by name
-    spec.loader.exec_module(module)
-    return module
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def production_router_config() -> dict[str, Any]:
-    """``deploy/zenoh/router.json5`` as a dict."""
-    data = json5.loads(ROUTER_CONFIG.read_text(encoding="utf-8"))
-    assert isinstance(data, dict)
-    return data
-
-
-def router_config_for_test(certs: dict[str, tuple[Path, Path]], port: int) -> dict[str, Any]:
-    """The production router config with this test's certificates and a loopback port; nothing else changed."""
-    cfg = production_router_config()
-    cfg["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]
-    tls = cfg["transport"]["link"]["tls"]
-    router_cert, router_key = certs["router"]
-    tls["root_ca_certificate"] = str(certs["ca"][0])
-    tls["listen_certificate"] = str(router_cert)
-    tls["listen_private_key"] = str(router_key)
-    tls["connect_certificate"] = str(router_cert)
-    tls["connect_private_key"] = str(router_key)
-    return cfg
-
-
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path]]:
-    """A deployment's certificates (CA, router for 127.0.0.1/localhost, one per service), from make-certs."""
-    out = tmp_path_factory.mktemp("certs")
-    written: dict[str, tuple[Path, Path]] = load_make_certs().generate(
-        out, SITE, router_dns=["localhost"], router_ips=["127.0.0.1"]
-    )
-    return written
-
-
-@pytest.fixture(scope="module")
-def rogue_pki(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, Path]]:
-    """Certificates from another CA, with the same common names as the real ones."""
-    out = tmp_path_factory.mktemp("rogue")
-    written: dict[str, tuple[Path, Path]] = load_make_certs().generate(
-        out, SITE, router_dns=["localhost"], router_ips=["127.0.0.1"], services=("tracker",)
-    )
-    return written
-
-
-@pytest.fixture
-def secure_router(pki: dict[str, tuple[Path, Path]]) -> Iterator[str]:
-    """The production router config running in this process on a free loopback port; yields its endpoint."""
-    port = free_port()
-    conf = zenoh.Config.from_json5(json.dumps(router_config_for_test(pki, port)))
-    session = zenoh.open(conf)
-    try:
-        yield f"tls/127.0.0.1:{port}"
-    finally:
-        session.close()
-
-
-def tls_client(endpoint: str, ca: Path, cert: Path | None, key: Path | None, timeout_ms: int = 5000) -> TransportConfig:
-    """A client transport config with mutual TLS."""
-    return TransportConfig(
-        mode="client",
-        connect=[endpoint],
-        connect_timeout_ms=timeout_ms,
-        connect_retry_ms=100,
-        lease_ms=1000,
-        tls_root_ca=ca,
-        tls_cert=cert,
-        tls_key=key,
-    )
-
-
-Connect = Callable[[str], ZenohTransport]
-
-
-@pytest.fixture
-def connect(secure_router: str, pki: dict[str, tuple[Path, Path]]) -> Iterator[Connect]:
-    """Opens a client session as ``<service>-hq``; every session is closed in teardown (before the router)."""
-    with ExitStack() as stack:
-
-        def open_as(service: str) -> ZenohTransport:
-            cert, key = pki[f"{service}-{SITE}"]
-            cm: AbstractContextManager[ZenohTransport] = open_transport(
-                tls_client(secure_router, pki["ca"][0], cert, key)
-            )
-            return stack.enter_context(cm)
-
-        yield open_as
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float, period_s: float = 0.02) -> bool:
-    """Poll ``predicate`` until it holds or ``timeout_s`` passes; returns its last value."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if predicate():
-            return True
-        if time.monotonic() >= deadline:
-            return predicate()
-        time.sleep(period_s)
 
 
 class Collector:
@@ -285,7 +172,7 @@ def test_liveliness_tokens_only_under_the_own_service(connect: Connect) -> None:
 
 
 def test_a_valid_certificate_with_an_unknown_name_gets_nothing_through(
-    connect: Connect, secure_router: str, pki: dict[str, tuple[Path, Path]], tmp_path: Path
+    connect: Connect, secure_router: str, pki: Certs, tmp_path: Path
 ) -> None:
     """A certificate of the right CA whose common name is in no subject connects, but default deny stops it all.
 
@@ -313,31 +200,27 @@ def test_a_valid_certificate_with_an_unknown_name_gets_nothing_through(
         assert spy.recv(timeout_s=0.2) is None  # and it cannot read either
 
 
-def test_a_certificate_from_another_ca_is_refused(
-    secure_router: str, pki: dict[str, tuple[Path, Path]], rogue_pki: dict[str, tuple[Path, Path]]
-) -> None:
+def test_a_certificate_from_another_ca_is_refused(secure_router: str, pki: Certs, rogue_pki: Certs) -> None:
     """Mutual TLS: a client certificate with a valid-looking name but signed by another CA cannot connect."""
     cert, key = rogue_pki[f"tracker-{SITE}"]
     with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], cert, key, 1500)):
         pass
 
 
-def test_a_client_without_certificate_is_refused(secure_router: str, pki: dict[str, tuple[Path, Path]]) -> None:
+def test_a_client_without_certificate_is_refused(secure_router: str, pki: Certs) -> None:
     """Mutual TLS: knowing the CA is not enough, a client must present its own certificate."""
     with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], None, None, 1500)):
         pass
 
 
-def test_a_client_that_does_not_trust_the_router_is_refused(
-    secure_router: str, pki: dict[str, tuple[Path, Path]], rogue_pki: dict[str, tuple[Path, Path]]
-) -> None:
+def test_a_client_that_does_not_trust_the_router_is_refused(secure_router: str, pki: Certs, rogue_pki: Certs) -> None:
     """The client checks the router too: with another CA as its root it refuses the router's certificate."""
     cert, key = pki[f"tracker-{SITE}"]
     with pytest.raises(TransportError), open_transport(tls_client(secure_router, rogue_pki["ca"][0], cert, key, 1500)):
         pass
 
 
-def test_plain_tcp_is_not_accepted(pki: dict[str, tuple[Path, Path]]) -> None:
+def test_plain_tcp_is_not_accepted(pki: Certs) -> None:
     """The router config whitelists TLS only: a plain TCP listener cannot be added by mistake."""
     cfg = router_config_for_test(pki, free_port())
     cfg["listen"]["endpoints"].append(f"tcp/127.0.0.1:{free_port()}")
