@@ -7,7 +7,8 @@
 4. A component wider than ``split_extent_m`` (people walking side by side, a person beside a car) is split around
    its head peaks: cells whose highest point is a local maximum, at least ``seed_min_height_m`` high and at least
    ``seed_prominence_m`` above a low percentile of the occupied cells around it. Cells go to the nearest peak
-   within ``assign_radius_m``; the rest forms further clusters. When the peaks do not explain nearly all of the
+   within ``assign_radius_m``; the rest forms further clusters (so one peak is enough to cut a person from a
+   low cabinet or a car). When the peaks do not explain nearly all of the
    component (a person beside a car, or a vehicle's roof line), the parts are flagged as split residuals.
 """
 
@@ -62,7 +63,7 @@ class ClusterConfig(BaseModel):
     )
     min_points: int = Field(3, ge=1, le=1000, description="Fewest points in a cluster.")
     split_extent_m: float = Field(
-        1.0, gt=0.2, le=10.0, description="Clusters whose BEV bounding extent exceeds this are split by peaks, m."
+        0.75, gt=0.2, le=10.0, description="Clusters whose BEV bounding extent exceeds this are split by peaks, m."
     )
     max_split_extent_m: float = Field(
         3.0,
@@ -142,7 +143,7 @@ def _split_component(
     filled = np.where(sub_mask, sub_hmax, np.nan)
     ring_disk = _disk(config.prominence_radius_m / c)
     ci0, cj0 = np.nonzero(sub_mask & (sub_hmax >= local_max) & (sub_hmax >= config.seed_min_height_m))
-    if len(ci0) < 2:
+    if len(ci0) == 0:
         return None
     r = ring_disk.shape[0] // 2
     padded = np.pad(filled, r, constant_values=np.nan)
@@ -155,7 +156,7 @@ def _split_component(
     cand = np.zeros(sub_mask.shape, dtype=bool)
     cand[ci0[prominent], cj0[prominent]] = True
     ci, cj = np.nonzero(cand)
-    if len(ci) < 2:
+    if len(ci) == 0:
         return None
     order = np.argsort(-sub_hmax[ci, cj], kind="stable")
     seeds: list[tuple[int, int]] = []
@@ -164,8 +165,6 @@ def _split_component(
         p = (int(ci[k]), int(cj[k]))
         if all((p[0] - s[0]) ** 2 + (p[1] - s[1]) ** 2 >= sep2 for s in seeds):
             seeds.append(p)
-    if len(seeds) < 2:
-        return None
     mi, mj = np.nonzero(sub_mask)
     s = np.asarray(seeds, dtype=np.float64)
     d2 = (mi[:, None] - s[None, :, 0]) ** 2 + (mj[:, None] - s[None, :, 1]) ** 2

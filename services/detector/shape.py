@@ -34,7 +34,7 @@ class BoxConfig(BaseModel):
     extent_percentile: float = Field(
         2.0, ge=0.0, le=20.0, description="Footprint extent from this percentile to its complement (outliers), %."
     )
-    head_band_m: float = Field(0.25, gt=0.05, le=1.0, description="Depth of the head band below the top, m.")
+    head_band_m: float = Field(0.2, gt=0.05, le=1.0, description="Depth of the head band below the top, m.")
     max_candidate_extent_m: float = Field(
         2.5,
         gt=0.5,

@@ -179,9 +179,6 @@ def train(
     net = PillarNet(cfg.network).to(device)
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_frames) / cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=cfg.learning_rate, total_steps=cfg.epochs * steps_per_epoch, pct_start=0.15
-    )
     start_epoch = 0
     history: list[dict[str, Any]] = []
     best_ap = -1.0
@@ -190,11 +187,20 @@ def train(
         ckpt = torch.load(last, map_location=device, weights_only=True)
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
         start_epoch = int(ckpt["epoch"])
         history = list(ckpt["history"])
         best_ap = float(ckpt["best_ap"])
         log(f"resumed from {last} at epoch {start_epoch}")
+    # The one-cycle schedule spans cfg.epochs (which may have grown since the checkpoint): it is rebuilt at the
+    # resumed step rather than restored.
+    total_steps = max(cfg.epochs, start_epoch + 1) * steps_per_epoch
+    done_steps = min(start_epoch * steps_per_epoch, total_steps - 1)
+    if done_steps:
+        for group in opt.param_groups:
+            group.setdefault("initial_lr", cfg.learning_rate / 25.0)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=cfg.learning_rate, total_steps=total_steps, pct_start=0.15, last_epoch=done_steps - 1
+    )
     out_dir.mkdir(parents=True, exist_ok=True)
     bank = person_bank(train_frames)
     ccfg = crop_config(cfg)
@@ -244,7 +250,6 @@ def train(
             {
                 "model": net.state_dict(),
                 "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
                 "epoch": epoch + 1,
                 "history": history,
                 "best_ap": best_ap,
