@@ -127,7 +127,9 @@ class TrackerService:
         self._gone: dict[int, int] = {}
         self._last_step_wall_ns = time.time_ns()
         self._last_published_ns = 0
-        self._last_input_wall_ns = time.time_ns()  # no idle steps before the inputs had a chance
+        # After a start, idle steps wait a sensor timeout longer: a restored state must not be aged by empty
+        # steps before the subscriptions deliver again.
+        self._last_input_wall_ns = time.time_ns() + int(cfg.sensor_timeout_s * 1e9)
         self._processing_s: deque[float] = deque(maxlen=1000)
         self._e2e_s: deque[float] = deque(maxlen=1000)
         self._step_s: deque[float] = deque(maxlen=1000)
@@ -479,7 +481,7 @@ class TrackerService:
         now = time.time_ns()
         for frames in self.buffer.pop_ready(now, self.expected_sensors(now)):
             self.process_slot(frames)
-        quiet_ns = now - max(self._last_input_wall_ns, 0)
+        quiet_ns = now - self._last_input_wall_ns
         if (
             len(self.buffer) == 0
             and quiet_ns >= self.cfg.idle_step_s * 1e9

@@ -106,9 +106,7 @@ def test_yaw_pi_symmetry_and_matrix_shapes() -> None:
 
 
 def test_nms_bev() -> None:
-    boxes = np.array(
-        [[0, 0, 0, 1, 1, 1, 0], [0.1, 0, 0, 1, 1, 1, 0], [5, 5, 0, 1, 1, 1, 0], [0.6, 0, 0, 1, 1, 1, 0]]
-    )
+    boxes = np.array([[0, 0, 0, 1, 1, 1, 0], [0.1, 0, 0, 1, 1, 1, 0], [5, 5, 0, 1, 1, 1, 0], [0.6, 0, 0, 1, 1, 1, 0]])
     scores = np.array([0.5, 0.9, 0.4, 0.3])
     kept = nms_bev(boxes, scores, 0.5)
     # Box 1 wins over box 0 (IoU 0.82); box 3 has IoU 0.5/1.5 with box 1: kept; box 2 far away.

@@ -10,9 +10,7 @@ IntArray = npt.NDArray[np.int64]
 FloatArray = npt.NDArray[np.float64]
 
 
-def gated_pairs(
-    track_xy: FloatArray, det_xy: FloatArray, gate_m: FloatArray
-) -> tuple[IntArray, IntArray, FloatArray]:
+def gated_pairs(track_xy: FloatArray, det_xy: FloatArray, gate_m: FloatArray) -> tuple[IntArray, IntArray, FloatArray]:
     """Pairs (track, detection) whose BEV centre distance is within the track's gate.
 
     Args:

@@ -17,9 +17,7 @@ class FilterConfig(BaseModel):
         15.0, gt=0, description="Spectral density of the white jerk driving x/y acceleration, (m/s^3)^2 * s."
     )
     q_z_m: float = Field(0.05, gt=0, description="Random-walk std of z per sqrt(second), metres.")
-    q_yaw_rad: float = Field(
-        0.5, gt=0, description="Random-walk std of the heading per sqrt(second), radians."
-    )
+    q_yaw_rad: float = Field(0.5, gt=0, description="Random-walk std of the heading per sqrt(second), radians.")
     q_size_m: float = Field(0.02, gt=0, description="Random-walk std of w, l, h per sqrt(second), metres.")
     accel_tau_s: float = Field(
         2.0,
@@ -43,14 +41,10 @@ class FilterConfig(BaseModel):
     max_substep_s: float = Field(
         0.1, gt=0, description="Longest single prediction step, seconds; longer dt is split into sub-steps."
     )
-    max_substeps: int = Field(
-        20, ge=1, description="Cap on the sub-steps of one prediction (bounds the cost)."
-    )
+    max_substeps: int = Field(20, ge=1, description="Cap on the sub-steps of one prediction (bounds the cost).")
     ukf_alpha: float = Field(1.0, gt=0, le=1, description="UKF sigma-point spread alpha (scaled UT), (0, 1].")
     ukf_beta: float = Field(0.0, ge=0, description="UKF prior-knowledge beta (2 is optimal for Gaussians).")
-    ukf_kappa: float = Field(
-        0.0, description="UKF kappa (lambda = alpha^2 (n + kappa) - n; n + lambda must stay > 0)."
-    )
+    ukf_kappa: float = Field(0.0, description="UKF kappa (lambda = alpha^2 (n + kappa) - n; n + lambda must stay > 0).")
     dukf_forgetting: float = Field(
         0.1,
         gt=0,
@@ -174,20 +168,12 @@ class LifeCycleConfig(BaseModel):
         ge=0,
         description="An unmatched track stays 'active' (published) for this long after its update, s.",
     )
-    min_hits_active: int = Field(
-        1, ge=1, description="Matched detections needed before a track can be active."
-    )
+    min_hits_active: int = Field(1, ge=1, description="Matched detections needed before a track can be active.")
     memory_enabled: bool = Field(True, description="Park tracks leaving the live pool in memory for stage 2.")
     memory_max_s: float = Field(3.0, ge=0, description="Longest time a track stays in memory, seconds.")
-    memory_max_tracks: int = Field(
-        256, ge=0, description="Most tracks held in memory (oldest dropped first)."
-    )
-    memory_min_hits: int = Field(
-        3, ge=1, description="Only tracks with at least this many hits are memorised."
-    )
-    max_live_tracks: int = Field(
-        2048, ge=1, description="Cap of the live pool (lowest scores dropped first)."
-    )
+    memory_max_tracks: int = Field(256, ge=0, description="Most tracks held in memory (oldest dropped first).")
+    memory_min_hits: int = Field(3, ge=1, description="Only tracks with at least this many hits are memorised.")
+    max_live_tracks: int = Field(2048, ge=1, description="Cap of the live pool (lowest scores dropped first).")
 
 
 class TrackerConfig(BaseModel):
@@ -196,9 +182,7 @@ class TrackerConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     filter: FilterConfig = Field(default_factory=FilterConfig, description="Motion filter options.")
-    association: AssociationConfig = Field(
-        default_factory=AssociationConfig, description="Association options."
-    )
+    association: AssociationConfig = Field(default_factory=AssociationConfig, description="Association options.")
     life: LifeCycleConfig = Field(default_factory=LifeCycleConfig, description="Life-cycle options.")
     nms_iou_threshold: float | None = Field(
         None, ge=0, le=1, description="BEV NMS of incoming detections at this IoU (None: no NMS), 0..1."

@@ -117,9 +117,7 @@ class _Pool:
         if self.feature is None and other.feature is not None and len(self) == 0:
             feat: FloatArray | None = other.feature
         elif self.feature is None or other.feature is None:
-            feat = (
-                None if self.feature is None else np.concatenate([self.feature, other.feature_or_zeros(self)])
-            )
+            feat = None if self.feature is None else np.concatenate([self.feature, other.feature_or_zeros(self)])
         else:
             feat = np.concatenate([self.feature, other.feature])
         return _Pool(
@@ -212,9 +210,7 @@ class Tracker:
         b, s, f, sens, ego = self._validate(boxes, scores, features, sensor_ids, ego_xy_m)
         stamp_ns = int(stamp_ns)
         if self._stamp_ns is not None and stamp_ns < self._stamp_ns:
-            raise StaleFrameError(
-                f"frame at {stamp_ns} ns is older than the tracker time {self._stamp_ns} ns"
-            )
+            raise StaleFrameError(f"frame at {stamp_ns} ns is older than the tracker time {self._stamp_ns} ns")
         dt_s = 0.0 if self._stamp_ns is None else (stamp_ns - self._stamp_ns) * 1e-9
         self._stamp_ns = stamp_ns
 
@@ -268,9 +264,7 @@ class Tracker:
             if f.ndim != 2 or f.shape[0] != b.shape[0]:
                 raise ValueError(f"features must have shape ({b.shape[0]}, D), got {f.shape}")
             if self._pool.feature is not None and f.shape[1] != self._pool.feature.shape[1]:
-                raise ValueError(
-                    f"feature dimension {f.shape[1]} != {self._pool.feature.shape[1]} seen before"
-                )
+                raise ValueError(f"feature dimension {f.shape[1]} != {self._pool.feature.shape[1]} seen before")
             if not np.all(np.isfinite(f)):
                 raise ValueError("features must be finite")
         sens = list(sensor_ids) if sensor_ids is not None else [""] * b.shape[0]
@@ -282,7 +276,7 @@ class Tracker:
         return b, s, f, sens, ego
 
     def _since_update_s(self, stamp_ns: int) -> FloatArray:
-        return (stamp_ns - self._pool.updated_ns) * 1e-9
+        return np.asarray((stamp_ns - self._pool.updated_ns) * 1e-9, dtype=np.float64)
 
     def _predict(self, dt_s: float, stamp_ns: int) -> None:
         pool = self._pool
@@ -292,7 +286,8 @@ class Tracker:
         # Tracks unseen for long stop moving: extrapolating a stale velocity only spreads them out.
         stale = self._since_update_s(stamp_ns) > self.config.association.memory_predict_max_s
         if np.any(stale):
-            pool.fs.x[np.ix_(stale, [IVX, IVY, IAX, IAY])] = 0.0
+            motion = np.array([IVX, IVY, IAX, IAY], dtype=np.int64)
+            pool.fs.x[np.ix_(np.nonzero(stale)[0], motion)] = 0.0
 
     def _stage1(
         self, b: FloatArray, f: FloatArray | None, stamp_ns: int, track_det: IntArray, det_used: BoolArray

@@ -16,7 +16,7 @@ TABLE_KEYS = (
 )  # fmt: skip
 
 
-def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
     """Add ``kitti`` to the ``spbtrack eval`` group."""
     p = eval_subparsers.add_parser(
         "kitti",
@@ -74,7 +74,7 @@ def run_command(args: argparse.Namespace) -> int:
         for s, lines in run.results.items():
             (args.results / f"{s}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
     if args.json is not None:
-        out = {k: m[k] for k in TABLE_KEYS}
+        out: dict[str, object] = {k: m[k] for k in TABLE_KEYS}
         out.update({"hz": args.hz, "sequences": seqs, "frames": run.frames, "loop_fps": fps})
         args.json.write_text(json.dumps(out, indent=2) + "\n")
     return 0

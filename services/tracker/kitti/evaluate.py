@@ -231,13 +231,7 @@ def clear_metrics(seqs: list[SequenceData], threshold: float | None, min_iou: fl
                     continue
                 if last_id != gl[f] and last_id != -1 and gl[f] != -1 and gl[f - 1] != -1:
                     ids += 1
-                if (
-                    f < len(gl) - 1
-                    and gl[f - 1] != gl[f]
-                    and last_id != -1
-                    and gl[f] != -1
-                    and gl[f + 1] != -1
-                ):
+                if f < len(gl) - 1 and gl[f - 1] != gl[f] and last_id != -1 and gl[f] != -1 and gl[f + 1] != -1:
                     frag += 1
                 if gl[f] != -1:
                     tracked += 1

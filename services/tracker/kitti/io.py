@@ -47,7 +47,7 @@ class Calibration:
     @property
     def rect_to_velo(self) -> FloatArray:
         """(4, 4) inverse of :attr:`velo_to_rect`."""
-        return np.linalg.inv(self.velo_to_rect)
+        return np.asarray(np.linalg.inv(self.velo_to_rect), dtype=np.float64)
 
 
 def read_calibration(path: Path) -> Calibration:
@@ -116,7 +116,9 @@ def camera_boxes_to_zup(cam: FloatArray) -> FloatArray:
     )
 
 
-def project_boxes_2d(cam: FloatArray, calib: Calibration, image_wh: tuple[int, int]) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+def project_boxes_2d(
+    cam: FloatArray, calib: Calibration, image_wh: tuple[int, int]
+) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
     """Project camera boxes with P2: min/max of the 8 projected corners, clipped to the image.
 
     Returns:

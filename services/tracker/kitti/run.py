@@ -160,8 +160,9 @@ def track_sequence(
             lines.append(format_result_line(f, int(ids_a[i]), box2d_v[i], cam_v[i], float(sc_a[i])))
         gi = gt_order[g_bounds[f] : g_bounds[f + 1]]
         types = [seq.gt_types[i] for i in gi.tolist()]
-        ped = np.array([t == "Pedestrian" and seq.gt_ids[i] != -1 for t, i in zip(types, gi.tolist(), strict=True)],
-                       dtype=bool)
+        ped = np.array(
+            [t == "Pedestrian" and seq.gt_ids[i] != -1 for t, i in zip(types, gi.tolist(), strict=True)], dtype=bool
+        )
         dc = np.array([t == "DontCare" for t in types], dtype=bool)
         gp = gi[ped] if gi.size else gi
         frames.append(
