@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+from pathlib import Path
 from typing import Any
 
 from services.ingestor.decode_tool import DecodeToolError, decode_capture, write_frames
@@ -41,6 +43,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--complete-only", action="store_true", help="write only complete frames")
     p.set_defaults(func=_decode_main)
 
+    q = subparsers.add_parser(
+        "ingest",
+        help="decode sensors (live UDP, pcap replay, KITTI folders) and publish PointFrames",
+        description="Run the sensors of a site config and publish spb/<site>/<sensor>/points, with metrics, "
+        "health and a liveliness token. Stops cleanly on SIGINT/SIGTERM.",
+    )
+    q.add_argument("--site", type=Path, help="site config YAML (or 'site' in the service config)")
+    q.add_argument("--sensor", action="append", help="sensor id to run (repeat; default: every sensor)")
+    q.add_argument("--config", type=Path, help="ingest service config YAML")
+    q.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
+    q.add_argument("--exit-at-end", action="store_true", help="stop when every (non-looping) replay has ended")
+    q.set_defaults(func=_ingest_main)
+
 
 def _decode_main(args: argparse.Namespace) -> int:
     overrides: dict[str, Any] = {}
@@ -72,4 +87,49 @@ def _decode_main(args: argparse.Namespace) -> int:
         f"{len(frames)} frames ({sum(f.complete for f in frames)} complete), {c.packets} packets decoded, "
         f"drops: {drops}; lost packets {c.lost_packets}; wrote {len(written)} file(s) to {args.out}"
     )
+    return 0
+
+
+def _ingest_main(args: argparse.Namespace) -> int:
+    from services.ingestor.service import IngestService, IngestServiceConfig
+    from shared.config import ConfigError, load_config, load_site
+    from shared.service import install_stop_handlers, setup_logging
+    from shared.transport import TransportError, open_transport
+
+    overrides: dict[str, Any] = {}
+    if args.site:
+        overrides["site"] = str(args.site)
+    if args.sensor:
+        overrides["sensors"] = list(args.sensor)
+    if args.connect:
+        overrides["transport"] = {"connect": args.connect}
+    if args.exit_at_end:
+        overrides["exit_at_end"] = True
+    try:
+        cfg = load_config(IngestServiceConfig, args.config, overrides=overrides)
+        if cfg.site is None:
+            print("no site to ingest: give --site FILE (or 'site' in the config)", file=sys.stderr)
+            return 2
+        site = load_site(cfg.site)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    setup_logging(cfg.log, "ingestor")
+    log = logging.getLogger("services.ingestor")
+    try:
+        with open_transport(cfg.transport) as transport:
+            try:
+                service = IngestService(cfg, site, transport)
+            except (ValueError, KeyError, OSError) as exc:
+                print(f"spbtrack ingest: {exc}", file=sys.stderr)
+                return 2
+            install_stop_handlers(service.ctx.stop)
+            log.info("ingesting %s: %s", site.site, ", ".join(service.states))
+            try:
+                service.run()
+            finally:
+                service.close()
+    except TransportError as exc:
+        print(exc, file=sys.stderr)
+        return 1
     return 0

@@ -50,6 +50,7 @@ class AssembledFrame:
         intensity: uint8 (N,).
         ring: uint16 (N,) 0-based channel.
         return_id: uint8 (N,) ``ReturnKind``.
+        return_index: uint8 (N,) 0 first / only echo, 1 second echo of a dual-return pair.
         time_ns: int64 (N,) absolute sensor time of each point.
         stamp_ns: sensor time of the scan start: the earliest point time (first packet time if empty).
         first_recv_ns: host receive time of the first packet that contributed.
@@ -64,6 +65,7 @@ class AssembledFrame:
     intensity: npt.NDArray[np.uint8]
     ring: npt.NDArray[np.uint16]
     return_id: npt.NDArray[np.uint8]
+    return_index: npt.NDArray[np.uint8]
     time_ns: npt.NDArray[np.int64]
     stamp_ns: int
     first_recv_ns: int
@@ -243,7 +245,14 @@ class FrameAssembler:
             pend.last_recv_ns = int(recv[pk[-1]])
             pend.n_packets += int(np.count_nonzero(pk[1:] != pk[:-1])) + 1
             pend.chunks.append(
-                (batch.xyz[sel], batch.intensity[sel], batch.ring[sel], batch.return_id[sel], batch.time_ns[sel])
+                (
+                    batch.xyz[sel],
+                    batch.intensity[sel],
+                    batch.ring[sel],
+                    batch.return_id[sel],
+                    batch.return_index[sel],
+                    batch.time_ns[sel],
+                )
             )
         out: list[AssembledFrame] = []
         done_below = int(self._chan_scan.min())
@@ -261,12 +270,13 @@ class FrameAssembler:
     def _emit(self, s: int, complete: bool) -> AssembledFrame:
         pend = self._pending.pop(s)
         if pend.chunks:
-            xyz, inten, ring, ret, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
+            xyz, inten, ring, ret, ret_i, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
         else:
             xyz = np.zeros((0, 3), np.float32)
             inten = np.zeros(0, np.uint8)
             ring = np.zeros(0, np.uint16)
             ret = np.zeros(0, np.uint8)
+            ret_i = np.zeros(0, np.uint8)
             t = np.zeros(0, np.int64)
         stamp = int(t.min()) if t.size else pend.first_stamp_ns
         if not complete:
@@ -276,6 +286,7 @@ class FrameAssembler:
             intensity=inten,
             ring=ring,
             return_id=ret,
+            return_index=ret_i,
             time_ns=t,
             stamp_ns=stamp,
             first_recv_ns=pend.first_recv_ns,

@@ -64,7 +64,8 @@ class IngestFrame:
         points: float32 (N, 4) x, y, z, intensity.
         time_offset_ns: uint32 (N,) point time minus the scan's sensor start time.
         ring: uint16 (N,).
-        return_id: uint8 (N,).
+        return_id: uint8 (N,) ``ReturnKind`` label (first, last, strongest, ...).
+        return_index: uint8 (N,) 0 first / only echo, 1 second echo of a dual-return pair.
         complete: the scan began and ended at a cut.
         n_packets: packets that contributed.
     """
@@ -79,6 +80,7 @@ class IngestFrame:
     time_offset_ns: npt.NDArray[np.uint32]
     ring: npt.NDArray[np.uint16]
     return_id: npt.NDArray[np.uint8]
+    return_index: npt.NDArray[np.uint8]
     complete: bool
     n_packets: int
 
@@ -278,6 +280,7 @@ class Ingestor:
             time_offset_ns=offsets,
             ring=frame.ring,
             return_id=frame.return_id,
+            return_index=frame.return_index,
             complete=frame.complete,
             n_packets=frame.n_packets,
         )

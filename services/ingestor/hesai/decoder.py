@@ -175,6 +175,7 @@ class DecodedBatch:
         intensity: uint8 (N,) reflectivity.
         ring: uint16 (N,) 0-based channel.
         return_id: uint8 (N,) ``ReturnKind``.
+        return_index: uint8 (N,) 0 for the first block of a return group (or the only echo), 1 for the second.
         time_ns: int64 (N,) absolute sensor time of each point, ns.
         packet: int32 (N,) index of the point's packet in ``packets``.
         group: int16 (N,) firing group of the point within its packet.
@@ -187,6 +188,7 @@ class DecodedBatch:
     intensity: npt.NDArray[np.uint8]
     ring: npt.NDArray[np.uint16]
     return_id: npt.NDArray[np.uint8]
+    return_index: npt.NDArray[np.uint8]
     time_ns: npt.NDArray[np.int64]
     packet: npt.NDArray[np.int32]
     group: npt.NDArray[np.int16]
@@ -680,8 +682,11 @@ class HesaiDecoder:
             flip = packets.return_mode == 0x3B
             labels[flip] = labels[flip][:, ::-1]
         return_id = labels.reshape(-1)[(packet_idx.astype(np.int64) << lg_r) | r]
+        return_index = r.astype(np.uint8)
         if identical is not None:
-            return_id[(r == 1) & identical.reshape(-1)[fire]] = ReturnKind.IDENTICAL
+            only = (r == 1) & identical.reshape(-1)[fire]
+            return_id[only] = ReturnKind.IDENTICAL
+            return_index[only] = 0
         # per-point time: packet time + block and channel offsets (per firing-sequence combination)
         time_t = self._time_template(G, R)
         slot = flat & (S - 1)
@@ -700,6 +705,7 @@ class HesaiDecoder:
             intensity=intensity,
             ring=ring,
             return_id=return_id,
+            return_index=return_index,
             time_ns=time_ns,
             packet=packet_idx,
             group=group,
@@ -747,6 +753,7 @@ def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
         intensity=np.concatenate([b.intensity for b in parts]),
         ring=np.concatenate([b.ring for b in parts]),
         return_id=np.concatenate([b.return_id for b in parts]),
+        return_index=np.concatenate([b.return_index for b in parts]),
         time_ns=np.concatenate([b.time_ns for b in parts]),
         packet=np.concatenate([b.packet + off for b, off in zip(parts, offsets, strict=True)]).astype(np.int32),
         group=np.concatenate([b.group * (g_max // b.firing_azimuth_deg.shape[1]) for b in parts]).astype(np.int16),

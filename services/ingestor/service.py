@@ -1,0 +1,433 @@
+"""The ingest service: one process runs one or several sensors of a site and publishes their PointFrames.
+
+``spbtrack ingest --site SITE.yaml [--sensor ID ...]``. Each sensor gets a thread that reads its source (live
+UDP, a pcap replay, a KITTI folder), runs the pure :class:`~services.ingestor.pipeline.Ingestor` and publishes
+``PointFrame`` messages on ``spb/<site>/<sensor>/points``. The process holds a liveliness token, serves
+Prometheus metrics (packets, drops by reason, frames, points per frame, decode time, loss) and publishes
+health every second with a per-sensor state (no packets, packet loss, incomplete frames, fault codes, lidar
+state, clock offset). SIGINT/SIGTERM stop it cleanly: sources end, the last health says ``down``, the token
+goes away.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from prometheus_client import Counter, Gauge, Histogram
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.ingestor.frames import AssemblerConfig
+from services.ingestor.hesai.decoder import DecoderConfig
+from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
+from services.ingestor.sources import KittiFrame, UdpReceiver, replay_kitti, replay_pcap
+from shared import keys
+from shared.codec import encode
+from shared.config import (
+    KittiSource,
+    LogConfig,
+    MetricsConfig,
+    PcapSource,
+    SensorConfig,
+    ServiceSettings,
+    SiteConfig,
+    TransportConfig,
+    UdpSource,
+)
+from shared.messages import HealthStatus, PointFrame, SensorHealth
+from shared.service import ServiceContext
+from shared.transport import Publisher, Transport
+
+log = logging.getLogger(__name__)
+
+
+class PipelineOptions(BaseModel):
+    """Decoding options applied to every Hesai sensor of the process (range limits come from the site)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    firetime_correction: bool = Field(True, description="QT128 firing-time azimuth correction")
+    dual_return_filter: bool = Field(True, description="Drop duplicate / near-duplicate dual-return echoes")
+    dual_return_distance_threshold_m: float = Field(0.1, ge=0.0, description="Near-duplicate distance, m")
+    verify_crc: bool = Field(False, description="Check QT128 CRC-32/MPEG-2 checksums and drop failures")
+    cut: Literal["channel", "packet"] = Field("channel", description="Frame cut rule (see services.ingestor.frames)")
+    cut_angle_deg: float = Field(0.0, ge=0.0, lt=360.0, description="Cut azimuth, Hesai degrees")
+    batch_packets: int = Field(128, ge=1, le=8192, description="Datagrams decoded together")
+    batch_max_delay_s: float = Field(0.01, gt=0.0, le=1.0, description="Max wait before a partial batch, s")
+
+
+class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
+    """Config of ``spbtrack ingest``."""
+
+    site: Path | None = Field(None, description="Site config YAML whose sensors this process ingests")
+    sensors: list[str] = Field(default_factory=list, description="Sensor ids to run; empty = every sensor")
+    instance: str | None = Field(None, description="Instance id; <hostname>-<pid> when unset")
+    transport: TransportConfig = Field(default_factory=TransportConfig, description="Zenoh connection")
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Prometheus endpoint")
+    log: LogConfig = Field(default_factory=LogConfig, description="Logging")
+    pipeline: PipelineOptions = Field(default_factory=PipelineOptions, description="Decoding options")
+    congestion: Literal["block", "drop"] = Field(
+        "block", description="Zenoh congestion control of the frame publishers (block: never lose a frame)"
+    )
+    no_packets_s: float = Field(2.0, gt=0.0, le=600.0, description="Silence after which a sensor is reported, s")
+    loss_degraded: float = Field(
+        0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
+    )
+    exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
+
+
+def ingestor_config(sensor: SensorConfig, opts: PipelineOptions) -> IngestorConfig:
+    """The pure pipeline config of one Hesai sensor of the site."""
+    replay = isinstance(sensor.source, PcapSource)
+    decoder = DecoderConfig(
+        model=sensor.model,
+        angle_calibration_path=str(sensor.calibration) if sensor.calibration else None,
+        firetime_correction=opts.firetime_correction,
+        min_range_m=sensor.min_range_m or 0.0,
+        max_range_m=sensor.max_range_m or 1000.0,
+        dual_return_filter=opts.dual_return_filter,
+        dual_return_distance_threshold_m=opts.dual_return_distance_threshold_m,
+        verify_crc=opts.verify_crc,
+    )
+    return IngestorConfig(
+        decoder=decoder,
+        assembler=AssemblerConfig(cut=opts.cut, cut_angle_deg=opts.cut_angle_deg),
+        clock=sensor.clock,
+        replay=replay,
+        batch_packets=opts.batch_packets,
+        batch_max_delay_s=opts.batch_max_delay_s,
+    )
+
+
+@dataclass
+class _SensorState:
+    """What the health reporter reads about one sensor (written by its thread)."""
+
+    sensor: SensorConfig
+    ingestor: Ingestor | None = None
+    publisher: Publisher | None = None
+    seq: int = 0
+    frames: int = 0
+    datagrams: int = 0
+    last_input_ns: int = 0
+    ended: bool = False
+    error: str = ""
+    synced: dict[str, int] = field(default_factory=dict)
+    last_health: dict[str, int] = field(default_factory=dict)
+
+
+class IngestService:
+    """Runs the sensors of a site on an open transport (see the module docstring).
+
+    Args:
+        cfg: the service config.
+        site: the site config (its sensor sources already resolved to absolute paths).
+        transport: an open transport.
+
+    Raises:
+        ValueError: no sensor to run, or a sensor id not in the site.
+    """
+
+    def __init__(self, cfg: IngestServiceConfig, site: SiteConfig, transport: Transport) -> None:
+        chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
+        if not chosen:
+            raise ValueError(f"site {site.site!r} has no sensors to ingest")
+        self.cfg = cfg
+        self.site = site
+        self.transport = transport
+        self.ctx = ServiceContext(
+            transport, site.site, "ingestor", cfg.instance, cfg.metrics, collect_health=self._health
+        )
+        self.states: dict[str, _SensorState] = {}
+        for sensor in chosen:
+            st = _SensorState(sensor)
+            st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
+            if sensor.model != "kitti":
+                st.ingestor = Ingestor(ingestor_config(sensor, cfg.pipeline))
+            self.states[sensor.id] = st
+        self._setup_metrics()
+        self._threads: list[threading.Thread] = []
+        self._health_at = time.monotonic()
+        self._closing = False
+
+    # ------------------------------------------------------------------ metrics
+    def _setup_metrics(self) -> None:
+        r = self.ctx.registry
+        labels = ["site", "sensor"]
+        self.m_packets = Counter("spb_ingest_packets", "Datagrams received", labels, registry=r)
+        self.m_decoded = Counter("spb_ingest_decoded_packets", "Packets decoded", labels, registry=r)
+        self.m_drops = Counter("spb_ingest_drops", "Datagrams dropped, by reason", [*labels, "reason"], registry=r)
+        self.m_frames = Counter("spb_ingest_frames", "PointFrames published", labels, registry=r)
+        self.m_incomplete = Counter("spb_ingest_incomplete_frames", "Frames closed early", labels, registry=r)
+        self.m_lost = Counter("spb_ingest_lost_packets", "Packets missing from the UDP sequence", labels, registry=r)
+        self.m_points = Histogram(
+            "spb_ingest_points_per_frame", "Points per published frame", labels, registry=r,
+            buckets=(0, 1_000, 10_000, 30_000, 60_000, 100_000, 150_000, 200_000, 300_000),
+        )  # fmt: skip
+        self.m_decode = Histogram(
+            "spb_ingest_decode_seconds", "Decode + assembly time per batch", labels, registry=r,
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5),
+        )  # fmt: skip
+        self.m_publish = Histogram(
+            "spb_ingest_publish_seconds", "Encode + put time per frame", labels, registry=r,
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1),
+        )  # fmt: skip
+        self.m_fault = Gauge("spb_ingest_fault_codes", "Distinct sensor fault codes seen", labels, registry=r)
+
+    def _sync_metrics(self, st: _SensorState) -> None:
+        """Add the pipeline's counter increments since the last sync to the Prometheus counters."""
+        ing = st.ingestor
+        if ing is None:
+            return
+        c = ing.counters
+        sid = (self.site.site, st.sensor.id)
+        now = {
+            "datagrams": c.datagrams,
+            "packets": c.packets,
+            "lost": c.lost_packets,
+            "incomplete": c.incomplete_frames,
+            **{f"drop:{k}": v for k, v in c.drops.items()},
+        }
+        for key, value in now.items():
+            delta = value - st.synced.get(key, 0)
+            if delta <= 0:
+                continue
+            if key == "datagrams":
+                self.m_packets.labels(*sid).inc(delta)
+            elif key == "packets":
+                self.m_decoded.labels(*sid).inc(delta)
+            elif key == "lost":
+                self.m_lost.labels(*sid).inc(delta)
+            elif key == "incomplete":
+                self.m_incomplete.labels(*sid).inc(delta)
+            else:
+                self.m_drops.labels(*sid, key.split(":", 1)[1]).inc(delta)
+            st.synced[key] = value
+        self.m_fault.labels(*sid).set(len(c.fault_codes))
+
+    # ------------------------------------------------------------------ publishing
+    def _publish(self, st: _SensorState, frame: IngestFrame) -> None:
+        t0 = time.perf_counter()
+        msg = PointFrame(
+            site=self.site.site,
+            sensor=st.sensor.id,
+            seq=st.seq,
+            stamp_ns=frame.stamp_ns,
+            received_ns=frame.received_ns,
+            replay=frame.replay,
+            clock=frame.clock,
+            model=st.sensor.model,
+            points=frame.points,
+            time_offset_ns=frame.time_offset_ns,
+            ring=frame.ring,
+            return_id=frame.return_index,
+        )
+        assert st.publisher is not None
+        st.publisher.put(encode(msg))
+        st.seq += 1
+        st.frames += 1
+        sid = (self.site.site, st.sensor.id)
+        self.m_frames.labels(*sid).inc()
+        self.m_points.labels(*sid).observe(frame.points.shape[0])
+        self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+
+    def _publish_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
+        try:
+            msg = PointFrame(
+                site=self.site.site,
+                sensor=st.sensor.id,
+                seq=st.seq,
+                stamp_ns=kf.stamp_ns,
+                received_ns=kf.stamp_ns,
+                replay=True,
+                clock="host",
+                model="kitti",
+                points=np.ascontiguousarray(kf.points, np.float32),
+            )
+            assert st.publisher is not None
+            st.publisher.put(encode(msg))
+        except Exception as exc:  # e.g. non-finite points in a file: skip the frame, keep going
+            self.ctx.errors.labels("publish").inc()
+            log.error("sensor %s: frame %s not published: %s", st.sensor.id, kf.path.name, exc)
+            return
+        st.seq += 1
+        st.frames += 1
+        sid = (self.site.site, st.sensor.id)
+        self.m_frames.labels(*sid).inc()
+        self.m_points.labels(*sid).observe(kf.points.shape[0])
+
+    def _emit(self, st: _SensorState, frames: list[IngestFrame]) -> None:
+        for f in frames:
+            try:
+                self._publish(st, f)
+            except Exception as exc:  # a bad frame or a transport hiccup must not stop the sensor
+                self.ctx.errors.labels("publish").inc()
+                log.error("publish failed for %s: %s", st.sensor.id, exc)
+        self._sync_metrics(st)
+
+    def _timed_feed(self, st: _SensorState, payload: bytes, recv_ns: int) -> list[IngestFrame]:
+        assert st.ingestor is not None
+        before = st.ingestor.counters.decode_s_total
+        out = st.ingestor.feed(payload, recv_ns)
+        spent = st.ingestor.counters.decode_s_total - before
+        if spent > 0:
+            self.m_decode.labels(self.site.site, st.sensor.id).observe(spent)
+        st.datagrams += 1
+        st.last_input_ns = recv_ns
+        return out
+
+    # ------------------------------------------------------------------ sources
+    def _run_udp(self, st: _SensorState, src: UdpSource, stop: threading.Event) -> None:
+        assert st.ingestor is not None
+        with UdpReceiver(src.bind_host, src.port, src.source_ip, src.receive_buffer_bytes) as rx:
+            log.info("sensor %s: UDP %s:%d (buffer %d B)", st.sensor.id, src.bind_host, rx.port, rx.buffer_bytes)
+            while not stop.is_set():
+                frames: list[IngestFrame] = []
+                for d in rx.receive(0.05):
+                    frames += self._timed_feed(st, d.payload, d.recv_ns)
+                frames += st.ingestor.poll()
+                if frames or rx.filtered:
+                    self._emit(st, frames)
+
+    def _run_pcap(self, st: _SensorState, src: PcapSource, stop: threading.Event) -> None:
+        assert st.ingestor is not None
+        log.info("sensor %s: replaying %s at speed %s%s", st.sensor.id, src.path, src.speed, " (loop)" * src.loop)
+        current = 0
+        last_poll = time.monotonic()
+        for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop):
+            frames: list[IngestFrame] = []
+            if d.loop != current:
+                frames += st.ingestor.restart()
+                current = d.loop
+            frames += self._timed_feed(st, d.payload, d.recv_ns)
+            if time.monotonic() - last_poll > 0.01:
+                frames += st.ingestor.poll(d.recv_ns)
+                last_poll = time.monotonic()
+            if frames:
+                self._emit(st, frames)
+        if not stop.is_set():
+            self._emit(st, st.ingestor.flush())
+            log.info("sensor %s: end of %s", st.sensor.id, src.path)
+
+    def _run_kitti(self, st: _SensorState, src: KittiSource, stop: threading.Event) -> None:
+        log.info("sensor %s: KITTI frames from %s at %.1f Hz", st.sensor.id, src.path, src.rate_hz)
+        for kf in replay_kitti(src.path, src.rate_hz, src.speed, src.loop, stop=stop):
+            st.datagrams += 1
+            st.last_input_ns = kf.stamp_ns
+            self._publish_kitti(st, kf)
+
+    def _run_sensor(self, st: _SensorState) -> None:
+        stop = self.ctx.stop
+        src = st.sensor.source
+        try:
+            if isinstance(src, UdpSource):
+                self._run_udp(st, src, stop)
+            elif isinstance(src, PcapSource):
+                self._run_pcap(st, src, stop)
+            else:
+                self._run_kitti(st, src, stop)
+        except Exception as exc:  # a broken source ends this sensor only, and shows in health
+            st.error = f"{type(exc).__name__}: {exc}"
+            self.ctx.errors.labels("source").inc()
+            log.exception("sensor %s stopped", st.sensor.id)
+        finally:
+            st.ended = True
+            self._sync_metrics(st)
+
+    # ------------------------------------------------------------------ health
+    def _sensor_health(self, st: _SensorState, now_ns: int) -> SensorHealth:
+        c = st.ingestor.counters if st.ingestor else None
+        silent = st.last_input_ns == 0 or now_ns - st.last_input_ns > self.cfg.no_packets_s * 1e9
+        prev = st.last_health
+        loss = 0.0
+        if c is not None:
+            got = c.packets - prev.get("packets", 0)
+            lost = c.lost_packets - prev.get("lost", 0)
+            loss = min(1.0, lost / (got + lost)) if got + lost > 0 else 0.0
+            st.last_health.update(packets=c.packets, lost=c.lost_packets)
+        faults = sorted(c.fault_codes)[:32] if c else []
+        lidar_state = c.lidar_state if c and c.lidar_state >= 0 else None
+        fault_state = lidar_state is not None and 2 <= lidar_state <= 6
+        status = HealthStatus.OK
+        details = []
+        if st.error:
+            status = HealthStatus.DOWN
+            details.append(st.error)
+        elif st.ended and isinstance(st.sensor.source, PcapSource | KittiSource):
+            details.append("replay finished")
+        elif silent:
+            status = HealthStatus.DEGRADED
+            details.append("no packets")
+        if loss > self.cfg.loss_degraded or fault_state:
+            status = HealthStatus.DEGRADED if status == HealthStatus.OK else status
+        if fault_state:
+            details.append(f"lidar state {lidar_state}")
+        return SensorHealth(
+            status=status,
+            no_packets=silent and not st.ended,
+            packet_loss=loss,
+            incomplete_frames=c.incomplete_frames if c else 0,
+            fault_codes=faults,
+            lidar_state=lidar_state,
+            clock_offset_ms=(-c.clock_offset_ns / 1e6) if c and c.packets else None,
+            detail="; ".join(details)[:512],
+        )
+
+    def _health(self) -> dict[str, object]:
+        now = time.time_ns()
+        mono = time.monotonic()
+        period = max(mono - self._health_at, 1e-3)
+        self._health_at = mono
+        sensors = {sid: self._sensor_health(st, now) for sid, st in self.states.items()}
+        rates: dict[str, float] = {}
+        drops: dict[str, int] = {}
+        decode_ms: dict[str, float] = {}
+        for sid, st in self.states.items():
+            prev_frames = st.last_health.get("frames_seen", 0)
+            rates[f"{sid}.frames"] = (st.frames - prev_frames) / period
+            st.last_health["frames_seen"] = st.frames
+            if st.ingestor is not None:
+                for reason, n in st.ingestor.counters.drops.items():
+                    drops[f"{sid}.{reason}"] = n
+                decode_ms[f"{sid}.decode_batch"] = st.ingestor.counters.decode_ms_last_batch
+        worst = HealthStatus.OK
+        if self._closing:  # the last message at shutdown says down
+            return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}
+        for h in sensors.values():
+            if h.status == HealthStatus.DOWN or (h.status == HealthStatus.DEGRADED and worst == HealthStatus.OK):
+                worst = h.status if h.status != HealthStatus.DOWN else HealthStatus.DEGRADED
+        return {"status": worst, "rates": rates, "drops": drops, "latency_ms": decode_ms, "sensors": sensors}
+
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> None:
+        """Start one thread per sensor."""
+        for st in self.states.values():
+            t = threading.Thread(target=self._run_sensor, args=(st,), name=f"ingest-{st.sensor.id}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def run(self) -> None:
+        """Start the sensors and wait until stopped (or, with ``exit_at_end``, until every source ended)."""
+        self.start()
+        stop = self.ctx.stop
+        while not stop.wait(0.1):
+            if self.cfg.exit_at_end and all(st.ended for st in self.states.values()):
+                stop.set()
+        self.join()
+
+    def join(self, timeout_s: float = 5.0) -> None:
+        """Wait for the sensor threads to finish (after ``ctx.stop`` is set)."""
+        for t in self._threads:
+            t.join(timeout=timeout_s)
+
+    def close(self) -> None:
+        """Stop the sensors, publish the last health (down) and remove the liveliness token."""
+        self.ctx.stop.set()
+        self.join()
+        self._closing = True
+        self.ctx.close()

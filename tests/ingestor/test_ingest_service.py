@@ -1,0 +1,142 @@
+"""The ingest service over a real Zenoh router on loopback: pcap -> PointFrame -> subscriber, health, liveliness."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from services.ingestor.pcap import read_udp_payloads
+from services.ingestor.pipeline import Ingestor
+from services.ingestor.service import IngestService, IngestServiceConfig, PipelineOptions, ingestor_config
+from shared import keys
+from shared.codec import decode
+from shared.config import MetricsConfig, load_site
+from shared.messages import Health, HealthStatus, PointFrame
+from shared.transport import open_transport
+from tests.conftest import client_config
+
+pytestmark = pytest.mark.integration
+
+FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
+QT128 = FIX / "qt128" / "qt128_dual_2scans.pcap"
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _site_file(tmp_path: Path, loop: bool = False, speed: float = 0.0) -> Path:
+    site = {
+        "site": "lab",
+        "sensors": [
+            {
+                "id": "qt-a",
+                "model": "qt128",
+                "clock": "sensor",
+                "source": {"kind": "pcap", "path": str(QT128), "udp_port": 2368, "speed": speed, "loop": loop},
+            }
+        ],
+    }
+    path = tmp_path / "site.yaml"
+    path.write_text(yaml.safe_dump(site))
+    return path
+
+
+def test_pcap_to_point_frames_over_a_router(router: str, tmp_path: Path) -> None:
+    site = load_site(_site_file(tmp_path))
+    cfg = IngestServiceConfig(
+        transport=client_config(router), metrics=MetricsConfig(port=0), exit_at_end=True, instance="ing-1"
+    )
+    with open_transport(client_config(router)) as sub_t, open_transport(cfg.transport) as pub_t:
+        frames_sub = sub_t.subscribe(keys.points_key("lab", "qt-a"), "fifo", 16)
+        health_sub = sub_t.subscribe(keys.health_key("lab", "ingestor", "ing-1"), "fifo", 64)
+        watch = sub_t.liveliness_watch(keys.liveliness_pattern("lab"))
+        time.sleep(0.3)  # let the subscriptions reach the router
+        service = IngestService(cfg, site, pub_t)
+        assert service.ctx.metrics_address is not None
+        deadline = time.monotonic() + 5
+        live_key = keys.liveliness_key("lab", "ingestor", "ing-1")
+        while live_key not in watch.alive() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert live_key in watch.alive()
+        runner = threading.Thread(target=service.run)
+        runner.start()
+        got: list[PointFrame] = []
+        while len(got) < 3 and time.monotonic() < deadline + 10:
+            sample = frames_sub.recv(0.5)
+            if sample is not None:
+                got.append(decode(sample.payload, PointFrame))
+        runner.join(timeout=10)
+        assert not runner.is_alive()
+        metrics_text = _scrape(service.ctx.metrics_address)
+        service.close()
+        assert [f.seq for f in got] == [0, 1, 2]
+        assert all(f.replay and f.model == "qt128" and f.sensor == "qt-a" for f in got)
+        # the published points are the pure pipeline's, bit for bit
+        payloads, stamps = read_udp_payloads(QT128)
+        ref = Ingestor(ingestor_config(site.sensors[0], PipelineOptions()))
+        offline = ref.feed_many(payloads, stamps) + ref.flush()
+        for f, o in zip(got, offline, strict=True):
+            np.testing.assert_array_equal(f.points, o.points)
+            assert f.ring is not None and f.return_id is not None and f.time_offset_ns is not None
+            np.testing.assert_array_equal(f.ring, o.ring)
+            assert set(np.unique(f.return_id).tolist()) <= {0, 1}
+        assert abs(got[1].stamp_ns - time.time_ns()) < 30e9  # replay: shifted to the present
+        # health: per-sensor state, and a last 'down' message at shutdown
+        time.sleep(0.3)
+        healths = [decode(s.payload, Health) for s in health_sub.drain()]
+        assert healths and healths[-1].status == HealthStatus.DOWN
+        assert "qt-a" in healths[-1].sensors
+        assert healths[-1].sensors["qt-a"].lidar_state == 0
+        assert 'spb_ingest_frames_total{sensor="qt-a",site="lab"} 3.0' in metrics_text
+        assert 'spb_ingest_packets_total{sensor="qt-a",site="lab"} 1800.0' in metrics_text
+        time.sleep(0.3)
+        assert live_key not in watch.alive()
+        watch.close()
+
+
+def _scrape(address: tuple[str, int]) -> str:
+    import urllib.request
+
+    with urllib.request.urlopen(f"http://{address[0]}:{address[1]}/metrics", timeout=5) as resp:
+        return str(resp.read().decode())
+
+
+def test_spbtrack_ingest_command_stops_cleanly_on_sigterm(router: str, tmp_path: Path) -> None:
+    site_path = _site_file(tmp_path, loop=True, speed=1.0)
+    with open_transport(client_config(router)) as sub_t:
+        frames_sub = sub_t.subscribe(keys.points_key("lab", "qt-a"), "fifo", 64)
+        health_sub = sub_t.subscribe("spb/lab/health/ingestor/*", "fifo", 64)
+        time.sleep(0.3)
+        env = {**os.environ, "SPB_INGEST__METRICS__ENABLED": "false", "SPB_INGEST__LOG__FORMAT": "json"}
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services", "ingest", "--site", str(site_path), "--connect", router],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        try:
+            first = None
+            deadline = time.monotonic() + 30
+            while first is None and time.monotonic() < deadline and proc.poll() is None:
+                first = frames_sub.recv(0.5)
+            assert first is not None, (
+                proc.stderr.read().decode() if proc.stderr and proc.poll() is not None else "no frame"
+            )
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=15)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert code == 0, proc.stderr.read().decode() if proc.stderr else ""
+        time.sleep(0.3)
+        healths = [decode(s.payload, Health) for s in health_sub.drain()]
+        assert healths and healths[-1].status == HealthStatus.DOWN
