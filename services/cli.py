@@ -21,6 +21,7 @@ EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command",)
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {
     "router": "services.router:RouterConfig",
+    "ingest": "services.ingestor.service:IngestServiceConfig",
 }
 
 
