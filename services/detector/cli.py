@@ -1,0 +1,65 @@
+"""``spbtrack detect``: one detector worker of a site's pool."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Any
+
+from shared.config import ConfigError, load_config, load_site
+from shared.service import install_stop_handlers, setup_logging
+from shared.transport import TransportError, open_transport
+
+log = logging.getLogger(__name__)
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    from services.detector.service import DetectorService, DetectorServiceConfig
+
+    overrides: dict[str, Any] = {}
+    if args.site:
+        overrides["site"] = args.site
+    if args.connect:
+        overrides["transport"] = {"connect": args.connect}
+    if args.instance:
+        overrides["instance"] = args.instance
+    if args.backend:
+        overrides["backend"] = args.backend
+    try:
+        cfg = load_config(DetectorServiceConfig, args.config, overrides=overrides)
+        if cfg.site is None:
+            print("no site: give --site FILE (or 'site' in the config)", file=sys.stderr)
+            return 2
+        site = load_site(cfg.site)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    setup_logging(cfg.log, "detector")
+    try:
+        with open_transport(cfg.transport) as transport:
+            try:
+                service = DetectorService(cfg, site, transport)
+            except ValueError as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+            install_stop_handlers(service.ctx.stop)
+            try:
+                service.run()
+            finally:
+                service.close()
+    except TransportError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add ``detect``."""
+    p = subparsers.add_parser("detect", help="run one detector worker of a site's pool")
+    p.add_argument("--config", default=None, help="service config YAML (DetectorServiceConfig)")
+    p.add_argument("--site", default=None, help="site config YAML")
+    p.add_argument("--connect", action="append", default=None, help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    p.add_argument("--instance", default=None, help="instance id (default <hostname>-<pid>)")
+    p.add_argument("--backend", default=None, help="detector backend (default geometric)")
+    p.set_defaults(func=_cmd_detect)

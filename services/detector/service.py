@@ -1,0 +1,253 @@
+"""The detector worker: PointFrames of the sensors it owns in, DetectionFrames out.
+
+A worker serves one site. Every worker of the site declares a liveliness token; each one watches the others' tokens
+and owns the sensors that rendezvous hashing over the live workers gives it (:mod:`services.detector.ownership`), so
+N workers share the sensors with no coordinator, and a dead worker's sensors move to the others as soon as its token
+disappears. Per owned sensor the worker subscribes with a ring channel of ``input_capacity`` (latest frame wins:
+a slow worker skips frames, counted, instead of building a backlog) and keeps its own detector (the background
+model is per sensor, persisted under ``background_dir``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from prometheus_client import Counter, Gauge, Histogram
+from pydantic import Field
+
+from services.detector.base import Detector
+from services.detector.ownership import owned_by
+from services.detector.presets import with_preset
+from services.detector.registry import default_registry
+from shared import keys
+from shared.codec import CodecError, decode, encode
+from shared.config import LogConfig, MetricsConfig, SensorConfig, ServiceSettings, SiteConfig, TransportConfig
+from shared.messages import DetectionFrame, HealthStatus, PointFrame
+from shared.service import ServiceContext
+from shared.transport import ChannelClosed, Publisher, Subscription, Transport
+
+log = logging.getLogger(__name__)
+
+SERVICE = "detector"
+
+
+class DetectorServiceConfig(ServiceSettings, env_prefix="SPB_DETECT__"):
+    """Config of ``spbtrack detect``."""
+
+    site: Path | None = Field(None, description="Site config YAML whose sensors this pool serves")
+    instance: str | None = Field(None, description="Instance id; <hostname>-<pid> when unset")
+    transport: TransportConfig = Field(default_factory=TransportConfig, description="Zenoh connection")
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Prometheus endpoint")
+    log: LogConfig = Field(default_factory=LogConfig, description="Logging")
+    backend: str = Field("geometric", description="Detector backend name (see the registry)")
+    detector: dict[str, Any] = Field(
+        default_factory=dict, description="Backend options, merged over the sensor model's preset"
+    )
+    background_dir: Path | None = Field(
+        Path("var/background"),
+        description="Folder of the per-sensor background files (<site>-<sensor>.npz); unset keeps them in memory",
+    )
+    input_capacity: int = Field(1, ge=1, le=16, description="Ring channel size per sensor, frames (1 = latest)")
+    idle_sleep_s: float = Field(
+        0.002, gt=0.0, le=0.1, description="Sleep when no owned sensor has a frame waiting, seconds"
+    )
+
+
+class DetectorService:
+    """One worker of a site's detector pool; :meth:`run` until its stop event is set.
+
+    Args:
+        cfg: the service config.
+        site: the site config.
+        transport: an open transport.
+    """
+
+    def __init__(self, cfg: DetectorServiceConfig, site: SiteConfig, transport: Transport) -> None:
+        self.cfg = cfg
+        self.site = site
+        self.transport = transport
+        self.sensors: dict[str, SensorConfig] = {s.id: s for s in site.sensors}
+        default_registry().create(cfg.backend, **self._options(next(iter(self.sensors.values()), None)))
+        self.ctx = ServiceContext(transport, site.site, SERVICE, cfg.instance, cfg.metrics, collect_health=self._health)
+        self.instance = self.ctx.instance
+        self._watch = transport.liveliness_watch(keys.liveliness_pattern(site.site, SERVICE))
+        self._watch_version = -1
+        self._subs: dict[str, Subscription] = {}
+        self._pubs: dict[str, Publisher] = {}
+        self._detectors: dict[str, Detector] = {}
+        self._dropped_base: dict[str, int] = {}
+        self.frames_in = 0
+        self.detections = 0
+        self.skipped = 0
+        self.decode_errors = 0
+        self.detect_errors = 0
+        self.last_inference_ms = 0.0
+        self.rebalances = 0
+        r = self.ctx.registry
+        self.m_frames = Counter("spb_detector_frames", "Point frames detected", ["sensor"], registry=r)
+        self.m_dets = Counter("spb_detector_detections", "Boxes published", ["sensor"], registry=r)
+        self.m_skipped = Counter("spb_detector_skipped_frames", "Frames replaced by newer ones", ["sensor"], registry=r)
+        self.m_drops = Counter("spb_detector_dropped_frames", "Frames dropped, by reason", ["reason"], registry=r)
+        self.m_owned = Gauge("spb_detector_owned_sensors", "Sensors this worker owns", registry=r)
+        self.m_infer = Histogram(
+            "spb_detector_inference_ms",
+            "Detector run time per frame, milliseconds",
+            buckets=(1, 2, 5, 10, 20, 35, 50, 75, 100, 200, 500),
+            registry=r,
+        )
+
+    # -- ownership ---------------------------------------------------------------------------------------------
+    def live_workers(self) -> set[str]:
+        """Instance ids of the live workers of this site (this one included)."""
+        out = {self.instance}
+        for key in self._watch.alive():
+            try:
+                parsed = keys.parse_key(key)
+            except ValueError:
+                continue
+            if parsed.instance:
+                out.add(parsed.instance)
+        return out
+
+    @property
+    def owned(self) -> set[str]:
+        """The sensors this worker serves now."""
+        return set(self._subs)
+
+    def rebalance(self) -> None:
+        """Subscribe to the sensors this worker owns now and drop the others."""
+        want = owned_by(self.instance, self.sensors, self.live_workers())
+        for sensor in sorted(set(self._subs) - want):
+            self._subs.pop(sensor).close()
+            log.info("released sensor %s", sensor)
+        for sensor in sorted(want - set(self._subs)):
+            self._subs[sensor] = self.transport.subscribe(
+                keys.points_key(self.site.site, sensor), "ring", self.cfg.input_capacity
+            )
+            self._dropped_base[sensor] = 0
+            if sensor not in self._pubs:
+                self._pubs[sensor] = self.transport.publisher(keys.detections_key(self.site.site, sensor), "block")
+            log.info("took sensor %s", sensor)
+        self.m_owned.set(len(self._subs))
+        self.rebalances += 1
+
+    # -- frames ------------------------------------------------------------------------------------------------
+    def _options(self, sensor: SensorConfig | None) -> dict[str, Any]:
+        model = sensor.model if sensor is not None else "qt128"
+        opts = with_preset(model, dict(self.cfg.detector))
+        if self.cfg.backend == "geometric" and sensor is not None:
+            static = model != "kitti"
+            opts.setdefault("static_sensor", static)
+            if static and self.cfg.background_dir is not None:
+                bg = dict(opts.get("background", {}))
+                bg.setdefault("path", str(self.cfg.background_dir / f"{self.site.site}-{sensor.id}.npz"))
+                opts["background"] = bg
+        return opts
+
+    def _detector(self, sensor: str) -> Detector:
+        det = self._detectors.get(sensor)
+        if det is None:
+            det = default_registry().create(self.cfg.backend, **self._options(self.sensors[sensor]))
+            self._detectors[sensor] = det
+        return det
+
+    def process(self, sensor: str, payload: bytes, received_ns: int) -> DetectionFrame | None:
+        """Detect one encoded PointFrame and publish its DetectionFrame; bad input is counted and dropped."""
+        try:
+            frame = decode(payload, PointFrame)
+        except CodecError as exc:
+            self.decode_errors += 1
+            self.m_drops.labels("decode").inc()
+            log.warning("dropped an undecodable frame of %s: %s", sensor, exc)
+            return None
+        if frame.site != self.site.site or frame.sensor != sensor:
+            self.m_drops.labels("wrong_key").inc()
+            return None
+        pose = self.sensors[sensor].pose.to_pose()
+        t0 = time.perf_counter()
+        try:
+            det = self._detector(sensor).detect(frame.points, pose, frame.stamp_ns)
+        except ValueError as exc:
+            self.detect_errors += 1
+            self.m_drops.labels("detect").inc()
+            log.warning("detector rejected frame %d of %s: %s", frame.seq, sensor, exc)
+            return None
+        ms = (time.perf_counter() - t0) * 1e3
+        out = DetectionFrame(
+            site=self.site.site,
+            sensor=sensor,
+            seq=frame.seq,
+            stamp_ns=frame.stamp_ns,
+            detector=self._detector(sensor).name,
+            detector_version=self._detector(sensor).version,
+            boxes=det.boxes,
+            scores=det.scores,
+            features=det.features,
+            received_ns=received_ns,
+            inference_ms=ms,
+        )
+        self._pubs[sensor].put(encode(out))
+        self.frames_in += 1
+        self.detections += len(det)
+        self.last_inference_ms = ms
+        self.m_frames.labels(sensor).inc()
+        self.m_dets.labels(sensor).inc(len(det))
+        self.m_infer.observe(ms)
+        return out
+
+    def _count_skips(self) -> None:
+        for sensor, sub in self._subs.items():
+            dropped = sub.dropped
+            new = dropped - self._dropped_base.get(sensor, 0)
+            if new > 0:
+                self.skipped += new
+                self.m_skipped.labels(sensor).inc(new)
+                self._dropped_base[sensor] = dropped
+
+    def step(self) -> int:
+        """Rebalance if the live workers changed, then detect at most one waiting frame per owned sensor."""
+        if self._watch.version != self._watch_version:
+            self._watch_version = self._watch.version
+            self.rebalance()
+        done = 0
+        for sensor, sub in list(self._subs.items()):
+            try:
+                sample = sub.try_recv()
+            except ChannelClosed:
+                continue
+            if sample is None:
+                continue
+            self.process(sensor, sample.payload, sample.received_ns)
+            done += 1
+        self._count_skips()
+        return done
+
+    def run(self) -> None:
+        """Serve until ``ctx.stop`` is set."""
+        log.info("detector worker %s serving site %s (%d sensors)", self.instance, self.site.site, len(self.sensors))
+        while not self.ctx.stop.is_set():
+            if self.step() == 0:
+                self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
+
+    def _health(self) -> dict[str, Any]:
+        status = HealthStatus.OK if self._subs or not self.sensors else HealthStatus.DEGRADED
+        return {
+            "status": status,
+            "rates": {"frames_total": float(self.frames_in), "owned_sensors": float(len(self._subs))},
+            "drops": {"skipped": self.skipped, "decode": self.decode_errors, "detect": self.detect_errors},
+            "latency_ms": {"inference_last": self.last_inference_ms},
+            "detail": f"owns {','.join(sorted(self._subs)) or '-'}; {len(self.live_workers())} live workers",
+        }
+
+    def close(self) -> None:
+        """Persist detector state, close subscriptions, remove the liveliness token."""
+        for det in self._detectors.values():
+            det.close()
+        for sub in self._subs.values():
+            sub.close()
+        self._subs.clear()
+        self._watch.close()
+        self.ctx.close()
