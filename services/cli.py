@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 
 #: Modules that add top-level commands.
-COMMAND_MODULES: tuple[str, ...] = ("services.router", "services.ingestor.cli")
+COMMAND_MODULES: tuple[str, ...] = ("services.router", "services.ingestor.cli", "services.simulator.cli")
 
 #: Modules that add ``spbtrack eval`` commands.
 EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command",)

@@ -4,7 +4,7 @@ Output folder layout (all paths relative to the output folder)::
 
     site.yaml                  site config: sensors (pcap source, pose, clock: sensor), zones, counting lines
     pcap/<sensor>.pcap         QT128 UDP packets of one sensor (Ethernet/IPv4/UDP to port 2368, ns timestamps)
-    ground_truth/scene.json    what was generated: options, sensors, frame count, first stamp, generation figures
+    ground_truth/scene.json    what was generated: options, sensors, frame count, first stamp, frame period
     ground_truth/people.json   every person: id, height, build, group and group size
     ground_truth/frames.jsonl  one line per frame: stamp_ns, people (id, box, zones, hits per sensor), occupancy
     ground_truth/crossings.jsonl  one line per counting-line crossing: frame, stamp_ns, line, id, direction
@@ -18,9 +18,11 @@ between consecutive frames from the box centres: from the right of ``a -> b`` to
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
+import os
 import sys
 import time
-from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TextIO
@@ -32,7 +34,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.simulator.beams import Qt128Calibration, rotation_schedule
 from services.simulator.pcap_batch import BatchPcapWriter
-from services.simulator.people import BodyArrays, WalkerOptions, WalkerSimulation, pose_bodies, posed_boxes
+from services.simulator.people import (
+    BodyArrays,
+    Trajectories,
+    WalkerOptions,
+    WalkerSimulation,
+    pose_bodies,
+    posed_boxes,
+)
 from services.simulator.qt128_encoder import Qt128PacketEncoder
 from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
 from services.simulator.scenes import SCENES, CountingLine, Scene, build_scene
@@ -134,6 +143,12 @@ def crossing_direction(line: CountingLine, p0: FloatArray, p1: FloatArray) -> st
     return "in" if s0 < 0.0 else "out"
 
 
+def _box_json(box: npt.NDArray[np.float64]) -> list[float]:
+    """A box rounded for JSON: 0.1 mm, yaw to 1e-6 rad kept inside (-pi, pi]."""
+    yaw = min(max(round(float(box[6]), 6), -3.141592), 3.141592)
+    return [*(round(float(v), 4) for v in box[:6]), yaw]
+
+
 class _Progress:
     """A one-line progress bar on a terminal, a few plain lines otherwise."""
 
@@ -165,19 +180,127 @@ class _Progress:
                 self.stream.flush()
 
 
+@dataclass(frozen=True)
+class _SensorJob:
+    options: SimulationOptions
+    sensor_index: int
+    seed: np.random.SeedSequence
+    traj: Trajectories
+    pcap_path: Path
+    n_frames: int
+
+
+# Set in each worker process by the pool initializer: a shared array of frames done, one slot per sensor.
+_WORKER_PROGRESS: Any = None
+
+
+def _init_worker(progress: Any) -> None:
+    global _WORKER_PROGRESS
+    _WORKER_PROGRESS = progress
+
+
+def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int64]:
+    """Render every rotation of one sensor into its pcap; returns the returns per person, (n_frames, P)."""
+    progress = progress if progress is not None else _WORKER_PROGRESS
+    options, traj = job.options, job.traj
+    scene = build_scene(options.scene)
+    sensor = scene.sensors[job.sensor_index]
+    schedule = rotation_schedule(Qt128Calibration.load(), options.rotation_hz, options.firetime_correction)
+    renderer = SensorRenderer(scene, sensor, schedule, options.dual, options.noise)
+    encoder = Qt128PacketEncoder(options.dual, options.rotation_hz)
+    rng = np.random.default_rng(job.seed)
+    period_ns = schedule.period_ns
+    period_s = period_ns / 1e9
+    n_persons = len(traj.ids)
+    bodies = BodyArrays.of(traj.bodies)
+    everyone = np.arange(n_persons)
+    hits = np.zeros((job.n_frames, n_persons), dtype=np.int64)
+    src = (f"{SENSOR_BASE_IP}{SENSOR_FIRST_HOST + job.sensor_index}", SENSOR_SOURCE_PORT)
+    with BatchPcapWriter(job.pcap_path) as writer:
+        for k in range(job.n_frames):
+            t_k = k * period_s
+            now = traj.sample_many(t_k, everyone)
+            present = everyone[now[0]]
+            state = [a[present] for a in now[1:]]
+            body_now = bodies.take(present)
+            if options.sweep_motion and len(present):
+                frac = renderer.azimuth_fractions(state[0], state[1], body_now.height_m)
+                swept = traj.sample_many(t_k + frac * period_s, present)
+                state = [np.where(swept[0], a, b) for a, b in zip(swept[1:], state, strict=True)]
+            posed = pose_bodies(body_now, *state)
+            poses = [
+                PersonPose(
+                    int(p),
+                    np.array([state[0][i], state[1][i]]),
+                    float(body_now.height_m[i]),
+                    posed.centres[i],
+                    posed.scale_rot[i],
+                    posed.reflectivity[i],
+                )
+                for i, p in enumerate(present)
+            ]
+            rendered = renderer.render(poses, rng)
+            hits[k] = rendered.person_hits(n_persons)
+            stamp_ns = options.start_ns + k * period_ns
+            packets, times_ns = encoder.encode_rotation(schedule, rendered.range_m, rendered.intensity, stamp_ns)
+            writer.write_batch(packets, times_ns, src=src, dst=HOST_ADDRESS)
+            if progress is not None:
+                progress[job.sensor_index] = k + 1
+    return hits
+
+
+class _Ticks:
+    """Frames done per sensor, in-process; updates the progress bar with the mean."""
+
+    def __init__(self, n: int, bar: _Progress) -> None:
+        self.done = [0] * n
+        self.bar = bar
+
+    def __setitem__(self, index: int, value: int) -> None:
+        self.done[index] = value
+        self.bar.update(sum(self.done) // len(self.done))
+
+
+def _render_all(jobs: list[_SensorJob], workers: int, bar: _Progress) -> list[npt.NDArray[np.int64]]:
+    """Render the sensors, in parallel processes when ``workers`` > 1."""
+    n_frames = jobs[0].n_frames if jobs else 0
+    if workers <= 1 or len(jobs) <= 1:
+        ticks = _Ticks(len(jobs), bar)
+        return [_render_sensor(job, ticks) for job in jobs]
+    ctx = mp.get_context("spawn")
+    shared = ctx.Array("i", len(jobs))
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_init_worker, initargs=(shared,)
+    ) as pool:
+        futures = [pool.submit(_render_sensor, job) for job in jobs]
+        while not all(f.done() for f in futures):
+            time.sleep(0.2)
+            bar.update(sum(shared[:]) // len(jobs))
+        results = [f.result() for f in futures]
+    bar.update(n_frames)
+    return results
+
+
+def default_workers(n_sensors: int) -> int:
+    """One process per sensor, up to the machine's cores."""
+    return max(1, min(n_sensors, os.cpu_count() or 1))
+
+
 def generate(
     options: SimulationOptions,
     out_dir: Path,
     progress: TextIO | None = sys.stderr,
-    on_frame: Callable[[int], None] | None = None,
+    workers: int | None = None,
 ) -> GenerationReport:
     """Generate a scene into ``out_dir`` (created; existing generated files are overwritten).
+
+    The output does not depend on ``workers``: every sensor draws its noise from its own seeded stream.
 
     Args:
         options: what to generate.
         out_dir: output folder (see the module docstring for its layout).
         progress: stream for the progress bar, None for silence.
-        on_frame: called with each finished frame index (for callers that show their own progress).
+        workers: processes rendering sensors in parallel; one per sensor up to the core count if None.
     """
     t_start = time.perf_counter()
     scene = build_scene(options.scene)
@@ -193,79 +316,55 @@ def generate(
     ).run()
     t_walkers = time.perf_counter() - t_start
 
-    calib = Qt128Calibration.load()
-    schedule = rotation_schedule(calib, options.rotation_hz, options.firetime_correction)
-    renderers = [SensorRenderer(scene, s, schedule, options.dual, options.noise) for s in scene.sensors]
-    encoders = [Qt128PacketEncoder(options.dual, options.rotation_hz) for _ in scene.sensors]
-    noise_rngs = [np.random.default_rng(s) for s in seeds[1:]]
     pcap_paths = {s.id: f"pcap/{s.id}.pcap" for s in scene.sensors}
-    period_ns = schedule.period_ns
+    period_ns = 1_000_000_000 // options.rotation_hz
     period_s = period_ns / 1e9
     n_frames = max(1, round(options.duration_s * options.rotation_hz))
+    jobs = [
+        _SensorJob(options, j, seeds[1 + j], traj, out_dir / pcap_paths[s.id], n_frames)
+        for j, s in enumerate(scene.sensors)
+    ]
+    bar = _Progress(n_frames, progress, f"simulate {scene.name}")
+    t_render0 = time.perf_counter()
+    hits = _render_all(jobs, default_workers(len(jobs)) if workers is None else workers, bar)
+    t_render = time.perf_counter() - t_render0
+
     n_persons = len(traj.ids)
     body_arrays = BodyArrays.of(traj.bodies)
-
-    writers = [BatchPcapWriter(out_dir / pcap_paths[s.id]) for s in scene.sensors]
-    frames_fh = (out_dir / "ground_truth" / "frames.jsonl").open("w", encoding="utf-8")
-    crossings_fh = (out_dir / "ground_truth" / "crossings.jsonl").open("w", encoding="utf-8")
-    bar = _Progress(n_frames, progress, f"simulate {scene.name}")
+    everyone = np.arange(n_persons)
     prev_centre: dict[int, FloatArray] = {}
     n_crossings = 0
-    t_render0 = time.perf_counter()
-    try:
+    with (
+        (out_dir / "ground_truth" / "frames.jsonl").open("w", encoding="utf-8") as frames_fh,
+        (out_dir / "ground_truth" / "crossings.jsonl").open("w", encoding="utf-8") as crossings_fh,
+    ):
         for k in range(n_frames):
             t_k = k * period_s
             stamp_ns = options.start_ns + k * period_ns
-            everyone = np.arange(n_persons)
             now = traj.sample_many(t_k, everyone)
             present = everyone[now[0]]
-            state0 = [a[present] for a in now[1:]]
-            bodies_now = body_arrays.take(present)
-            hits = np.zeros((len(scene.sensors), n_persons), dtype=np.int64)
-            for j, (renderer, encoder, writer) in enumerate(zip(renderers, encoders, writers, strict=True)):
-                state = state0
-                if options.sweep_motion and len(present):
-                    frac = renderer.azimuth_fractions(state0[0], state0[1], bodies_now.height_m)
-                    swept = traj.sample_many(t_k + frac * period_s, present)
-                    state = [np.where(swept[0], a, b) for a, b in zip(swept[1:], state0, strict=True)]
-                posed = pose_bodies(bodies_now, *state)
-                poses = [
-                    PersonPose(
-                        int(p),
-                        np.array([state[0][i], state[1][i]]),
-                        float(bodies_now.height_m[i]),
-                        posed.centres[i],
-                        posed.scale_rot[i],
-                        posed.reflectivity[i],
-                    )
-                    for i, p in enumerate(present)
-                ]
-                rendered = renderer.render(poses, noise_rngs[j])
-                hits[j] = rendered.person_hits(n_persons)
-                packets, times_ns = encoder.encode_rotation(schedule, rendered.range_m, rendered.intensity, stamp_ns)
-                src = (f"{SENSOR_BASE_IP}{SENSOR_FIRST_HOST + j}", SENSOR_SOURCE_PORT)
-                writer.write_batch(packets, times_ns, src=src, dst=HOST_ADDRESS)
-            boxes = posed_boxes(pose_bodies(bodies_now, *state0), state0[2]) if len(present) else np.zeros((0, 7))
-            people_gt = [(int(p), tuple(float(v) for v in boxes[i])) for i, p in enumerate(present)]
-            centres: dict[int, FloatArray] = {p: boxes[i, :2].copy() for i, p in enumerate(present)}
-            zone_members: dict[str, list[int]] = {}
-            if people_gt:
-                xy = np.array([centres[p] for p, _ in people_gt])
-                for zone in scene.zones:
-                    inside = points_in_polygon(xy, np.asarray(zone.polygon))
-                    zone_members[zone.id] = [int(traj.ids[people_gt[i][0]]) for i in np.flatnonzero(inside)]
+            state = [a[present] for a in now[1:]]
+            if len(present):
+                boxes = posed_boxes(pose_bodies(body_arrays.take(present), *state), state[2])
             else:
-                zone_members = {z.id: [] for z in scene.zones}
+                boxes = np.zeros((0, 7))
+            zone_members: dict[str, set[int]] = {}
+            for zone in scene.zones:
+                inside = points_in_polygon(boxes[:, :2], np.asarray(zone.polygon))
+                zone_members[zone.id] = {int(traj.ids[present[i]]) for i in np.flatnonzero(inside)}
+            step = min(round(t_k / traj.dt_s), traj.n_steps - 1)
             records = []
-            for p, box in people_gt:
+            centres: dict[int, FloatArray] = {}
+            for i, p in enumerate(present):
                 pid = int(traj.ids[p])
+                centres[int(p)] = boxes[i, :2].copy()
                 records.append(
                     {
                         "id": pid,
-                        "box": [round(v, 4) for v in box],
+                        "box": _box_json(boxes[i]),
                         "zones": [z for z, ids in zone_members.items() if pid in ids],
-                        "hits": {s.id: int(hits[j, p]) for j, s in enumerate(scene.sensors)},
-                        "standing": bool(traj.standing[min(round(t_k / traj.dt_s), traj.n_steps - 1), p]),
+                        "hits": {s.id: int(hits[j][k, p]) for j, s in enumerate(scene.sensors)},
+                        "standing": bool(traj.standing[step, p]),
                     }
                 )
             frame = {
@@ -292,15 +391,6 @@ def generate(
                         }
                         crossings_fh.write(json.dumps(event, separators=(",", ":")) + "\n")
             prev_centre = centres
-            bar.update(k + 1)
-            if on_frame is not None:
-                on_frame(k)
-    finally:
-        for w in writers:
-            w.close()
-        frames_fh.close()
-        crossings_fh.close()
-    t_render = time.perf_counter() - t_render0
 
     site = site_config(scene, site_id, pcap_paths)
     with (out_dir / "site.yaml").open("w", encoding="utf-8") as fh:
@@ -317,17 +407,6 @@ def generate(
         for p, b in enumerate(traj.bodies)
     ]
     (out_dir / "ground_truth" / "people.json").write_text(json.dumps(people_meta, indent=1), encoding="utf-8")
-    wall = time.perf_counter() - t_start
-    report = GenerationReport(
-        out_dir=out_dir,
-        n_frames=n_frames,
-        n_sensors=len(scene.sensors),
-        n_persons=n_persons,
-        n_crossings=n_crossings,
-        wall_s=wall,
-        walkers_s=t_walkers,
-        render_s=t_render,
-    )
     meta = {
         "generator_version": GENERATOR_VERSION,
         "options": options.model_dump(mode="json"),
@@ -343,4 +422,13 @@ def generate(
         "box_convention": "x y z l w h yaw; site frame; z = box centre; yaw = heading, rad in (-pi, pi]",
     }
     (out_dir / "ground_truth" / "scene.json").write_text(json.dumps(meta, indent=1), encoding="utf-8")
-    return report
+    return GenerationReport(
+        out_dir=out_dir,
+        n_frames=n_frames,
+        n_sensors=len(scene.sensors),
+        n_persons=n_persons,
+        n_crossings=n_crossings,
+        wall_s=time.perf_counter() - t_start,
+        walkers_s=t_walkers,
+        render_s=t_render,
+    )

@@ -161,7 +161,8 @@ def pose_bodies(
     leg = np.deg2rad(24.0) * swing * sin_phase
     arm = np.deg2rad(16.0) * swing * sin_phase
     torso_half = (shoulder_z - hip_z) / 2.0 + 0.05
-    leg_half = hip_z / 2.0
+    # A swung leg is stretched by 1/cos(angle), so that both feet stay on the floor.
+    leg_half = hip_z / 2.0 / np.cos(leg)
     arm_half = 0.17 * h
     # Swing angle per primitive (rotation about the body's lateral axis; + swings the lower end forward).
     swing_ang = np.stack([zeros, zeros, leg, -leg, -arm, arm], axis=1)  # (P, 6)
@@ -584,6 +585,9 @@ class WalkerSimulation:
                 lag = FILE_SPACING_M * (size - 1)
                 unit.s_m = min(float(unit.cum[-1]), lag + float(self.rng.uniform(0.0, 0.6)) * float(unit.cum[-1]))
                 unit.v_mps = unit.speed_mps
+                ahead = unit.point_at(unit.s_m + 0.8) - unit.point_at(unit.s_m - 0.2)
+                if float(np.linalg.norm(ahead)) > 1e-6:
+                    unit.heading = ahead / float(np.linalg.norm(ahead))
             else:
                 portal = str(self.scene.portals[int(self.rng.integers(len(self.scene.portals)))])
                 uid = self._new_unit(size, portal)

@@ -164,7 +164,7 @@ class Qt128PacketEncoder:
         pk[:, _OFF_FS + 1] = (1 << 5) | counters
         _crc_rows(pk, _OFF_FS + 1, _OFF_CRC2, _OFF_CRC2)
 
-        times_ns = (rotation_start_ns + np.rint(packet_round * ROUND_PERIOD_NS)).astype(np.int64)
+        times_ns = np.int64(rotation_start_ns) + np.rint(packet_round * ROUND_PERIOD_NS).astype(np.int64)
         pk[:, _OFF_MODE_FLAG] = mode_flag
         pk[:, _OFF_RETURN_MODE] = return_mode
         rpm = np.array([60 * self.rotation_hz], dtype="<u2").view(np.uint8)

@@ -1,0 +1,72 @@
+"""``spbtrack simulate``: generate an indoor scene as QT128 pcaps with ground truth and a site config."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from services.simulator.generate import SimulationOptions, generate
+from services.simulator.scenes import SCENES
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``simulate`` command."""
+    p = subparsers.add_parser(
+        "simulate",
+        help="generate a scene of walking people as QT128 pcaps, ground truth and a site config",
+        description=(
+            "Render an indoor scene with walking people through the QT128's beam geometry into one pcap of real "
+            "QT128 UDP packets per sensor, with per-frame ground truth and a site config beside them "
+            "(see docs/simulator.md for the folder layout)."
+        ),
+    )
+    p.add_argument("--scene", choices=sorted(SCENES), default="office", help="scene to build (default office)")
+    p.add_argument("--people", type=int, default=20, help="people kept in the scene (default 20)")
+    p.add_argument("--duration", type=float, default=60.0, help="recording length, seconds (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.add_argument("--hz", type=int, choices=(5, 10, 20), default=10, help="rotation rate = frame rate (default 10)")
+    p.add_argument("--dual", action="store_true", help="dual-return packets (last + strongest)")
+    p.add_argument("--site", default=None, help="site id in the generated config (default: the scene name)")
+    p.add_argument(
+        "--workers", type=int, default=None, help="processes rendering sensors in parallel (default: per sensor)"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``spbtrack simulate``; returns the exit code."""
+    try:
+        options = SimulationOptions(
+            scene=args.scene,
+            people=args.people,
+            duration_s=args.duration,
+            seed=args.seed,
+            rotation_hz=args.hz,
+            dual=args.dual,
+            site=args.site,
+        )
+    except ValidationError as exc:
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err.get("loc", ()))
+            print(f"spbtrack simulate: {loc}: {err.get('msg')}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print("spbtrack simulate: --workers must be >= 1", file=sys.stderr)
+        return 2
+    report = generate(options, args.out, progress=None if args.quiet else sys.stderr, workers=args.workers)
+    realtime = options.duration_s / report.wall_s if report.wall_s > 0 else float("inf")
+    print(
+        f"{options.scene}: {report.n_frames} frames x {report.n_sensors} sensors, {report.n_persons} people "
+        f"({options.people} at a time), {report.n_crossings} line crossings"
+    )
+    print(
+        f"generated in {report.wall_s:.1f} s: {report.frames_per_s:.1f} frames/s, {realtime:.2f}x real time "
+        f"(walkers {report.walkers_s:.1f} s, rendering {report.render_s:.1f} s)"
+    )
+    print(f"site config: {Path(args.out) / 'site.yaml'}")
+    return 0
