@@ -269,9 +269,12 @@ class BackgroundModel:
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
         if self.config.path is None or not self.learned:
             return
-        if not force and self._last_save_ns is not None:
-            if (stamp_ns - self._last_save_ns) * 1e-9 < self.config.save_interval_s:
-                return
+        if (
+            not force
+            and self._last_save_ns is not None
+            and (stamp_ns - self._last_save_ns) * 1e-9 < self.config.save_interval_s
+        ):
+            return
         if self._last_save_ns is None and not force:
             self._last_save_ns = stamp_ns
             return

@@ -54,7 +54,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``detect``."""
     p = subparsers.add_parser("detect", help="run one detector worker of a site's pool")
     p.add_argument("--config", default=None, help="service config YAML (DetectorServiceConfig)")

@@ -150,8 +150,10 @@ def _split_component(
     di, dj = np.nonzero(ring_disk)
     di, dj = di - r, dj - r
     around = padded[ci0[:, None] + r + di[None, :], cj0[:, None] + r + dj[None, :]]
-    with np.errstate(all="ignore"):
-        low = np.nanpercentile(around, config.prominence_percentile, axis=1)
+    ordered = np.sort(around, axis=1)  # NaN (empty cells) sort last
+    n_valid = np.isfinite(ordered).sum(axis=1)
+    rank = np.floor(config.prominence_percentile / 100.0 * np.maximum(n_valid - 1, 0)).astype(np.int64)
+    low = ordered[np.arange(len(ordered)), rank]
     prominent = sub_hmax[ci0, cj0] - low >= config.seed_prominence_m
     cand = np.zeros(sub_mask.shape, dtype=bool)
     cand[ci0[prominent], cj0[prominent]] = True
@@ -179,7 +181,7 @@ def _split_component(
     rest = np.zeros(sub_mask.shape, dtype=bool)
     rest[mi[~close], mj[~close]] = True
     if rest.any():
-        rest_labels, n_rest = ndimage.label(rest, structure=_EIGHT)
+        rest_labels, _n_rest = ndimage.label(rest, structure=_EIGHT)
         out[rest] = rest_labels[rest] + len(seeds)
     return out, False
 
@@ -228,7 +230,7 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
         return empty
     # Cells within tall_margin_m of another component or of tall structure: clutter (vegetation, vehicle and
     # wall fragments) is mostly such cells, a person standing in free space has few.
-    margin = int(round(config.tall_margin_m / c))
+    margin = round(config.tall_margin_m / c)
     if margin:
         big = np.where(tall_2d, n_comp + 1, labels_2d)
         size = 2 * margin + 1

@@ -180,7 +180,7 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
     """Add ``detector`` to the ``spbtrack eval`` group."""
     p = eval_subparsers.add_parser("detector", help="detection figures on a labelled KITTI sequence with points")
     p.add_argument("--data", default=None, help=f"sequence folder (default: {DEFAULT_DATA} beside the repo)")

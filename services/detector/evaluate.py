@@ -181,11 +181,9 @@ def in_camera_fov(
     centre_depth = to_rect(boxes[:, :3])[:, 2]
     uv = project(rect).reshape(len(boxes), 8, 2)
     depth = rect[:, 2].reshape(len(boxes), 8)
-    front = depth > 0.1
-    u = np.where(front, uv[..., 0], np.nan)
-    u_min, u_max = (
-        np.nanmin(np.where(front.any(1)[:, None], u, 0.0), axis=1),
-        np.nanmax(np.where(front.any(1)[:, None], u, 0.0), axis=1),
-    )
+    front = np.asarray(depth > 0.1)
+    u_lo = np.where(front, uv[..., 0], np.inf).min(axis=1)
+    u_hi = np.where(front, uv[..., 0], -np.inf).max(axis=1)
     w, _h = image_wh
-    return (centre_depth > 0.1) & (u_max >= 0.0) & (u_min < w)
+    out: npt.NDArray[np.bool_] = (centre_depth > 0.1) & (u_hi >= 0.0) & (u_lo < w)
+    return out

@@ -105,7 +105,7 @@ def _ransac_plane(
     picks = rng.integers(0, n, size=(config.ransac_iterations, 3))
     pts = np.stack([cx, cy, cz], axis=1).astype(np.float64)
     for i0, i1, i2 in picks:
-        if i0 == i1 or i1 == i2 or i0 == i2:
+        if i0 in (i1, i2) or i1 == i2:
             continue
         normal = np.cross(pts[i1] - pts[i0], pts[i2] - pts[i0])
         norm = np.linalg.norm(normal)

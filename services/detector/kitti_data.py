@@ -1,4 +1,6 @@
-"""Reading a KITTI tracking sequence with LiDAR frames (``velodyne/NNNNNN.bin``, ``label_SSSS.txt``, ``calib_SSSS.txt``).
+"""Reading a KITTI tracking sequence with LiDAR frames.
+
+Layout: ``velodyne/NNNNNN.bin``, ``label_SSSS.txt``, ``calib_SSSS.txt``.
 
 Boxes are converted from the label's rectified camera frame (bottom centre, ``rot_y`` about camera y) to the LiDAR
 frame of the project's box convention: ``(x, y, z, l, w, h, yaw)``, z the box centre, yaw about +z.

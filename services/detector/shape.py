@@ -7,8 +7,10 @@ LiDAR sees only the side of a person that faces it, so footprints thinner than a
 
 Score: a logistic function of soft window penalties on shape features, each zero inside a person-like window and
 growing quadratically outside it: height, major and minor BEV extent, gap between floor and lowest point, the share
-of the height covered by points, the head-to-torso width ratio, the share of points touching tall structure, and the point count against the count expected at that range for the sensor's
-angular resolution. No cut is applied: unlikely shapes get low scores and are still returned.
+of the height covered by points, the head-to-torso width ratio, the share of points touching tall structure, and
+the point count against the count expected at that range for the sensor's angular resolution; plus a smooth
+preference for the typical person that ranks the clusters fitting every window. No cut is applied: unlikely shapes
+get low scores and are still returned.
 """
 
 from __future__ import annotations

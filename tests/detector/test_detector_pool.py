@@ -83,7 +83,7 @@ def test_pool_shares_sensors_and_takes_over_a_killed_worker(router: str, tmp_pat
         )
         for w in WORKERS
     }
-    cfg = TransportConfig(mode="client", connect=[router], connect_timeout_ms=5000, lease_ms=1000)  # type: ignore[call-arg]
+    cfg = TransportConfig(mode="client", connect=[router], connect_timeout_ms=5000, lease_ms=1000)
     try:
         with open_transport(cfg) as t:
             watch = t.liveliness_watch(keys.liveliness_pattern(SITE, "detector"))

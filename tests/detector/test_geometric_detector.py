@@ -53,7 +53,7 @@ def test_person_box_is_centred_gravity_aligned_and_person_sized() -> None:
     assert out.features is not None and out.features.shape[0] == len(out)
     np.testing.assert_allclose(np.linalg.norm(out.features, axis=1), 1.0, atol=1e-5)
     (i,) = _near(out, 2.0, 1.0)
-    x, y, z, length, width, h, yaw = out.boxes[i]
+    _x, _y, z, length, width, h, yaw = out.boxes[i]
     assert abs(h - 1.8) < 0.1 and abs(z - h / 2) < 0.05  # z is the box centre, floor at 0
     assert 0.4 <= width <= length <= 1.0
     assert -np.pi < yaw <= np.pi

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,6 +11,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from services.detector.evaluate import CENTRE_05, Accumulator, ClassResult, match_frame, summarise
 from services.detector.pillars.config import PillarsConfig
@@ -70,6 +73,23 @@ def load_weights(
     return net.to(device).eval(), meta
 
 
+def fused_for_inference(net: PillarNet) -> PillarNet:
+    """An inference copy of ``net`` with every batch norm folded into the layer before it (same outputs)."""
+    out = copy.deepcopy(net).eval()
+    for module in out.modules():
+        if not isinstance(module, nn.Sequential):
+            continue
+        for i in range(len(module) - 1):
+            layer, norm = module[i], module[i + 1]
+            if isinstance(norm, nn.BatchNorm1d) and isinstance(layer, nn.Linear):
+                module[i] = fuse_linear_bn_eval(layer, norm)
+                module[i + 1] = nn.Identity()
+            elif isinstance(norm, nn.BatchNorm2d) and isinstance(layer, nn.Conv2d | nn.ConvTranspose2d):
+                module[i] = fuse_conv_bn_eval(layer, norm, transpose=isinstance(layer, nn.ConvTranspose2d))
+                module[i + 1] = nn.Identity()
+    return out
+
+
 @dataclass(frozen=True)
 class FrameResult:
     """Boxes (site frame, floor at z = 0), scores and ROI embeddings of one frame (numpy, float32)."""
@@ -83,7 +103,7 @@ class Predictor:
     """Runs a network on single frames (inference mode, on the network's device).
 
     Args:
-        net: the network (its ``config`` is the inference grid).
+        net: the network (its ``config`` is the inference grid); batch norms are folded into a private copy.
         max_boxes: most boxes per frame.
         min_score: boxes below this score are not returned (a bound on the output, not a decision threshold).
         roi_grid: ROI lattice points per side.
@@ -93,7 +113,7 @@ class Predictor:
     def __init__(
         self, net: PillarNet, max_boxes: int = 64, min_score: float = 0.01, roi_grid: int = 3, roi_scale: float = 1.0
     ) -> None:
-        self.net = net.eval()
+        self.net = fused_for_inference(net)
         self.max_boxes = max_boxes
         self.min_score = min_score
         self.roi_grid = roi_grid
