@@ -1,0 +1,80 @@
+"""KITTI sequence 0000 (real Velodyne points): the pillars backend next to the geometric one and PointRCNN.
+
+The pillars model is trained on simulated indoor QT128 frames only; KITTI is an outdoor street seen by a
+Velodyne HDL-64E on a car, so this measures the sim-to-real (and indoor-to-outdoor, sensor-to-sensor) gap. The
+backend is configured for KITTI: floor 1.73 m below the sensor, reflectance scaled from [0, 1] to 0..255, and a grid
+from 0 to 40 m ahead and 20 m to each side (the camera's field of view, where the labels are).
+
+    .venv/bin/python benchmarks/pillars_kitti.py [--data ../shared/data/kitti_seq0000] [--threads 2] [--json F]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from services.detector.eval_cli import detector_callable, evaluate_sequence, file_callable, resolve_data_dir
+from services.detector.kitti_data import KittiSequence
+from services.detector.presets import with_preset
+from services.detector.registry import create_detector
+
+KITTI_NETWORK_GRID = {"grid_min_m": (0.0, -20.0), "grid_max_m": (40.0, 20.0)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Evaluate and print pedestrian figures (BEV centre distance 0.5 m, camera field of view)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", default=None, help="KITTI sequence folder (default: the kit's kitti_seq0000)")
+    p.add_argument("--weights", default=None, help="pillars weights (default: the shipped model)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    args = p.parse_args(argv)
+    data = resolve_data_dir(args.data)
+    if not data.is_dir():
+        print(f"skipped: no KITTI sequence at {data}", file=sys.stderr)
+        return 0
+    seq = KittiSequence.open(data)
+    from services.detector.pillars.backend import PillarsDetector
+
+    base = PillarsDetector({"weights": args.weights, "warmup_frames": 0})
+    assert base._predictor is not None
+    network = base._predictor.net.config.model_copy(update=KITTI_NETWORK_GRID).model_dump()
+    base.close()
+    pillars = create_detector(
+        "pillars", weights=args.weights, threads=args.threads, floor_z_m=-1.73, intensity_gain=255.0, network=network
+    )
+    runs = {
+        "pillars": detector_callable(pillars),
+        "geometric": detector_callable(create_detector("geometric", **with_preset("kitti"))),
+    }
+    ref = data / "pointrcnn_pedestrian_0000.txt"
+    if ref.is_file():
+        runs["pointrcnn"] = file_callable(seq, ref)
+    report: dict[str, dict[str, object]] = {}
+    for name, run in runs.items():
+        results, stats = evaluate_sequence(seq, run)
+        ped = results["pedestrian"]["centre"]
+        pts = {f"{p.threshold:g}": (p.tp, p.recall, p.fp_per_frame) for p in ped.points}
+        bf = ped.best_f1
+        report[name] = {
+            "ap": ped.ap,
+            "n_gt": ped.n_gt,
+            "best_f1": bf.__dict__,
+            "max_recall_at_3_fp_per_frame": ped.max_recall_at_3_fp,
+            "ms_per_frame": stats["ms_per_frame"],
+            "thresholds": pts,
+        }
+        print(f"{name:>9}: AP {ped.ap:.3f}; best F1 at {bf.threshold:.2f}: {bf.tp}/{ped.n_gt} found "
+              f"(recall {bf.recall:.3f}) at {bf.fp_per_frame:.2f} FP/frame; max recall at <= 3 FP/frame "
+              f"{ped.max_recall_at_3_fp:.3f}; {stats['ms_per_frame']:.0f} ms/frame")  # fmt: skip
+        for t, (tp, r, fp) in pts.items():
+            print(f"           score >= {t:>4}: {tp}/{ped.n_gt} (recall {r:.3f}) at {fp:.2f} FP/frame")
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Held-out simulated scenes: person AP (BEV centre distance 0.5 m) and re-ID separation, pillars vs geometric.
+
+Renders validation sources from seeds never used in training (every scene, sensors at jittered heights, tilts and
+headings), runs both backends through the shared detector interface, and prints AP, the best-F1 operating point,
+and for re-ID the cosine between embeddings of the same person in different frames of a recording vs different
+people (mean of each, and the AUC: the chance that a same-person pair scores above a different-person pair).
+
+    .venv/bin/python benchmarks/pillars_sim.py [--seeds 3] [--frames 10] [--json out.json] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from services.detector.base import Detector
+from services.detector.evaluate import CENTRE_05, Accumulator, match_frame, summarise
+from services.detector.pillars.data import FrameSample, default_sources, load_or_render
+from services.detector.presets import with_preset
+from services.detector.registry import create_detector
+from shared.geometry import Pose
+
+F64 = npt.NDArray[np.float64]
+
+
+def run_detector(detector: Detector, frame: FrameSample) -> tuple[F64, F64, F64 | None]:
+    """Boxes, scores and features of one sample (points given relative to the sensor, gravity-aligned)."""
+    sx, sy = float(frame.sensor_xy[0]), float(frame.sensor_xy[1])
+    pts = frame.points.copy()
+    pts[:, 0] -= sx
+    pts[:, 1] -= sy
+    det = detector.detect(pts, Pose((sx, sy, 0.0)), 0)
+    feats = None if det.features is None else det.features.astype(np.float64)
+    return det.boxes.astype(np.float64), det.scores.astype(np.float64), feats
+
+
+def reid_figures(samples: list[tuple[str, int, int, F64]]) -> dict[str, float]:
+    """Same- vs different-person cosine over pairs from different frames of one source."""
+    same: list[float] = []
+    diff: list[float] = []
+    by_source: dict[str, list[tuple[int, int, F64]]] = {}
+    for src, frame, pid, feat in samples:
+        by_source.setdefault(src, []).append((frame, pid, feat))
+    for items in by_source.values():
+        feats = np.stack([f for _, _, f in items])
+        frames = np.array([fr for fr, _, _ in items])
+        pids = np.array([p for _, p, _ in items])
+        cos = feats @ feats.T
+        other_frame = frames[:, None] != frames[None, :]
+        upper = np.triu(np.ones_like(cos, dtype=bool), 1) & other_frame
+        same_mask = upper & (pids[:, None] == pids[None, :])
+        diff_mask = upper & (pids[:, None] != pids[None, :])
+        same.extend(cos[same_mask].tolist())
+        diff.extend(cos[diff_mask].tolist())
+    if not same or not diff:
+        return {"same_mean": float("nan"), "different_mean": float("nan"), "auc": float("nan"), "pairs_same": 0}
+    s, d = np.asarray(same), np.asarray(diff)
+    rng = np.random.default_rng(0)
+    ds = rng.choice(d, size=min(len(d), 200_000), replace=False)
+    # AUC via ranks: P(same > different) + 0.5 P(equal).
+    allv = np.concatenate([s, ds])
+    ranks = np.argsort(np.argsort(allv, kind="stable"), kind="stable") + 1.0
+    auc = (ranks[: len(s)].sum() - len(s) * (len(s) + 1) / 2) / (len(s) * len(ds))
+    return {"same_mean": float(s.mean()), "different_mean": float(d.mean()), "auc": float(auc),
+            "pairs_same": len(s), "pairs_different": len(d)}  # fmt: skip
+
+
+def evaluate(name: str, detect: Callable[[FrameSample], tuple[F64, F64, F64 | None]], frames: list[FrameSample],
+             min_hits: int) -> dict[str, object]:  # fmt: skip
+    """AP / best F1 and re-ID figures of one backend."""
+    acc = Accumulator()
+    reid: list[tuple[str, int, int, F64]] = []
+    ms: list[float] = []
+    for k, f in enumerate(frames):
+        boxes, scores, feats = detect(f)
+        seen = f.hits >= min_hits
+        gt, hidden = f.boxes[seen].astype(np.float64), f.boxes[~seen].astype(np.float64)
+        tp, ignored = match_frame(boxes, scores, gt, hidden, CENTRE_05)
+        acc.add(scores, tp, ignored, int(seen.sum()))
+        if feats is not None and len(boxes) and len(gt):
+            d = np.hypot(boxes[:, None, 0] - gt[None, :, 0], boxes[:, None, 1] - gt[None, :, 1])
+            ids = f.person_ids[seen]
+            for j in range(len(gt)):
+                i = int(np.argmin(d[:, j]))
+                if d[i, j] <= 0.5 and f.hits[seen][j] >= 30:
+                    reid.append((f.source, k, int(ids[j]), feats[i]))
+    res = summarise(acc, CENTRE_05, (0.1, 0.3, 0.5, 0.7))
+    out: dict[str, object] = {
+        "backend": name,
+        "ap": res.ap,
+        "n_gt": res.n_gt,
+        "frames": res.n_frames,
+        "best_f1": res.best_f1.__dict__,
+        "reid": reid_figures(reid),
+    }
+    del ms
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the comparison and print it."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seeds", type=int, default=3, help="held-out seeds per scene (seeds 2000..)")
+    p.add_argument("--frames", type=int, default=10, help="frames per source (1 s apart)")
+    p.add_argument("--min-hits", type=int, default=10, help="people with fewer returns are ignored")
+    p.add_argument("--weights", default=None, help="pillars weights (default: the shipped model)")
+    p.add_argument("--cache-dir", default=None, help="cache of rendered frames")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    args = p.parse_args(argv)
+    sources = default_sources(range(2000, 2000 + args.seeds), args.frames)
+    frames: list[FrameSample] = []
+    for src in sources:
+        frames.extend(load_or_render(src, Path(args.cache_dir) if args.cache_dir else None))
+    print(f"{len(frames)} held-out frames from {len(sources)} sources", file=sys.stderr)
+    geo = create_detector("geometric", **with_preset("qt128"))
+    pil = create_detector("pillars", weights=args.weights, threads=args.threads)
+    results = [
+        evaluate("geometric", lambda f: run_detector(geo, f), frames, args.min_hits),
+        evaluate("pillars", lambda f: run_detector(pil, f), frames, args.min_hits),
+    ]
+    for r in results:
+        bf = r["best_f1"]
+        reid = r["reid"]
+        assert isinstance(bf, dict) and isinstance(reid, dict)
+        print(
+            f"{r['backend']:>9}: AP@0.5m {r['ap']:.4f}  best F1 {bf['f1']:.3f} at {bf['threshold']:.2f} "
+            f"(recall {bf['recall']:.3f}, precision {bf['precision']:.3f}, FP/frame {bf['fp_per_frame']:.2f})  "
+            f"re-ID cos same {reid['same_mean']:.3f} diff {reid['different_mean']:.3f} AUC {reid['auc']:.3f}"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
