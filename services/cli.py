@@ -13,7 +13,12 @@ import sys
 from collections.abc import Sequence
 
 #: Modules that add top-level commands.
-COMMAND_MODULES: tuple[str, ...] = ("services.router", "services.ingestor.cli", "services.simulator.cli")
+COMMAND_MODULES: tuple[str, ...] = (
+    "services.router",
+    "services.ingestor.cli",
+    "services.simulator.cli",
+    "services.detector.pillars.cli",
+)
 
 #: Modules that add ``spbtrack eval`` commands.
 EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command",)
