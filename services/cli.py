@@ -18,10 +18,11 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.ingestor.cli",
     "services.simulator.cli",
     "services.detector.pillars.cli",
+    "services.detector.cli",
 )
 
 #: Modules that add ``spbtrack eval`` commands.
-EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command",)
+EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command", "services.detector.eval_cli")
 
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {
