@@ -46,8 +46,7 @@ class AssembledFrame:
     """One scan of points (arrays share length N, in decoder output order).
 
     Attributes:
-        xyz: float32 (N, 3) metres.
-        intensity: uint8 (N,).
+        points: float32 (N, 4) x, y, z (metres) and intensity.
         ring: uint16 (N,) 0-based channel.
         return_id: uint8 (N,) ``ReturnKind``.
         return_index: uint8 (N,) 0 first / only echo, 1 second echo of a dual-return pair.
@@ -61,8 +60,7 @@ class AssembledFrame:
         index: running index of the frame within this assembler.
     """
 
-    xyz: npt.NDArray[np.float32]
-    intensity: npt.NDArray[np.uint8]
+    points: npt.NDArray[np.float32]
     ring: npt.NDArray[np.uint16]
     return_id: npt.NDArray[np.uint8]
     return_index: npt.NDArray[np.uint8]
@@ -78,14 +76,12 @@ class AssembledFrame:
     @property
     def n_points(self) -> int:
         """Number of points."""
-        return int(self.xyz.shape[0])
+        return int(self.points.shape[0])
 
-    def xyzi(self) -> npt.NDArray[np.float32]:
-        """(N, 4) float32 x, y, z, intensity."""
-        out = np.empty((self.n_points, 4), np.float32)
-        out[:, :3] = self.xyz
-        out[:, 3] = self.intensity
-        return out
+    @property
+    def xyz(self) -> npt.NDArray[np.float32]:
+        """(N, 3) view of the coordinates."""
+        return self.points[:, :3]
 
 
 @dataclass
@@ -246,8 +242,7 @@ class FrameAssembler:
             pend.n_packets += int(np.count_nonzero(pk[1:] != pk[:-1])) + 1
             pend.chunks.append(
                 (
-                    batch.xyz[sel],
-                    batch.intensity[sel],
+                    batch.points[sel],
                     batch.ring[sel],
                     batch.return_id[sel],
                     batch.return_index[sel],
@@ -270,10 +265,9 @@ class FrameAssembler:
     def _emit(self, s: int, complete: bool) -> AssembledFrame:
         pend = self._pending.pop(s)
         if pend.chunks:
-            xyz, inten, ring, ret, ret_i, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
+            pts, ring, ret, ret_i, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
         else:
-            xyz = np.zeros((0, 3), np.float32)
-            inten = np.zeros(0, np.uint8)
+            pts = np.zeros((0, 4), np.float32)
             ring = np.zeros(0, np.uint16)
             ret = np.zeros(0, np.uint8)
             ret_i = np.zeros(0, np.uint8)
@@ -282,8 +276,7 @@ class FrameAssembler:
         if not complete:
             self.incomplete_frames += 1
         frame = AssembledFrame(
-            xyz=xyz,
-            intensity=inten,
+            points=pts,
             ring=ring,
             return_id=ret,
             return_index=ret_i,

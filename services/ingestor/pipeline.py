@@ -276,7 +276,7 @@ class Ingestor:
             received_ns=int(frame.last_recv_ns),
             replay=cfg.replay,
             clock=cfg.clock,
-            points=frame.xyzi(),
+            points=frame.points,
             time_offset_ns=offsets,
             ring=frame.ring,
             return_id=frame.return_id,

@@ -171,7 +171,7 @@ class DecodedBatch:
         packets: per-packet fields.
         firing_azimuth_deg: float64 (P, G, C) corrected azimuth in [0, 360) of every channel of every firing
             group (G = blocks / returns), whether or not it returned: frame cutters need it.
-        xyz: float32 (N, 3) metres, in the configured axes.
+        points: float32 (N, 4): x, y, z in metres (in the configured axes) and intensity.
         intensity: uint8 (N,) reflectivity.
         ring: uint16 (N,) 0-based channel.
         return_id: uint8 (N,) ``ReturnKind``.
@@ -184,7 +184,7 @@ class DecodedBatch:
 
     packets: PacketInfo
     firing_azimuth_deg: npt.NDArray[np.float64]
-    xyz: npt.NDArray[np.float32]
+    points: npt.NDArray[np.float32]
     intensity: npt.NDArray[np.uint8]
     ring: npt.NDArray[np.uint16]
     return_id: npt.NDArray[np.uint8]
@@ -197,7 +197,12 @@ class DecodedBatch:
     @property
     def n_points(self) -> int:
         """Number of points."""
-        return int(self.xyz.shape[0])
+        return int(self.points.shape[0])
+
+    @property
+    def xyz(self) -> npt.NDArray[np.float32]:
+        """(N, 3) view of the coordinates."""
+        return self.points[:, :3]
 
 
 def _u16(a: npt.NDArray[np.uint8], off: int) -> npt.NDArray[np.int64]:
@@ -354,7 +359,7 @@ class HesaiDecoder:
                 rows = ok & (arr[:, 11] == flags)
                 layout = spec.layout(int(flags))
                 assert layout is not None
-                groups.append((idx[rows], arr[rows], layout))
+                groups.append((idx[rows], arr if rows.all() else np.ascontiguousarray(arr[rows]), layout))
         drops: Counter[str] = Counter()
         for code, count in zip(*np.unique(codes[codes != _OK], return_counts=True), strict=True):
             drops[DROP_REASONS[int(code) - 1]] += int(count)
@@ -399,21 +404,19 @@ class HesaiDecoder:
             n = arr.shape[0]
             rows = rank[start : start + n]
             start += n
-            block_len = 2 + C * lay.unit_size
-            body = arr[:, lay.body_offset : lay.body_offset + B * block_len].reshape(n, B, block_len)
-            az[rows] = body[:, :, 0].astype(np.int64) | (body[:, :, 1].astype(np.int64) << 8)
-            raw = np.ascontiguousarray(body[:, :, 2:]).reshape(n, G, R, C, lay.unit_size)
-            words = raw.view("<u2") if lay.unit_size == 4 else None
+            # strided (possibly unaligned) views straight into the packet bytes: one copy per field
+            L, u = arr.shape[1], lay.unit_size
+            block_len = 2 + C * u
+            az[rows] = np.ndarray((n, B), "<u2", buffer=arr, offset=lay.body_offset, strides=(L, block_len))
+            unit_strides = (L, R * block_len, block_len, u)
+            first = lay.body_offset + 2
+            d_view = np.ndarray((n, G, R, C), "<u2", buffer=arr, offset=first, strides=unit_strides)
+            r_view = np.ndarray((n, G, R, C), np.uint8, buffer=arr, offset=first + 2, strides=unit_strides)
             if channel_order:
-                raw = raw.transpose(0, 1, 3, 2, 4)
-                words = None if words is None else words.transpose(0, 1, 3, 2, 4)
-            one_group = len(groups) == 1
-            target = slice(None) if one_group else rows
-            if words is not None:
-                dist[target] = words[..., 0]
-            else:
-                dist[target] = raw[..., 0].astype(np.uint16) | (raw[..., 1].astype(np.uint16) << 8)
-            refl[target] = raw[..., 2]
+                d_view, r_view = d_view.transpose(0, 1, 3, 2), r_view.transpose(0, 1, 3, 2)
+            target = slice(None) if len(groups) == 1 else rows
+            dist[target] = d_view
+            refl[target] = r_view
             dis_unit[rows] = arr[:, 9]
             mode[rows] = arr[:, lay.return_mode]
             rpm[rows] = _u16(arr, lay.motor_speed)
@@ -658,30 +661,35 @@ class HesaiDecoder:
             unit_m = dis_unit[packet_idx].astype(np.float64) / 1000.0
             d = (raw_d * unit_m).astype(np.float32).astype(np.float64)
         intensity = refl.reshape(-1)[flat]
-        # direction from sin/cos(block azimuth + channel term) by the angle-sum identity
-        a_rad = np.deg2rad(group_az_deg).reshape(-1)
-        pg = fire >> lg_c
-        sa, ca = np.sin(a_rad)[pg], np.cos(a_rad)[pg]
-        st, ct = sin_t.reshape(-1)[fire], cos_t.reshape(-1)[fire]
-        sin_phi = sa * ct
-        sin_phi += ca * st
-        cos_phi = ca * ct
-        cos_phi -= sa * st
-        xy = d * self._cos_el[ring]
-        xyz = np.empty((flat.shape[0], 3), np.float32)
+        # unit direction of every firing (P, G, C) from sin/cos(block azimuth + channel term) by the angle-sum
+        # identity, then scaled by each point's distance
+        a_rad = np.deg2rad(group_az_deg)
+        sa, ca = np.sin(a_rad)[:, :, None], np.cos(a_rad)[:, :, None]
+        sin_phi = sa * cos_t
+        sin_phi += ca * sin_t
+        cos_phi = ca * cos_t
+        cos_phi -= sa * sin_t
         if cfg.axes == "hesai":
-            xyz[:, 0] = xy * sin_phi
-            xyz[:, 1] = xy * cos_phi
+            ux, uy = sin_phi, cos_phi
         else:
-            xyz[:, 0] = xy * cos_phi
-            xyz[:, 1] = -(xy * sin_phi)
-        xyz[:, 2] = d * self._sin_el[ring]
+            ux, uy = cos_phi, sin_phi
+            np.negative(uy, out=uy)
+        ux *= self._cos_el
+        uy *= self._cos_el
+        xyz = np.empty((flat.shape[0], 4), np.float32)
+        xyz[:, 0] = d * ux.reshape(-1).take(fire)
+        xyz[:, 1] = d * uy.reshape(-1).take(fire)
+        xyz[:, 2] = d * self._sin_el.take(ring)
+        xyz[:, 3] = intensity
         # return labels
         labels = _RETURN_TABLE[packets.return_mode][:, :R].copy()  # (P, R)
         if spec.reverse_first_last:
             flip = packets.return_mode == 0x3B
             labels[flip] = labels[flip][:, ::-1]
-        return_id = labels.reshape(-1)[(packet_idx.astype(np.int64) << lg_r) | r]
+        if P and (labels == labels[0]).all():  # one return mode in the batch: labels depend on r only
+            return_id = labels[0].take(r)
+        else:
+            return_id = labels.reshape(-1)[(packet_idx.astype(np.int64) << lg_r) | r]
         return_index = r.astype(np.uint8)
         if identical is not None:
             only = (r == 1) & identical.reshape(-1)[fire]
@@ -701,7 +709,7 @@ class HesaiDecoder:
         return DecodedBatch(
             packets=packets,
             firing_azimuth_deg=firing_az,
-            xyz=xyz,
+            points=xyz,
             intensity=intensity,
             ring=ring,
             return_id=return_id,
@@ -749,7 +757,7 @@ def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
             source_index=np.concatenate([x.source_index for x in pk]),
         ),
         firing_azimuth_deg=np.concatenate([pad_groups(b.firing_azimuth_deg) for b in parts]),
-        xyz=np.concatenate([b.xyz for b in parts]),
+        points=np.concatenate([b.points for b in parts]),
         intensity=np.concatenate([b.intensity for b in parts]),
         ring=np.concatenate([b.ring for b in parts]),
         return_id=np.concatenate([b.return_id for b in parts]),
