@@ -43,7 +43,7 @@ def measure(model: str, passes: int, batch: int) -> dict[str, float]:
     payloads, stamps = read_udp_payloads(FIX / CAPTURES[model])
     # the sensor's real-time packet rate, from the capture itself (QT128 dual return: 9,000 pkt/s)
     real_time_pps = (len(payloads) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
-    cfg = IngestorConfig(decoder=DecoderConfig(model=model), batch_packets=batch)  # type: ignore[arg-type]
+    cfg = IngestorConfig(decoder=DecoderConfig(model=model), batch_packets=batch)
     decoder = HesaiDecoder(cfg.decoder)
     frames_out = []
 
