@@ -1,0 +1,78 @@
+"""The detector worker on the in-memory transport: frames in, DetectionFrames out, bad input counted, skips."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+from detector_scene import Person, Room
+
+from services.detector.service import DetectorService, DetectorServiceConfig
+from shared import keys
+from shared.codec import decode, encode
+from shared.config import SiteConfig
+from shared.messages import DetectionFrame, PointFrame
+from shared.transport_memory import MemoryBus, MemoryTransport
+
+SITE = "unit"
+
+
+def _site(tmp: Path) -> SiteConfig:
+    return SiteConfig.model_validate(
+        {
+            "site": SITE,
+            "sensors": [
+                {
+                    "id": sid,
+                    "model": "qt128",
+                    "source": {"kind": "kitti", "path": str(tmp)},
+                    "pose": {"position_m": [0.0, 0.0, 2.6]},
+                }
+                for sid in ("a", "b")
+            ],
+        }
+    )
+
+
+def _frame(sensor: str, seq: int, points: np.ndarray) -> bytes:
+    now = time.time_ns()
+    return encode(
+        PointFrame(site=SITE, sensor=sensor, seq=seq, stamp_ns=now, received_ns=now, model="qt128", points=points)
+    )
+
+
+def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    cfg = DetectorServiceConfig(
+        instance="solo",
+        metrics={"enabled": False},
+        background_dir=tmp_path / "bg",  # type: ignore[arg-type]
+    )
+    with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
+        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        try:
+            service.step()
+            assert service.owned == {"a", "b"}  # the only worker owns every sensor
+            out = io.subscribe(keys.all_sensors_key(SITE, "detections"), "fifo", 100)
+            pub_a = io.publisher(keys.points_key(SITE, "a"))
+            points = Room(az_step_deg=2.0, el_step_deg=2.0).scan([Person(2.0, 1.0)])
+            pub_a.put(_frame("a", 7, points))
+            assert service.step() == 1
+            det = decode(out.recv(1.0).payload, DetectionFrame)  # type: ignore[union-attr]
+            assert det.seq == 7 and det.sensor == "a" and det.detector == "geometric"
+            assert det.boxes.shape[1] == 7 and det.features is not None
+            # Garbage is counted and dropped; the worker keeps going.
+            pub_a.put(b"not a frame")
+            service.step()
+            assert service.decode_errors == 1
+            # Three frames queued before one step: the ring keeps the newest, two are counted as skipped.
+            for seq in (8, 9, 10):
+                pub_a.put(_frame("a", seq, points))
+            service.step()
+            assert service.skipped == 2
+            assert decode(out.recv(1.0).payload, DetectionFrame).seq == 10  # type: ignore[union-attr]
+            health = service._health()
+            assert health["drops"]["skipped"] == 2 and health["rates"]["owned_sensors"] == 2.0
+        finally:
+            service.close()
