@@ -47,7 +47,7 @@ def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path
     cfg = DetectorServiceConfig(
         instance="solo",
         metrics={"enabled": False},
-        background_dir=tmp_path / "bg",  # type: ignore[arg-type]
+        background_dir=tmp_path / "bg",
     )
     with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
         service = DetectorService(cfg, _site(tmp_path), worker_t)
