@@ -127,6 +127,7 @@ class TrackerService:
         self._gone: dict[int, int] = {}
         self._last_step_wall_ns = time.time_ns()
         self._last_published_ns = 0
+        self._started_ns = time.time_ns()
         # After a start, idle steps wait a sensor timeout longer: a restored state must not be aged by empty
         # steps before the subscriptions deliver again.
         self._last_input_wall_ns = time.time_ns() + int(cfg.sensor_timeout_s * 1e9)
@@ -348,9 +349,17 @@ class TrackerService:
             self._drop("superseded")
 
     def expected_sensors(self, now_ns: int) -> set[str]:
-        """Sensors whose frames a slot waits for: those heard from within ``sensor_timeout_s``."""
+        """Sensors whose frames a slot waits for: those heard from within ``sensor_timeout_s``.
+
+        For the first ``sensor_timeout_s`` after a start, every sensor of the site config as well.
+        """
         timeout_ns = int(self.cfg.sensor_timeout_s * 1e9)
-        return {s for s, t in self.last_seen_ns.items() if now_ns - t <= timeout_ns}
+        seen = {s for s, t in self.last_seen_ns.items() if now_ns - t <= timeout_ns}
+        if now_ns < self._started_ns + timeout_ns:
+            # Right after a start every configured sensor is presumed alive: a slot holding only the first sensor
+            # heard from would make the people seen by the others look gone.
+            seen |= self.known_sensors
+        return seen
 
     # ---------------------------------------------------------------------------------------- processing
     def process_slot(self, frames: list[SensorFrame]) -> None:
