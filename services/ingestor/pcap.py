@@ -14,6 +14,7 @@ Writer: ``PcapWriter(path).write_udp(payload, ts_ns, src=(ip, port), dst=(ip, po
 from __future__ import annotations
 
 import ipaddress
+import socket
 import struct
 from collections import Counter
 from collections.abc import Iterator
@@ -127,7 +128,7 @@ class PcapReader:
             if len(data) < 14:
                 self.skipped["short_link"] += 1
                 return None
-            ethertype = int.from_bytes(data[12:14], "big")
+            ethertype = (data[12] << 8) | data[13]
             off = 14
             while ethertype in (0x8100, 0x88A8, 0x9100):
                 if len(data) < off + 4:
@@ -159,19 +160,19 @@ class PcapReader:
             self.skipped["short_ip"] += 1
             return None
         ihl = (data[off] & 0x0F) * 4
-        total = int.from_bytes(data[off + 2 : off + 4], "big")
+        total = (data[off + 2] << 8) | data[off + 3]
         if ihl < 20 or len(data) < off + ihl:
             self.skipped["short_ip"] += 1
             return None
-        frag = int.from_bytes(data[off + 6 : off + 8], "big")
+        frag = (data[off + 6] << 8) | data[off + 7]
         if frag & 0x3FFF:  # more-fragments flag or non-zero offset
             self.skipped["ip_fragment"] += 1
             return None
         if data[off + 9] != 17:
             self.skipped["not_udp"] += 1
             return None
-        src = str(ipaddress.IPv4Address(data[off + 12 : off + 16]))
-        dst = str(ipaddress.IPv4Address(data[off + 16 : off + 20]))
+        src = socket.inet_ntoa(data[off + 12 : off + 16])
+        dst = socket.inet_ntoa(data[off + 16 : off + 20])
         end = min(len(data), off + total) if total >= ihl else len(data)
         return self._parse_udp(data, off + ihl, end, src, dst, ts_ns)
 
@@ -181,7 +182,7 @@ class PcapReader:
             return None
         payload_len = int.from_bytes(data[off + 4 : off + 6], "big")
         nxt = data[off + 6]
-        src = str(ipaddress.IPv6Address(data[off + 8 : off + 24]))
+        src = str(ipaddress.IPv6Address(data[off + 8 : off + 24]))  # compressed form, as the filter expects
         dst = str(ipaddress.IPv6Address(data[off + 24 : off + 40]))
         end = min(len(data), off + 40 + payload_len)
         pos = off + 40
@@ -205,9 +206,9 @@ class PcapReader:
         if end < off + 8:
             self.skipped["short_udp"] += 1
             return None
-        sport = int.from_bytes(data[off : off + 2], "big")
-        dport = int.from_bytes(data[off + 2 : off + 4], "big")
-        length = int.from_bytes(data[off + 4 : off + 6], "big")
+        sport = (data[off] << 8) | data[off + 1]
+        dport = (data[off + 2] << 8) | data[off + 3]
+        length = (data[off + 4] << 8) | data[off + 5]
         if self.udp_port is not None and dport != self.udp_port:
             self.skipped["port_filtered"] += 1
             return None
