@@ -627,18 +627,17 @@ class HesaiDecoder:
                 rows = dis_unit == u
                 valid[rows] = self._in_range(dist[rows], int(u))
         r_axis = 3 if channel_order else 2
-        identical = None
-        if R == 2:
+        if R == 2 and cfg.dual_return_filter:
             first_ret = (slice(None),) * r_axis + (0,)
             second_ret = (slice(None),) * r_axis + (1,)
             d0, d1 = dist[first_ret], dist[second_ret]
-            identical = (d0 == d1) & (refl[first_ret] == refl[second_ret])
-            if cfg.dual_return_filter:
-                drop0 = identical | self._near(d0, d1, dis_unit, units)
-                if channel_order:
-                    valid[:, :, :, 0] &= ~drop0
-                else:
-                    valid[:, :, 0, :] &= ~drop0
+            drop0 = self._near(d0, d1, dis_unit, units)  # identical distances are always near...
+            if self._dual_threshold <= 0:  # ...unless the threshold is 0: then drop exact copies only
+                drop0 |= (d0 == d1) & (refl[first_ret] == refl[second_ret])
+            if channel_order:
+                valid[:, :, :, 0] &= ~drop0
+            else:
+                valid[:, :, 0, :] &= ~drop0
         if cfg.emit_zero_slots:
             valid |= dist == 0
         # flat slot index of every point; all sizes are powers of two, so indices split by shifts
@@ -653,33 +652,33 @@ class HesaiDecoder:
             fire = ((flat >> (lg_r + lg_c)) << lg_c) | (flat & (C - 1))
             r = (flat >> lg_c) & (R - 1)
         ring = (fire & (C - 1)).astype(np.uint16)
-        group = ((fire >> lg_c) & (G - 1)).astype(np.int16)
+        group = ((fire >> lg_c) & (G - 1)).astype(np.int16) if G > 1 else np.zeros(flat.shape[0], np.int16)
         raw_d = dist.reshape(-1).take(flat)
         if one_unit:
-            d = self._range_lut(int(units[0])).take(raw_d).astype(np.float64)
+            d = self._range_lut(int(units[0])).take(raw_d)
         else:
             unit_m = dis_unit[packet_idx].astype(np.float64) / 1000.0
-            d = (raw_d * unit_m).astype(np.float32).astype(np.float64)
-        intensity = refl.reshape(-1)[flat]
+            d = (raw_d * unit_m).astype(np.float32)
+        intensity = refl.reshape(-1).take(flat)
         # unit direction of every firing (P, G, C) from sin/cos(block azimuth + channel term) by the angle-sum
-        # identity, then scaled by each point's distance
+        # identity (float64), stored as float32 rows (ux, uy, uz, 0) and scaled by each point's distance
         a_rad = np.deg2rad(group_az_deg)
         sa, ca = np.sin(a_rad)[:, :, None], np.cos(a_rad)[:, :, None]
         sin_phi = sa * cos_t
         sin_phi += ca * sin_t
         cos_phi = ca * cos_t
         cos_phi -= sa * sin_t
+        unit = np.empty((P, G, C, 4), np.float32)
         if cfg.axes == "hesai":
-            ux, uy = sin_phi, cos_phi
+            np.multiply(sin_phi, self._cos_el, out=unit[..., 0], casting="same_kind")
+            np.multiply(cos_phi, self._cos_el, out=unit[..., 1], casting="same_kind")
         else:
-            ux, uy = cos_phi, sin_phi
-            np.negative(uy, out=uy)
-        ux *= self._cos_el
-        uy *= self._cos_el
-        xyz = np.empty((flat.shape[0], 4), np.float32)
-        xyz[:, 0] = d * ux.reshape(-1).take(fire)
-        xyz[:, 1] = d * uy.reshape(-1).take(fire)
-        xyz[:, 2] = d * self._sin_el.take(ring)
+            np.multiply(cos_phi, self._cos_el, out=unit[..., 0], casting="same_kind")
+            np.multiply(sin_phi, -self._cos_el, out=unit[..., 1], casting="same_kind")
+        unit[..., 2] = self._sin_el
+        unit[..., 3] = 0.0
+        xyz = unit.reshape(-1, 4).take(fire, axis=0)
+        xyz *= d[:, None]
         xyz[:, 3] = intensity
         # return labels
         labels = _RETURN_TABLE[packets.return_mode][:, :R].copy()  # (P, R)
@@ -689,23 +688,28 @@ class HesaiDecoder:
         if P and (labels == labels[0]).all():  # one return mode in the batch: labels depend on r only
             return_id = labels[0].take(r)
         else:
-            return_id = labels.reshape(-1)[(packet_idx.astype(np.int64) << lg_r) | r]
+            return_id = labels.reshape(-1).take((packet_idx.astype(np.int64) << lg_r) | r)
         return_index = r.astype(np.uint8)
-        if identical is not None:
-            only = (r == 1) & identical.reshape(-1)[fire]
+        if R == 2:  # second echoes identical to their first one are the only echo
+            second = np.flatnonzero(return_index)
+            partner = flat.take(second) + (-1 if channel_order else -C)
+            this = flat.take(second)
+            dist_f, refl_f = dist.reshape(-1), refl.reshape(-1)
+            same = (dist_f.take(partner) == dist_f.take(this)) & (refl_f.take(partner) == refl_f.take(this))
+            only = second[same]
             return_id[only] = ReturnKind.IDENTICAL
             return_index[only] = 0
         # per-point time: packet time + block and channel offsets (per firing-sequence combination)
         time_t = self._time_template(G, R)
         slot = flat & (S - 1)
         if time_t.shape[0] == 1:
-            offsets = time_t[0][slot]
+            offsets = time_t[0].take(slot)
         else:
-            combo = np.zeros(P, np.int64)
-            for k in range(G):
+            combo = loop[:, 0].copy()
+            for k in range(1, G):
                 combo += loop[:, k] * spec.n_loops**k
-            offsets = time_t.reshape(-1)[(combo[packet_idx] << lg_s) | slot]
-        time_ns = packets.stamp_ns[packet_idx] + offsets
+            offsets = time_t.reshape(-1).take((combo.take(packet_idx) << lg_s) | slot)
+        time_ns = packets.stamp_ns.take(packet_idx) + offsets
         return DecodedBatch(
             packets=packets,
             firing_azimuth_deg=firing_az,
