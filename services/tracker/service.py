@@ -239,8 +239,9 @@ class TrackerService:
         proc50, proc99 = _percentiles_ms(self._processing_s)
         e2e50, e2e99 = _percentiles_ms(self._e2e_s)
         step50, step99 = _percentiles_ms(self._step_s)
-        rate_in = sum(1 for t in self._in_times if now - t < 5.0) / 5.0
-        rate_out = sum(1 for t in self._out_times if now - t < 5.0) / 5.0
+        span_s = max(1e-3, min(5.0, (now_ns - self._started_ns) / 1e9))
+        rate_in = sum(1 for t in self._in_times if now - t < span_s) / span_s
+        rate_out = sum(1 for t in self._out_times if now - t < span_s) / span_s
         down = [k for k, v in sensors.items() if v.status != HealthStatus.OK]
         status = HealthStatus.OK if not down else HealthStatus.DEGRADED
         self.drops["queue"] = self._sub.dropped if hasattr(self, "_sub") else 0

@@ -1,0 +1,252 @@
+"""The dashboard over a running pipeline (real router, tracker service, counting): API, event stream, and the page
+in a real headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from services.counting.api import HistoryApi
+from services.counting.service import CountingService, CountingServiceConfig
+from services.dashboard.app import BackgroundServer, DashboardConfig, create_app
+from services.dashboard.hub import DashboardHub
+from services.tracker.service import TrackerService, TrackerServiceConfig
+from services.tracker.synthetic import Scene, SimSensor, crowd
+from shared import keys
+from shared.codec import encode
+from shared.config import MetricsConfig, SiteConfig
+from shared.transport import open_transport
+from tests.conftest import REPO_ROOT, client_config
+
+pytestmark = pytest.mark.integration
+
+TOKEN = "t0ken"
+SITE = SiteConfig.model_validate(
+    {
+        "site": "hq",
+        "sensors": [
+            {
+                "id": "north",
+                "model": "qt128",
+                "source": {"kind": "udp", "port": 2368},
+                "pose": {"position_m": [4.0, 8.0, 3.0], "rotation_deg": [0.0, 0.0, -90.0]},
+            },
+            {
+                "id": "south",
+                "model": "qt128",
+                "source": {"kind": "udp", "port": 2369},
+                "pose": {"position_m": [4.0, 0.0, 3.0], "rotation_deg": [0.0, 0.0, 90.0]},
+            },
+        ],
+        "zones": [{"id": "lobby", "polygon": [[0.0, 0.0], [8.0, 0.0], [8.0, 8.0], [0.0, 8.0]], "limit": 3}],
+        "lines": [{"id": "door", "a": [4.0, 0.5], "b": [4.0, 7.5]}],
+    }
+)
+ANNEX = SiteConfig.model_validate({"site": "annex"})
+
+
+@dataclass
+class Pipeline:
+    url: str
+    hub: DashboardHub
+
+
+def _tracker_loop(svc: TrackerService, stop: threading.Event) -> None:
+    svc.run(stop)
+
+
+@pytest.fixture
+def pipeline(router: str, tmp_path: Path) -> Iterator[Pipeline]:
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    with (
+        open_transport(client_config(router)) as t_track,
+        open_transport(client_config(router)) as t_count,
+        open_transport(client_config(router)) as t_dash,
+        open_transport(client_config(router)) as t_pub,
+    ):
+        tracker = TrackerService(
+            TrackerServiceConfig(checkpoint_path=None, metrics=MetricsConfig(enabled=False)), SITE, t_track
+        )
+        counting = CountingService(
+            CountingServiceConfig(
+                state_path=tmp_path / "c.json",
+                history_path=tmp_path / "h.sqlite",
+                metrics=MetricsConfig(enabled=False),
+                occupancy_period_s=0.5,
+            ),
+            [SITE],
+            t_count,
+        )
+        api = HistoryApi(counting.history, counting.counts)
+        hub = DashboardHub(t_dash, [SITE, ANNEX], trail_s=5.0)
+        server = BackgroundServer(create_app(hub, DashboardConfig(token=TOKEN, history_url=api.url)))
+        scene = Scene(
+            "hq",
+            crowd(6, (0.5, 0.5, 7.5, 7.5), seed=2, speed_mps=1.0),
+            [SimSensor("north", (4.0, 8.0), 7.0), SimSensor("south", (4.0, 0.0), 7.0)],
+            seed=1,
+        )
+
+        def publish() -> None:
+            pubs = {s.id: t_pub.publisher(keys.detections_key("hq", s.id)) for s in scene.sensors}
+            period_ns = 100_000_000
+            epoch = (time.time_ns() // period_ns + 1) * period_ns
+            k = 0
+            while not stop.is_set():
+                target = epoch + k * period_ns + 50_000_000
+                delay = (target - time.time_ns()) / 1e9
+                if delay > 0:
+                    stop.wait(delay)
+                for msg in scene.frames(k * 0.1, epoch, time.time_ns()):
+                    pubs[msg.sensor].put(encode(msg))
+                k += 1
+
+        threads = [
+            threading.Thread(target=_tracker_loop, args=(tracker, stop), daemon=True),
+            threading.Thread(target=counting.run, args=(stop,), daemon=True),
+            threading.Thread(target=publish, daemon=True),
+        ]
+        for th in threads:
+            th.start()
+        try:
+            yield Pipeline(server.url, hub)
+        finally:
+            stop.set()
+            for th in threads:
+                th.join(5)
+            server.close()
+            hub.close()
+            api.close()
+            counting.close()
+            tracker.close()
+
+
+def _get(url: str, token: str | None = TOKEN) -> tuple[int, bytes]:
+    req = urllib.request.Request(url)
+    if token:
+        req.add_header("Authorization", f"Bearer {token}")
+    try:
+        with urllib.request.urlopen(req, timeout=5) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read()
+
+
+def _wait(cond, timeout_s: float = 10.0) -> bool:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.1)
+    return bool(cond())
+
+
+def test_dashboard_api_and_stream(pipeline: Pipeline) -> None:
+    url = pipeline.url
+    assert _get(f"{url}/", token=None)[0] == 401
+    assert _get(f"{url}/api/state?site=hq", token="wrong")[0] == 401
+    assert _get(f"{url}/healthz", token=None) == (200, b"ok")
+    status, body = _get(f"{url}/")
+    assert status == 200 and b'<canvas id="view"' in body
+    assert json.loads(_get(f"{url}/api/sites")[1])["sites"] == ["annex", "hq"]
+
+    def tracked() -> bool:
+        st = json.loads(_get(f"{url}/api/state?site=hq")[1])
+        return st["totals"]["active"] >= 4 and any(len(tr) > 3 for tr in st["trails"].values())
+
+    assert _wait(tracked), json.loads(_get(f"{url}/api/state?site=hq")[1])
+    state = json.loads(_get(f"{url}/api/state?site=hq")[1])
+    assert {z["id"] for z in state["zones"]} == {"lobby"} and state["lines"][0]["a"] == [4.0, 0.5]
+    assert _get(f"{url}/api/state?site=nowhere")[0] == 404
+
+    def services_up() -> bool:
+        rows = json.loads(_get(f"{url}/api/services")[1])["services"]
+        return {"tracker", "counting"} <= {r["service"] for r in rows if r["up"] and r.get("status")}
+
+    assert _wait(services_up)
+    # The event stream pushes the state repeatedly; the token may come as a query parameter.
+    with urllib.request.urlopen(f"{url}/events?site=hq&token={TOKEN}", timeout=5) as resp:
+        assert resp.headers["Content-Type"].startswith("text/event-stream")
+        seqs = []
+        while len(seqs) < 5:
+            line = resp.readline().decode().strip()
+            if line.startswith("data: "):
+                seqs.append(json.loads(line[6:])["seq"])
+        assert seqs[-1] > seqs[0]
+    hist = json.loads(_get(f"{url}/api/history?site=hq")[1])
+    assert hist["available"] is True and isinstance(hist["series"], list)
+
+
+def _chromium() -> str:
+    path = os.environ.get("SPBTRACK_CHROMIUM", "/usr/bin/chromium")
+    if not Path(path).exists() and shutil.which("chromium") is None:
+        pytest.skip(
+            f"chromium not found at {path}: install it with 'apt-get install -y chromium chromium-driver' "
+            "(or set SPBTRACK_CHROMIUM); the browser test runs in CI"
+        )
+    return path if Path(path).exists() else str(shutil.which("chromium"))
+
+
+@pytest.mark.browser
+def test_dashboard_in_headless_chromium(pipeline: Pipeline, tmp_path: Path) -> None:
+    chromium = _chromium()
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
+    out_dir = REPO_ROOT / "test-output"
+    out_dir.mkdir(exist_ok=True)
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
+    with sync_api.sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            str(tmp_path / "chromium-profile"),
+            executable_path=chromium,
+            headless=True,
+            args=[
+                "--headless",
+                "--no-sandbox",
+                "--disable-gpu",
+                "--disable-background-networking",
+                "--disable-component-update",
+                "--disable-sync",
+            ],
+            viewport={"width": 1400, "height": 900},
+        )
+        try:
+            page = ctx.new_page()
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{pipeline.url}/?token={TOKEN}&site=hq")
+            page.wait_for_function("document.getElementById('status').textContent === 'connected'", timeout=15000)
+            page.wait_for_function("Number(document.getElementById('track-count').textContent) >= 4", timeout=20000)
+            first = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
+            page.wait_for_function(
+                f"Number(document.getElementById('view').dataset.frames) > {first[0] + 5}", timeout=10000
+            )
+            later = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
+            assert later[1] != first[1], "the view did not move on to newer track frames"
+            # Pixels were drawn: some of the canvas is track-coloured.
+            coloured = page.evaluate(
+                """() => { const c = document.getElementById('view'); const g = c.getContext('2d');
+                   const d = g.getImageData(0, 0, c.width, c.height).data; let n = 0;
+                   for (let i = 0; i < d.length; i += 4) if (d[i] === 0x4f && d[i+1] === 0xc3 && d[i+2] === 0xf7) n++;
+                   return n; }"""
+            )
+            assert coloured > 20
+            page.wait_for_function("document.getElementById('health').textContent.includes('tracker')", timeout=10000)
+            options = page.eval_on_selector_all("#site option", "os => os.map(o => o.value)")
+            assert options == ["annex", "hq"]
+            page.wait_for_timeout(500)
+            page.screenshot(path=str(out_dir / "dashboard.png"))
+            assert not errors, errors
+        finally:
+            ctx.close()
+    assert (out_dir / "dashboard.png").stat().st_size > 10_000
