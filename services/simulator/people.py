@@ -14,6 +14,7 @@ arms swing about the hip and shoulder with a phase driven by the distance walked
 
 from __future__ import annotations
 
+import bisect
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,11 @@ _IGNORE_AFTER_YIELD_S = 2.0
 _CLEARANCE_CELL_M = 0.1
 _TRAIL_M = 3.0
 _MEMBER_MAX_SPEED_MPS = 1.9
+_MIN_GAP_M = 0.6
+_MIN_GAP_GROUP_M = 0.55
+_MAX_PUSH_M = 0.04
+_MIN_WALL_GAP_M = 0.2
+_SEPARATION_ITERATIONS = 2
 BODY_PRIMITIVES = 6
 
 
@@ -410,9 +416,14 @@ class _Clearance:
         self.dist = ndimage.distance_transform_edt(free) * _CLEARANCE_CELL_M
 
     def at(self, xy: FloatArray) -> float:
-        idx = np.rint((xy - self.lo) / _CLEARANCE_CELL_M).astype(int)
+        """Clearance at one point, metres."""
+        return float(self.many(np.asarray(xy)[None])[0])
+
+    def many(self, xy: FloatArray) -> FloatArray:
+        """Clearance at (N, 2) points, metres."""
+        idx = np.rint((np.asarray(xy) - self.lo) / _CLEARANCE_CELL_M).astype(int)
         idx = np.clip(idx, 0, np.asarray(self.dist.shape) - 1)
-        return float(self.dist[idx[0], idx[1]])
+        return np.asarray(self.dist[idx[:, 0], idx[:, 1]])
 
 
 @dataclass
@@ -424,6 +435,7 @@ class _Unit:
     node: str
     path: FloatArray = field(default_factory=lambda: np.zeros((1, 2)))
     cum: FloatArray = field(default_factory=lambda: np.zeros(1))
+    cum_list: list[float] = field(default_factory=lambda: [0.0])
     s_m: float = 0.0
     v_mps: float = 0.0
     mode: str = "stand"  # stand | walk | gone
@@ -436,14 +448,16 @@ class _Unit:
     entry_portal: str = ""
 
     def point_at(self, s_m: float) -> FloatArray:
-        s = float(np.clip(s_m, 0.0, self.cum[-1]))
-        k = int(np.searchsorted(self.cum, s, side="right") - 1)
-        k = min(k, len(self.path) - 2) if len(self.path) > 1 else 0
-        if len(self.path) == 1:
+        """The point at arc length ``s_m`` along the path (clamped to its ends)."""
+        cum = self.cum_list
+        if len(cum) == 1:
             return np.asarray(self.path[0])
-        seg = self.cum[k + 1] - self.cum[k]
-        w = 0.0 if seg <= 0 else (s - self.cum[k]) / seg
-        return np.asarray(self.path[k] + w * (self.path[k + 1] - self.path[k]))
+        s = min(max(s_m, 0.0), cum[-1])
+        k = min(bisect.bisect_right(cum, s) - 1, len(cum) - 2)
+        seg = cum[k + 1] - cum[k]
+        w = 0.0 if seg <= 0 else (s - cum[k]) / seg
+        p0 = self.path[k]
+        return np.asarray(p0 + w * (self.path[k + 1] - p0))
 
     def set_path(self, path: FloatArray, keep_trail: bool = True) -> None:
         """Follow ``path`` from its start; the last few metres already walked stay behind it as a trail."""
@@ -459,6 +473,7 @@ class _Unit:
         self.path = full
         seg = np.linalg.norm(np.diff(full, axis=0), axis=1) if len(full) > 1 else np.zeros(0)
         self.cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.cum_list = [float(c) for c in self.cum]
         trail_len = float(np.sum(np.linalg.norm(np.diff(trail, axis=0), axis=1))) if len(trail) > 1 else 0.0
         self.s_m = trail_len
 
@@ -604,7 +619,7 @@ class WalkerSimulation:
         positions: dict[int, FloatArray] = {}
         for _ in range(n_steps):
             self._step_units(dt, positions)
-            positions = self._member_positions(dt)
+            positions = self._limit_speed(self._separate(self._member_positions(dt)), positions, dt)
             rec: dict[int, tuple[float, float, float, float, float, bool]] = {}
             for pid, xy in positions.items():
                 unit = self.units[self.person_unit[pid]]
@@ -620,7 +635,7 @@ class WalkerSimulation:
                 phase[pid] = phase.get(pid, float(self.rng.uniform(0, 2 * np.pi))) + (
                     2.0 * np.pi * step / self.bodies[pid].stride_m
                 )
-                target_swing = float(np.clip((step / dt) / 1.3, 0.0, 1.0))
+                target_swing = min(max((step / dt) / 1.3, 0.0), 1.0)
                 swing[pid] = swing.get(pid, target_swing) + min(1.0, dt / 0.3) * (
                     target_swing - swing.get(pid, target_swing)
                 )
@@ -642,7 +657,7 @@ class WalkerSimulation:
             centre = unit.point_at(unit.s_m)
             right = np.array([unit.heading[1], -unit.heading[0]])
             extent = float(np.max(np.abs(unit.lateral_m))) + 0.3
-            f = float(np.clip((self.clearance.at(centre) - 0.3) / extent, 0.0, 1.0))
+            f = min(max((self.clearance.at(centre) - 0.3) / extent, 0.0), 1.0)
             cap = _MEMBER_MAX_SPEED_MPS * dt
             for k, pid in enumerate(unit.members):
                 lag = unit.lag_rank[k] * FILE_SPACING_M * (1.0 - f)
@@ -656,6 +671,55 @@ class WalkerSimulation:
                 unit.actual[pid] = want
                 out[pid] = want
         return out
+
+    def _separate(self, positions: dict[int, FloatArray]) -> dict[int, FloatArray]:
+        """Push apart people closer than their personal space (a few cm per step, never into obstacles)."""
+        if len(positions) < 2:
+            return positions
+        pids = list(positions)
+        xy = np.array([positions[p] for p in pids])
+        units = np.array([self.person_unit[p] for p in pids])
+        min_d = np.where(units[:, None] == units[None, :], _MIN_GAP_GROUP_M, _MIN_GAP_M)
+        for _ in range(_SEPARATION_ITERATIONS):
+            rel = xy[:, None, :] - xy[None, :, :]
+            dist = np.linalg.norm(rel, axis=2)
+            np.fill_diagonal(dist, np.inf)
+            overlap = np.clip(min_d - dist, 0.0, None)
+            if not overlap.any():
+                break
+            # Coincident people are split along x (any fixed direction keeps the run deterministic).
+            unit_rel = np.where(dist[..., None] > 1e-9, rel / np.maximum(dist, 1e-9)[..., None], [1.0, 0.0])
+            push = (0.5 * overlap[..., None] * unit_rel).sum(axis=1)
+            norm = np.linalg.norm(push, axis=1, keepdims=True)
+            push *= np.minimum(1.0, _MAX_PUSH_M / np.maximum(norm, 1e-12))
+            moved = xy + push
+            ok = self.clearance.many(moved) >= _MIN_WALL_GAP_M
+            xy = np.where(ok[:, None], moved, xy)
+        out = {p: xy[i] for i, p in enumerate(pids)}
+        for p, q in out.items():
+            unit = self.units[self.person_unit[p]]
+            if p in unit.actual:
+                unit.actual[p] = q
+        return out
+
+    def _limit_speed(
+        self, positions: dict[int, FloatArray], previous: dict[int, FloatArray], dt: float
+    ) -> dict[int, FloatArray]:
+        """Cap every person's step at the walking speed limit (after the separation pushes)."""
+        cap = _MEMBER_MAX_SPEED_MPS * dt
+        for p, q in positions.items():
+            prev = previous.get(p)
+            if prev is None:
+                continue
+            step = q - prev
+            dist = float(np.linalg.norm(step))
+            if dist > cap:
+                q = prev + step * (cap / dist)
+                positions[p] = q
+                unit = self.units[self.person_unit[p]]
+                if p in unit.actual:
+                    unit.actual[p] = q
+        return positions
 
     def _blockers(self, uid: int, positions: dict[int, FloatArray]) -> set[int]:
         """Units with a member just ahead of unit ``uid`` (within 1 m, inside its walking width)."""
@@ -714,7 +778,7 @@ class WalkerSimulation:
                     unit.yield_s = 0.0
             else:
                 unit.yield_s = 0.0
-            dv = np.clip(v_target - unit.v_mps, -2.0 * _ACCEL_MPS2 * dt, _ACCEL_MPS2 * dt)
+            dv = min(max(v_target - unit.v_mps, -2.0 * _ACCEL_MPS2 * dt), _ACCEL_MPS2 * dt)
             unit.v_mps = float(max(0.0, unit.v_mps + dv))
             unit.s_m = min(float(unit.cum[-1]), unit.s_m + unit.v_mps * dt)
             ahead = unit.point_at(unit.s_m + 0.8) - unit.point_at(unit.s_m)
