@@ -9,6 +9,7 @@ All functions work element-wise on (K, 7) pairs of boxes, so the tracker evaluat
 * ``mciou_ciou``: the CIoU-consistent reading: ``v' = (4 / pi^2) (arctan(h_s / A_s) - arctan(h_t / A_t))^2``,
   ``alpha' = v' / ((1 - GIoU) + v')``, ``MCIoU' = GIoU - alpha' v'`` (a shape penalty, never a bonus).
 * ``iou``: plain 3D IoU.
+* ``centre_distance``: ``1 - d / 2 m`` from the BEV centre distance (a non-overlap baseline).
 
 ``A`` is the footprint area ``l * w`` and ``h`` the height. Feature similarity is ``FS = exp(cos(f_s, f_t))``.
 """
@@ -55,11 +56,17 @@ def mciou_ciou(a: FloatArray, b: FloatArray) -> FloatArray:
     return g - alpha * v
 
 
+def centre_distance_affinity(a: FloatArray, b: FloatArray) -> FloatArray:
+    """``1 - d / 2 m`` with d the BEV centre distance: 1 at the same place, 0 at 2 m (a baseline)."""
+    return 1.0 - np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) / 2.0
+
+
 AFFINITIES: dict[str, Callable[[FloatArray, FloatArray], FloatArray]] = {
     "giou": giou_affinity,
     "iou": iou_affinity,
     "mciou_printed": mciou_printed,
     "mciou_ciou": mciou_ciou,
+    "centre_distance": centre_distance_affinity,
 }
 
 

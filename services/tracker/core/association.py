@@ -34,10 +34,13 @@ def gated_pairs(track_xy: FloatArray, det_xy: FloatArray, gate_m: FloatArray) ->
 def assign(
     n_rows: int, n_cols: int, rows: IntArray, cols: IntArray, affinity: FloatArray, min_affinity: float
 ) -> tuple[IntArray, IntArray]:
-    """Maximum-affinity one-to-one assignment over sparse candidate pairs.
+    """Maximum-weight one-to-one assignment over sparse candidate pairs.
 
-    Only the given pairs with ``affinity >= min_affinity`` are allowed; the Hungarian algorithm runs on the
-    rows and columns that have at least one allowed pair, so the cost follows the real candidates.
+    Only the given pairs with ``affinity >= min_affinity`` are allowed; a match gains
+    ``affinity - min_affinity`` and leaving a track or detection unmatched costs nothing, so the result maximises
+    the total gain (not the number of matches: forcing cardinality makes chains of shifted IDs when one extra
+    detection appears in a crowd). The Hungarian algorithm runs on the rows and columns that have at least one
+    allowed pair, so the cost follows the real candidates.
 
     Returns:
         ``(matched_rows, matched_cols)``, equal-length index arrays.
@@ -49,10 +52,11 @@ def assign(
         return e, e.copy()
     ur, rinv = np.unique(rows, return_inverse=True)
     uc, cinv = np.unique(cols, return_inverse=True)
-    big = 1e6
-    cost = np.full((ur.size, uc.size), big)
-    # Duplicate pairs keep their best affinity.
-    np.minimum.at(cost, (rinv, cinv), -affinity)
+    cost = np.zeros((ur.size, uc.size))
+    allowed = np.zeros((ur.size, uc.size), dtype=bool)
+    # Duplicate pairs keep their best affinity; the small epsilon keeps a pair at the threshold preferable to none.
+    np.minimum.at(cost, (rinv, cinv), -(affinity - min_affinity) - 1e-9)
+    allowed[rinv, cinv] = True
     r, c = linear_sum_assignment(cost)
-    ok = cost[r, c] < big / 2
+    ok = allowed[r, c]
     return ur[r[ok]].astype(np.int64), uc[c[ok]].astype(np.int64)

@@ -69,7 +69,7 @@ class FilterConfig(BaseModel):
     )
 
 
-AffinityName = Literal["giou", "mciou_printed", "mciou_ciou", "iou"]
+AffinityName = Literal["giou", "mciou_printed", "mciou_ciou", "iou", "centre_distance"]
 
 
 class AssociationConfig(BaseModel):
@@ -80,7 +80,8 @@ class AssociationConfig(BaseModel):
     metric: AffinityName = Field(
         "mciou_ciou",
         description="Stage-1 geometric affinity: 'giou' (3D GIoU), 'mciou_printed' (MCIoU as printed: GIoU + "
-        "alpha with unsquared v), 'mciou_ciou' (CIoU-consistent: GIoU - alpha' v^2) or 'iou' (3D IoU).",
+        "alpha with unsquared v), 'mciou_ciou' (CIoU-consistent: GIoU - alpha' v^2), 'iou' (3D IoU) or "
+        "'centre_distance' (1 - d / 2 m).",
     )
     omega_affinity: float = Field(
         0.8,
@@ -105,6 +106,12 @@ class AssociationConfig(BaseModel):
     )
     gate_growth_mps: float = Field(
         1.5, ge=0, description="Stage-1 gate growth per second since the track's last update, m/s."
+    )
+    priority_min_hits: int = Field(
+        1,
+        ge=1,
+        description="Stage 1 in two rounds: tracks with at least this many hits are assigned first, younger "
+        "tracks get the remaining detections (1 = one joint assignment).",
     )
     stage2_enabled: bool = Field(True, description="Run stage 2 (re-identification against the memory).")
     stage2_geometric_fallback: bool = Field(
@@ -168,6 +175,19 @@ class LifeCycleConfig(BaseModel):
         ge=0,
         description="An unmatched track stays 'active' (published) for this long after its update, s.",
     )
+    score_hits_scale: float = Field(
+        0.0,
+        ge=0,
+        description="Published score = smoothed score * (1 - exp(-hits / score_hits_scale)): short tracks are "
+        "less certain than long ones (0 disables).",
+    )
+    coast_overlap_iou: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description="A coasting track whose box overlaps a track updated in this step by more than this BEV IoU "
+        "is not published as active (it duplicates a visible person); 1 disables.",
+    )
     min_hits_active: int = Field(1, ge=1, description="Matched detections needed before a track can be active.")
     memory_enabled: bool = Field(True, description="Park tracks leaving the live pool in memory for stage 2.")
     memory_max_s: float = Field(3.0, ge=0, description="Longest time a track stays in memory, seconds.")
@@ -187,10 +207,11 @@ class TrackerConfig(BaseModel):
     nms_iou_threshold: float | None = Field(
         None, ge=0, le=1, description="BEV NMS of incoming detections at this IoU (None: no NMS), 0..1."
     )
-    publish_box: Literal["filtered", "detection"] = Field(
+    publish_box: Literal["filtered", "detection", "detection_position"] = Field(
         "detection",
-        description="Box published for a track updated in this step: the filter posterior ('filtered') or the "
-        "matched detection's box ('detection'); tracks not updated always publish the prediction.",
+        description="Box published for a track updated in this step: the filter posterior ('filtered'), the "
+        "matched detection's box ('detection'), or the detection's x, y with the filtered z, size and heading "
+        "('detection_position'); tracks not updated always publish the prediction.",
     )
     ego_xy_m: tuple[float, float] = Field(
         (0.0, 0.0), description="Default ego / sensor position for CDD when a step passes none, metres."

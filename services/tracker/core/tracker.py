@@ -26,7 +26,7 @@ from services.tracker.core.filters import (
     states_to_boxes,
     wrap_pi,
 )
-from shared.boxes import nms_bev
+from shared.boxes import bev_iou, nms_bev
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -313,7 +313,20 @@ class Tracker:
         if f is not None and pool.feature is not None:
             fs = feature_similarity(pool.feature[live[ti]], f[di])
             aff = ac.omega_affinity * aff + (1 - ac.omega_affinity) * fs
-        rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity)
+        if ac.priority_min_hits > 1:
+            # Established tracks choose first; younger tracks (often duplicates) take what is left.
+            senior = pool.hits[live] >= ac.priority_min_hits
+            first = senior[ti]
+            rows, cols = assign(live.size, b.shape[0], ti[first], di[first], aff[first], ac.stage1_min_affinity)
+            taken_r = np.zeros(live.size, dtype=bool)
+            taken_c = np.zeros(b.shape[0], dtype=bool)
+            taken_r[rows] = True
+            taken_c[cols] = True
+            rest = ~first & ~taken_r[ti] & ~taken_c[di]
+            r2, c2 = assign(live.size, b.shape[0], ti[rest], di[rest], aff[rest], ac.stage1_min_affinity)
+            rows, cols = np.concatenate([rows, r2]), np.concatenate([cols, c2])
+        else:
+            rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity)
         track_det[live[rows]] = cols
         det_used[cols] = True
 
@@ -478,6 +491,18 @@ class Tracker:
             & (pool.hits >= life.min_hits_active)
             & (since <= life.active_coast_s + 1e-9)
         )
+        coasting = active & (since > 1e-9)
+        thr = life.coast_overlap_iou
+        if thr < 1.0 and np.any(coasting):
+            updated = ~pool.in_memory & (since <= 1e-9)
+            ci, ui = np.nonzero(coasting)[0], np.nonzero(updated)[0]
+            if ui.size:
+                boxes = states_to_boxes(pool.fs.x)
+                ti, di, _ = gated_pairs(boxes[ci, :2], boxes[ui, :2], np.full(ci.size, 2.0))
+                if ti.size:
+                    ov = bev_iou(boxes[ci[ti]], boxes[ui[di]])
+                    hidden = np.unique(ci[ti[ov > thr]])
+                    active[hidden] = False
         lost = pool.in_memory | (~active & pool.ever_active & (since > 1e-9))
         out: list[TrackStateName] = []
         for a, lo in zip(active.tolist(), lost.tolist(), strict=True):
@@ -488,12 +513,16 @@ class Tracker:
         pool = self._pool
         states = self._states(stamp_ns)
         boxes = states_to_boxes(pool.fs.x)
+        upd = pool.det >= 0
         if self.config.publish_box == "detection":
-            upd = pool.det >= 0
             boxes[upd] = self._input_boxes[pool.det[upd]]
             boxes[upd, 6] = wrap_pi(boxes[upd, 6])
+        elif self.config.publish_box == "detection_position":
+            boxes[upd, :2] = self._input_boxes[pool.det[upd], :2]
         since = self._since_update_s(stamp_ns)
         age = (stamp_ns - pool.born_ns) * 1e-9
+        k = self.config.life.score_hits_scale
+        hit_factor = 1.0 - np.exp(-pool.hits / k) if k > 0 else np.ones(len(pool))
         outs: list[TrackOutput] = []
         for i in np.nonzero(~pool.in_memory)[0].tolist():
             x = pool.fs.x[i]
@@ -505,7 +534,7 @@ class Tracker:
                     box=tuple(float(v) for v in boxes[i]),  # type: ignore[arg-type]
                     velocity_mps=(float(x[IVX]), float(x[IVY])),
                     acceleration_mps2=(float(x[IAX]), float(x[IAY])),
-                    score=float(np.clip(pool.score[i], 0.0, 1.0)),
+                    score=float(np.clip(pool.score[i] * hit_factor[i], 0.0, 1.0)),
                     age_s=float(age[i]),
                     hits=int(pool.hits[i]),
                     since_update_s=float(since[i]),
