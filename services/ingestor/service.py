@@ -144,7 +144,10 @@ class IngestService:
             transport, site.site, "ingestor", cfg.instance, cfg.metrics, collect_health=self._health
         )
         self.states: dict[str, _SensorState] = {}
+        self._udp_groups = udp_groups(chosen)
         for sensor in chosen:
+            if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
+                raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
             st = _SensorState(sensor)
             st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
             if sensor.model != "kitti":
@@ -154,6 +157,7 @@ class IngestService:
         self._threads: list[threading.Thread] = []
         self._health_at = time.monotonic()
         self._closing = False
+        self.udp_unknown_source = 0
 
     # ------------------------------------------------------------------ metrics
     def _setup_metrics(self) -> None:
@@ -282,34 +286,55 @@ class IngestService:
         return out
 
     # ------------------------------------------------------------------ sources
-    def _run_udp(self, st: _SensorState, src: UdpSource, stop: threading.Event) -> None:
-        assert st.ingestor is not None
-        with UdpReceiver(src.bind_host, src.port, src.source_ip, src.receive_buffer_bytes) as rx:
-            log.info("sensor %s: UDP %s:%d (buffer %d B)", st.sensor.id, src.bind_host, rx.port, rx.buffer_bytes)
+    def _run_udp(self, group: list[_SensorState], stop: threading.Event) -> None:
+        """Receive one UDP port; several sensors may share it, told apart by their source addresses."""
+        srcs = [st.sensor.source for st in group]
+        assert all(isinstance(s, UdpSource) for s in srcs)
+        first: UdpSource = srcs[0]  # type: ignore[assignment]
+        shared = len(group) > 1
+        by_source = {st.sensor.source.source_ip: st for st in group}  # type: ignore[union-attr]
+        buffer = max(s.receive_buffer_bytes for s in srcs)  # type: ignore[union-attr]
+        only_ip = None if shared else first.source_ip
+        with UdpReceiver(first.bind_host, first.port, only_ip, buffer) as rx:
+            ids = ", ".join(st.sensor.id for st in group)
+            log.info("sensors %s: UDP %s:%d (buffer %d B)", ids, first.bind_host, rx.port, rx.buffer_bytes)
+            next_sync = time.monotonic() + 0.5
             while not stop.is_set():
-                frames: list[IngestFrame] = []
+                frames: dict[str, list[IngestFrame]] = {st.sensor.id: [] for st in group}
                 for d in rx.receive(0.05):
-                    frames += self._timed_feed(st, d.payload, d.recv_ns)
-                frames += st.ingestor.poll()
-                if frames or rx.filtered:
-                    self._emit(st, frames)
+                    st = by_source.get(d.source) if shared else group[0]
+                    if st is None:
+                        self.udp_unknown_source += 1
+                        self.ctx.errors.labels("udp_unknown_source").inc()
+                        continue
+                    frames[st.sensor.id] += self._timed_feed(st, d.payload, d.recv_ns)
+                now = time.monotonic()
+                for st in group:
+                    assert st.ingestor is not None
+                    out = frames[st.sensor.id] + st.ingestor.poll()
+                    if out or now >= next_sync:
+                        self._emit(st, out)
+                if now >= next_sync:
+                    next_sync = now + 0.5
 
     def _run_pcap(self, st: _SensorState, src: PcapSource, stop: threading.Event) -> None:
         assert st.ingestor is not None
         log.info("sensor %s: replaying %s at speed %s%s", st.sensor.id, src.path, src.speed, " (loop)" * src.loop)
         current = 0
-        last_poll = time.monotonic()
+        last_poll = next_sync = time.monotonic()
         for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop):
             frames: list[IngestFrame] = []
             if d.loop != current:
                 frames += st.ingestor.restart()
                 current = d.loop
             frames += self._timed_feed(st, d.payload, d.recv_ns)
-            if time.monotonic() - last_poll > 0.01:
+            now = time.monotonic()
+            if now - last_poll > 0.01:
                 frames += st.ingestor.poll(d.recv_ns)
-                last_poll = time.monotonic()
-            if frames:
+                last_poll = now
+            if frames or now >= next_sync:
                 self._emit(st, frames)
+                next_sync = now + 0.5
         if not stop.is_set():
             self._emit(st, st.ingestor.flush())
             log.info("sensor %s: end of %s", st.sensor.id, src.path)
@@ -321,23 +346,26 @@ class IngestService:
             st.last_input_ns = kf.stamp_ns
             self._publish_kitti(st, kf)
 
-    def _run_sensor(self, st: _SensorState) -> None:
+    def _run_sensors(self, group: list[_SensorState]) -> None:
+        """Thread body: one UDP port (one or more sensors) or one replayed sensor."""
         stop = self.ctx.stop
-        src = st.sensor.source
+        src = group[0].sensor.source
         try:
             if isinstance(src, UdpSource):
-                self._run_udp(st, src, stop)
+                self._run_udp(group, stop)
             elif isinstance(src, PcapSource):
-                self._run_pcap(st, src, stop)
+                self._run_pcap(group[0], src, stop)
             else:
-                self._run_kitti(st, src, stop)
-        except Exception as exc:  # a broken source ends this sensor only, and shows in health
-            st.error = f"{type(exc).__name__}: {exc}"
+                self._run_kitti(group[0], src, stop)
+        except Exception as exc:  # a broken source ends its sensors only, and shows in health
+            for st in group:
+                st.error = f"{type(exc).__name__}: {exc}"
             self.ctx.errors.labels("source").inc()
-            log.exception("sensor %s stopped", st.sensor.id)
+            log.exception("sensors %s stopped", ", ".join(st.sensor.id for st in group))
         finally:
-            st.ended = True
-            self._sync_metrics(st)
+            for st in group:
+                st.ended = True
+                self._sync_metrics(st)
 
     # ------------------------------------------------------------------ health
     def _sensor_health(self, st: _SensorState, now_ns: int) -> SensorHealth:
@@ -405,9 +433,13 @@ class IngestService:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
-        """Start one thread per sensor."""
-        for st in self.states.values():
-            t = threading.Thread(target=self._run_sensor, args=(st,), name=f"ingest-{st.sensor.id}", daemon=True)
+        """Start one thread per UDP port and one per replayed sensor."""
+        groups: list[list[_SensorState]] = [[self.states[i] for i in ids] for ids in self._udp_groups]
+        grouped = {i for ids in self._udp_groups for i in ids}
+        groups += [[st] for sid, st in self.states.items() if sid not in grouped]
+        for group in groups:
+            name = "ingest-" + "+".join(st.sensor.id for st in group)
+            t = threading.Thread(target=self._run_sensors, args=(group,), name=name, daemon=True)
             t.start()
             self._threads.append(t)
 
@@ -431,3 +463,23 @@ class IngestService:
         self.join()
         self._closing = True
         self.ctx.close()
+
+
+def udp_groups(sensors: list[SensorConfig]) -> list[list[str]]:
+    """Sensor ids grouped by the UDP (address, port) they receive on.
+
+    Raises:
+        ValueError: sensors share a port without each naming a distinct ``source_ip``.
+    """
+    groups: dict[tuple[str, int], list[SensorConfig]] = {}
+    for s in sensors:
+        if isinstance(s.source, UdpSource):
+            groups.setdefault((s.source.bind_host, s.source.port), []).append(s)
+    for (host, port), members in groups.items():
+        if len(members) > 1:
+            ips = [m.source.source_ip for m in members]  # type: ignore[union-attr]
+            if None in ips or len(set(ips)) != len(ips):
+                raise ValueError(
+                    f"sensors {[m.id for m in members]} share UDP {host}:{port}: each needs its own source_ip"
+                )
+    return [[m.id for m in members] for members in groups.values()]

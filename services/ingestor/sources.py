@@ -33,11 +33,13 @@ class Datagram:
         payload: the UDP payload.
         recv_ns: host time it was handed out, ns since the epoch.
         loop: replay pass (0 for live data and the first pass).
+        source: sender address (live data; empty for replays).
     """
 
     payload: bytes
     recv_ns: int
     loop: int = 0
+    source: str = ""
 
 
 class UdpReceiver:
@@ -90,7 +92,7 @@ class UdpReceiver:
                 self.filtered += 1
                 continue
             self.received += 1
-            out.append(Datagram(data, now))
+            out.append(Datagram(data, now, 0, addr[0]))
         return out
 
     def close(self) -> None:

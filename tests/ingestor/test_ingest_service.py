@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -16,10 +17,16 @@ import yaml
 
 from services.ingestor.pcap import read_udp_payloads
 from services.ingestor.pipeline import Ingestor
-from services.ingestor.service import IngestService, IngestServiceConfig, PipelineOptions, ingestor_config
+from services.ingestor.service import (
+    IngestService,
+    IngestServiceConfig,
+    PipelineOptions,
+    ingestor_config,
+    udp_groups,
+)
 from shared import keys
 from shared.codec import decode
-from shared.config import MetricsConfig, load_site
+from shared.config import MetricsConfig, SensorConfig, SiteConfig, load_site
 from shared.messages import Health, HealthStatus, PointFrame
 from shared.transport import open_transport
 from tests.conftest import client_config
@@ -140,3 +147,77 @@ def test_spbtrack_ingest_command_stops_cleanly_on_sigterm(router: str, tmp_path:
         time.sleep(0.3)
         healths = [decode(s.payload, Health) for s in health_sub.drain()]
         assert healths and healths[-1].status == HealthStatus.DOWN
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_two_live_sensors_share_one_udp_port(router: str) -> None:
+    """Two sensors (a QT128 and an XT32) on one port, told apart by source address; a stranger is counted."""
+    port = _free_udp_port()
+
+    def udp(ip: str) -> dict[str, object]:
+        return {"kind": "udp", "bind_host": "127.0.0.1", "port": port, "source_ip": ip}
+
+    site = SiteConfig.model_validate(
+        {
+            "site": "lab",
+            "sensors": [
+                {"id": "qt", "model": "qt128", "clock": "sensor", "source": udp("127.0.0.1")},
+                {"id": "xt", "model": "xt32", "clock": "sensor", "source": udp("127.0.0.2")},
+            ],
+        }
+    )
+    cfg = IngestServiceConfig(transport=client_config(router), metrics=MetricsConfig(enabled=False))
+    qt, _ = read_udp_payloads(QT128)
+    xt, _ = read_udp_payloads(FIX / "xt32" / "xt32.pcap")
+    with open_transport(client_config(router)) as sub_t, open_transport(cfg.transport) as pub_t:
+        subs = {s: sub_t.subscribe(keys.points_key("lab", s), "fifo", 32) for s in ("qt", "xt")}
+        time.sleep(0.3)
+        service = IngestService(cfg, site, pub_t)
+        service.start()
+        time.sleep(0.2)
+
+        def send(ip: str, payloads: list[bytes]) -> None:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+                tx.bind((ip, 0))
+                for i, p in enumerate(payloads):
+                    tx.sendto(p, ("127.0.0.1", port))
+                    if i % 40 == 39:
+                        time.sleep(0.003)
+
+        senders = [
+            threading.Thread(target=send, args=("127.0.0.1", qt)),
+            threading.Thread(target=send, args=("127.0.0.2", xt)),
+            threading.Thread(target=send, args=("127.0.0.3", qt[:5])),
+        ]
+        for t in senders:
+            t.start()
+        for t in senders:
+            t.join()
+        got: dict[str, list[PointFrame]] = {"qt": [], "xt": []}
+        deadline = time.monotonic() + 10
+        while (len(got["qt"]) < 2 or len(got["xt"]) < 4) and time.monotonic() < deadline:
+            for sid, sub in subs.items():
+                sample = sub.recv(0.05)
+                if sample is not None:
+                    got[sid].append(decode(sample.payload, PointFrame))
+        service.close()
+    assert len(got["qt"]) >= 2 and len(got["xt"]) >= 4  # the rest are held until the next turn or idle flush
+    assert {f.model for f in got["qt"]} == {"qt128"} and {f.model for f in got["xt"]} == {"xt32"}
+    assert service.udp_unknown_source == 5
+    assert service.states["qt"].ingestor is not None and service.states["xt"].ingestor is not None
+    assert service.states["qt"].ingestor.counters.drops == {}
+    assert service.states["xt"].ingestor.counters.drops == {}
+
+
+def test_shared_port_needs_distinct_sources() -> None:
+    sensors = [
+        SensorConfig.model_validate({"id": f"s{i}", "model": "qt128", "source": {"kind": "udp", "port": 2368}})
+        for i in range(2)
+    ]
+    with pytest.raises(ValueError, match="source_ip"):
+        udp_groups(sensors)
