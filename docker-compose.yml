@@ -77,6 +77,8 @@ services:
       - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
       - ./deploy/certs/out/detector-hq.pem:/etc/spbtrack-tls/client.pem:ro
       - ./deploy/certs/out/detector-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+      # Per-sensor background models, shared by the workers: a sensor that moves to another worker keeps its model.
+      - detector-state:/var/lib/spbtrack
 
   tracker:
     <<: *spbtrack
@@ -120,17 +122,21 @@ services:
     <<: *spbtrack
     command: ["spbtrack", "dashboard", "--config", "/etc/spbtrack/dashboard.yaml"]
     environment:
-      SPB_DASHBOARD__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
-      SPB_DASHBOARD__TRANSPORT__SHARED_MEMORY: "false"
-      SPB_DASHBOARD__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
-      SPB_DASHBOARD__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
-      SPB_DASHBOARD__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
-      SPB_DASHBOARD__METRICS__HOST: 0.0.0.0
-      SPB_DASHBOARD__METRICS__PORT: "9105"
-      SPB_DASHBOARD__WEB__HOST: 0.0.0.0
-      SPB_DASHBOARD__WEB__PORT: "8080"
+      SPB_DASH__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_DASH__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_DASH__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_DASH__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_DASH__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_DASH__METRICS__ENABLED: "true"
+      SPB_DASH__METRICS__HOST: 0.0.0.0
+      SPB_DASH__METRICS__PORT: "9105"
+      # The web page, published on the host's loopback only (put a TLS reverse proxy in front to share it).
+      SPB_DASH__HOST: 0.0.0.0
+      SPB_DASH__PORT: "8090"
+      # The counting service's history API on the compose network.
+      SPB_DASH__HISTORY_URL: http://counting:8091
     ports:
-      - "127.0.0.1:8080:8080"
+      - "127.0.0.1:8090:8090"
     volumes:
       - ./deploy/config:/etc/spbtrack:ro
       - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
@@ -151,6 +157,7 @@ services:
       - prometheus-data:/prometheus
 
 volumes:
+  detector-state:
   tracker-state:
   counting-state:
   prometheus-data:

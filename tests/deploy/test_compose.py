@@ -240,6 +240,16 @@ def test_service_connects_to_the_router_over_tls_with_its_own_certificate(
     assert subjects.get(cert_stem) == name, f"{name} mounts the certificate of {subjects.get(cert_stem)!r}"
 
 
+def test_tcp_ports_of_our_services_are_published_on_loopback_only() -> None:
+    """Web pages and APIs reach the host only on 127.0.0.1; only sensor UDP streams arrive on every interface."""
+    for name, svc in spbtrack_services().items():
+        for port in svc.get("ports", []):
+            spec = str(port)
+            if spec.endswith("/udp"):
+                continue
+            assert spec.startswith("127.0.0.1:"), f"{name} publishes {spec} on every interface"
+
+
 def test_router_service_runs_the_production_config_with_its_certificates() -> None:
     router = compose()["services"]["zenoh-router"]
     assert str(router["image"]).startswith("eclipse/zenoh:")
