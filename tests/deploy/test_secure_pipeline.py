@@ -4,7 +4,7 @@ The tracker and counting services run in this process, each on its own session w
 the router built from ``deploy/zenoh/router.json5``. A detector session publishes a person walking out through a
 door; an ingestor session forges detections of a second person walking in. The dashboard's session must see the
 real person's track, the count and events, both services' health and the tracker's snapshot, and nothing of the
-forged person.
+forged person; the dashboard's own intake (``DashboardHub``) shows the same.
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from services.counting.service import CountingService, CountingServiceConfig
+from services.dashboard.hub import DashboardHub
 from services.tracker.service import TrackerService, TrackerServiceConfig
 from services.tracker.synthetic import Scene, SimSensor, Walker
 from shared import keys
@@ -67,6 +68,7 @@ def test_tracker_and_counting_through_the_secure_router(connect: Connect, tmp_pa
         [site],
         connect("counting"),
     )
+    hub = DashboardHub(connect("dashboard"), [site])  # the dashboard's real intake, on its own session
     stop = threading.Event()
     threads = [threading.Thread(target=s.run, args=(stop,), daemon=True) for s in (tracker, counting)]
     for th in threads:
@@ -96,7 +98,11 @@ def test_tracker_and_counting_through_the_secure_router(connect: Connect, tmp_pa
         time.sleep(0.5)
         snapshot = dashboard.get(keys.snapshot_key(SITE), timeout_s=3.0)
         counts = counting.counts()
+        assert wait_until(lambda: {"tracker", "counting"} <= {r["service"] for r in hub.services() if r["up"]}, 5.0)
+        view = hub.state(SITE)
+        services_seen = hub.services()
     finally:
+        hub.close()
         stop.set()
         for th in threads:
             th.join(5.0)
@@ -117,3 +123,7 @@ def test_tracker_and_counting_through_the_secure_router(connect: Connect, tmp_pa
     services = {decode(s.payload, Health).service for s in health_sub.drain()}
     assert {"tracker", "counting"} <= services
     assert snapshot and decode(snapshot[0], TrackFrame).site == SITE
+    # The dashboard's view: the count, and the services up with their health; no forged service.
+    assert view is not None and view["lines"] == [{"id": "door", "a": [4.0, -3.0], "b": [4.0, 3.0], "in": 0, "out": 1}]
+    assert {r["service"] for r in services_seen} == {"tracker", "counting"}
+    assert all(r["up"] and "status" in r for r in services_seen), services_seen  # liveliness and health arrived
