@@ -201,7 +201,11 @@ class FrameAssembler:
         rows, chans, start = self._crossings(batch, i0, i1)
         lo, hi = np.searchsorted(batch.packet, [i0, i1])
         ring = batch.ring[lo:hi]
-        sid = start[ring]
+        uniform = not rows.size and int(start.min()) == int(start.max())
+        # common case: no channel crosses and all are in one scan, so every point goes there
+        sid = start[:1] if uniform else start[ring]  # (unused when uniform: one scan takes everything)
+        if uniform:
+            s_lo = s_hi = int(start[0])
         if rows.size:
             row = (batch.packet[lo:hi].astype(np.int64) - i0) * G + batch.group[lo:hi]
             per_chan = np.bincount(chans, minlength=C)
@@ -218,10 +222,8 @@ class FrameAssembler:
                 sid = sid + (np.searchsorted(key, ring.astype(np.int64) * (1 << 40) + row, side="right") - first[ring])
         recv = batch.packets.recv_ns
         stamps = batch.packets.stamp_ns
-        if sid.size:
-            s_lo, s_hi = int(sid.min()), int(sid.max())
-        else:
-            s_lo, s_hi = 0, -1
+        if not uniform:
+            s_lo, s_hi = (int(sid.min()), int(sid.max())) if sid.size else (0, -1)
         for s in range(s_lo, s_hi + 1):
             if s_lo == s_hi:
                 sel: slice | npt.NDArray[np.int64] = slice(lo, hi)
