@@ -137,6 +137,11 @@ class IngestService:
         chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
         if not chosen:
             raise ValueError(f"site {site.site!r} has no sensors to ingest")
+        for sensor in chosen:
+            if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
+                raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
+        self._udp_groups = udp_groups(chosen)
+        pipelines = {s.id: Ingestor(ingestor_config(s, cfg.pipeline)) for s in chosen if s.model != "kitti"}
         self.cfg = cfg
         self.site = site
         self.transport = transport
@@ -144,14 +149,10 @@ class IngestService:
             transport, site.site, "ingestor", cfg.instance, cfg.metrics, collect_health=self._health
         )
         self.states: dict[str, _SensorState] = {}
-        self._udp_groups = udp_groups(chosen)
         for sensor in chosen:
-            if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
-                raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
             st = _SensorState(sensor)
             st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
-            if sensor.model != "kitti":
-                st.ingestor = Ingestor(ingestor_config(sensor, cfg.pipeline))
+            st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
         self._setup_metrics()
         self._threads: list[threading.Thread] = []

@@ -221,3 +221,56 @@ def test_shared_port_needs_distinct_sources() -> None:
     ]
     with pytest.raises(ValueError, match="source_ip"):
         udp_groups(sensors)
+
+
+def test_kitti_folder_and_a_silent_udp_sensor(router: str, tmp_path: Path) -> None:
+    """KITTI frames are published as they are; a UDP sensor that sends nothing is reported in health."""
+    rng = np.random.default_rng(1)
+    clouds = [rng.normal(size=(50 + i, 4)).astype(np.float32) for i in range(3)]
+    for i, c in enumerate(clouds):
+        c.tofile(tmp_path / f"{i:06d}.bin")
+    site = SiteConfig.model_validate(
+        {
+            "site": "lab",
+            "sensors": [
+                {"id": "velo", "model": "kitti", "source": {"kind": "kitti", "path": str(tmp_path), "rate_hz": 20}},
+                {"id": "quiet", "model": "qt128", "source": {"kind": "udp", "bind_host": "127.0.0.1",
+                                                              "port": _free_udp_port()}},
+            ],
+        }
+    )  # fmt: skip
+    cfg = IngestServiceConfig(
+        transport=client_config(router), metrics=MetricsConfig(enabled=False), no_packets_s=0.2, instance="ing-k"
+    )
+    with open_transport(client_config(router)) as sub_t, open_transport(cfg.transport) as pub_t:
+        frames_sub = sub_t.subscribe(keys.points_key("lab", "velo"), "fifo", 16)
+        health_sub = sub_t.subscribe(keys.health_key("lab", "ingestor", "ing-k"), "fifo", 64)
+        time.sleep(0.3)
+        service = IngestService(cfg, site, pub_t)
+        service.start()
+        got: list[PointFrame] = []
+        deadline = time.monotonic() + 10
+        while len(got) < 3 and time.monotonic() < deadline:
+            sample = frames_sub.recv(0.2)
+            if sample is not None:
+                got.append(decode(sample.payload, PointFrame))
+        time.sleep(1.3)  # at least one health period after the sensor went quiet
+        healths = [decode(s.payload, Health) for s in health_sub.drain()]
+        service.close()
+    assert [f.seq for f in got] == [0, 1, 2]
+    for f, c in zip(got, clouds, strict=True):
+        assert f.model == "kitti" and f.replay
+        np.testing.assert_array_equal(f.points, c)
+    quiet = healths[-1].sensors["quiet"]
+    assert quiet.no_packets and quiet.status == HealthStatus.DEGRADED
+    assert healths[-1].status == HealthStatus.DEGRADED
+    assert healths[-1].sensors["velo"].detail == "replay finished"
+
+
+def test_kitti_model_needs_a_kitti_source(router: str) -> None:
+    site = SiteConfig.model_validate(
+        {"site": "lab", "sensors": [{"id": "k", "model": "kitti", "source": {"kind": "udp", "port": 2399}}]}
+    )
+    cfg = IngestServiceConfig(transport=client_config(router), metrics=MetricsConfig(enabled=False))
+    with open_transport(cfg.transport) as t, pytest.raises(ValueError, match="kitti"):
+        IngestService(cfg, site, t)
