@@ -412,6 +412,8 @@ def generate(
         "options": options.model_dump(mode="json"),
         "site": site_id,
         "sensors": [s.id for s in scene.sensors],
+        "lines": [ln.id for ln in scene.lines],
+        "zones": [z.id for z in scene.zones],
         "pcaps": pcap_paths,
         "n_frames": n_frames,
         "rotation_hz": options.rotation_hz,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,7 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.simulator.generate import SimulationOptions, crossing_direction, generate
+from services.simulator.groundtruth import GroundTruthError, load_ground_truth
 from services.simulator.scenes import build_scene
 from shared.config import load_site
 from shared.geometry import points_in_polygon
@@ -94,6 +96,31 @@ def test_ground_truth_is_consistent(corridor: Path) -> None:
     got = [(c["frame"], c["line"], c["id"], c["direction"]) for c in _crossings(corridor)]
     assert got == expected
     assert len(got) >= 1
+
+
+def test_ground_truth_loader(corridor: Path, tmp_path: Path) -> None:
+    gt = load_ground_truth(corridor)
+    raw = _frames(corridor)
+    assert len(gt.frames) == len(raw) == 40 and gt.period_ns == 100_000_000
+    f7 = gt.frames[7]
+    assert f7.ids.tolist() == [p["id"] for p in raw[7]["people"]]
+    assert np.allclose(f7.boxes, [p["box"] for p in raw[7]["people"]])
+    assert set(f7.hits) == {"qt_a", "qt_b"} and f7.visible().sum() <= len(f7.ids)
+    assert gt.frame_at(f7.stamp_ns + 3_000_000) is f7  # a scan cut a few ms off the rotation start
+    assert gt.frame_at(f7.stamp_ns - 40_000_000) is f7
+    assert gt.frame_at(gt.frames[-1].stamp_ns + 200_000_000) is None
+    counts = gt.true_counts()
+    assert set(counts) == {
+        (line, d) for line in ("end_west", "end_east", "office_a", "office_b") for d in ("in", "out")
+    }
+    assert sum(counts.values()) == len(_crossings(corridor)) >= 1
+    broken = tmp_path / "broken"
+    shutil.copytree(corridor / "ground_truth", broken / "ground_truth")
+    (broken / "ground_truth" / "frames.jsonl").write_text('{"frame": 0}\n')
+    with pytest.raises(GroundTruthError, match=r"frames\.jsonl"):
+        load_ground_truth(broken)
+    with pytest.raises(GroundTruthError, match="cannot read"):
+        load_ground_truth(tmp_path / "nowhere")
 
 
 def test_pcaps_decode_to_points_on_the_people(corridor: Path) -> None:
