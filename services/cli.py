@@ -19,6 +19,10 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.simulator.cli",
     "services.detector.pillars.cli",
     "services.detector.cli",
+    "services.tracker.cli",
+    "services.tracker.calibrate",
+    "services.counting.cli",
+    "services.dashboard.cli",
 )
 
 #: Modules that add ``spbtrack eval`` commands.
@@ -28,6 +32,9 @@ EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command", "services.det
 SERVICE_CONFIGS: dict[str, str] = {
     "router": "services.router:RouterConfig",
     "ingest": "services.ingestor.service:IngestServiceConfig",
+    "track": "services.tracker.service:TrackerServiceConfig",
+    "count": "services.counting.service:CountingServiceConfig",
+    "dashboard": "services.dashboard.app:DashboardConfig",
 }
 
 

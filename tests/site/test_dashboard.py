@@ -178,7 +178,7 @@ def test_dashboard_api_and_stream(pipeline: Pipeline) -> None:
     # The event stream pushes the state repeatedly; the token may come as a query parameter.
     with urllib.request.urlopen(f"{url}/events?site=hq&token={TOKEN}", timeout=5) as resp:
         assert resp.headers["Content-Type"].startswith("text/event-stream")
-        seqs = []
+        seqs: list[int] = []
         while len(seqs) < 5:
             line = resp.readline().decode().strip()
             if line.startswith("data: "):
