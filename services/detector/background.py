@@ -128,7 +128,12 @@ class BackgroundModel:
         cx = (np.arange(n_xy) + 0.5) * v + self.origin_m[0] - self.sensor_xy_m[0]
         cy = (np.arange(n_xy) + 0.5) * v + self.origin_m[1] - self.sensor_xy_m[1]
         self._col_range_m = np.hypot(cx[:, None], cy[None, :]).astype(np.float32)
-        self._col_azimuth_rad = np.arctan2(cy[None, :], cx[:, None]).astype(np.float32)
+        # Columns by azimuth bin (0.5 deg) for the shadow test of confirmed boxes.
+        self._bin_rad = float(np.deg2rad(0.5))
+        n_bins = int(np.ceil(2.0 * np.pi / self._bin_rad))
+        azimuth = np.arctan2(cy[None, :], cx[:, None])
+        self._col_bin = (np.floor((azimuth + np.pi) / self._bin_rad).astype(np.int64)) % n_bins
+        self._shadow_start = np.zeros(n_bins, dtype=np.float32)
         self._reset()
         self._last_save_ns: int | None = None
         if config.path is not None:
@@ -140,7 +145,7 @@ class BackgroundModel:
         self._learn_start_ns: int | None = None
         self._learn_frames = 0
         self._hits = np.zeros(self.shape, dtype=np.uint16)  # learning: frames hit; update: frames hit this interval
-        self._frozen = np.zeros(self.shape, dtype=np.bool_)
+        self._frozen_cols = np.zeros(self.shape[:2], dtype=np.bool_)
         self._interval_start_ns: int | None = None
         self._interval_frames = 0
         self.ema = np.zeros(self.shape, dtype=np.float32)
@@ -201,12 +206,15 @@ class BackgroundModel:
         self._maybe_save(stamp_ns)
 
     def freeze_boxes(self, boxes: F32) -> None:
-        """Freeze (exclude from this interval's update) the voxels of confirmed ``(K, 7)`` boxes and their shadow."""
+        """Freeze (exclude from this interval's update) the voxel columns of confirmed ``(K, 7)`` boxes and of
+        their shadow seen from the sensor."""
         if not self.learned or len(boxes) == 0:
             return
         v = self.config.voxel_m
         margin = self.config.protect_margin_m
         nx, ny, _ = self.shape
+        n_bins = self._shadow_start.shape[0]
+        shadow_start = np.full(n_bins, np.inf, dtype=np.float32)
         for box in boxes:
             x, y, _z, length, width, _h, _yaw = (float(b) for b in box)
             radius = 0.5 * float(np.hypot(length, width)) + margin
@@ -215,15 +223,19 @@ class BackgroundModel:
             j0 = max(int(np.floor((y - radius - self.origin_m[1]) / v)), 0)
             j1 = min(int(np.ceil((y + radius - self.origin_m[1]) / v)), ny)
             if i0 < i1 and j0 < j1:
-                self._frozen[i0:i1, j0:j1, :] = True
+                self._frozen_cols[i0:i1, j0:j1] = True
             dx, dy = x - self.sensor_xy_m[0], y - self.sensor_xy_m[1]
             range_m = float(np.hypot(dx, dy))
             if range_m <= radius:
                 continue
             half_rad = float(np.arcsin(min(radius / range_m, 1.0)))
-            diff = np.abs(np.angle(np.exp(1j * (self._col_azimuth_rad - np.arctan2(dy, dx)))))
-            shadow = (diff <= half_rad) & (self._col_range_m >= range_m - radius)
-            self._frozen[shadow] = True
+            centre = float(np.arctan2(dy, dx))
+            b0 = int(np.floor((centre - half_rad + np.pi) / self._bin_rad))
+            b1 = int(np.floor((centre + half_rad + np.pi) / self._bin_rad))
+            idx = np.arange(b0, b1 + 1) % n_bins
+            shadow_start[idx] = np.minimum(shadow_start[idx], range_m - radius)
+        if np.isfinite(shadow_start).any():
+            self._frozen_cols |= self._col_range_m >= shadow_start[self._col_bin]
 
     # -- internals ---------------------------------------------------------------------------------------------
     def _finish_learning(self, stamp_ns: int) -> None:
@@ -234,7 +246,7 @@ class BackgroundModel:
         self.learned = True
         LOG.info("background learned: %d voxels over %d frames", self.background_voxels, self._learn_frames)
         self._hits[:] = 0
-        self._frozen[:] = False
+        self._frozen_cols[:] = False
         self._interval_start_ns = stamp_ns
         self._interval_frames = 0
         self._maybe_save(stamp_ns, force=True)
@@ -243,8 +255,8 @@ class BackgroundModel:
         cfg = self.config
         frac = self._hits.astype(np.float32) / float(max(self._interval_frames, 1))
         gain = np.float32(min(1.0, elapsed_s / cfg.update_tau_s))
-        live = ~self._frozen
-        self.ema[live] += (frac[live] - self.ema[live]) * gain
+        live = np.broadcast_to(~self._frozen_cols[:, :, None], self.shape)
+        self.ema += np.where(live, (frac - self.ema) * gain, np.float32(0.0))
         changed_add = live & ~self.background & (self.ema >= cfg.add_threshold)
         changed_remove = live & self.background & (self.ema <= cfg.remove_threshold)
         if changed_add.any() or changed_remove.any():
@@ -252,7 +264,7 @@ class BackgroundModel:
             self.background &= ~changed_remove
             self._refresh_test_mask()
         self._hits[:] = 0
-        self._frozen[:] = False
+        self._frozen_cols[:] = False
         self._interval_frames = 0
 
     def _refresh_test_mask(self) -> None:

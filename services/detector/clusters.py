@@ -66,11 +66,11 @@ class ClusterConfig(BaseModel):
         0.75, gt=0.2, le=10.0, description="Clusters whose BEV bounding extent exceeds this are split by peaks, m."
     )
     max_split_extent_m: float = Field(
-        3.0,
+        15.0,
         gt=0.2,
         le=20.0,
-        description="Components larger than this (vehicles, walls, hedges) are not split; their size keeps them "
-        "from being person candidates, metres.",
+        description="Components larger than this are not split (their size keeps them from being person "
+        "candidates); below it a person beside a row of cars or a long desk is still cut out, metres.",
     )
     seed_min_height_m: float = Field(0.9, ge=0.0, le=3.0, description="Lowest height of a head peak, metres.")
     seed_radius_m: float = Field(

@@ -20,7 +20,7 @@ from services.detector.base import Detections, validate_points
 from services.detector.clusters import ClusterConfig, cluster_points
 from services.detector.features import FeatureConfig, describe
 from services.detector.ground import GroundConfig, estimate_ground
-from services.detector.shape import BoxConfig, ScoreConfig, cluster_shapes, person_score
+from services.detector.shape import BoxConfig, ClusterShapes, ScoreConfig, cluster_shapes, person_score
 from shared.boxes import nms_bev
 from shared.geometry import Pose, points_in_polygon
 
@@ -52,6 +52,18 @@ class GeometricConfig(BaseModel):
     features: FeatureConfig = Field(default_factory=FeatureConfig, description="Re-ID descriptor.")
 
 
+def _to_site(points: F32, pose: Pose) -> F32:
+    """``(N, 3)`` site coordinates of ``(N, 4+)`` sensor points (column-wise: several times faster than a
+    matrix product with a 3-wide inner dimension)."""
+    if pose.is_identity:
+        return np.ascontiguousarray(points[:, :3])
+    r = pose.rotation.astype(np.float32)
+    t = pose.translation_m.astype(np.float32)
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    cols = [x * r[i, 0] + y * r[i, 1] + z * r[i, 2] + t[i] for i in range(3)]
+    return np.stack(cols, axis=1)
+
+
 class GeometricDetector:
     """Geometric person detector for one sensor (the background model is per sensor).
 
@@ -71,6 +83,8 @@ class GeometricDetector:
         self._background: BackgroundModel | None = None
         self._background_xy: tuple[float, float] | None = None
         self._closed = False
+        #: Shape statistics of every cluster of the last frame (diagnostics; replaced each frame).
+        self.last_shapes: ClusterShapes | None = None
 
     @property
     def background(self) -> BackgroundModel | None:
@@ -101,7 +115,7 @@ class GeometricDetector:
         pts, n_bad = validate_points(points)
         rng2 = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
         pts = pts[rng2 <= cfg.max_range_m * cfg.max_range_m]
-        xyz = pose.apply(pts[:, :3])
+        xyz = _to_site(pts, pose)
         intensity = pts[:, 3]
         if cfg.exclusion_polygons and len(xyz):
             keep = np.ones(len(xyz), dtype=bool)
@@ -142,9 +156,19 @@ class GeometricDetector:
         centroid = np.stack([np.bincount(lab, cxy[:, 0], k) / counts, np.bincount(lab, cxy[:, 1], k) / counts], axis=1)
         floor_z = ground.height_at(centroid)
         shapes = cluster_shapes(
-            cxy, ch, lab, k, floor_z, sensor_xy, cfg.box, clusters.near_tall, clusters.split_residual
+            cxy,
+            ch,
+            lab,
+            k,
+            floor_z,
+            sensor_xy,
+            cfg.box,
+            clusters.near_tall,
+            clusters.split_residual,
+            float(pose.position_m[2]),
         )
         scores = person_score(shapes, cfg.score)
+        self.last_shapes = shapes
         features: F32 | None = None
         if cfg.features.enabled:
             dims = np.stack([shapes.top_m, shapes.major_m, shapes.minor_m], axis=1)

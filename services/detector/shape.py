@@ -83,7 +83,7 @@ class ScoreConfig(BaseModel):
     )
     tall_share_scale: float = Field(0.15, gt=0.0, description="Soft scale of the tall-structure share.")
     split_residual_penalty: float = Field(
-        2.5, ge=0.0, le=20.0, description="Logit penalty of a cluster cut from a larger, unexplained component."
+        1.0, ge=0.0, le=20.0, description="Logit penalty of a cluster cut from a larger, unexplained component."
     )
     typical_person: tuple[float, float, float] = Field(
         (1.7, 0.6, -0.3), description="Typical height (m), BEV major extent (m) and log density of a person."
@@ -113,7 +113,10 @@ class ScoreConfig(BaseModel):
     vertical_resolution_deg: float = Field(
         0.4, gt=0.0, le=10.0, description="Sensor vertical angular resolution, degrees (expected point counts)."
     )
-    person_area_m2: float = Field(0.7, gt=0.0, le=5.0, description="Visible area of a standing person, m^2.")
+    person_area_m2: float = Field(0.7, gt=0.0, le=5.0, description="Side area of a standing person, m^2.")
+    person_top_area_m2: float = Field(
+        0.15, ge=0.0, le=2.0, description="Area of a person seen from straight above (head, shoulders), m^2."
+    )
 
 
 @dataclass(frozen=True)
@@ -127,6 +130,7 @@ class ClusterShapes:
         major_m, minor_m: observed BEV extents along and across the principal axis, metres.
         fill: share of 0.2 m height slices between the lowest and the highest point that hold points (0..1).
         range_m: BEV distance from the sensor to the cluster centroid, metres.
+        sensor_above_m: height of the sensor above the box centre, metres.
         head_ratio: BEV extent (major axis) of the top band over that of the torso band.
         tall_share: share of points in cells next to tall structure (walls, poles, vehicles).
         split_residual: cut out of a larger component that head peaks did not explain.
@@ -141,6 +145,7 @@ class ClusterShapes:
     minor_m: F32
     fill: F32
     range_m: F32
+    sensor_above_m: F32
     head_ratio: F32
     tall_share: F32
     split_residual: npt.NDArray[np.bool_]
@@ -165,6 +170,7 @@ def cluster_shapes(
     config: BoxConfig,
     near_tall: npt.NDArray[np.bool_] | None = None,
     split_residual: npt.NDArray[np.bool_] | None = None,
+    sensor_z_m: float = 0.0,
 ) -> ClusterShapes:
     """Statistics and boxes of ``k`` clusters.
 
@@ -178,6 +184,7 @@ def cluster_shapes(
         config: box options.
         near_tall: ``(n,)`` whether each point touches tall structure (see the clustering), or None.
         split_residual: ``(k,)`` clusters cut from a larger component (see the clustering), or None.
+        sensor_z_m: sensor height in the site frame, metres.
     """
     counts = np.bincount(labels, minlength=k).astype(np.int64)
     n = counts.astype(np.float64)
@@ -253,6 +260,7 @@ def cluster_shapes(
         minor_m=minor.astype(np.float32),
         fill=fill.astype(np.float32),
         range_m=rng.astype(np.float32),
+        sensor_above_m=(sensor_z_m - cz).astype(np.float32),
         head_ratio=head_ratio.astype(np.float32),
         tall_share=tall_share.astype(np.float32),
         split_residual=np.zeros(k, dtype=bool) if split_residual is None else split_residual.astype(bool),
@@ -266,11 +274,22 @@ def _window_penalty(x: F64, lo: float, hi: float, scale: float) -> F64:
     return out
 
 
-def expected_points(range_m: npt.ArrayLike, config: ScoreConfig) -> F64:
-    """Points a fully visible person returns at a BEV range, for the configured angular resolution."""
-    r = np.maximum(np.asarray(range_m, dtype=np.float64), 0.5)
+def expected_points(range_m: npt.ArrayLike, config: ScoreConfig, height_above_m: npt.ArrayLike = 0.0) -> F64:
+    """Points a fully visible person returns, for the configured angular resolution.
+
+    Args:
+        range_m: BEV distance from the sensor, metres.
+        config: score options (resolution, person areas).
+        height_above_m: height of the sensor above the person's mid-height, metres: seen from above, a person
+            shows less of its side and some of its top, from further away.
+    """
+    r = np.maximum(np.asarray(range_m, dtype=np.float64), 0.3)
+    dz = np.asarray(height_above_m, dtype=np.float64)
+    d2 = np.maximum(r * r + dz * dz, 0.25)
+    elevation = np.arctan2(np.abs(dz), r)
+    area = config.person_area_m2 * np.cos(elevation) + config.person_top_area_m2 * np.sin(elevation)
     cell_sr = np.deg2rad(config.horizontal_resolution_deg) * np.deg2rad(config.vertical_resolution_deg)
-    out: F64 = config.person_area_m2 / (r * r) / cell_sr
+    out: F64 = area / d2 / cell_sr
     return out
 
 
@@ -287,7 +306,8 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
     pen += _window_penalty(
         shapes.tall_share.astype(np.float64), -np.inf, config.tall_share_max, config.tall_share_scale
     )
-    log_density = np.log(np.maximum(shapes.counts, 1) / expected_points(shapes.range_m, config))
+    expected = expected_points(shapes.range_m, config, shapes.sensor_above_m)
+    log_density = np.log(np.maximum(shapes.counts, 1) / expected)
     pen += _window_penalty(log_density, config.density_min_log, config.density_max_log, config.density_scale_log)
     pen -= config.density_weight * np.clip(log_density, -3.0, 0.0)
     pen += config.split_residual_penalty * shapes.split_residual

@@ -1,0 +1,109 @@
+"""The geometric detector indoors: a simulated QT128 office (``services.simulator``) with walking people.
+
+The scene's first sensor renders an empty room for the background learning period (commissioning), then the
+scene's walkers for ``--seconds``. Every frame goes through the detector (static sensor, background on); boxes are
+matched to the ground-truth people by BEV centre distance 0.5 m. People with fewer than ``--min-hits`` returns are
+not counted as ground truth (fully occluded), and detections on them are ignored. Prints recall, precision and
+false positives per frame at several score thresholds, and AP.
+``.venv/bin/python benchmarks/detector_office.py --scene office --people 20 --seconds 30``
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from services.detector.evaluate import CENTRE_05, Accumulator, match_frame, summarise
+from services.detector.geometric import GeometricConfig, GeometricDetector
+from services.detector.presets import with_preset
+from services.simulator.beams import Qt128Calibration, rotation_schedule
+from services.simulator.people import BodyArrays, WalkerSimulation, pose_bodies, posed_boxes
+from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
+from services.simulator.scenes import build_scene
+from shared.geometry import Pose
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the simulation and print the figures."""
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scene", default="office")
+    ap.add_argument("--people", type=int, default=20)
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--learn-s", type=float, default=10.0)
+    ap.add_argument("--min-hits", type=int, default=10)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--sensor", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    scene = build_scene(args.scene)
+    spec = scene.sensors[args.sensor]
+    schedule = rotation_schedule(Qt128Calibration.load(), 10, True)
+    renderer = SensorRenderer(scene, spec, schedule, False, NoiseOptions())
+    rng = np.random.default_rng(args.seed)
+    traj = WalkerSimulation(scene, args.people, args.seconds + 1.0, np.random.default_rng(args.seed + 1)).run()
+    bodies = BodyArrays.of(traj.bodies)
+    everyone = np.arange(len(traj.ids))
+    pose = Pose(spec.position_m, spec.rotation_deg)
+    opts = with_preset("qt128", {"static_sensor": True, "background": {"learning_s": args.learn_s}})
+    det = GeometricDetector(GeometricConfig.model_validate(opts))
+    dirs = schedule.directions
+
+    def points_of(rendered_range: np.ndarray, inten: np.ndarray) -> np.ndarray:
+        r = rendered_range[-1]
+        ok = r > 0
+        xyz = dirs[ok] * r[ok, None]
+        return np.concatenate([xyz, inten[-1][ok, None].astype(np.float64)], axis=1).astype(np.float32)
+
+    period_ns = schedule.period_ns
+    n_learn = int(args.learn_s * 10) + 1
+    for k in range(n_learn):
+        out = renderer.render([], rng)
+        det.detect(points_of(out.range_m, out.intensity), pose, k * period_ns)
+    acc = Accumulator()
+    times = []
+    n_frames = int(args.seconds * 10)
+    n_gt_total = 0
+    for k in range(n_frames):
+        t_s = k * 0.1
+        now = traj.sample_many(t_s, everyone)
+        present = everyone[now[0]]
+        state = [a[present] for a in now[1:]]
+        body_now = bodies.take(present)
+        posed = pose_bodies(body_now, *state)
+        poses = [
+            PersonPose(int(p), np.array([state[0][i], state[1][i]]), float(body_now.height_m[i]),
+                       posed.centres[i], posed.scale_rot[i], posed.reflectivity[i])
+            for i, p in enumerate(present)
+        ]
+        out = renderer.render(poses, rng)
+        hits = out.person_hits(len(traj.ids))[present] if len(present) else np.zeros(0, np.int64)
+        gt = posed_boxes(posed, state[2]) if len(present) else np.zeros((0, 7))
+        visible = hits >= args.min_hits
+        t0 = time.perf_counter()
+        d = det.detect(points_of(out.range_m, out.intensity), pose, (n_learn + k) * period_ns)
+        times.append((time.perf_counter() - t0) * 1e3)
+        boxes, scores = d.boxes.astype(np.float64), d.scores.astype(np.float64)
+        tp, ign = match_frame(boxes, scores, gt[visible], gt[~visible], CENTRE_05)
+        acc.add(scores, tp, ign, int(visible.sum()))
+        n_gt_total += len(present)
+    res = summarise(acc, CENTRE_05, (0.1, 0.3, 0.5, 0.7, 0.8, 0.9))
+    print(
+        f"{args.scene}, sensor {spec.id}, {args.people} people, {n_frames} frames: {res.n_gt} visible person boxes "
+        f"(>= {args.min_hits} returns) of {n_gt_total}; detector median {np.median(times):.1f} ms"
+    )
+    b = res.best_f1
+    print(
+        f"AP {res.ap:.3f}; best F1 {b.f1:.3f} at score >= {b.threshold:.3f} (recall {b.recall:.3f}, precision "
+        f"{b.precision:.3f}, FP/frame {b.fp_per_frame:.2f})"
+    )
+    print("  threshold  recall  precision  FP/frame")
+    for p in res.points:
+        print(f"  {p.threshold:9.2f}  {p.recall:6.3f}  {p.precision:9.3f}  {p.fp_per_frame:8.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
