@@ -17,7 +17,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -213,6 +213,13 @@ def _u32(a: npt.NDArray[np.uint8], off: int) -> npt.NDArray[np.int64]:
     return _u16(a, off) | (_u16(a, off + 2) << 16)
 
 
+def _distinct(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """Sorted distinct values; cheap when they are all the same (the usual case in a batch)."""
+    if a.size == 0 or (a == a[0]).all():
+        return a[:1]
+    return np.unique(a)
+
+
 def _days_from_civil(
     year: npt.NDArray[np.int64], month: npt.NDArray[np.int64], day: npt.NDArray[np.int64]
 ) -> npt.NDArray[np.int64]:
@@ -295,7 +302,7 @@ class HesaiDecoder:
         codes[fault] = _CODE["fault_message"]
         if length == 99 and not fault.any():
             codes[~magic] = _CODE["fault_message"]
-        for flags in np.unique(arr[codes == _OK, 11]):
+        for flags in _distinct(arr[codes == _OK, 11]):
             rows = (codes == _OK) & (arr[:, 11] == flags)
             layout = spec.layout(int(flags))
             if layout is None:
@@ -342,7 +349,7 @@ class HesaiDecoder:
         codes = np.zeros(n_in, np.int64)
         spec = self.spec
         groups: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.uint8], Layout]] = []
-        for length in np.unique(lengths):
+        for length in _distinct(lengths):
             idx = np.flatnonzero(lengths == length)
             length_i = int(length)
             if length_i == 0:
@@ -355,14 +362,17 @@ class HesaiDecoder:
             ok = sub_codes == _OK
             if not ok.any():
                 continue
-            for flags in np.unique(arr[ok, 11]):
+            for flags in _distinct(arr[ok, 11]):
                 rows = ok & (arr[:, 11] == flags)
                 layout = spec.layout(int(flags))
                 assert layout is not None
                 groups.append((idx[rows], arr if rows.all() else np.ascontiguousarray(arr[rows]), layout))
         drops: Counter[str] = Counter()
-        for code, count in zip(*np.unique(codes[codes != _OK], return_counts=True), strict=True):
-            drops[DROP_REASONS[int(code) - 1]] += int(count)
+        bad = codes[codes != _OK]
+        if bad.size:
+            for code, count in enumerate(np.bincount(bad, minlength=len(DROP_REASONS) + 1).tolist()):
+                if count:
+                    drops[DROP_REASONS[code - 1]] += count
         return self._decode_accepted(groups, recv, drops)
 
     def _decode_accepted(
@@ -601,7 +611,7 @@ class HesaiDecoder:
         group_az_deg = az[:, ::R] / 100.0  # (P, G)
         # per (packet, group, channel): the channel's azimuth term (offset + firing time) and its sin/cos
         rpms = packets.motor_rpm.astype(np.int64)
-        unique_rpm = np.unique(rpms) if P else np.zeros(0, np.int64)
+        unique_rpm = _distinct(rpms)
         if unique_rpm.shape[0] == 1:
             s_t, c_t, t_t = self._trig(int(unique_rpm[0]))
             sin_t, cos_t, term = s_t[loop], c_t[loop], t_t[loop]
@@ -617,7 +627,7 @@ class HesaiDecoder:
         np.add(firing_az, 360.0, out=firing_az, where=firing_az < 0.0)
 
         # validity: the raw distances in range form one interval per distance unit
-        units = np.unique(dis_unit) if P else np.zeros(4, np.int64)[:1] + 4
+        units = _distinct(dis_unit) if P else np.array([4], np.int64)
         one_unit = units.shape[0] == 1
         if one_unit:
             valid = self._in_range(dist, int(units[0]))
