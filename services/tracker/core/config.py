@@ -176,7 +176,7 @@ class LifeCycleConfig(BaseModel):
         description="An unmatched track stays 'active' (published) for this long after its update, s.",
     )
     score_hits_scale: float = Field(
-        0.0,
+        1.0,
         ge=0,
         description="Published score = smoothed score * (1 - exp(-hits / score_hits_scale)): short tracks are "
         "less certain than long ones (0 disables).",
