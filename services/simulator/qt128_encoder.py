@@ -125,11 +125,11 @@ class Qt128PacketEncoder:
         inten = np.where(raw > 0, inten, 0).astype(np.uint8)
 
         n_rounds = schedule.n_rounds
-        # units[ret, round, channel, 4 bytes]
-        units = np.zeros((n_ret, n_rounds, N_CHANNELS, 4), dtype=np.uint8)
-        dist_bytes = raw.astype("<u2").view(np.uint8).reshape(n_ret, -1, 2)
-        units[:, schedule.ray_round, schedule.ray_channel, 0:2] = dist_bytes
-        units[:, schedule.ray_round, schedule.ray_channel, 2] = inten
+        # One little-endian u32 per slot: distance (bytes 0-1), reflectivity (byte 2), confidence 0 (byte 3).
+        slot = schedule.ray_round * N_CHANNELS + schedule.ray_channel
+        words = np.zeros((n_ret, n_rounds * N_CHANNELS), dtype="<u4")
+        words[:, slot] = raw.astype(np.uint32) | (inten.astype(np.uint32) << 16)
+        units = words.view(np.uint8).reshape(n_ret, n_rounds, N_CHANNELS, 4)
 
         az = schedule.block_azimuth_cdeg.astype("<u2")
         az_bytes = az.view(np.uint8).reshape(-1, 2)

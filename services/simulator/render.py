@@ -52,7 +52,9 @@ class NoiseOptions(BaseModel):
     grazing_dropout_probability: float = Field(
         0.6, ge=0.0, le=1.0, description="Extra loss chance at 90 deg incidence (fades out below 80 deg)"
     )
-    intensity_sigma: float = Field(2.0, ge=0.0, le=50.0, description="Standard deviation of reflectivity noise")
+    intensity_sigma: float = Field(
+        2.0, ge=0.0, le=50.0, description="Standard deviation of the (uniform, integer) reflectivity noise, percent"
+    )
     edge_threshold: float = Field(
         0.93,
         ge=0.0,
@@ -125,7 +127,11 @@ class SensorRenderer:
         self.origin = self.pose.translation_m
         self.dirs = schedule.directions @ self.rotation.T
         self.static_range, self.static_refl, self.static_cos = self._render_static()
-        self._static_drop_p = self._drop_probability(self.static_refl.astype(np.float64), self.static_cos)
+        self._static_drop32 = self._drop_probability(self.static_refl.astype(np.float64), self.static_cos).astype(
+            np.float32
+        )
+        self._static_range32 = self.static_range.astype(np.float32)
+        self._static_refl32 = self.static_refl.astype(np.float32)
         bev_norm = np.linalg.norm(self.dirs[:, :2], axis=1)
         self._bev_norm = bev_norm
         az = np.arctan2(self.dirs[:, 1], self.dirs[:, 0])
@@ -189,7 +195,7 @@ class SensorRenderer:
         phi_deg = (-np.degrees(np.arctan2(local[:, 1], local[:, 0]))) % 360.0
         return np.asarray(phi_deg / 360.0)
 
-    def _candidates(self, person: PersonPose, current: FloatArray) -> npt.NDArray[np.int64]:
+    def _candidates(self, person: PersonPose, current: npt.NDArray[np.floating]) -> npt.NDArray[np.int64]:
         """Rays that may hit the person: inside its BEV angular window and its bounding cylinder."""
         rel = person.xy - self.origin[:2]
         dist = float(np.hypot(rel[0], rel[1]))
@@ -228,10 +234,10 @@ class SensorRenderer:
     def render(self, people: list[PersonPose], rng: np.random.Generator) -> RenderedRotation:
         """Render one rotation with the given posed people (noise drawn from ``rng``)."""
         n_rays = len(self.dirs)
-        t = self.static_range.copy()
-        refl = self.static_refl.astype(np.float64)
+        t = self._static_range32.copy()
+        refl = self._static_refl32.copy()
         person = np.full(n_rays, -1, dtype=np.int64)
-        edge = np.zeros(n_rays)
+        edge = np.zeros(n_rays, dtype=np.float32) if self.dual else None
         for pp in people:
             idx = self._candidates(pp, t)
             if len(idx) == 0:
@@ -244,29 +250,31 @@ class SensorRenderer:
             t[sel] = th[better]
             refl[sel] = pp.reflectivity[which[better]]
             person[sel] = pp.index
-            edge[sel] = e[better]
-        on_person = person >= 0
-        drop_p = self._static_drop_p.copy()
-        drop_p[on_person] = self._drop_probability(refl[on_person], np.ones(int(on_person.sum())))
-        normals = rng.standard_normal(2 * n_rays, dtype=np.float32)
-        noise_r = normals[:n_rays] * np.float32(self.noise.range_sigma_m)
-        noise_i = normals[n_rays:] * np.float32(self.noise.intensity_sigma)
+            if edge is not None:
+                edge[sel] = e[better]
+        on_person = np.flatnonzero(person >= 0)
+        drop_p = self._static_drop32.copy()
+        drop_p[on_person] = self._drop_probability(refl[on_person].astype(np.float64), np.ones(len(on_person)))
+        strongest = t + rng.standard_normal(n_rays, dtype=np.float32) * np.float32(self.noise.range_sigma_m)
         lost = rng.random(n_rays, dtype=np.float32) < drop_p
-        strongest = t + noise_r
-        valid = np.isfinite(strongest) & (strongest >= MIN_RANGE_M) & (strongest <= MAX_RANGE_M) & ~lost
-        strongest = np.where(valid, strongest, 0.0)
-        inten = np.where(valid, np.clip(np.rint(refl + noise_i), 1, 255), 0).astype(np.uint8)
-        person = np.where(valid, person, -1)
-        if not self.dual:
-            return RenderedRotation(strongest[None].astype(np.float32), inten[None], person)
+        # Reflectivity noise: uniform integers with the configured standard deviation (cheaper than Gaussian).
+        k = round(self.noise.intensity_sigma * np.sqrt(3.0))
+        refl += rng.integers(-k, k + 1, n_rays, dtype=np.int16) if k > 0 else 0
+        invalid = lost | ~(strongest >= MIN_RANGE_M) | ~(strongest <= MAX_RANGE_M)
+        strongest[invalid] = 0.0
+        inten = np.clip(refl, 1, 255).astype(np.uint8)
+        inten[invalid] = 0
+        person[invalid] = -1
+        if edge is None:
+            return RenderedRotation(strongest[None], inten[None], person)
         # Dual return: beams grazing a person's outline also return from the room behind (the last echo).
         last = strongest.copy()
         last_i = inten.copy()
-        grazing = valid & on_person & (edge > self.noise.edge_threshold)
+        grazing = ~invalid & (person >= 0) & (edge > self.noise.edge_threshold)
         if grazing.any():
             back = self.static_range[grazing] + rng.normal(0.0, self.noise.range_sigma_m, int(grazing.sum()))
             ok = np.isfinite(back) & (back <= MAX_RANGE_M) & (back >= MIN_RANGE_M)
             g_idx = np.flatnonzero(grazing)
             last[g_idx[ok]] = back[ok]
             last_i[g_idx[ok]] = np.clip(self.static_refl[g_idx[ok]], 1, 255).astype(np.uint8)
-        return RenderedRotation(np.stack([last, strongest]).astype(np.float32), np.stack([last_i, inten]), person)
+        return RenderedRotation(np.stack([last, strongest]), np.stack([last_i, inten]), person)
