@@ -279,9 +279,16 @@ class HesaiDecoder:
         self._trig_cache: dict[int, tuple[npt.NDArray[np.float64], ...]] = {}
         self._range_cache: dict[int, npt.NDArray[np.float32]] = {}
         self._raw_range_cache: dict[int, tuple[int, int]] = {}
+        self._layouts: dict[int, Layout | None] = {}
         self._template_cache: dict[tuple[int, int], npt.NDArray[np.int64]] = {}
 
     # ------------------------------------------------------------------ validation / extraction
+    def _layout(self, flags: int) -> Layout | None:
+        """The packet layout for a header flags byte (at most 256 entries, cached per decoder)."""
+        if flags not in self._layouts:
+            self._layouts[flags] = self.spec.layout(flags)
+        return self._layouts[flags]
+
     def _classify(self, arr: npt.NDArray[np.uint8], length: int) -> npt.NDArray[np.int64]:
         """Reason codes (0 = accepted) for equal-length datagrams stacked as (n, length)."""
         n = arr.shape[0]
@@ -304,7 +311,7 @@ class HesaiDecoder:
             codes[~magic] = _CODE["fault_message"]
         for flags in _distinct(arr[codes == _OK, 11]):
             rows = (codes == _OK) & (arr[:, 11] == flags)
-            layout = spec.layout(int(flags))
+            layout = self._layout(int(flags))
             if layout is None:
                 codes[rows] = _CODE["unsupported_layout"]
             elif layout.size != length:
@@ -364,7 +371,7 @@ class HesaiDecoder:
                 continue
             for flags in _distinct(arr[ok, 11]):
                 rows = ok & (arr[:, 11] == flags)
-                layout = spec.layout(int(flags))
+                layout = self._layout(int(flags))
                 assert layout is not None
                 groups.append((idx[rows], arr if rows.all() else np.ascontiguousarray(arr[rows]), layout))
         drops: Counter[str] = Counter()
