@@ -34,6 +34,7 @@ BoolArray = npt.NDArray[np.bool_]
 
 LOG = logging.getLogger(__name__)
 _STATE_VERSION = 1
+_EMA_FLOOR = 1e-3  # long-term occupancy below this is zero (keeps the update sparse)
 
 
 class BackgroundConfig(BaseModel):
@@ -252,20 +253,48 @@ class BackgroundModel:
         self._maybe_save(stamp_ns, force=True)
 
     def _update(self, elapsed_s: float) -> None:
+        # Sparse: only voxels hit in this interval or with some long-term occupancy can change; the rest of the
+        # grid (mostly empty space) is skipped, which keeps the update to a few milliseconds.
         cfg = self.config
-        frac = self._hits.astype(np.float32) / float(max(self._interval_frames, 1))
-        gain = np.float32(min(1.0, elapsed_s / cfg.update_tau_s))
-        live = np.broadcast_to(~self._frozen_cols[:, :, None], self.shape)
-        self.ema += np.where(live, (frac - self.ema) * gain, np.float32(0.0))
-        changed_add = live & ~self.background & (self.ema >= cfg.add_threshold)
-        changed_remove = live & self.background & (self.ema <= cfg.remove_threshold)
-        if changed_add.any() or changed_remove.any():
-            self.background |= changed_add
-            self.background &= ~changed_remove
-            self._refresh_test_mask()
+        hits = self._hits.reshape(-1)
+        ema = self.ema.reshape(-1)
+        bg = self.background.reshape(-1)
+        idx = np.flatnonzero((hits > 0) | (ema > 0.0))
+        nz = self.shape[2]
+        idx = idx[~self._frozen_cols.reshape(-1)[idx // nz]]
+        if len(idx):
+            frac = hits[idx].astype(np.float32) / float(max(self._interval_frames, 1))
+            gain = np.float32(min(1.0, elapsed_s / cfg.update_tau_s))
+            new = ema[idx] + (frac - ema[idx]) * gain
+            new[new < _EMA_FLOOR] = 0.0
+            ema[idx] = new
+            add = idx[~bg[idx] & (new >= cfg.add_threshold)]
+            remove = idx[bg[idx] & (new <= cfg.remove_threshold)]
+            if len(add):
+                bg[add] = True
+                self._grow_test_mask(add)
+            if len(remove):
+                bg[remove] = False
+                self._refresh_test_mask()
         self._hits[:] = 0
         self._frozen_cols[:] = False
         self._interval_frames = 0
+
+    def _grow_test_mask(self, flat: npt.NDArray[np.int64]) -> None:
+        """Add new background voxels (flat indices) and their dilation to the test mask, in place."""
+        if self._test_mask is self.background:
+            self._test_mask = self.background.copy()
+        nx, ny, nz = self.shape
+        i, rem = np.divmod(flat, ny * nz)
+        j, k = np.divmod(rem, nz)
+        d = self.config.dilate_voxels
+        mask = self._test_mask
+        for di in range(-d, d + 1):
+            for dj in range(-d, d + 1):
+                for dk in range(-d, d + 1):
+                    ii, jj, kk = i + di, j + dj, k + dk
+                    ok = (ii >= 0) & (ii < nx) & (jj >= 0) & (jj < ny) & (kk >= 0) & (kk < nz)
+                    mask[ii[ok], jj[ok], kk[ok]] = True
 
     def _refresh_test_mask(self) -> None:
         self._test_mask = _dilate(self.background, self.config.dilate_voxels)
