@@ -354,7 +354,6 @@ class HesaiDecoder:
             raise ValueError(f"recv_ns has shape {recv.shape}, expected ({n_in},)")
         lengths = np.fromiter((len(p) for p in payloads), np.int64, n_in)
         codes = np.zeros(n_in, np.int64)
-        spec = self.spec
         groups: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.uint8], Layout]] = []
         for length in _distinct(lengths):
             idx = np.flatnonzero(lengths == length)
