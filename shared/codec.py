@@ -9,11 +9,12 @@ extension types are refused. Every failure raises :class:`CodecError`.
 
 from __future__ import annotations
 
+from enum import Enum
 from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from shared.messages import MESSAGE_TYPES, Message
 
@@ -42,7 +43,12 @@ def _pack_array(arr: np.ndarray) -> dict[str, Any]:
     return {"__nd__": True, "dtype": dtype, "shape": list(a.shape), "data": data}
 
 
+_SCALARS = (str, int, float, bool, type(None), bytes)
+
+
 def _to_wire(value: Any) -> Any:
+    if isinstance(value, _SCALARS):  # the common case first: a TrackFrame is mostly floats
+        return value
     if isinstance(value, np.ndarray):
         return _pack_array(value)
     if isinstance(value, dict):
@@ -71,14 +77,12 @@ def encode(message: Message) -> bytes:
 
 def _dump(value: Any) -> Any:
     """Turn nested pydantic models and enums into plain values, keeping numpy arrays as they are."""
-    from enum import Enum
-
-    from pydantic import BaseModel
-
-    if isinstance(value, BaseModel):
-        return {name: _dump(getattr(value, name)) for name in type(value).model_fields}
     if isinstance(value, Enum):
         return value.value
+    if isinstance(value, _SCALARS):
+        return value
+    if isinstance(value, BaseModel):
+        return {name: _dump(getattr(value, name)) for name in type(value).model_fields}
     if isinstance(value, dict):
         return {k: _dump(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
