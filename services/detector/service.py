@@ -70,7 +70,9 @@ class DetectorService:
         self.site = site
         self.transport = transport
         self.sensors: dict[str, SensorConfig] = {s.id: s for s in site.sensors}
-        default_registry().create(cfg.backend, **self._options(next(iter(self.sensors.values()), None)))
+        names = default_registry().names()
+        if cfg.backend not in names:
+            raise ValueError(f"unknown detector backend {cfg.backend!r}; valid names: {', '.join(names)}")
         self.ctx = ServiceContext(transport, site.site, SERVICE, cfg.instance, cfg.metrics, collect_health=self._health)
         self.instance = self.ctx.instance
         self._watch = transport.liveliness_watch(keys.liveliness_pattern(site.site, SERVICE))
@@ -122,6 +124,9 @@ class DetectorService:
         want = owned_by(self.instance, self.sensors, self.live_workers())
         for sensor in sorted(set(self._subs) - want):
             self._subs.pop(sensor).close()
+            det = self._detectors.pop(sensor, None)
+            if det is not None:
+                det.close()  # persists the sensor's background for its new owner
             log.info("released sensor %s", sensor)
         for sensor in sorted(want - set(self._subs)):
             self._subs[sensor] = self.transport.subscribe(

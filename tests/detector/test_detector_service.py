@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from detector_scene import Person, Room
 
 from services.detector.service import DetectorService, DetectorServiceConfig
@@ -76,3 +77,28 @@ def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path
             assert health["drops"]["skipped"] == 2 and health["rates"]["owned_sensors"] == 2.0
         finally:
             service.close()
+
+
+def test_a_joining_worker_takes_its_share_and_an_unknown_backend_is_refused(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    site = _site(tmp_path)
+    with MemoryTransport(bus) as ta, MemoryTransport(bus) as tb:
+        a = DetectorService(DetectorServiceConfig(instance="wa", metrics={"enabled": False}), site, ta)
+        try:
+            a.step()
+            assert a.owned == {"a", "b"}
+            b = DetectorService(DetectorServiceConfig(instance="wb", metrics={"enabled": False}), site, tb)
+            try:
+                for _ in range(3):
+                    a.step()
+                    b.step()
+                assert a.live_workers() == b.live_workers() == {"wa", "wb"}
+                assert a.owned.isdisjoint(b.owned) and a.owned | b.owned == {"a", "b"}
+            finally:
+                b.close()
+            a.step()
+            assert a.owned == {"a", "b"}  # the leaver's sensors come back
+        finally:
+            a.close()
+        with pytest.raises(ValueError, match="valid names: geometric"):
+            DetectorService(DetectorServiceConfig(instance="wc", backend="nope"), site, ta)
