@@ -496,9 +496,13 @@ class HesaiDecoder:
             runs[-1].append(int(i))
         parts = []
         for run in runs:
-            sub_groups = []
-            for _i, (arr, lay) in ((i, arr_all[i]) for i in run):
-                sub_groups.append((np.array([_i], np.int64), arr[None, :], lay))
+            by_layout: dict[Layout, list[int]] = {}
+            for i in run:
+                by_layout.setdefault(arr_all[i][1], []).append(i)
+            sub_groups = [
+                (np.asarray(ids, np.int64), np.stack([arr_all[i][0] for i in ids]), lay)
+                for lay, ids in by_layout.items()
+            ]
             parts.append(self._decode_accepted(sub_groups, recv, Counter()))
         merged = concat_batches(parts)
         merged.drops = drops
