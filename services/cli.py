@@ -15,6 +15,7 @@ from collections.abc import Sequence
 #: Modules that add top-level commands.
 COMMAND_MODULES: tuple[str, ...] = (
     "services.router",
+    "services.demo.cli",
     "services.ingestor.cli",
     "services.simulator.cli",
     "services.detector.pillars.cli",
@@ -26,7 +27,9 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 #: Modules that add ``spbtrack eval`` commands.
-EVAL_MODULES: tuple[str, ...] = ("services.tracker.kitti.command", "services.detector.eval_cli")
+EVAL_MODULES: tuple[str, ...] = (
+    "services.demo.cli",
+    "services.tracker.kitti.command", "services.detector.eval_cli")
 
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {

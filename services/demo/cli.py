@@ -1,0 +1,300 @@
+"""``spbtrack demo`` (the whole pipeline on the embedded default) and ``spbtrack eval scene``.
+
+``spbtrack demo`` with no arguments generates (or reuses from the user's cache) a 60 s office scene, runs router,
+ingestor, detector, tracker, counting and dashboard as separate processes over Zenoh replaying at real time,
+prints live counts, and ends with the accuracy against the scene's ground truth. ``--pcap``, ``--kitti-dir`` and
+``--config`` run it on a real recording or a user's site config instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from services.demo.pipeline import Pipeline, PipelineOptions
+from services.demo.scene_eval import GroundTruth, RunRecord, evaluate_run, load_ground_truth
+from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
+from shared.messages import TrackState
+
+DEFAULT_SCENE = "office"
+DEFAULT_PEOPLE = 12
+DEFAULT_DURATION_S = 60.0
+DEFAULT_SEED = 1
+
+
+def cache_dir() -> Path:
+    """The user's cache folder for generated scenes: ``$SPBTRACK_CACHE_DIR`` or ``$XDG_CACHE_HOME/spbtrack``."""
+    env = os.environ.get("SPBTRACK_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "spbtrack"
+
+
+def cached_scene(scene: str, people: int, duration_s: float, seed: int, out: TextIO = sys.stdout) -> Path:
+    """A generated scene from the cache, generating it first when missing (atomically: a half-written scene
+    is never reused)."""
+    from services.simulator.generate import GENERATOR_VERSION, SimulationOptions, generate
+
+    name = f"{scene}-p{people}-d{duration_s:g}-s{seed}-g{GENERATOR_VERSION}"
+    target = cache_dir() / "scenes" / name
+    if (target / "ground_truth" / "scene.json").is_file():
+        print(f"reusing the generated scene {target}", file=out, flush=True)
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=target.parent))
+    print(f"generating the {scene} scene ({people} people, {duration_s:g} s) into {target} ...", file=out, flush=True)
+    try:
+        generate(SimulationOptions(scene=scene, people=people, duration_s=duration_s, seed=seed), tmp)
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def _single_sensor_site(sensor: SensorConfig, site: str, run_dir: Path) -> Path:
+    import yaml
+
+    cfg = SiteConfig(site=site, sensors=[sensor])
+    path = run_dir / "input-site.yaml"
+    path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
+    return path
+
+
+def _status_line(p: Pipeline, t0: float) -> str:
+    rec = p.record
+    tf = p.latest_tracks()
+    people = 0 if tf is None else sum(1 for t in tf.tracks if t.state == TrackState.ACTIVE)
+    zones = ", ".join(f"{z} {o.count}" for z, o in sorted(rec.occupancy.items()))
+    lines = ", ".join(
+        f"{line} in {rec.in_count.get(line, 0)} out {rec.out_count.get(line, 0)}"
+        for line in [x.id for x in p.site.lines]
+    )
+    parts = [f"t={time.monotonic() - t0:5.1f}s", f"people in view {people}"]
+    if zones:
+        parts.append(f"zones: {zones}")
+    if lines:
+        parts.append(f"lines: {lines}")
+    return " | ".join(parts)
+
+
+def run_pipeline(
+    options: PipelineOptions,
+    gt: GroundTruth | None,
+    out: TextIO = sys.stdout,
+    live: bool = True,
+    drain_s: float = 2.0,
+    max_wall_s: float | None = None,
+) -> tuple[Pipeline, dict[str, Any] | None]:
+    """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures."""
+    pipeline = Pipeline(
+        options,
+        gt_first_stamp_ns=None if gt is None else gt.first_stamp_ns,
+        gt_period_ns=0 if gt is None else gt.period_ns,
+    )
+    with pipeline:
+        if pipeline.dashboard_url:
+            print(f"dashboard: {pipeline.dashboard_url}  (count history API: {pipeline.history_url})", file=out)
+        print(f"router: {pipeline.endpoint}; logs and configs in {pipeline.run_dir}", file=out, flush=True)
+        t0 = time.monotonic()
+        last_print = 0.0
+        while pipeline.ingest_running():
+            time.sleep(0.1)
+            pipeline.poll()
+            failed = pipeline.failed()
+            if failed:
+                raise RuntimeError(f"services stopped unexpectedly: {', '.join(failed)} (logs in {pipeline.run_dir})")
+            now = time.monotonic()
+            if live and now - last_print >= 1.0:
+                print(_status_line(pipeline, t0), file=out, flush=True)
+                last_print = now
+            if max_wall_s is not None and now - t0 > max_wall_s:
+                raise RuntimeError(f"the replay did not finish within {max_wall_s:.0f} s")
+        end = time.monotonic() + drain_s
+        while time.monotonic() < end:
+            time.sleep(0.1)
+            pipeline.poll()
+        if live:
+            print(_status_line(pipeline, t0), file=out, flush=True)
+    figures = None
+    if gt is not None:
+        figures = evaluate_run(gt, record_to_run(pipeline, gt))
+    return pipeline, figures
+
+
+def record_to_run(p: Pipeline, gt: GroundTruth) -> RunRecord:
+    """Align what the pipeline published with the ground-truth frames (removing the replay shift)."""
+    offset = p.replay_offset_ns() or 0
+    run = RunRecord()
+    for tf in p.record.track_frames:
+        k = gt.frame_index(tf.stamp_ns - offset)
+        if k is None:
+            continue
+        act = [t for t in tf.tracks if t.state == TrackState.ACTIVE]
+        run.tracks[k] = (
+            np.array([t.id for t in act], dtype=np.int64),
+            np.array([t.box for t in act], dtype=np.float64).reshape(-1, 7),
+            np.array([t.score for t in act], dtype=np.float64),
+        )
+    run.crossings = [(e.line, e.direction) for e in p.record.crossings if e.line and e.direction]
+    for occ in p.record.occupancy_history:
+        k = gt.frame_index(occ.stamp_ns - offset)
+        if k is not None:
+            run.occupancy.setdefault(occ.zone, {})[k] = occ.count
+    return run
+
+
+def format_summary(fig: dict[str, Any]) -> str:
+    """The accuracy summary printed at the end of a run."""
+    iou = fig["iou"]
+    lines = [
+        "accuracy against the ground truth (site frame, active tracks):",
+        f"  by BEV centre distance <= 0.5 m: MOTA {fig['mota']:.1f}  HOTA {fig['hota']:.1f}  IDS {fig['ids']}  "
+        f"recall {fig['recall']:.1f}  precision {fig['precision']:.1f}",
+        f"  by 3D IoU >= 0.25:               MOTA {iou['mota']:.1f}  HOTA {iou['hota']:.1f}  IDS {iou['ids']}  "
+        f"recall {iou['recall']:.1f}  precision {iou['precision']:.1f}",
+        f"  line crossings: counted {fig['counted_crossings']} of {fig['true_crossings']} true, "
+        f"count error {fig['count_error_pct']:.1f} %",
+    ]
+    for line, row in fig["lines"].items():
+        lines.append(f"    {line}: in {row['counted_in']}/{row['true_in']}, out {row['counted_out']}/{row['true_out']}")
+    if fig["zone_occupancy_mae"]:
+        zones = ", ".join(f"{z} {v:.2f}" for z, v in fig["zone_occupancy_mae"].items())
+        lines.append(f"  zone occupancy mean absolute error (persons): {zones}")
+    lines.append(f"  frames with published tracks: {fig['frames_evaluated']} of {fig['frames_total']}")
+    return "\n".join(lines)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-demo-"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    gt: GroundTruth | None = None
+    speed: float | None = 1.0
+    try:
+        if args.config:
+            site_path = Path(args.config)
+            speed = None if args.speed is None else args.speed
+        elif args.pcap:
+            sensor = SensorConfig(
+                id="lidar1", model=args.model, source=PcapSource(path=Path(args.pcap).resolve()), clock="host"
+            )
+            site_path = _single_sensor_site(sensor, "replay", run_dir)
+        elif args.kitti_dir:
+            folder = Path(args.kitti_dir).resolve()
+            if (folder / "velodyne").is_dir():
+                folder = folder / "velodyne"
+            sensor = SensorConfig(id="velodyne", model="kitti", source=KittiSource(path=folder, rate_hz=10.0))
+            site_path = _single_sensor_site(sensor, "kitti", run_dir)
+        else:
+            scene_dir = cached_scene(args.scene, args.people, args.duration, args.seed)
+            site_path = scene_dir / "site.yaml"
+            gt = load_ground_truth(scene_dir)
+        if args.speed is not None:
+            speed = args.speed
+        options = PipelineOptions(
+            site_path=site_path,
+            run_dir=run_dir,
+            speed=speed,
+            dashboard=not args.no_dashboard,
+            dashboard_port=args.dashboard_port,
+            detector_backend=args.backend,
+        )
+        print("starting router, detector, tracker, counting and dashboard as separate processes ...", flush=True)
+        _, figures = run_pipeline(options, gt)
+    except ConfigError as exc:
+        print(f"spbtrack demo: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("\nstopped: every service was shut down", flush=True)
+        return 130
+    except RuntimeError as exc:
+        print(f"spbtrack demo: {exc}", file=sys.stderr)
+        return 1
+    if figures is not None:
+        print(format_summary(figures))
+        if args.json:
+            Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    print("demo finished: every service was shut down")
+    return 0
+
+
+def _cmd_eval_scene(args: argparse.Namespace) -> int:
+    scene_dir = Path(args.scene_dir)
+    try:
+        gt = load_ground_truth(scene_dir)
+    except FileNotFoundError as exc:
+        print(f"spbtrack eval scene: {exc}", file=sys.stderr)
+        return 2
+    run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-eval-"))
+    options = PipelineOptions(
+        site_path=scene_dir / "site.yaml",
+        run_dir=run_dir,
+        speed=1.0 if args.realtime else args.speed,
+        dashboard=False,
+        detector_backend=args.backend,
+        detector_queue=16,
+    )
+    try:
+        _, figures = run_pipeline(options, gt, live=not args.quiet)
+    except (RuntimeError, ConfigError) as exc:
+        print(f"spbtrack eval scene: {exc}", file=sys.stderr)
+        return 1
+    assert figures is not None
+    print(format_summary(figures))
+    if args.json:
+        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``demo``."""
+    p = subparsers.add_parser(
+        "demo",
+        help="run the whole pipeline (router, ingestor, detector, tracker, counting, dashboard) on a scene",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--pcap", help="replay this Hesai pcap (one sensor at the site origin) instead of a scene")
+    src.add_argument("--kitti-dir", help="replay this folder of KITTI .bin frames (10 Hz) instead of a scene")
+    src.add_argument("--config", help="run a site config of your own (its sensors' sources)")
+    p.add_argument("--model", choices=("qt128", "xt32", "qt64"), default="qt128", help="sensor model of --pcap")
+    p.add_argument("--scene", default=DEFAULT_SCENE, help="generated scene: office, lobby or corridor")
+    p.add_argument("--people", type=int, default=DEFAULT_PEOPLE, help="people in the generated scene")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, help="length of the scene, seconds")
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated scene")
+    p.add_argument("--speed", type=float, default=None, help="replay speed factor (default 1 = real time)")
+    p.add_argument("--backend", default="geometric", help="detector backend (geometric or pillars)")
+    p.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
+    p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
+    p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
+    p.add_argument("--json", help="write the accuracy figures to this JSON file")
+    p.set_defaults(func=_cmd_demo)
+
+
+def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
+    """Add ``eval scene``."""
+    p = eval_subparsers.add_parser(
+        "scene",
+        help="run the whole pipeline over Zenoh on a generated scene and score it against its ground truth",
+    )
+    p.add_argument("scene_dir", help="a folder written by 'spbtrack simulate'")
+    p.add_argument("--realtime", action="store_true", help="replay at real time (default: faster, see --speed)")
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor without --realtime")
+    p.add_argument("--backend", default="geometric", help="detector backend")
+    p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
+    p.add_argument("--json", help="write the figures to this JSON file")
+    p.add_argument("--quiet", action="store_true", help="no live status lines")
+    p.set_defaults(func=_cmd_eval_scene)

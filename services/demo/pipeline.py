@@ -1,0 +1,342 @@
+"""Run the whole pipeline as separate processes over a Zenoh router in this process.
+
+:class:`Pipeline` starts a router on a free loopback port, writes one config per service into a run folder,
+starts ``spbtrack detect``, ``track``, ``count`` (and ``dashboard``) as child processes, waits for their liveliness
+tokens, then starts ``spbtrack ingest`` replaying the site's recordings. While it runs, the router's own session
+records what the services publish (tracks, line crossings, occupancy, detections for the replay offset) for the
+live display and for the accuracy summary. :meth:`Pipeline.stop` ends every child with SIGTERM (then SIGKILL).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import yaml
+
+from shared import keys
+from shared.codec import CodecError, decode
+from shared.config import KittiSource, PcapSource, SiteConfig, load_site
+from shared.messages import DetectionFrame, Event, EventKind, Occupancy, TrackFrame, TrackState
+from shared.transport import Subscription, ZenohTransport, open_router, router_locators
+
+log = logging.getLogger(__name__)
+
+SERVICES_BEFORE_INGEST = ("detector", "tracker", "counting")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free now on ``host``."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """How to run the pipeline.
+
+    Attributes:
+        site_path: the site config (sensors with their replay sources, zones, lines).
+        run_dir: folder for the generated service configs, logs, checkpoints and the count history.
+        speed: replay speed factor for every recorded source (1 = real time, 0 = as fast as possible); None keeps
+            the site config's own.
+        dashboard: also run the web dashboard.
+        dashboard_port: its HTTP port (0 = any free port).
+        detector_backend: detector backend name.
+        detector_workers: detector worker processes in the pool.
+        detector_queue: frames queued per sensor in each worker (1 = latest frame wins).
+    """
+
+    site_path: Path
+    run_dir: Path
+    speed: float | None = None
+    dashboard: bool = True
+    dashboard_port: int = 8090
+    detector_backend: str = "geometric"
+    detector_workers: int = 1
+    detector_queue: int = 1
+
+
+@dataclass
+class Recording:
+    """What the services published during a run (filled by :meth:`Pipeline.poll`)."""
+
+    track_frames: list[TrackFrame] = field(default_factory=list)
+    crossings: list[Event] = field(default_factory=list)
+    occupancy: dict[str, Occupancy] = field(default_factory=dict)
+    occupancy_history: list[Occupancy] = field(default_factory=list)
+    detection_offsets_ns: list[int] = field(default_factory=list)
+    detection_frames: int = 0
+    bad_messages: int = 0
+    in_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    out_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+
+
+class Pipeline:
+    """The router plus one process per service; use as a context manager."""
+
+    def __init__(self, options: PipelineOptions, gt_first_stamp_ns: int | None = None, gt_period_ns: int = 0):
+        self.options = options
+        self.run_dir = Path(options.run_dir)
+        (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
+        self.site = self._prepare_site(load_site(options.site_path))
+        self.site_id = self.site.site
+        self.gt_first_stamp_ns = gt_first_stamp_ns
+        self.gt_period_ns = gt_period_ns
+        self.record = Recording()
+        self.endpoint = ""
+        self.dashboard_url: str | None = None
+        self.history_url = ""
+        self._procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._logs: list[IO[bytes]] = []
+        self._router_cm: Any = None
+        self._router: ZenohTransport | None = None
+        self._subs: dict[str, Subscription] = {}
+        self._lock = threading.Lock()
+
+    def _prepare_site(self, site: SiteConfig) -> SiteConfig:
+        sensors = []
+        for s in site.sensors:
+            src = s.source
+            if self.options.speed is not None and isinstance(src, PcapSource | KittiSource):
+                src = src.model_copy(update={"speed": self.options.speed, "loop": False})
+            sensors.append(s.model_copy(update={"source": src}))
+        site = site.model_copy(update={"sensors": sensors})
+        path = self.run_dir / "config" / "site.yaml"
+        path.write_text(yaml.safe_dump(site.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
+        self.site_file = path
+        return site
+
+    # ------------------------------------------------------------------ start and stop
+
+    def __enter__(self) -> Pipeline:
+        try:
+            self.start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _write_config(self, name: str, body: dict[str, Any]) -> Path:
+        path = self.run_dir / "config" / f"{name}.yaml"
+        path.write_text(yaml.safe_dump(body, sort_keys=False), encoding="utf-8")
+        return path
+
+    def _common(self) -> dict[str, Any]:
+        return {
+            "transport": {"mode": "client", "connect": [self.endpoint], "connect_timeout_ms": 20_000},
+            "log": {"level": "INFO", "format": "json"},
+            "metrics": {"enabled": True, "host": "127.0.0.1", "port": 0},
+        }
+
+    def _spawn(self, name: str, command: str, config: Path, extra: list[str] | None = None) -> None:
+        logf = (self.run_dir / "logs" / f"{name}.log").open("wb")
+        self._logs.append(logf)
+        argv = [sys.executable, "-m", "services", command, "--config", str(config), *(extra or [])]
+        env = dict(os.environ)
+        env.setdefault("OMP_NUM_THREADS", "1")
+        self._procs[name] = subprocess.Popen(
+            argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=self.run_dir
+        )
+
+    def start(self) -> None:
+        """Start the router and every service; returns once the replay has started."""
+        self._router_cm = open_router(["tcp/127.0.0.1:0"])
+        self._router = self._router_cm.__enter__()
+        self.endpoint = router_locators(self._router)[0]
+        t = self._router
+        self._subs = {
+            "tracks": t.subscribe(keys.tracks_key(self.site_id), capacity=100_000),
+            "events": t.subscribe(keys.event_key(self.site_id, EventKind.LINE_CROSS), capacity=100_000),
+            "occupancy": t.subscribe(f"spb/{self.site_id}/zones/*/occupancy", capacity=100_000),
+            "detections": t.subscribe(keys.all_sensors_key(self.site_id, "detections"), capacity=100_000),
+        }
+        watch = t.liveliness_watch(keys.liveliness_pattern(self.site_id))
+        common = self._common()
+        site = str(self.site_file)
+        det_cfg = self._write_config(
+            "detect",
+            {
+                **common,
+                "site": site,
+                "backend": self.options.detector_backend,
+                "input_capacity": self.options.detector_queue,
+                "background_dir": str(self.run_dir / "background"),
+            },
+        )
+        for i in range(self.options.detector_workers):
+            self._spawn(f"detector-{i}", "detect", det_cfg, ["--instance", f"demo-det-{i}"])
+        self._spawn(
+            "tracker",
+            "track",
+            self._write_config(
+                "track", {**common, "site": site, "checkpoint_path": str(self.run_dir / "tracker-checkpoint.msgpack")}
+            ),
+        )
+        api_port = free_port()
+        self.history_url = f"http://127.0.0.1:{api_port}/api/v1"
+        self._spawn(
+            "counting",
+            "count",
+            self._write_config(
+                "count",
+                {
+                    **common,
+                    "sites": [site],
+                    "state_path": str(self.run_dir / "counting-state.json"),
+                    "history_path": str(self.run_dir / "history.sqlite"),
+                    "api": {"enabled": True, "host": "127.0.0.1", "port": api_port},
+                },
+            ),
+        )
+        expected = {"detector", "tracker", "counting"}
+        if self.options.dashboard:
+            port = self.options.dashboard_port or free_port()
+            self.dashboard_url = f"http://127.0.0.1:{port}/"
+            self._spawn(
+                "dashboard",
+                "dashboard",
+                self._write_config(
+                    "dashboard",
+                    {**common, "sites": [site], "host": "127.0.0.1", "port": port, "history_url": self.history_url},
+                ),
+            )
+            expected.add("dashboard")
+        self._wait_live(watch, expected, timeout_s=60.0)
+        watch.close()
+        self._spawn("ingestor", "ingest", self._write_config("ingest", {**common, "site": site, "exit_at_end": True}))
+
+    def _wait_live(self, watch: Any, services: set[str], timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            up = {key.split("/")[3] for key in watch.alive()}
+            if services <= up:
+                return
+            for name, proc in self._procs.items():
+                if proc.poll() is not None:
+                    raise RuntimeError(
+                        f"service {name} exited with code {proc.returncode} at start; see "
+                        f"{self.run_dir / 'logs' / (name + '.log')}"
+                    )
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(services - up)}")
+            watch.wait_change(watch.version, 0.2)
+
+    def ingest_running(self) -> bool:
+        """True while the replay is still going."""
+        p = self._procs.get("ingestor")
+        return p is not None and p.poll() is None
+
+    def failed(self) -> list[str]:
+        """Services (other than a finished ingestor) that exited unexpectedly."""
+        out = []
+        for name, proc in self._procs.items():
+            rc = proc.poll()
+            if rc is not None and not (name == "ingestor" and rc == 0):
+                out.append(f"{name} (exit {rc})")
+        return out
+
+    def stop(self) -> None:
+        """SIGTERM every child (waiting up to 10 s each, then SIGKILL), then close the router."""
+        for proc in self._procs.values():
+            if proc.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 10.0
+        for proc in self._procs.values():
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
+        if self._router_cm is not None:
+            cm, self._router_cm = self._router_cm, None
+            self.poll()
+            self._subs = {}
+            cm.__exit__(None, None, None)
+
+    # ------------------------------------------------------------------ what the services publish
+
+    def poll(self) -> None:
+        """Take what arrived since the last call into :attr:`record`."""
+        rec = self.record
+        with self._lock:
+            for s in self._subs.get("tracks", _EMPTY).drain():
+                try:
+                    rec.track_frames.append(decode(s.payload, TrackFrame))
+                except CodecError:
+                    rec.bad_messages += 1
+            for s in self._subs.get("events", _EMPTY).drain():
+                try:
+                    ev = decode(s.payload, Event)
+                except CodecError:
+                    rec.bad_messages += 1
+                    continue
+                rec.crossings.append(ev)
+                if ev.line and ev.direction == "in":
+                    rec.in_count[ev.line] += 1
+                elif ev.line and ev.direction == "out":
+                    rec.out_count[ev.line] += 1
+            for s in self._subs.get("occupancy", _EMPTY).drain():
+                try:
+                    occ = decode(s.payload, Occupancy)
+                except CodecError:
+                    rec.bad_messages += 1
+                    continue
+                rec.occupancy[occ.zone] = occ
+                rec.occupancy_history.append(occ)
+            for s in self._subs.get("detections", _EMPTY).drain():
+                try:
+                    det = decode(s.payload, DetectionFrame)
+                except CodecError:
+                    rec.bad_messages += 1
+                    continue
+                rec.detection_frames += 1
+                if self.gt_first_stamp_ns is not None and self.gt_period_ns:
+                    rec.detection_offsets_ns.append(
+                        det.stamp_ns - (self.gt_first_stamp_ns + det.seq * self.gt_period_ns)
+                    )
+
+    def latest_tracks(self) -> TrackFrame | None:
+        """The newest TrackFrame received."""
+        return self.record.track_frames[-1] if self.record.track_frames else None
+
+    def replay_offset_ns(self) -> int | None:
+        """Published stamp minus scan time of the recording (the replay shift), from the detections' seq."""
+        offs = self.record.detection_offsets_ns
+        if not offs:
+            return None
+        return int(np.median(np.asarray(offs, dtype=np.int64)))
+
+    def active_count(self) -> int:
+        """Active tracks in the newest TrackFrame."""
+        tf = self.latest_tracks()
+        return 0 if tf is None else sum(1 for t in tf.tracks if t.state == TrackState.ACTIVE)
+
+
+class _Empty:
+    def drain(self) -> list[Any]:
+        return []
+
+
+_EMPTY: Any = _Empty()
