@@ -11,7 +11,7 @@ Everything here is numpy only and vectorised over boxes and box pairs:
   over pairs, by collecting the candidate vertices of the convex intersection polygon (corners of one box
   inside the other and edge-edge crossings), ordering them by angle about their mean and applying the
   shoelace formula.
-* :func:`bev_hull_area`: the area of the convex hull of two rectangles (all hull edges at once).
+* :func:`bev_hull_area`: the area of the convex hull of two rectangles (angular order, reflex vertices dropped).
 * :func:`iou3d`, :func:`giou3d`, :func:`bev_iou` and their pairwise ``*_matrix`` forms.
 * :func:`nms_bev`: greedy non-maximum suppression on BEV IoU.
 """
@@ -28,6 +28,12 @@ _EPS = 1e-9
 
 # Unit rectangle corners in counter-clockwise order (length along local x, width along local y).
 _UNIT_CORNERS = np.array([[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5]], dtype=np.float64)
+
+
+# Circular neighbour slots of 8 hull candidates: for slot i, the other slots in forward / backward order.
+_NEXT8 = (np.arange(8)[:, None] + np.arange(1, 8)[None, :]) % 8
+_PREV8 = (np.arange(8)[:, None] - np.arange(1, 8)[None, :]) % 8
+_SLOT8 = np.arange(8)[None, :]
 
 
 def _as_boxes(boxes: npt.ArrayLike, name: str = "boxes") -> FloatArray:
@@ -160,31 +166,31 @@ def bev_hull_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatAr
     if k == 0:
         return np.zeros(0, dtype=np.float64)
     pts = np.concatenate([pa, pb], axis=1)  # (K, 8, 2)
-    pts = pts - pts.mean(axis=1, keepdims=True)
-    n = pts.shape[1]
-    scale2 = np.maximum((pts * pts).sum(axis=2).max(axis=1), 1e-12)[:, None, None]
+    pts = pts - pts.mean(axis=1, keepdims=True)  # the mean lies inside the hull
+    rows = np.arange(k)[:, None]
+    scale2 = np.maximum((pts * pts).sum(axis=2).max(axis=1), 1e-12)[:, None]
     # Repeated positions (identical boxes) keep only their first index.
-    d2 = ((pts[:, :, None, :] - pts[:, None, :, :]) ** 2).sum(axis=3)  # (K, 8, 8)
-    same = d2 <= 1e-18 * scale2
-    earlier = np.tril(np.ones((n, n), dtype=bool), -1)[None]  # [i, j] true when j < i
-    dup = np.any(same & earlier, axis=2)  # (K, 8)
-    # Directed edge i -> j lies on the counter-clockwise hull when every point is on its left (or on the
-    # segment itself): the maximal collinear segment only, so collinear hull points are not counted twice.
-    x, y = pts[:, :, 0], pts[:, :, 1]
-    ex = x[:, None, :] - x[:, :, None]  # (K, i, j): x_j - x_i (also x_k - x_i with k in place of j)
-    ey = y[:, None, :] - y[:, :, None]
-    cr = ex[:, :, :, None] * ey[:, :, None, :] - ey[:, :, :, None] * ex[:, :, None, :]  # (K, i, j, k)
-    dot = ex[:, :, :, None] * ex[:, :, None, :] + ey[:, :, :, None] * ey[:, :, None, :]
-    len2 = ex * ex + ey * ey  # (K, i, j)
-    tol = 1e-9 * scale2[..., None]
-    left = cr >= -tol
-    proj = dot / np.maximum(len2, 1e-300)[..., None]
-    collinear_outside = (np.abs(cr) <= tol) & ((proj < -1e-9) | (proj > 1 + 1e-9))
-    ok = np.all(left & ~collinear_outside, axis=3)
-    ok &= len2 > 1e-18 * scale2
-    ok &= ~dup[:, :, None] & ~dup[:, None, :]
-    contrib = x[:, :, None] * y[:, None, :] - y[:, :, None] * x[:, None, :]
-    return 0.5 * np.abs(np.where(ok, contrib, 0.0).sum(axis=(1, 2)))
+    d2 = ((pts[:, :, None, :] - pts[:, None, :, :]) ** 2).sum(axis=3)
+    dup = np.any((d2 <= 1e-18 * scale2[:, :, None]) & np.tril(np.ones((8, 8), dtype=bool), -1)[None], axis=2)
+    # Order by angle about the mean: a star-shaped polygon. A vertex that does not turn left between its live
+    # neighbours lies in the triangle (mean, prev, next), so it is not on the hull: drop all such vertices at
+    # once and repeat until none is left (at most 8 passes); what remains is the hull in order.
+    order = np.argsort(np.arctan2(pts[:, :, 1], pts[:, :, 0]), axis=1)
+    p = np.take_along_axis(pts, order[:, :, None], axis=1)
+    alive = ~np.take_along_axis(dup, order, axis=1)
+    for _ in range(8):
+        nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
+        prv = _PREV8[_SLOT8, np.argmax(alive[:, _PREV8], axis=2)]
+        pn, pp = p[rows, nxt], p[rows, prv]
+        turn = (p[..., 0] - pp[..., 0]) * (pn[..., 1] - p[..., 1]) - (p[..., 1] - pp[..., 1]) * (pn[..., 0] - p[..., 0])
+        reflex = alive & (turn <= 1e-12 * scale2) & (alive.sum(axis=1, keepdims=True) > 3)
+        if not reflex.any():
+            break
+        alive &= ~reflex
+    nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
+    pn = p[rows, nxt]
+    cr = p[..., 0] * pn[..., 1] - p[..., 1] * pn[..., 0]
+    return 0.5 * np.abs(np.where(alive, cr, 0.0).sum(axis=1))
 
 
 def _z_overlap(a: FloatArray, b: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -523,21 +523,28 @@ class Tracker:
         age = (stamp_ns - pool.born_ns) * 1e-9
         k = self.config.life.score_hits_scale
         hit_factor = 1.0 - np.exp(-pool.hits / k) if k > 0 else np.ones(len(pool))
+        score = np.clip(pool.score * hit_factor, 0.0, 1.0)
+        live = np.nonzero(~pool.in_memory)[0]
+        # Convert once to python values (per-element numpy scalars are slow in a crowd).
+        ids_l, det_l, hits_l = pool.ids[live].tolist(), pool.det[live].tolist(), pool.hits[live].tolist()
+        box_l = boxes[live].tolist()
+        vel_l = pool.fs.x[live][:, [IVX, IVY]].tolist()
+        acc_l = pool.fs.x[live][:, [IAX, IAY]].tolist()
+        score_l, age_l, since_l = score[live].tolist(), age[live].tolist(), since[live].tolist()
         outs: list[TrackOutput] = []
-        for i in np.nonzero(~pool.in_memory)[0].tolist():
-            x = pool.fs.x[i]
-            d = int(pool.det[i])
+        for j, i in enumerate(live.tolist()):
+            d = det_l[j]
             outs.append(
                 TrackOutput(
-                    id=int(pool.ids[i]),
+                    id=ids_l[j],
                     state=states[i],
-                    box=tuple(float(v) for v in boxes[i]),  # type: ignore[arg-type]
-                    velocity_mps=(float(x[IVX]), float(x[IVY])),
-                    acceleration_mps2=(float(x[IAX]), float(x[IAY])),
-                    score=float(np.clip(pool.score[i] * hit_factor[i], 0.0, 1.0)),
-                    age_s=float(age[i]),
-                    hits=int(pool.hits[i]),
-                    since_update_s=float(since[i]),
+                    box=tuple(box_l[j]),
+                    velocity_mps=(vel_l[j][0], vel_l[j][1]),
+                    acceleration_mps2=(acc_l[j][0], acc_l[j][1]),
+                    score=score_l[j],
+                    age_s=age_l[j],
+                    hits=hits_l[j],
+                    since_update_s=since_l[j],
                     sensors=list(pool.sensors[i]),
                     detection_index=None if d < 0 else d,
                 )
