@@ -213,6 +213,9 @@ def _u32(a: npt.NDArray[np.uint8], off: int) -> npt.NDArray[np.int64]:
     return _u16(a, off) | (_u16(a, off + 2) << 16)
 
 
+_TrigTables = tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float64]]
+
+
 def _distinct(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
     """Sorted distinct values; cheap when they are all the same (the usual case in a batch)."""
     if a.size == 0 or (a == a[0]).all():
@@ -276,7 +279,7 @@ class HesaiDecoder:
         self._max_range = np.float32(hi)
         self._dual_threshold = np.float32(self.config.dual_return_distance_threshold_m)
         # angle-sum tables for sin/cos of (block azimuth + channel term), keyed by rpm (bounded cache)
-        self._trig_cache: dict[int, tuple[npt.NDArray[np.float64], ...]] = {}
+        self._trig_cache: dict[int, _TrigTables] = {}
         self._range_cache: dict[int, npt.NDArray[np.float32]] = {}
         self._raw_range_cache: dict[int, tuple[int, int]] = {}
         self._layouts: dict[int, Layout | None] = {}
@@ -509,8 +512,8 @@ class HesaiDecoder:
         return merged
 
     # ------------------------------------------------------------------ point maths
-    def _trig(self, rpm: int) -> tuple[npt.NDArray[np.float64], ...]:
-        """sin/cos and degrees of the per-(loop, channel) azimuth term at a motor speed."""
+    def _trig(self, rpm: int) -> _TrigTables:
+        """cos(el)·sin, cos(el)·cos (float32) and degrees of the per-(loop, channel) azimuth term at a motor speed."""
         hit = self._trig_cache.get(rpm)
         if hit is not None:
             return hit
@@ -518,7 +521,12 @@ class HesaiDecoder:
         if self._apply_firetime:
             term = term + self._firetime_us * rpm * 6e-6
         rad = np.deg2rad(term)
-        out = (np.sin(rad), np.cos(rad), term)
+        # cos(el) * cos(term) and cos(el) * sin(term): the angle-sum identity then needs only the block azimuth
+        out = (
+            (np.sin(rad) * self._cos_el).astype(np.float32),
+            (np.cos(rad) * self._cos_el).astype(np.float32),
+            term,
+        )
         if len(self._trig_cache) > 64:
             self._trig_cache.clear()
         self._trig_cache[rpm] = out
@@ -626,7 +634,9 @@ class HesaiDecoder:
             s_t, c_t, t_t = self._trig(int(unique_rpm[0]))
             sin_t, cos_t, term = s_t[loop], c_t[loop], t_t[loop]
         else:
-            sin_t, cos_t, term = np.empty((P, G, C)), np.empty((P, G, C)), np.empty((P, G, C))
+            sin_t = np.empty((P, G, C), np.float32)
+            cos_t = np.empty((P, G, C), np.float32)
+            term = np.empty((P, G, C))
             for value in unique_rpm:
                 s_t, c_t, t_t = self._trig(int(value))
                 rows = rpms == value
@@ -683,18 +693,20 @@ class HesaiDecoder:
         # unit direction of every firing (P, G, C) from sin/cos(block azimuth + channel term) by the angle-sum
         # identity (float64), stored as float32 rows (ux, uy, uz, 0) and scaled by each point's distance
         a_rad = np.deg2rad(group_az_deg)
-        sa, ca = np.sin(a_rad)[:, :, None], np.cos(a_rad)[:, :, None]
-        sin_phi = sa * cos_t
-        sin_phi += ca * sin_t
-        cos_phi = ca * cos_t
-        cos_phi -= sa * sin_t
+        sa = np.sin(a_rad).astype(np.float32)[:, :, None]
+        ca = np.cos(a_rad).astype(np.float32)[:, :, None]
         unit = np.empty((P, G, C, 4), np.float32)
+        # cos(el) sin(phi) = sa cos_t + ca sin_t, cos(el) cos(phi) = ca cos_t - sa sin_t (tables hold cos(el))
         if cfg.axes == "hesai":
-            np.multiply(sin_phi, self._cos_el, out=unit[..., 0], casting="same_kind")
-            np.multiply(cos_phi, self._cos_el, out=unit[..., 1], casting="same_kind")
-        else:
-            np.multiply(cos_phi, self._cos_el, out=unit[..., 0], casting="same_kind")
-            np.multiply(sin_phi, -self._cos_el, out=unit[..., 1], casting="same_kind")
+            np.multiply(sa, cos_t, out=unit[..., 0])
+            unit[..., 0] += ca * sin_t
+            np.multiply(ca, cos_t, out=unit[..., 1])
+            unit[..., 1] -= sa * sin_t
+        else:  # x forward = Hesai y, y left = -(Hesai x)
+            np.multiply(ca, cos_t, out=unit[..., 0])
+            unit[..., 0] -= sa * sin_t
+            np.multiply(-sa, cos_t, out=unit[..., 1])
+            unit[..., 1] -= ca * sin_t
         unit[..., 2] = self._sin_el
         unit[..., 3] = 0.0
         xyz = unit.reshape(-1, 4).take(fire, axis=0)
