@@ -78,9 +78,7 @@ class SimulationOptions(BaseModel):
     )
     site: str | None = Field(None, description="Site id in the generated config; the scene name if unset")
     noise: NoiseOptions = Field(default_factory=NoiseOptions, description="Measurement effects")
-    walkers: dict[str, Any] = Field(
-        default_factory=dict, description="Overrides of the walker behaviour (WalkerOptions fields)"
-    )
+    walkers: WalkerOptions = Field(default_factory=WalkerOptions, description="Walker behaviour")
 
 
 @dataclass
@@ -310,7 +308,7 @@ def generate(
     (out_dir / "ground_truth").mkdir(parents=True, exist_ok=True)
 
     seeds = np.random.SeedSequence(options.seed).spawn(1 + len(scene.sensors))
-    walker_opts = WalkerOptions(**options.walkers) if options.walkers else WalkerOptions()
+    walker_opts = options.walkers
     traj = WalkerSimulation(
         scene, options.people, options.duration_s + 1.0, np.random.default_rng(seeds[0]), walker_opts
     ).run()

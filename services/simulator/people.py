@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
@@ -71,23 +72,31 @@ class BodyParams:
         return 0.83 * self.height_m
 
 
-@dataclass(frozen=True)
-class WalkerOptions:
-    """Behaviour of the walkers.
+class WalkerOptions(BaseModel):
+    """Behaviour of the walkers."""
 
-    Attributes:
-        dt_s: simulation step, seconds.
-        speed_range_mps: preferred walking speeds are drawn uniformly from this range.
-        stand_range_s: standing times at spots are drawn uniformly from this range.
-        respawn_range_s: delay before a replacement unit enters after one has left.
-        group_fraction: minimum fraction of people who walk in groups (of 2 or 3).
-    """
+    model_config = ConfigDict(frozen=True, extra="forbid")
 
-    dt_s: float = 0.05
-    speed_range_mps: tuple[float, float] = (1.0, 1.5)
-    stand_range_s: tuple[float, float] = (3.0, 20.0)
-    respawn_range_s: tuple[float, float] = (1.0, 6.0)
-    group_fraction: float = 0.4
+    dt_s: float = Field(0.05, gt=0.0, le=0.2, description="Simulation step, seconds")
+    speed_range_mps: tuple[float, float] = Field(
+        (1.0, 1.5), description="Preferred walking speeds are drawn uniformly from this range, m/s"
+    )
+    stand_range_s: tuple[float, float] = Field(
+        (3.0, 20.0), description="Standing times at spots are drawn uniformly from this range, seconds"
+    )
+    respawn_range_s: tuple[float, float] = Field(
+        (1.0, 6.0), description="Delay before a replacement unit enters after one has left, seconds"
+    )
+    group_fraction: float = Field(
+        0.4, ge=0.0, le=1.0, description="Minimum fraction of people who walk in groups of 2 or 3"
+    )
+
+    @field_validator("speed_range_mps", "stand_range_s", "respawn_range_s")
+    @classmethod
+    def _ordered(cls, value: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 <= value[0] <= value[1]:
+            raise ValueError("must be (low, high) with 0 <= low <= high")
+        return value
 
 
 def random_body(rng: np.random.Generator, speed_range_mps: tuple[float, float]) -> BodyParams:

@@ -13,6 +13,7 @@ from services.simulator.pcap_batch import BatchPcapWriter
 from services.simulator.people import (
     BodyArrays,
     BodyParams,
+    WalkerOptions,
     WalkerSimulation,
     pose_bodies,
     posed_boxes,
@@ -114,6 +115,7 @@ def test_walkers_realistic_and_grouped() -> None:
     scene = build_scene("office")
     traj = WalkerSimulation(scene, 18, 40.0, np.random.default_rng(5)).run()
     assert len(set(traj.ids.tolist())) == len(traj.ids)
+    assert len(traj.ids) > 18  # some left through a door and were replaced by newcomers
     # The population stays near the requested size.
     assert 12 <= traj.present.sum(axis=1).mean() <= 18
     # At least a third of the people walk in groups.
@@ -138,6 +140,13 @@ def test_walkers_realistic_and_grouped() -> None:
         if together.any():
             span = np.linalg.norm(traj.xy[together][:, members[0]] - traj.xy[together][:, members[1]], axis=1)
             assert span.max() < 2.0
+
+
+def test_walker_options_are_validated() -> None:
+    with pytest.raises(ValueError, match="low"):
+        WalkerOptions(speed_range_mps=(1.5, 1.0))
+    with pytest.raises(ValueError, match="extra"):
+        WalkerOptions(speed=1.0)  # type: ignore[call-arg]
 
 
 def test_walkers_deterministic_by_seed() -> None:
