@@ -58,7 +58,11 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         print("spbtrack simulate: --workers must be >= 1", file=sys.stderr)
         return 2
-    report = generate(options, args.out, progress=None if args.quiet else sys.stderr, workers=args.workers)
+    try:
+        report = generate(options, args.out, progress=None if args.quiet else sys.stderr, workers=args.workers)
+    except OSError as exc:
+        print(f"spbtrack simulate: cannot write to {args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
     realtime = options.duration_s / report.wall_s if report.wall_s > 0 else float("inf")
     print(
         f"{options.scene}: {report.n_frames} frames x {report.n_sensors} sensors, {report.n_persons} people "
