@@ -42,7 +42,7 @@ class ReturnKind(IntEnum):
     LAST = 3
     STRONGEST = 4
     SECOND_STRONGEST = 5
-    IDENTICAL = 6  # both returns of a dual-return pair agree: the only echo
+    IDENTICAL = 6  # both returns of a dual-return pair agree (the first was dropped as a (near-)duplicate)
 
 
 #: Return mode byte -> the meaning of each block of a return group.
@@ -175,7 +175,7 @@ class DecodedBatch:
         intensity: uint8 (N,) reflectivity.
         ring: uint16 (N,) 0-based channel.
         return_id: uint8 (N,) ``ReturnKind``.
-        return_index: uint8 (N,) 0 for the first block of a return group (or the only echo), 1 for the second.
+        return_index: uint8 (N,) 1 for the second echo of a pair whose first echo is kept too, else 0.
         time_ns: int64 (N,) absolute sensor time of each point, ns.
         packet: int32 (N,) index of the point's packet in ``packets``.
         group: int16 (N,) firing group of the point within its packet.
@@ -657,6 +657,7 @@ class HesaiDecoder:
                 rows = dis_unit == u
                 valid[rows] = self._in_range(dist[rows], int(u))
         r_axis = 3 if channel_order else 2
+        drop0: npt.NDArray[np.bool_] | None = None
         if R == 2 and cfg.dual_return_filter:
             first_ret = (slice(None),) * r_axis + (0,)
             second_ret = (slice(None),) * r_axis + (1,)
@@ -722,15 +723,13 @@ class HesaiDecoder:
         else:
             return_id = labels.reshape(-1).take((packet_idx.astype(np.int64) << lg_r) | r)
         return_index = r.astype(np.uint8)
-        if R == 2:  # second echoes identical to their first one are the only echo
+        if R == 2:
+            # a second echo is the only one when its first was not kept (a duplicate, empty, out of range)
             second = np.flatnonzero(return_index)
-            partner = flat.take(second) + (-1 if channel_order else -C)
-            this = flat.take(second)
-            dist_f, refl_f = dist.reshape(-1), refl.reshape(-1)
-            same = (dist_f.take(partner) == dist_f.take(this)) & (refl_f.take(partner) == refl_f.take(this))
-            only = second[same]
-            return_id[only] = ReturnKind.IDENTICAL
-            return_index[only] = 0
+            alone = second[~valid.reshape(-1).take(flat.take(second) - (1 if channel_order else C))]
+            return_index[alone] = 0
+            if drop0 is not None:
+                return_id[alone[drop0.reshape(-1).take(fire.take(alone))]] = ReturnKind.IDENTICAL
         # per-point time: packet time + block and channel offsets (per firing-sequence combination)
         time_t = self._time_template(G, R)
         slot = flat & (S - 1)
