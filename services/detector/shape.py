@@ -317,7 +317,7 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
         h_t, maj_t, ld_t = config.typical_person
         pen += w * ((shapes.top_m - h_t) / 0.3) ** 2
         pen += w * ((shapes.major_m - maj_t) / 0.3) ** 2
-        pen += w * ((log_density - ld_t) / 1.0) ** 2
+        pen += w * ((log_density - ld_t) / 1.5) ** 2
         pen += w * (shapes.head_ratio / 0.6) ** 2
         pen += 4.0 * w * shapes.tall_share
     out: F64 = config.bias - pen
