@@ -15,7 +15,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import numpy.typing as npt
 
 Point2 = tuple[float, float]
 Point3 = tuple[float, float, float]
@@ -119,10 +118,6 @@ class Scene:
     floor_reflectivity: int = 25
     wall_reflectivity: int = 55
     ceiling_reflectivity: int = 70
-
-    def node_xy(self, name: str) -> npt.NDArray[np.float64]:
-        """Coordinates of a walking-graph node."""
-        return np.asarray(self.nodes[name], dtype=np.float64)
 
 
 def _door_frame(door: Door, width: float, depth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
