@@ -6,8 +6,8 @@ at spots, and keeps to the right of its path. Group members keep a lateral offse
 free space is narrow (doors, gaps between desks) the offsets shrink and the members fall in behind one another.
 A walking unit yields to a person just ahead of it (up to a bounded wait, so that two units never block each
 other for good), and people closer than their personal space (0.6 m between centres) are pushed apart a few
-centimetres per step, never into an obstacle. A unit that leaves is replaced, after a short delay, by a new unit (new ids) entering at a portal,
-so that the population stays near the requested number.
+centimetres per step, never into an obstacle. A unit that leaves is replaced, after a short delay, by a new
+unit (new ids) entering at a portal, so that the population stays near the requested number.
 
 The body of a person is a set of ellipsoids (head, torso, two arms, two legs) posed by a walking gait: legs and
 arms swing about the hip and shoulder with a phase driven by the distance walked.
