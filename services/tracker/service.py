@@ -69,6 +69,12 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         Path("var/tracker-checkpoint.msgpack"), description="Checkpoint file; unset disables checkpoints"
     )
     checkpoint_period_s: float = Field(2.0, gt=0.0, le=3600.0, description="Checkpoint period, seconds")
+    restore_id_gap: int = Field(
+        1000,
+        ge=0,
+        le=10**9,
+        description="After an unclean stop, new ids start this far past the checkpoint's (ids are never reused)",
+    )
     input_capacity: int = Field(1024, ge=1, le=1_000_000, description="DetectionFrames queued before drops")
     max_buffered_slots: int = Field(64, ge=1, le=10_000, description="Cap of slots in the reorder buffer")
     health_period_s: float = Field(1.0, gt=0.0, le=60.0, description="Health publishing period, seconds")
@@ -276,8 +282,12 @@ class TrackerService:
         try:
             # The running config wins over the one stored with the state.
             state = {**body["tracker"], "config": self.cfg.tracker.model_dump(mode="json")}
-            tracker = Tracker.from_state_dict(state)
             svc = body["service"]
+            if not svc.get("clean", False):
+                # The process died after this checkpoint: ids born since then are unknown, so skip past them
+                # (ids are never reused).
+                state["next_id"] = int(state["next_id"]) + self.cfg.restore_id_gap
+            tracker = Tracker.from_state_dict(state)
             seq = int(svc.get("seq", 0))
             sensors = {int(k): [str(x) for x in v] for k, v in svc.get("track_sensors", {}).items()}
             max_id = int(svc.get("max_id_seen", 0))
@@ -297,8 +307,8 @@ class TrackerService:
         )
         return True
 
-    def checkpoint(self) -> None:
-        """Write the checkpoint now (atomically)."""
+    def checkpoint(self, clean: bool = False) -> None:
+        """Write the checkpoint now (atomically); ``clean`` marks the last one of an orderly stop."""
         path = self.cfg.checkpoint_path
         if path is None:
             return
@@ -307,6 +317,7 @@ class TrackerService:
             "seq": self.seq,
             "track_sensors": {str(k): v for k, v in self.track_sensors.items()},
             "max_id_seen": self._max_id_seen,
+            "clean": clean,
         }
         try:
             save_checkpoint(path, self.site_id, time.time_ns(), self.tracker.state_dict(), service)
@@ -515,7 +526,7 @@ class TrackerService:
             while not stop.is_set() and not self.ctx.stop.is_set():
                 self.poll(self._next_timeout_s())
         finally:
-            self.checkpoint()
+            self.checkpoint(clean=True)
 
     def close(self) -> None:
         """Undeclare everything."""

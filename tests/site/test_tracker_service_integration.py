@@ -123,7 +123,10 @@ def id_switches(frames: list[TrackFrame], epoch_ns: int, scene: Scene) -> tuple[
     return switches, duplicates, ids_of
 
 
-def test_two_sensors_one_identity_and_restart_keeps_ids_and_counts(router: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("stop_signal", [signal.SIGTERM, signal.SIGKILL], ids=["sigterm", "sigkill"])
+def test_two_sensors_one_identity_and_restart_keeps_ids_and_counts(
+    router: str, tmp_path: Path, stop_signal: signal.Signals
+) -> None:
     site = SiteConfig.model_validate(SITE_DOC)
     scene = Scene("hq", WALKERS, SENSORS, seed=3)
     frames: list[TrackFrame] = []
@@ -162,8 +165,8 @@ def test_two_sensors_one_identity_and_restart_keeps_ids_and_counts(router: str, 
                 for msg in scene.frames(t_s, epoch_ns, now):
                     pubs[msg.sensor].put(encode(msg))
                 if restarted_at is None and t_s >= RESTART_AT_S:
-                    proc.send_signal(signal.SIGTERM)
-                    assert proc.wait(10) == 0
+                    proc.send_signal(stop_signal)
+                    assert proc.wait(10) == (0 if stop_signal == signal.SIGTERM else -signal.SIGKILL)
                     proc = start_tracker(tmp_path, router)
                     restarted_at = t_s
                     # Catch the scene up with the wall clock: frames during the downtime are lost, as live.
