@@ -121,7 +121,12 @@ def _print_report(results: dict[str, dict[str, ClassResult]], stats: dict[str, f
                 f"\n{cls} by {res.criterion}: {res.n_gt} GT boxes, AP {res.ap:.3f}, "
                 f"best F1 {b.f1:.3f} at score >= {b.threshold:.3f} (recall {b.recall:.3f}, precision "
                 f"{b.precision:.3f}, FP/frame {b.fp_per_frame:.2f}); max recall at <= 3 FP/frame "
-                f"{res.max_recall_at_3_fp:.3f}",
+                f"{res.max_recall_at_3_fp:.3f}"
+                + (
+                    f" (score >= {res.at_3_fp.threshold:.3f}, {res.at_3_fp.fp_per_frame:.2f} FP/frame)"
+                    if res.at_3_fp is not None
+                    else ""
+                ),
                 file=out,
             )
             print("  threshold  recall  precision  FP/frame   TP    FP", file=out)

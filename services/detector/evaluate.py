@@ -118,6 +118,7 @@ class ClassResult:
     best_f1: OperatingPoint
     points: list[OperatingPoint]
     max_recall_at_3_fp: float
+    at_3_fp: OperatingPoint | None = None
 
     def as_dict(self) -> dict[str, object]:
         """A JSON-ready form."""
@@ -128,6 +129,7 @@ class ClassResult:
             "ap": self.ap,
             "best_f1": self.best_f1.__dict__,
             "max_recall_at_3_fp_per_frame": self.max_recall_at_3_fp,
+            "at_3_fp_per_frame": None if self.at_3_fp is None else self.at_3_fp.__dict__,
             "thresholds": [p.__dict__ for p in self.points],
         }
 
@@ -160,14 +162,16 @@ def summarise(acc: Accumulator, criterion: Criterion, thresholds: Iterable[float
         ap = 0.0
     best = OperatingPoint(1.0, 0.0, 0.0, 0.0, 0.0, 0, 0)
     max_recall_3fp = 0.0
+    at_3fp: OperatingPoint | None = None
     for t in np.unique(s_sorted):
         p = _operating_point(scores, tp, acc.n_gt, acc.n_frames, float(t))
         if p.f1 > best.f1:
             best = p
-        if p.fp_per_frame <= 3.0:
-            max_recall_3fp = max(max_recall_3fp, p.recall)
+        if p.fp_per_frame <= 3.0 and (at_3fp is None or p.recall > at_3fp.recall):
+            max_recall_3fp = p.recall
+            at_3fp = p
     points = [_operating_point(scores, tp, acc.n_gt, acc.n_frames, float(t)) for t in thresholds]
-    return ClassResult(criterion.label, acc.n_gt, acc.n_frames, ap, best, points, max_recall_3fp)
+    return ClassResult(criterion.label, acc.n_gt, acc.n_frames, ap, best, points, max_recall_3fp, at_3fp)
 
 
 def in_camera_fov(
