@@ -134,6 +134,7 @@ class TrackerService:
         self._last_step_wall_ns = time.time_ns()
         self._last_published_ns = 0
         self._started_ns = time.time_ns()
+        self._first_input_ns: int | None = None
         # After a start, idle steps wait a sensor timeout longer: a restored state must not be aged by empty
         # steps before the subscriptions deliver again.
         self._last_input_wall_ns = time.time_ns() + int(cfg.sensor_timeout_s * 1e9)
@@ -352,6 +353,8 @@ class TrackerService:
         self._in_times.append(time.monotonic())
         self.m_inputs.labels(self.site_id, msg.sensor).inc()
         self.last_seen_ns[msg.sensor] = sample.received_ns
+        if self._first_input_ns is None:
+            self._first_input_ns = sample.received_ns
         self._last_input_wall_ns = sample.received_ns
         frame = SensorFrame(msg.sensor, msg.seq, msg.stamp_ns, sample.received_ns, msg.boxes, msg.scores, msg.features)
         superseded = self.buffer.superseded
@@ -363,13 +366,14 @@ class TrackerService:
     def expected_sensors(self, now_ns: int) -> set[str]:
         """Sensors whose frames a slot waits for: those heard from within ``sensor_timeout_s``.
 
-        For the first ``sensor_timeout_s`` after a start, every sensor of the site config as well.
+        For the first ``sensor_timeout_s`` after the first input of this process, every sensor of the site config
+        as well.
         """
         timeout_ns = int(self.cfg.sensor_timeout_s * 1e9)
         seen = {s for s, t in self.last_seen_ns.items() if now_ns - t <= timeout_ns}
-        if now_ns < self._started_ns + timeout_ns:
-            # Right after a start every configured sensor is presumed alive: a slot holding only the first sensor
-            # heard from would make the people seen by the others look gone.
+        if self._first_input_ns is None or now_ns < self._first_input_ns + timeout_ns:
+            # Until the inputs have flowed for a sensor timeout every configured sensor is presumed alive: a slot
+            # holding only the first sensor heard from would make the people seen by the others look gone.
             seen |= self.known_sensors
         return seen
 
