@@ -100,25 +100,25 @@ def _ransac_plane(
 ) -> tuple[float, float, float] | None:
     n = len(cz)
     max_tilt_cos = np.cos(np.deg2rad(config.max_tilt_deg))
-    best: tuple[float, float, float] | None = None
-    best_score = -np.inf
     picks = rng.integers(0, n, size=(config.ransac_iterations, 3))
     pts = np.stack([cx, cy, cz], axis=1).astype(np.float64)
-    for i0, i1, i2 in picks:
-        if i0 in (i1, i2) or i1 == i2:
-            continue
-        normal = np.cross(pts[i1] - pts[i0], pts[i2] - pts[i0])
-        norm = np.linalg.norm(normal)
-        if norm < 1e-9 or abs(normal[2]) / norm < max_tilt_cos:
-            continue
-        a, b = -normal[0] / normal[2], -normal[1] / normal[2]
-        c = pts[i0, 2] - a * pts[i0, 0] - b * pts[i0, 1]
-        resid = cz - (a * cx + b * cy + c)
-        score = np.count_nonzero(np.abs(resid) <= config.ransac_inlier_m) - config.below_penalty * np.count_nonzero(
-            resid < -config.ransac_inlier_m
+    p0, p1, p2 = pts[picks[:, 0]], pts[picks[:, 1]], pts[picks[:, 2]]
+    normal = np.cross(p1 - p0, p2 - p0)
+    norm = np.linalg.norm(normal, axis=1)
+    valid = (norm > 1e-9) & (np.abs(normal[:, 2]) >= max_tilt_cos * np.maximum(norm, 1e-12))
+    best: tuple[float, float, float] | None = None
+    if valid.any():
+        nz = np.where(valid, normal[:, 2], 1.0)
+        a_all = -normal[:, 0] / nz
+        b_all = -normal[:, 1] / nz
+        c_all = p0[:, 2] - a_all * p0[:, 0] - b_all * p0[:, 1]
+        resid = cz[None, :] - (a_all[:, None] * cx[None, :] + b_all[:, None] * cy[None, :] + c_all[:, None])
+        score = np.count_nonzero(np.abs(resid) <= config.ransac_inlier_m, axis=1) - (
+            config.below_penalty * np.count_nonzero(resid < -config.ransac_inlier_m, axis=1)
         )
-        if score > best_score:
-            best_score, best = float(score), (float(a), float(b), float(c))
+        score = np.where(valid, score, -np.inf)
+        i = int(np.argmax(score))
+        best = (float(a_all[i]), float(b_all[i]), float(c_all[i]))
     if best is None:
         return None
     a, b, c = best
