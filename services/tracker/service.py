@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
-from pydantic import Field
+from pydantic import Field, ValidationError
 
 from services.tracker.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.tracker.core import StaleFrameError, Tracker, TrackerConfig, TrackOutput
@@ -438,9 +438,8 @@ class TrackerService:
             if o.detection_index is not None and o.detection_index < len(fused_sensors):
                 self.track_sensors[o.id] = fused_sensors[o.detection_index]
             sensors = self.track_sensors.get(o.id, []) if o.detection_index is not None else []
-            counts[o.state] += 1
-            tracks.append(
-                Track(
+            try:
+                track = Track(
                     id=o.id,
                     state=TrackState(o.state),
                     box=o.box,
@@ -452,7 +451,12 @@ class TrackerService:
                     since_update_s=max(0.0, o.since_update_s),
                     sensors=sensors,
                 )
-            )
+            except ValidationError as exc:  # e.g. a diverged filter state: never publish NaN
+                self.ctx.errors.labels("invalid_track").inc()
+                log.warning("track %d left out of the frame: %s", o.id, exc.errors()[0].get("msg"))
+                continue
+            counts[o.state] += 1
+            tracks.append(track)
         self._life_cycle(ids, stamp_ns)
         self.seq += 1
         published_ns = time.time_ns()
@@ -460,8 +464,8 @@ class TrackerService:
         payload = encode(frame)
         self._pub.put(payload)
         self._snapshot = payload
-        self._last_published_ns = published_ns
-        self._last_step_wall_ns = published_ns
+        self._last_published_ns = time.time_ns()  # after the put: latency figures include encoding and sending
+        self._last_step_wall_ns = self._last_published_ns
         self.frames_out += 1
         self._out_times.append(time.monotonic())
         self.m_published.inc()
@@ -505,14 +509,24 @@ class TrackerService:
             return
         now = time.time_ns()
         for frames in self.buffer.pop_ready(now, self.expected_sensors(now)):
-            self.process_slot(frames)
+            try:
+                self.process_slot(frames)
+            except Exception:  # a bug or a numerical failure must cost one slot, not the service
+                log.exception("slot of %d frames failed", len(frames))
+                self._drop("error", len(frames))
+                self.ctx.errors.labels("slot").inc()
         quiet_ns = now - self._last_input_wall_ns
         if (
             len(self.buffer) == 0
             and quiet_ns >= self.cfg.idle_step_s * 1e9
             and now - self._last_step_wall_ns >= self.period_ns
         ):
-            self.idle_step(now)
+            try:
+                self.idle_step(now)
+            except Exception:
+                log.exception("idle step failed")
+                self.ctx.errors.labels("idle_step").inc()
+                self._last_step_wall_ns = now
         if time.monotonic() - self._last_checkpoint >= self.cfg.checkpoint_period_s:
             self._last_checkpoint = time.monotonic()
             self.checkpoint()

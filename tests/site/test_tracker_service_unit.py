@@ -116,3 +116,27 @@ def test_unclean_restore_skips_ids_clean_restore_continues(tmp_path: Path) -> No
     assert newest > 1000  # the newcomer's id skips past any id born after the checkpoint
     newest2, ids2 = new_track_id(t0 + 8 * PERIOD_NS, [(0.5, 0.0), (30.0, 30.0), (-20.0, 5.0)])
     assert newest in ids2 and newest2 == newest + 1  # after a clean stop ids simply continue
+
+
+def test_a_failing_step_costs_one_slot_not_the_service(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    real_step = svc.tracker.step
+    calls = {"n": 0}
+
+    def flaky_step(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("injected failure")
+        return real_step(*args, **kwargs)
+
+    svc.tracker.step = flaky_step  # type: ignore[method-assign]
+    try:
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS
+        run_slots(svc, out, t0, 6, [(0.0, 0.0)])
+        assert svc.drops["error"] == 2  # the slot's two frames
+        assert len(sub.drain()) == 5
+    finally:
+        svc.close()
