@@ -26,15 +26,17 @@ from services.detector.presets import with_preset  # noqa: E402
 from shared.geometry import Pose  # noqa: E402
 
 
-def _time(det: GeometricDetector, frames: list[np.ndarray], pose: Pose, repeat: int) -> tuple[float, float]:
+def _time(det: GeometricDetector, frames: list[np.ndarray], pose: Pose, repeat: int) -> tuple[float, float, float]:
+    """Median and p95 wall time and median CPU time of this process, ms (CPU time is robust to a busy machine)."""
     det.detect(frames[0], pose, 0)  # warm-up
-    times = []
+    wall, cpu = [], []
     for i in range(repeat):
         pts = frames[i % len(frames)]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         det.detect(pts, pose, (i + 1) * 100_000_000)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return float(np.median(times)), float(np.percentile(times, 95))
+        wall.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
+    return float(np.median(wall)), float(np.percentile(wall, 95)), float(np.median(cpu))
 
 
 def main() -> int:
@@ -47,16 +49,22 @@ def main() -> int:
     for static in (False, True):
         opts = with_preset("qt128", {"static_sensor": static, "background": {"learning_s": 0.05}})
         det = GeometricDetector(GeometricConfig.model_validate(opts))
-        med, p95 = _time(det, frames, pose, 30)
+        med, p95, cpu = _time(det, frames, pose, 30)
         label = "with background model" if static else "no background model"
-        print(f"QT128-size frame ({len(frames[0])} points), {label}: median {med:.1f} ms, p95 {p95:.1f} ms")
+        print(
+            f"QT128-size frame ({len(frames[0])} points), {label}: median {med:.1f} ms, p95 {p95:.1f} ms "
+            f"(CPU {cpu:.1f} ms)"
+        )
     kit = Path(os.environ.get("SPBTRACK_KIT_DIR", REPO.parent / "shared")) / "data" / "kitti_seq0000" / "velodyne"
     if kit.is_dir():
         bins = sorted(kit.glob("*.bin"))[:30]
         kframes = [read_bin(p) for p in bins]
         det = GeometricDetector(GeometricConfig.model_validate(with_preset("kitti")))
-        med, p95 = _time(det, kframes, Pose(), 30)
-        print(f"KITTI frame ({len(kframes[0])} points, front 90 deg crop): median {med:.1f} ms, p95 {p95:.1f} ms")
+        med, p95, cpu = _time(det, kframes, Pose(), 30)
+        print(
+            f"KITTI frame ({len(kframes[0])} points, front 90 deg crop): median {med:.1f} ms, p95 {p95:.1f} ms "
+            f"(CPU {cpu:.1f} ms)"
+        )
     else:
         print(f"KITTI frames not found at {kit}: skipped")
     return 0
