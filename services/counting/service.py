@@ -313,7 +313,11 @@ class CountingService:
                     try:
                         while (sample := sub.try_recv()) is not None:
                             got = True
-                            self.handle_frame(sample.payload)
+                            try:
+                                self.handle_frame(sample.payload)
+                            except Exception:  # one bad frame must not stop the counting
+                                log.exception("TrackFrame on %s could not be counted", sample.key)
+                                self.ctx.errors.labels("frame").inc()
                     except ChannelClosed:
                         stop.set()
                 self.tick()

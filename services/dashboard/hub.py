@@ -146,6 +146,9 @@ class DashboardHub:
                         except CodecError as exc:
                             self.decode_errors += 1
                             log.warning("message on %s dropped: %s", sample.key, exc)
+                        except Exception:
+                            self.decode_errors += 1
+                            log.exception("message on %s could not be applied", sample.key)
                 except ChannelClosed:
                     return
             if not got:
