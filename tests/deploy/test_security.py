@@ -200,23 +200,25 @@ def test_a_valid_certificate_with_an_unknown_name_gets_nothing_through(
         assert spy.recv(timeout_s=0.2) is None  # and it cannot read either
 
 
-def test_a_certificate_from_another_ca_is_refused(secure_router: str, pki: Certs, rogue_pki: Certs) -> None:
-    """Mutual TLS: a client certificate with a valid-looking name but signed by another CA cannot connect."""
-    cert, key = rogue_pki[f"tracker-{SITE}"]
-    with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], cert, key, 1500)):
-        pass
+@pytest.mark.parametrize("case", ["cert-from-another-ca", "no-client-cert", "client-distrusts-router"])
+def test_a_client_without_a_valid_mutual_tls_identity_cannot_connect(
+    case: str, connect: Connect, secure_router: str, pki: Certs, rogue_pki: Certs
+) -> None:
+    """Mutual TLS, both ways: no session without a certificate of the deployment's CA, or without trusting the router.
 
-
-def test_a_client_without_certificate_is_refused(secure_router: str, pki: Certs) -> None:
-    """Mutual TLS: knowing the CA is not enough, a client must present its own certificate."""
-    with pytest.raises(TransportError), open_transport(tls_client(secure_router, pki["ca"][0], None, None, 1500)):
-        pass
-
-
-def test_a_client_that_does_not_trust_the_router_is_refused(secure_router: str, pki: Certs, rogue_pki: Certs) -> None:
-    """The client checks the router too: with another CA as its root it refuses the router's certificate."""
-    cert, key = pki[f"tracker-{SITE}"]
-    with pytest.raises(TransportError), open_transport(tls_client(secure_router, rogue_pki["ca"][0], cert, key, 1500)):
+    ``cert-from-another-ca``: a valid-looking common name signed by another CA; ``no-client-cert``: knowing the CA
+    is not enough; ``client-distrusts-router``: the client checks the router's certificate too.
+    """
+    connect("tracker")  # control: the router accepts a valid client right now
+    ca, (cert, key) = pki["ca"][0], pki[f"tracker-{SITE}"]
+    if case == "cert-from-another-ca":
+        cert, key = rogue_pki[f"tracker-{SITE}"]
+        client = tls_client(secure_router, ca, cert, key, 1500)
+    elif case == "no-client-cert":
+        client = tls_client(secure_router, ca, None, None, 1500)
+    else:
+        client = tls_client(secure_router, rogue_pki["ca"][0], cert, key, 1500)
+    with pytest.raises(TransportError), open_transport(client):
         pass
 
 
