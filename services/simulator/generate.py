@@ -18,8 +18,10 @@ between consecutive frames from the box centres: from the right of ``a -> b`` to
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing as mp
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -32,8 +34,8 @@ import numpy.typing as npt
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.simulator.beams import Qt128Calibration, rotation_schedule
-from services.simulator.pcap_batch import BatchPcapWriter
+from services.simulator.beams import ROUNDS_PER_S, Qt128Calibration, rotation_schedule
+from services.simulator.pcap_batch import BatchPcapWriter, pcap_global_header
 from services.simulator.people import (
     BodyArrays,
     Trajectories,
@@ -178,17 +180,24 @@ class _Progress:
                 self.stream.flush()
 
 
+#: Frames per noise stream. Fixed, so that the output does not depend on how the work is split.
+CHUNK_FRAMES = 50
+
+
 @dataclass(frozen=True)
 class _SensorJob:
+    """Frames ``first_frame .. first_frame + n_frames - 1`` of one sensor, written to one piece of its pcap."""
+
     options: SimulationOptions
     sensor_index: int
-    seed: np.random.SeedSequence
     traj: Trajectories
-    pcap_path: Path
+    part_path: Path
+    first_frame: int
     n_frames: int
+    slot: int
 
 
-# Set in each worker process by the pool initializer: a shared array of frames done, one slot per sensor.
+# Set in each worker process by the pool initializer: a shared array of frames done, one slot per job.
 _WORKER_PROGRESS: Any = None
 
 
@@ -197,16 +206,27 @@ def _init_worker(progress: Any) -> None:
     _WORKER_PROGRESS = progress
 
 
+def _chunk_rng(seed: int, sensor_index: int, chunk: int) -> np.random.Generator:
+    """The noise stream of one sensor for frames ``chunk * CHUNK_FRAMES ...``."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1 + sensor_index, chunk)))
+
+
+def packets_per_rotation(rotation_hz: int, dual: bool) -> int:
+    """Packets of one rotation: one firing round per packet in dual mode, two in single mode."""
+    rounds = ROUNDS_PER_S // rotation_hz
+    return rounds if dual else rounds // 2
+
+
 def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int64]:
-    """Render every rotation of one sensor into its pcap; returns the returns per person, (n_frames, P)."""
+    """Render the job's rotations into its pcap piece; returns the returns per person, (n_frames, P)."""
     progress = progress if progress is not None else _WORKER_PROGRESS
     options, traj = job.options, job.traj
     scene = build_scene(options.scene)
     sensor = scene.sensors[job.sensor_index]
     schedule = rotation_schedule(Qt128Calibration.load(), options.rotation_hz, options.firetime_correction)
     renderer = SensorRenderer(scene, sensor, schedule, options.dual, options.noise)
-    encoder = Qt128PacketEncoder(options.dual, options.rotation_hz)
-    rng = np.random.default_rng(job.seed)
+    before = job.first_frame * packets_per_rotation(options.rotation_hz, options.dual)
+    encoder = Qt128PacketEncoder(options.dual, options.rotation_hz, first_sequence=before)
     period_ns = schedule.period_ns
     period_s = period_ns / 1e9
     n_persons = len(traj.ids)
@@ -214,8 +234,12 @@ def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int6
     everyone = np.arange(n_persons)
     hits = np.zeros((job.n_frames, n_persons), dtype=np.int64)
     src = (f"{SENSOR_BASE_IP}{SENSOR_FIRST_HOST + job.sensor_index}", SENSOR_SOURCE_PORT)
-    with BatchPcapWriter(job.pcap_path) as writer:
-        for k in range(job.n_frames):
+    rng = _chunk_rng(options.seed, job.sensor_index, job.first_frame // CHUNK_FRAMES)
+    with BatchPcapWriter(job.part_path, header=False, records_before=before) as writer:
+        for i in range(job.n_frames):
+            k = job.first_frame + i
+            if k % CHUNK_FRAMES == 0:
+                rng = _chunk_rng(options.seed, job.sensor_index, k // CHUNK_FRAMES)
             t_k = k * period_s
             now = traj.sample_many(t_k, everyone)
             present = everyone[now[0]]
@@ -229,41 +253,60 @@ def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int6
             poses = [
                 PersonPose(
                     int(p),
-                    np.array([state[0][i], state[1][i]]),
-                    float(body_now.height_m[i]),
-                    posed.centres[i],
-                    posed.scale_rot[i],
-                    posed.reflectivity[i],
+                    np.array([state[0][n], state[1][n]]),
+                    float(body_now.height_m[n]),
+                    posed.centres[n],
+                    posed.scale_rot[n],
+                    posed.reflectivity[n],
                 )
-                for i, p in enumerate(present)
+                for n, p in enumerate(present)
             ]
             rendered = renderer.render(poses, rng)
-            hits[k] = rendered.person_hits(n_persons)
+            hits[i] = rendered.person_hits(n_persons)
             stamp_ns = options.start_ns + k * period_ns
             packets, times_ns = encoder.encode_rotation(schedule, rendered.range_m, rendered.intensity, stamp_ns)
             writer.write_batch(packets, times_ns, src=src, dst=HOST_ADDRESS)
             if progress is not None:
-                progress[job.sensor_index] = k + 1
+                progress[job.slot] = i + 1
     return hits
 
 
 class _Ticks:
-    """Frames done per sensor, in-process; updates the progress bar with the mean."""
+    """Frames done per job, in-process; updates the progress bar."""
 
-    def __init__(self, n: int, bar: _Progress) -> None:
+    def __init__(self, n: int, n_sensors: int, bar: _Progress) -> None:
         self.done = [0] * n
+        self.n_sensors = max(n_sensors, 1)
         self.bar = bar
 
     def __setitem__(self, index: int, value: int) -> None:
         self.done[index] = value
-        self.bar.update(sum(self.done) // len(self.done))
+        self.bar.update(sum(self.done) // self.n_sensors)
 
 
-def _render_all(jobs: list[_SensorJob], workers: int, bar: _Progress) -> list[npt.NDArray[np.int64]]:
-    """Render the sensors, in parallel processes when ``workers`` > 1."""
-    n_frames = jobs[0].n_frames if jobs else 0
+def _split_jobs(
+    options: SimulationOptions, traj: Trajectories, pcaps: list[Path], n_frames: int, workers: int
+) -> list[_SensorJob]:
+    """Cut every sensor's frames into pieces (whole noise chunks) so that ``workers`` processes share the work."""
+    n_sensors = len(pcaps)
+    pieces = 1 if workers <= 1 else workers // math.gcd(workers, n_sensors)
+    n_chunks = -(-n_frames // CHUNK_FRAMES)
+    pieces = max(1, min(pieces, n_chunks))
+    jobs: list[_SensorJob] = []
+    for j, pcap in enumerate(pcaps):
+        bounds = [round(n_chunks * q / pieces) * CHUNK_FRAMES for q in range(pieces + 1)]
+        for q in range(pieces):
+            first, last = bounds[q], min(bounds[q + 1], n_frames)
+            if last > first:
+                part = pcap.with_name(f"{pcap.name}.part{q:03d}")
+                jobs.append(_SensorJob(options, j, traj, part, first, last - first, len(jobs)))
+    return jobs
+
+
+def _render_all(jobs: list[_SensorJob], n_sensors: int, workers: int, bar: _Progress) -> list[npt.NDArray[np.int64]]:
+    """Run the jobs, in parallel processes when ``workers`` > 1; returns each job's hits."""
     if workers <= 1 or len(jobs) <= 1:
-        ticks = _Ticks(len(jobs), bar)
+        ticks = _Ticks(len(jobs), n_sensors, bar)
         return [_render_sensor(job, ticks) for job in jobs]
     ctx = mp.get_context("spawn")
     shared = ctx.Array("i", len(jobs))
@@ -273,15 +316,25 @@ def _render_all(jobs: list[_SensorJob], workers: int, bar: _Progress) -> list[np
         futures = [pool.submit(_render_sensor, job) for job in jobs]
         while not all(f.done() for f in futures):
             time.sleep(0.2)
-            bar.update(sum(shared[:]) // len(jobs))
+            bar.update(sum(shared[:]) // max(n_sensors, 1))
         results = [f.result() for f in futures]
-    bar.update(n_frames)
+    bar.update(bar.total)
     return results
 
 
+def _join_pieces(pcap: Path, parts: list[Path]) -> None:
+    """Write ``pcap`` from its pieces (records only) behind one global header, and remove the pieces."""
+    with pcap.open("wb") as out:
+        out.write(pcap_global_header())
+        for part in parts:
+            with part.open("rb") as src:
+                shutil.copyfileobj(src, out, 1 << 22)
+            part.unlink()
+
+
 def default_workers(n_sensors: int) -> int:
-    """One process per sensor, up to the machine's cores."""
-    return max(1, min(n_sensors, os.cpu_count() or 1))
+    """One process per core (at most two per sensor)."""
+    return max(1, min(2 * n_sensors, os.cpu_count() or 1))
 
 
 def generate(
@@ -292,13 +345,14 @@ def generate(
 ) -> GenerationReport:
     """Generate a scene into ``out_dir`` (created; existing generated files are overwritten).
 
-    The output does not depend on ``workers``: every sensor draws its noise from its own seeded stream.
+    The output does not depend on ``workers``: each sensor draws its noise from seeded streams of
+    :data:`CHUNK_FRAMES` frames, which the workers share out.
 
     Args:
         options: what to generate.
         out_dir: output folder (see the module docstring for its layout).
         progress: stream for the progress bar, None for silence.
-        workers: processes rendering sensors in parallel; one per sensor up to the core count if None.
+        workers: processes rendering in parallel; one per core (at most two per sensor) if None.
     """
     t_start = time.perf_counter()
     scene = build_scene(options.scene)
@@ -307,24 +361,25 @@ def generate(
     (out_dir / "pcap").mkdir(parents=True, exist_ok=True)
     (out_dir / "ground_truth").mkdir(parents=True, exist_ok=True)
 
-    seeds = np.random.SeedSequence(options.seed).spawn(1 + len(scene.sensors))
-    walker_opts = options.walkers
-    traj = WalkerSimulation(
-        scene, options.people, options.duration_s + 1.0, np.random.default_rng(seeds[0]), walker_opts
-    ).run()
+    walker_rng = np.random.default_rng(np.random.SeedSequence(options.seed, spawn_key=(0,)))
+    traj = WalkerSimulation(scene, options.people, options.duration_s + 1.0, walker_rng, options.walkers).run()
     t_walkers = time.perf_counter() - t_start
 
     pcap_paths = {s.id: f"pcap/{s.id}.pcap" for s in scene.sensors}
     period_ns = 1_000_000_000 // options.rotation_hz
     period_s = period_ns / 1e9
     n_frames = max(1, round(options.duration_s * options.rotation_hz))
-    jobs = [
-        _SensorJob(options, j, seeds[1 + j], traj, out_dir / pcap_paths[s.id], n_frames)
-        for j, s in enumerate(scene.sensors)
-    ]
+    n_workers = default_workers(len(scene.sensors)) if workers is None else workers
+    pcaps = [out_dir / pcap_paths[s.id] for s in scene.sensors]
+    jobs = _split_jobs(options, traj, pcaps, n_frames, n_workers)
     bar = _Progress(n_frames, progress, f"simulate {scene.name}")
     t_render0 = time.perf_counter()
-    hits = _render_all(jobs, default_workers(len(jobs)) if workers is None else workers, bar)
+    job_hits = _render_all(jobs, len(scene.sensors), n_workers, bar)
+    hits = [np.zeros((n_frames, len(traj.ids)), dtype=np.int64) for _ in scene.sensors]
+    for job, h in zip(jobs, job_hits, strict=True):
+        hits[job.sensor_index][job.first_frame : job.first_frame + job.n_frames] = h
+    for j, pcap in enumerate(pcaps):
+        _join_pieces(pcap, [job.part_path for job in jobs if job.sensor_index == j])
     t_render = time.perf_counter() - t_render0
 
     n_persons = len(traj.ids)

@@ -43,19 +43,27 @@ def _be16_sum(rows: npt.NDArray[np.uint8]) -> npt.NDArray[np.int64]:
     return np.asarray(words.sum(axis=1, dtype=np.int64))
 
 
+def pcap_global_header() -> bytes:
+    """The global header of the files written here (nanosecond magic, Ethernet, little-endian)."""
+    return struct.pack("<IHHiIII", _PCAP_MAGIC_NS, 2, 4, 0, 0, 65535, _LINKTYPE_ETHERNET)
+
+
 class BatchPcapWriter:
     """Writes batches of IPv4 UDP datagrams of one source and destination to a classic pcap file.
 
     Args:
         path: the output file (created or truncated).
+        header: write the pcap global header; False writes records only (a piece to append to a file).
+        records_before: records that precede this file's in the capture (IP ids continue from them).
 
     Use as a context manager, or call ``close()``.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, header: bool = True, records_before: int = 0) -> None:
         self._fh: BinaryIO = Path(path).open("wb")  # noqa: SIM115 (closed by close() / __exit__)
-        self._fh.write(struct.pack("<IHHiIII", _PCAP_MAGIC_NS, 2, 4, 0, 0, 65535, _LINKTYPE_ETHERNET))
-        self._ip_id = 0
+        if header:
+            self._fh.write(pcap_global_header())
+        self._ip_id = records_before & 0xFFFF
         self.records = 0
 
     def write_batch(

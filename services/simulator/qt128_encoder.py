@@ -72,8 +72,8 @@ def _crc_rows(packets: npt.NDArray[np.uint8], start: int, stop: int, out_offset:
 class Qt128PacketEncoder:
     """Encodes rotations of ranges and intensities into QT128 UDP payloads.
 
-    The encoder keeps the UDP sequence counter and the functional-safety rolling counter, so one instance is used
-    per sensor for a whole recording.
+    The encoder keeps the UDP sequence counter (the functional-safety rolling counter follows it), so one instance
+    is used per sensor and piece of a recording.
 
     Args:
         dual: dual-return mode (0x39, 900 packets per rotation at 10 Hz) instead of single (0x37, 450).
@@ -85,7 +85,6 @@ class Qt128PacketEncoder:
         self.dual = dual
         self.rotation_hz = rotation_hz
         self.next_sequence = first_sequence & 0xFFFFFFFF
-        self._fs_counter = 0
 
     @property
     def n_returns(self) -> int:
@@ -158,8 +157,8 @@ class Qt128PacketEncoder:
         _crc_rows(pk, _OFF_BLOCK0, _OFF_CRC1, _OFF_CRC1)
 
         # Functional safety: version 1, state "normal" (1 << 5) with a 3-bit rolling counter, no faults.
-        counters = (self._fs_counter + np.arange(n_packets)) % 8
-        self._fs_counter = int((self._fs_counter + n_packets) % 8)
+        # The rolling counter follows the UDP sequence, so a recording can be encoded in independent pieces.
+        counters = (self.next_sequence + np.arange(n_packets)) % 8
         pk[:, _OFF_FS] = 1
         pk[:, _OFF_FS + 1] = (1 << 5) | counters
         _crc_rows(pk, _OFF_FS + 1, _OFF_CRC2, _OFF_CRC2)
