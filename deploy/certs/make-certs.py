@@ -13,6 +13,12 @@ Files written to ``--out`` (PEM): ``ca.pem`` and ``ca-key.pem``, ``router.pem`` 
 ``<service>-<site>.pem`` and ``<service>-<site>-key.pem`` for each service. Existing files are kept unless
 ``--force``. Private keys are written with mode 0600 unless ``--key-mode`` says otherwise.
 
+To renew or add certificates without replacing the CA (every existing certificate stays valid), issue from the
+kept CA, e.g. a new tracker certificate::
+
+    python deploy/certs/make-certs.py --site hq --out deploy/certs/out --ca-dir deploy/certs/out \
+        --no-router --service tracker --force
+
 Needs the ``cryptography`` package (in the project's ``dev`` extras).
 """
 
@@ -181,6 +187,26 @@ def issue(
     return Issued(key, builder.sign(ca.key, hashes.SHA256()))
 
 
+def load_ca(ca_dir: Path) -> Issued:
+    """The authority kept in ``ca_dir`` (``ca.pem`` and ``ca-key.pem``), to issue more certificates from it.
+
+    Raises:
+        ValueError: when the files are missing, unreadable, not a CA, or the key does not match.
+    """
+    try:
+        cert = x509.load_pem_x509_certificate((ca_dir / "ca.pem").read_bytes())
+        key = serialization.load_pem_private_key((ca_dir / "ca-key.pem").read_bytes(), password=None)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"cannot load the CA from {ca_dir} (ca.pem, ca-key.pem): {exc}") from exc
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise ValueError(f"{ca_dir / 'ca-key.pem'} is not an EC private key")
+    if key.public_key().public_numbers() != cert.public_key().public_numbers():  # type: ignore[union-attr]
+        raise ValueError(f"{ca_dir / 'ca-key.pem'} does not belong to {ca_dir / 'ca.pem'}")
+    if not cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca:
+        raise ValueError(f"{ca_dir / 'ca.pem'} is not a CA certificate")
+    return Issued(key, cert)
+
+
 def generate(
     out_dir: Path,
     site: str,
@@ -190,25 +216,39 @@ def generate(
     valid_days: int = 825,
     key_mode: int = 0o600,
     force: bool = False,
+    ca: Issued | None = None,
+    router: bool = True,
 ) -> dict[str, tuple[Path, Path]]:
     """Write a CA, a router certificate and one client certificate per service to ``out_dir``.
 
+    Args:
+        ca: issue from this existing authority (see :func:`load_ca`) instead of a new one; its files are not
+            written, except ``ca.pem`` when ``out_dir`` has none.
+        router: also issue the router's certificate.
+
     Returns:
-        ``{"ca": (cert, key), "router": (cert, key), "<service>-<site>": (cert, key), ...}``.
+        ``{"ca": (cert, key), "router": (cert, key), "<service>-<site>": (cert, key), ...}`` (``ca`` only for a
+        new authority, ``router`` only when issued).
     """
-    names = ["ca", "router", *(common_name(svc, site) for svc in services)]
+    names = [*(["ca"] if ca is None else []), *(["router"] if router else [])]
+    names += [common_name(svc, site) for svc in services]
     if not force:
         # Check everything first: never leave a half-replaced set (a new CA with old leaf certificates).
         existing = [p for n in names for p in (out_dir / f"{n}.pem", out_dir / f"{n}-key.pem") if p.exists()]
         if existing:
             raise FileExistsError(f"{existing[0]} exists (use --force to replace the set)")
     out_dir.mkdir(parents=True, exist_ok=True)
-    ca = make_ca(f"SpbTrack CA {site}")
-    written = {"ca": ca.write(out_dir, "ca", key_mode, force)}
-    router = issue(
-        ca, f"router-{site}", server=True, dns_names=router_dns, ip_addresses=router_ips, valid_days=valid_days
-    )
-    written["router"] = router.write(out_dir, "router", key_mode, force)
+    written: dict[str, tuple[Path, Path]] = {}
+    if ca is None:
+        ca = make_ca(f"SpbTrack CA {site}")
+        written["ca"] = ca.write(out_dir, "ca", key_mode, force)
+    elif not (out_dir / "ca.pem").exists():
+        (out_dir / "ca.pem").write_bytes(ca.cert.public_bytes(serialization.Encoding.PEM))
+    if router:
+        issued = issue(
+            ca, f"router-{site}", server=True, dns_names=router_dns, ip_addresses=router_ips, valid_days=valid_days
+        )
+        written["router"] = issued.write(out_dir, "router", key_mode, force)
     for service in services:
         name = common_name(service, site)
         written[name] = issue(ca, name, server=False, valid_days=valid_days).write(out_dir, name, key_mode, force)
@@ -229,15 +269,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--service", action="append", choices=SERVICES, help="only these services (repeatable; default: all)"
     )
+    parser.add_argument(
+        "--ca-dir", type=Path, help="issue from the CA in this folder (ca.pem, ca-key.pem) instead of a new one"
+    )
+    parser.add_argument("--no-router", action="store_true", help="do not issue the router's certificate")
     parser.add_argument("--valid-days", type=int, default=825, help="validity of the leaf certificates, days")
     parser.add_argument(
         "--key-mode", type=lambda s: int(s, 8), default=0o600, help="octal file mode of the private keys (0600)"
     )
     parser.add_argument("--force", action="store_true", help="replace existing files")
     args = parser.parse_args(argv)
-    if not args.router_dns and not args.router_ip:
-        parser.error("give at least one --router-dns or --router-ip")
+    if not args.no_router and not args.router_dns and not args.router_ip:
+        parser.error("give at least one --router-dns or --router-ip (or --no-router)")
     try:
+        ca = load_ca(args.ca_dir) if args.ca_dir is not None else None
         written = generate(
             args.out,
             args.site,
@@ -247,6 +292,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             valid_days=args.valid_days,
             key_mode=args.key_mode,
             force=args.force,
+            ca=ca,
+            router=not args.no_router,
         )
     except (FileExistsError, ValueError) as exc:
         print(f"make-certs: {exc}", file=sys.stderr)

@@ -74,3 +74,27 @@ def test_a_router_certificate_needs_a_name(tmp_path: Path) -> None:
     assert res.returncode == 2
     assert "--router-dns or --router-ip" in res.stderr
     assert not (tmp_path / "ca.pem").exists()
+
+
+def test_renews_one_certificate_from_the_kept_ca(tmp_path: Path) -> None:
+    """--ca-dir issues from the existing CA: the CA and the other certificates stay, the renewed one chains to it."""
+    out = str(tmp_path)
+    assert run("--site", "hq", "--out", out, "--router-ip", "127.0.0.1").returncode == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    res = run("--site", "hq", "--out", out, "--ca-dir", out, "--no-router", "--service", "tracker", "--force")
+    assert res.returncode == 0, res.stderr
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    changed = {name for name in before if before[name] != after[name]}
+    assert changed == {"tracker-hq.pem", "tracker-hq-key.pem"}
+    load(tmp_path / "tracker-hq.pem").verify_directly_issued_by(load(tmp_path / "ca.pem"))
+
+
+def test_a_missing_or_mismatched_ca_is_a_clear_error(tmp_path: Path) -> None:
+    res = run("--site", "hq", "--out", str(tmp_path / "o"), "--ca-dir", str(tmp_path / "nope"), "--no-router")
+    assert res.returncode == 1 and "cannot load the CA" in res.stderr
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        assert run("--site", "hq", "--out", str(d), "--router-ip", "127.0.0.1").returncode == 0
+    (a / "ca-key.pem").write_bytes((b / "ca-key.pem").read_bytes())
+    res = run("--site", "hq", "--out", str(tmp_path / "o"), "--ca-dir", str(a), "--no-router")
+    assert res.returncode == 1 and "does not belong to" in res.stderr
