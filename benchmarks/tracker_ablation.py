@@ -14,9 +14,9 @@ from services.tracker.core import TrackerConfig
 from services.tracker.kitti.run import default_data_dir, list_sequences, run_kitti
 
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
-    ("default (D-UKF, MCIoU-CIoU, stage 2 w/o fallback)", {}),
-    ("filter KF", {"filter": {"name": "kf"}}),
+    ("default (KF, MCIoU-CIoU, stage 2 w/o fallback)", {}),
     ("filter UKF", {"filter": {"name": "ukf"}}),
+    ("filter D-UKF", {"filter": {"name": "dukf"}}),
     ("affinity GIoU", {"association": {"metric": "giou"}}),
     ("affinity MCIoU printed", {"association": {"metric": "mciou_printed"}}),
     ("affinity 3D IoU", {"association": {"metric": "iou", "stage1_min_affinity": 0.0}}),
@@ -32,6 +32,8 @@ VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("f1_threshold 0.7", {"life": {"f1_threshold": 0.7}}),
     ("birth_min_score 0.5", {"life": {"birth_min_score": 0.5}}),
     ("birth_min_score 0.7", {"life": {"birth_min_score": 0.7, "f1_threshold": 0.7}}),
+    ("published score without hits factor", {"life": {"score_hits_scale": 0.0}}),
+    ("maximum-cardinality Hungarian", {"association": {"assignment": "max_cardinality"}}),
 ]
 
 

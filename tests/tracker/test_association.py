@@ -82,3 +82,15 @@ def test_assignment_invariants(n: int, m: int, pairs: list[tuple[int, int, float
     for (r, c), a in allowed.items():
         if a >= min_aff:
             assert not (r in free_r and c in free_c)
+
+
+def test_max_weight_does_not_force_chains() -> None:
+    # Track 0 sits on detection 0; track 1 reaches detection 0 only weakly and nothing else. Forcing the most
+    # matches would move track 0 to the far detection 1 so that track 1 can take detection 0.
+    rows = np.array([0, 0, 1])
+    cols = np.array([0, 1, 0])
+    aff = np.array([1.0, -0.8, -0.8])
+    r, c = assign(2, 2, rows, cols, aff, -0.9)
+    assert list(zip(r.tolist(), c.tolist(), strict=True)) == [(0, 0)]
+    r, c = assign(2, 2, rows, cols, aff, -0.9, max_cardinality=True)
+    assert sorted(zip(r.tolist(), c.tolist(), strict=True)) == [(0, 1), (1, 0)]

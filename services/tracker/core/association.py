@@ -32,7 +32,13 @@ def gated_pairs(track_xy: FloatArray, det_xy: FloatArray, gate_m: FloatArray) ->
 
 
 def assign(
-    n_rows: int, n_cols: int, rows: IntArray, cols: IntArray, affinity: FloatArray, min_affinity: float
+    n_rows: int,
+    n_cols: int,
+    rows: IntArray,
+    cols: IntArray,
+    affinity: FloatArray,
+    min_affinity: float,
+    max_cardinality: bool = False,
 ) -> tuple[IntArray, IntArray]:
     """Maximum-weight one-to-one assignment over sparse candidate pairs.
 
@@ -41,6 +47,9 @@ def assign(
     the total gain (not the number of matches: forcing cardinality makes chains of shifted IDs when one extra
     detection appears in a crowd). The Hungarian algorithm runs on the rows and columns that have at least one
     allowed pair, so the cost follows the real candidates.
+
+    ``max_cardinality=True`` instead fills disallowed pairs with a huge cost, which forces as many matches as
+    possible before maximising affinity (kept only to measure the difference).
 
     Returns:
         ``(matched_rows, matched_cols)``, equal-length index arrays.
@@ -52,7 +61,7 @@ def assign(
         return e, e.copy()
     ur, rinv = np.unique(rows, return_inverse=True)
     uc, cinv = np.unique(cols, return_inverse=True)
-    cost = np.zeros((ur.size, uc.size))
+    cost = np.full((ur.size, uc.size), 1e6 if max_cardinality else 0.0)
     allowed = np.zeros((ur.size, uc.size), dtype=bool)
     # Duplicate pairs keep their best affinity; the small epsilon keeps a pair at the threshold preferable to none.
     np.minimum.at(cost, (rinv, cinv), -(affinity - min_affinity) - 1e-9)

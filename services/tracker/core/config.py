@@ -12,7 +12,11 @@ class FilterConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    name: str = Field("dukf", description="Motion filter by registry name: 'kf', 'ukf' or 'dukf'.")
+    name: str = Field(
+        "kf",
+        description="Motion filter by registry name: 'kf', 'ukf' or 'dukf' (all within noise of each other on "
+        "KITTI; the KF is the fastest, see docs/tracker.md).",
+    )
     q_jerk_mps3: float = Field(
         15.0, gt=0, description="Spectral density of the white jerk driving x/y acceleration, (m/s^3)^2 * s."
     )
@@ -54,12 +58,13 @@ class FilterConfig(BaseModel):
     dukf_r_floor: float = Field(
         0.5,
         gt=0,
-        description="D-UKF eigenvalue floor of the adaptive R, as a fraction of the smallest initial R variance.",
+        description="D-UKF eigenvalue floor of the adaptive R relative to R_init (eigenvalues of "
+        "R_init^-1/2 R R_init^-1/2), > 0.",
     )
     dukf_r_ceiling: float = Field(
         25.0,
         gt=1,
-        description="D-UKF eigenvalue ceiling of the adaptive R, as a multiple of the largest R_init.",
+        description="D-UKF eigenvalue ceiling of the adaptive R relative to R_init (same whitening), > 1.",
     )
     dukf_min_confidence: float = Field(
         0.1,
@@ -106,6 +111,11 @@ class AssociationConfig(BaseModel):
     )
     gate_growth_mps: float = Field(
         1.5, ge=0, description="Stage-1 gate growth per second since the track's last update, m/s."
+    )
+    assignment: Literal["max_weight", "max_cardinality"] = Field(
+        "max_weight",
+        description="Hungarian objective: 'max_weight' (a match gains affinity - threshold, unmatched costs "
+        "nothing) or 'max_cardinality' (as many matches as possible first; causes ID chains in crowds).",
     )
     priority_min_hits: int = Field(
         1,

@@ -313,20 +313,21 @@ class Tracker:
         if f is not None and pool.feature is not None:
             fs = feature_similarity(pool.feature[live[ti]], f[di])
             aff = ac.omega_affinity * aff + (1 - ac.omega_affinity) * fs
+        card = ac.assignment == "max_cardinality"
         if ac.priority_min_hits > 1:
             # Established tracks choose first; younger tracks (often duplicates) take what is left.
             senior = pool.hits[live] >= ac.priority_min_hits
             first = senior[ti]
-            rows, cols = assign(live.size, b.shape[0], ti[first], di[first], aff[first], ac.stage1_min_affinity)
+            rows, cols = assign(live.size, b.shape[0], ti[first], di[first], aff[first], ac.stage1_min_affinity, card)
             taken_r = np.zeros(live.size, dtype=bool)
             taken_c = np.zeros(b.shape[0], dtype=bool)
             taken_r[rows] = True
             taken_c[cols] = True
             rest = ~first & ~taken_r[ti] & ~taken_c[di]
-            r2, c2 = assign(live.size, b.shape[0], ti[rest], di[rest], aff[rest], ac.stage1_min_affinity)
+            r2, c2 = assign(live.size, b.shape[0], ti[rest], di[rest], aff[rest], ac.stage1_min_affinity, card)
             rows, cols = np.concatenate([rows, r2]), np.concatenate([cols, c2])
         else:
-            rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity)
+            rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity, card)
         track_det[live[rows]] = cols
         det_used[cols] = True
 
@@ -353,7 +354,7 @@ class Tracker:
             min_aff = 0.0
         else:
             return
-        rows, cols = assign(mem.size, free.size, ti, di, aff, min_aff)
+        rows, cols = assign(mem.size, free.size, ti, di, aff, min_aff, ac.assignment == "max_cardinality")
         track_det[mem[rows]] = free[cols]
         det_used[free[cols]] = True
 
