@@ -84,8 +84,12 @@ def main() -> int:
         site = {
             "site": "bench",
             "sensors": [
-                {"id": s.id, "model": "qt128", "source": {"kind": "udp", "port": 2368 + i},
-                 "pose": {"position_m": [s.xy[0], s.xy[1], 3.0]}}
+                {
+                    "id": s.id,
+                    "model": "qt128",
+                    "source": {"kind": "udp", "port": 2368 + i},
+                    "pose": {"position_m": [s.xy[0], s.xy[1], 3.0]},
+                }
                 for i, s in enumerate(sensors)
             ],
         }
@@ -99,9 +103,18 @@ def main() -> int:
         (Path(tmp) / "site.yaml").write_text(yaml.safe_dump(site))
         (Path(tmp) / "track.yaml").write_text(yaml.safe_dump(cfg))
         proc = subprocess.Popen(
-            [sys.executable, "-m", "services.tracker.cli", "--site", str(Path(tmp) / "site.yaml"), "--config",
-             str(Path(tmp) / "track.yaml")],
-            cwd=tmp, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL,
+            [
+                sys.executable,
+                "-m",
+                "services.tracker.cli",
+                "--site",
+                str(Path(tmp) / "site.yaml"),
+                "--config",
+                str(Path(tmp) / "track.yaml"),
+            ],
+            cwd=tmp,
+            env={**os.environ, "PYTHONPATH": str(REPO)},
+            stdout=subprocess.DEVNULL,
         )
         try:
             with open_transport(TransportConfig(connect=[endpoint])) as t:
@@ -123,8 +136,7 @@ def main() -> int:
                 n_dets = 0
                 for k in range(n_slots):
                     if cpu0 is None and k * period_s >= args.warmup_s:
-                        for s in tsub.drain():
-                            pass
+                        tsub.drain()
                         cpu0, t_meas0 = cpu_s(proc.pid), time.monotonic()
                         frames0 = k
                         scrape0 = scrape(metrics_port)
@@ -137,8 +149,15 @@ def main() -> int:
                         boxes, scores = scene.boxes(s, ts)
                         n_dets += len(boxes)
                         msg = DetectionFrame(
-                            site="bench", sensor=s.id, seq=k, stamp_ns=epoch + int(ts * 1e9), detector="synthetic",
-                            boxes=boxes, scores=scores, received_ns=time.time_ns(), inference_ms=0.0,
+                            site="bench",
+                            sensor=s.id,
+                            seq=k,
+                            stamp_ns=epoch + int(ts * 1e9),
+                            detector="synthetic",
+                            boxes=boxes,
+                            scores=scores,
+                            received_ns=time.time_ns(),
+                            inference_ms=0.0,
                         )
                         pubs[s.id].put(encode(msg))
                     if cpu0 is not None:
@@ -151,7 +170,7 @@ def main() -> int:
                     received.append((f.stamp_ns, f.published_ns, smp.received_ns))
                 cpu1, t_meas1 = cpu_s(proc.pid), time.monotonic()
                 scrape1 = scrape(metrics_port)
-                health = [decode(s.payload, Health) for s in hsub.drain()]
+                health = [decode(smp.payload, Health) for smp in hsub.drain()]
                 last_tracks = decode(t.get(keys.snapshot_key("bench"), 3.0)[0], TrackFrame)
         finally:
             proc.send_signal(signal.SIGTERM)
@@ -163,25 +182,37 @@ def main() -> int:
     e2e_recv = (arr[:, 2] - arr[:, 0]) / 1e6
     active = sum(1 for tr in last_tracks.tracks if tr.state == "active")
     assert cpu0 is not None and frames0 is not None
-    print(f"tracker service, {len(sensors)} sensors x {args.people} people at {args.rate_hz:g} Hz, "
-          f"sensor phase step {args.phase_ms:g} ms, detections published {args.delay_ms:g} ms after scan start")
-    print(f"  measured {t_meas1 - t_meas0:.1f} s: {published} TrackFrames ({published / (t_meas1 - t_meas0):.1f} Hz), "
-          f"{n_dets / n_slots / len(sensors):.1f} detections per sensor frame, {active} active tracks at the end")
-    print(f"  processing latency (newest input received -> published): p50 {h.latency_ms['processing_p50']:.2f} ms, "
-          f"p99 {h.latency_ms['processing_p99']:.2f} ms  (target p99 <= 20 ms)")
+    print(
+        f"tracker service, {len(sensors)} sensors x {args.people} people at {args.rate_hz:g} Hz, "
+        f"sensor phase step {args.phase_ms:g} ms, detections published {args.delay_ms:g} ms after scan start"
+    )
+    print(
+        f"  measured {t_meas1 - t_meas0:.1f} s: {published} TrackFrames ({published / (t_meas1 - t_meas0):.1f} Hz), "
+        f"{n_dets / n_slots / len(sensors):.1f} detections per sensor frame, {active} active tracks at the end"
+    )
+    print(
+        f"  processing latency (newest input received -> published): p50 {h.latency_ms['processing_p50']:.2f} ms, "
+        f"p99 {h.latency_ms['processing_p99']:.2f} ms  (target p99 <= 20 ms)"
+    )
     print(f"  tracker step: p50 {h.latency_ms['step_p50']:.2f} ms, p99 {h.latency_ms['step_p99']:.2f} ms")
     for stage in ("decode", "fuse", "step", "publish"):
         key_sum = f'spb_tracker_stage_seconds_sum{{site="bench",stage="{stage}"}}'
         key_n = f'spb_tracker_stage_seconds_count{{site="bench",stage="{stage}"}}'
         n = scrape1.get(key_n, 0.0) - scrape0.get(key_n, 0.0)
         if n:
-            print(f"    stage {stage:8s} mean {1e3 * (scrape1[key_sum] - scrape0.get(key_sum, 0.0)) / n:.2f} ms "
-                  f"over {int(n)} calls")
-    print(f"  end-to-end (scan start -> published): p50 {np.percentile(e2e_pub, 50):.1f} ms, "
-          f"p99 {np.percentile(e2e_pub, 99):.1f} ms; -> received by a subscriber: p50 "
-          f"{np.percentile(e2e_recv, 50):.1f} ms, p99 {np.percentile(e2e_recv, 99):.1f} ms")
-    print(f"  CPU: {(cpu1 - cpu0) / max(published, 1) * 1e3:.2f} ms per published frame "
-          f"({100 * (cpu1 - cpu0) / (t_meas1 - t_meas0):.0f} % of one core)")
+            print(
+                f"    stage {stage:8s} mean {1e3 * (scrape1[key_sum] - scrape0.get(key_sum, 0.0)) / n:.2f} ms "
+                f"over {int(n)} calls"
+            )
+    print(
+        f"  end-to-end (scan start -> published): p50 {np.percentile(e2e_pub, 50):.1f} ms, "
+        f"p99 {np.percentile(e2e_pub, 99):.1f} ms; -> received by a subscriber: p50 "
+        f"{np.percentile(e2e_recv, 50):.1f} ms, p99 {np.percentile(e2e_recv, 99):.1f} ms"
+    )
+    print(
+        f"  CPU: {(cpu1 - cpu0) / max(published, 1) * 1e3:.2f} ms per published frame "
+        f"({100 * (cpu1 - cpu0) / (t_meas1 - t_meas0):.0f} % of one core)"
+    )
     print(f"  drops: {h.drops}")
     return 0
 
