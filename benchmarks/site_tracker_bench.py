@@ -69,6 +69,7 @@ def main() -> int:
     ap.add_argument("--people", type=int, default=50)
     ap.add_argument("--rate-hz", type=float, default=10.0)
     ap.add_argument("--phase-ms", type=float, default=0.0, help="scan phase step between sensors (0 = synchronised)")
+    ap.add_argument("--window-ms", type=float, default=30.0, help="the tracker's reorder_window_ms")
     ap.add_argument("--delay-ms", type=float, default=100.0, help="scan start -> detections published, ms")
     args = ap.parse_args()
 
@@ -99,6 +100,7 @@ def main() -> int:
             "log": {"level": "WARNING"},
             "checkpoint_path": str(Path(tmp) / "ckpt.msgpack"),
             "rate_hz": args.rate_hz,
+            "reorder_window_ms": args.window_ms,
         }
         (Path(tmp) / "site.yaml").write_text(yaml.safe_dump(site))
         (Path(tmp) / "track.yaml").write_text(yaml.safe_dump(cfg))
@@ -184,7 +186,8 @@ def main() -> int:
     assert cpu0 is not None and frames0 is not None
     print(
         f"tracker service, {len(sensors)} sensors x {args.people} people at {args.rate_hz:g} Hz, "
-        f"sensor phase step {args.phase_ms:g} ms, detections published {args.delay_ms:g} ms after scan start"
+        f"sensor phase step {args.phase_ms:g} ms, detections published {args.delay_ms:g} ms after scan start, "
+        f"reorder window {args.window_ms:g} ms"
     )
     print(
         f"  measured {t_meas1 - t_meas0:.1f} s: {published} TrackFrames ({published / (t_meas1 - t_meas0):.1f} Hz), "
