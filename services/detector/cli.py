@@ -54,8 +54,35 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_relearn(args: argparse.Namespace) -> int:
+    from services.detector.service import DetectorServiceConfig, request_relearn
+
+    overrides: dict[str, Any] = {"site": args.site} if args.site else {}
+    try:
+        cfg = load_config(DetectorServiceConfig, args.config, overrides=overrides)
+        if cfg.site is None:
+            print("no site: give --site FILE (or 'site' in the config)", file=sys.stderr)
+            return 2
+        site = load_site(cfg.site)
+    except ConfigError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    if cfg.background_dir is None:
+        print("the config keeps no background files (background_dir is unset)", file=sys.stderr)
+        return 2
+    known = [s.id for s in site.sensors]
+    sensors = args.sensor or known
+    unknown = sorted(set(sensors) - set(known))
+    if unknown:
+        print(f"unknown sensors {unknown}; the site has {known}", file=sys.stderr)
+        return 2
+    for marker in request_relearn(cfg.background_dir, site.site, sensors):
+        print(f"relearn requested: {marker}")
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``detect``."""
+    """Add ``detect`` and ``detect-relearn``."""
     p = subparsers.add_parser("detect", help="run one detector worker of a site's pool")
     p.add_argument("--config", default=None, help="service config YAML (DetectorServiceConfig)")
     p.add_argument("--site", default=None, help="site config YAML")
@@ -63,3 +90,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--instance", default=None, help="instance id (default <hostname>-<pid>)")
     p.add_argument("--backend", default=None, help="detector backend (default geometric)")
     p.set_defaults(func=_cmd_detect)
+    r = subparsers.add_parser(
+        "detect-relearn", help="ask the detector workers to relearn the background of some or all sensors"
+    )
+    r.add_argument("--config", default=None, help="service config YAML (DetectorServiceConfig)")
+    r.add_argument("--site", default=None, help="site config YAML")
+    r.add_argument("--sensor", action="append", default=None, help="sensor id (repeat; default: every sensor)")
+    r.set_defaults(func=_cmd_relearn)

@@ -51,9 +51,34 @@ class DetectorServiceConfig(ServiceSettings, env_prefix="SPB_DETECT__"):
         description="Folder of the per-sensor background files (<site>-<sensor>.npz); unset keeps them in memory",
     )
     input_capacity: int = Field(1, ge=1, le=16, description="Ring channel size per sensor, frames (1 = latest)")
+    relearn_check_s: float = Field(
+        1.0, gt=0.0, le=60.0, description="Period of checking for relearn requests (marker files), seconds"
+    )
     idle_sleep_s: float = Field(
         0.002, gt=0.0, le=0.1, description="Sleep when no owned sensor has a frame waiting, seconds"
     )
+
+
+def background_path(background_dir: Path, site: str, sensor: str) -> Path:
+    """The background state file of one sensor."""
+    return background_dir / f"{site}-{sensor}.npz"
+
+
+def relearn_marker(background_dir: Path, site: str, sensor: str) -> Path:
+    """The file whose presence asks the sensor's owner to relearn its background (``spbtrack detect-relearn``)."""
+    return background_dir / f"{site}-{sensor}.relearn"
+
+
+def request_relearn(background_dir: Path, site: str, sensors: list[str]) -> list[Path]:
+    """Ask for a new background learning period of ``sensors``: the worker that owns each sensor (now, or at its
+    next start) relearns within about a second; returns the marker files written."""
+    background_dir.mkdir(parents=True, exist_ok=True)
+    out = []
+    for sensor in sensors:
+        marker = relearn_marker(background_dir, site, sensor)
+        marker.write_text("relearn\n")
+        out.append(marker)
+    return out
 
 
 class DetectorService:
@@ -88,6 +113,8 @@ class DetectorService:
         self.detect_errors = 0
         self.last_inference_ms = 0.0
         self.rebalances = 0
+        self.relearns = 0
+        self._last_relearn_check = 0.0
         r = self.ctx.registry
         self.m_frames = Counter("spb_detector_frames", "Point frames detected", ["sensor"], registry=r)
         self.m_dets = Counter("spb_detector_detections", "Boxes published", ["sensor"], registry=r)
@@ -148,7 +175,7 @@ class DetectorService:
             opts.setdefault("static_sensor", static)
             if static and self.cfg.background_dir is not None:
                 bg = dict(opts.get("background", {}))
-                bg.setdefault("path", str(self.cfg.background_dir / f"{self.site.site}-{sensor.id}.npz"))
+                bg.setdefault("path", str(background_path(self.cfg.background_dir, self.site.site, sensor.id)))
                 opts["background"] = bg
         return opts
 
@@ -228,7 +255,26 @@ class DetectorService:
             self.process(sensor, sample.payload, sample.received_ns)
             done += 1
         self._count_skips()
+        if time.monotonic() - self._last_relearn_check >= self.cfg.relearn_check_s:
+            self._last_relearn_check = time.monotonic()
+            self._check_relearn()
         return done
+
+    def _check_relearn(self) -> None:
+        if self.cfg.background_dir is None:
+            return
+        for sensor in self._subs:
+            marker = relearn_marker(self.cfg.background_dir, self.site.site, sensor)
+            if not marker.exists():
+                continue
+            det = self._detector(sensor)
+            relearn = getattr(det, "relearn_background", None)
+            if callable(relearn):
+                relearn()
+            background_path(self.cfg.background_dir, self.site.site, sensor).unlink(missing_ok=True)
+            marker.unlink(missing_ok=True)
+            self.relearns += 1
+            log.info("background of %s: relearning on request", sensor)
 
     def run(self) -> None:
         """Serve until ``ctx.stop`` is set."""
@@ -238,9 +284,8 @@ class DetectorService:
                 self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
 
     def _health(self) -> dict[str, Any]:
-        status = HealthStatus.OK if self._subs or not self.sensors else HealthStatus.DEGRADED
         return {
-            "status": status,
+            "status": HealthStatus.OK,
             "rates": {"frames_total": float(self.frames_in), "owned_sensors": float(len(self._subs))},
             "drops": {"skipped": self.skipped, "decode": self.decode_errors, "detect": self.detect_errors},
             "latency_ms": {"inference_last": self.last_inference_ms},

@@ -102,3 +102,45 @@ def test_a_joining_worker_takes_its_share_and_an_unknown_backend_is_refused(tmp_
             a.close()
         with pytest.raises(ValueError, match="valid names: geometric"):
             DetectorService(DetectorServiceConfig(instance="wc", backend="nope"), site, ta)
+
+
+def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
+    from services.detector.service import background_path, request_relearn
+
+    bus = MemoryBus()
+    bg_dir = tmp_path / "bg"
+    cfg = DetectorServiceConfig(
+        instance="solo",
+        metrics={"enabled": False},
+        background_dir=bg_dir,
+        relearn_check_s=0.01,
+        detector={"background": {"learning_s": 0.3}},
+    )
+    points = Room(az_step_deg=2.0, el_step_deg=2.0).scan([])
+    with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
+        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        try:
+            service.step()
+            pub = io.publisher(keys.points_key(SITE, "a"))
+            t0 = time.time_ns()
+            for seq in range(6):
+                now = t0 + seq * 100_000_000
+                pub.put(
+                    encode(
+                        PointFrame(
+                            site=SITE, sensor="a", seq=seq, stamp_ns=now, received_ns=now, model="qt128", points=points
+                        )
+                    )
+                )
+                service.step()
+            det = service._detectors["a"]
+            assert det.background is not None and det.background.learned  # type: ignore[attr-defined]
+            assert background_path(bg_dir, SITE, "a").exists()  # saved when learning ended
+            request_relearn(bg_dir, SITE, ["a"])
+            time.sleep(0.02)
+            service.step()
+            assert service.relearns == 1
+            assert not det.background.learned  # type: ignore[attr-defined]
+            assert not background_path(bg_dir, SITE, "a").exists()
+        finally:
+            service.close()
