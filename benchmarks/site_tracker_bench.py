@@ -208,7 +208,11 @@ def main() -> int:
                 f"over {int(n)} calls"
             )
     print(
-        f"  end-to-end (scan start -> published): p50 {np.percentile(e2e_pub, 50):.1f} ms, "
+        f"  end-to-end per input frame (its scan start -> published, tracker side): p50 "
+        f"{h.latency_ms['end_to_end_p50']:.1f} ms, p99 {h.latency_ms['end_to_end_p99']:.1f} ms"
+    )
+    print(
+        f"  end-to-end of the newest scan in a frame (-> published): p50 {np.percentile(e2e_pub, 50):.1f} ms, "
         f"p99 {np.percentile(e2e_pub, 99):.1f} ms; -> received by a subscriber: p50 "
         f"{np.percentile(e2e_recv, 50):.1f} ms, p99 {np.percentile(e2e_recv, 99):.1f} ms"
     )
