@@ -150,25 +150,41 @@ class FrameAssembler:
         return out
 
     # ------------------------------------------------------------------ cutting
+    def _shifted(self, az_deg: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Azimuths relative to the cut, in (0, 360]: the cut itself belongs to the scan before."""
+        a = az_deg - self.config.cut_angle_deg
+        np.add(a, 360.0, out=a, where=a <= 0.0)
+        return a
+
     def _crossings(self, batch: DecodedBatch, i0: int, i1: int) -> tuple[npt.NDArray[np.int64], ...]:
         """Rows (firing groups from packet i0) and channels where a channel crosses the cut; updates state.
 
         Returns (rows, channels, start) where ``start`` is the scan id of every channel before the first row.
+        A channel crosses between consecutive rows when its shifted azimuth drops by more than half a turn.
         """
-        cut = self.config.cut_angle_deg
-        G = batch.firing_azimuth_deg.shape[1]
+        G = batch.n_groups
         C = self.n_channels
+        n_rows = (i1 - i0) * G
+        base = i0 * G
         if self.config.cut == "channel":
-            a = batch.firing_azimuth_deg[i0:i1].reshape(-1, C)
-            if cut != 0.0:
-                a = a - cut
-                np.add(a, 360.0, out=a, where=a < 0.0)
-            zero = a == 0.0
-            if zero.any():  # the cut itself belongs to the scan before
-                a = np.where(zero, 360.0, a)
+            # Only firings whose group azimuth lies near the cut (within the channels' largest azimuth term
+            # plus a step), or around a jump in azimuth, can cross it: the corrected azimuths are computed
+            # for those rows only.
+            ga = self._shifted(batch.group_azimuth_deg.reshape(-1)[base : base + n_rows])
+            margin = float(np.abs(batch.azimuth_terms_deg).max()) + 2.0
+            near = (ga < margin) | (ga > 360.0 - margin)
+            step = np.abs(np.diff(ga))
+            jump = (step > 2.0) & (step < 360.0 - 2.0)
+            near[1:] |= jump
+            near[:-1] |= jump
+            near[0] = True  # compared with the previous batch's last row (a gap may lie in between)
+            near[-1] = True  # the next batch's reference
+            cand = np.flatnonzero(near)
+            a = self._shifted(batch.firing_azimuth(base + cand))
         else:
-            raw = batch.packets.azimuth_cdeg[i0:i1, 0].astype(np.float64) / 100.0 - cut
-            np.add(raw, 360.0, out=raw, where=raw < 0.0)
+            cand = np.arange(n_rows)
+            raw = batch.packets.azimuth_cdeg[i0:i1, 0].astype(np.float64) / 100.0 - self.config.cut_angle_deg
+            np.add(raw, 360.0, out=raw, where=raw < 0.0)  # in [0, 360): a packet at the start angle opens a frame
             a = np.repeat(raw, G)[:, None]
         if self._last_a is None:
             first = a[0] if a.shape[1] == C else np.repeat(a[0], C)
@@ -180,22 +196,32 @@ class FrameAssembler:
             self._last_a = first.copy()
             self._seg_first_scan = int(self._chan_scan.min())
         start = self._chan_scan.copy()
-        head = (self._last_a - a[0]) > 180.0
-        inner = (a[:-1] - a[1:]) > 180.0
-        rows_i, chans_i = np.nonzero(inner)
-        rows_h = np.flatnonzero(head) if a.shape[1] == C else (np.arange(C) if head[0] else np.zeros(0, np.int64))
-        if a.shape[1] != C:  # packet cut: every channel crosses together
-            rows_i = np.repeat(rows_i, C)
-            chans_i = np.tile(np.arange(C), rows_i.shape[0] // C)
-        rows = np.concatenate([np.zeros(rows_h.shape[0], np.int64), rows_i + 1])
-        chans = np.concatenate([rows_h, chans_i]).astype(np.int64)
+        rows_l: list[npt.NDArray[np.int64]] = []
+        chans_l: list[npt.NDArray[np.int64]] = []
+        if cand[0] == 0:  # the previous batch's last row against this one's first
+            head = np.flatnonzero((self._last_a - a[0]) > 180.0) if a.shape[1] == C else None
+            if head is None:
+                head = np.arange(C) if (self._last_a[0] - a[0, 0]) > 180.0 else np.zeros(0, np.int64)
+            rows_l.append(np.zeros(head.shape[0], np.int64))
+            chans_l.append(head)
+        adjacent = np.flatnonzero(cand[1:] == cand[:-1] + 1)  # consecutive candidate rows k-1, k
+        if adjacent.size:
+            inner = (a[adjacent] - a[adjacent + 1]) > 180.0
+            r_i, c_i = np.nonzero(inner)
+            if a.shape[1] != C:  # packet cut: every channel crosses together
+                c_i = np.tile(np.arange(C), r_i.shape[0])
+                r_i = np.repeat(r_i, C)
+            rows_l.append(cand[adjacent[r_i] + 1])
+            chans_l.append(c_i.astype(np.int64))
+        rows = np.concatenate(rows_l) if rows_l else np.zeros(0, np.int64)
+        chans = np.concatenate(chans_l) if chans_l else np.zeros(0, np.int64)
         np.add.at(self._chan_scan, chans, 1)
         last = a[-1]
         self._last_a = last.copy() if a.shape[1] == C else np.repeat(last, C)
         return rows, chans, start
 
     def _push_segment(self, batch: DecodedBatch, i0: int, i1: int) -> list[AssembledFrame]:
-        G = batch.firing_azimuth_deg.shape[1]
+        G = batch.n_groups
         C = self.n_channels
         done_before = int(self._chan_scan.min())
         rows, chans, start = self._crossings(batch, i0, i1)

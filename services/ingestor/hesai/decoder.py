@@ -169,8 +169,10 @@ class DecodedBatch:
 
     Attributes:
         packets: per-packet fields.
-        firing_azimuth_deg: float64 (P, G, C) corrected azimuth in [0, 360) of every channel of every firing
-            group (G = blocks / returns), whether or not it returned: frame cutters need it.
+        group_azimuth_deg: float64 (P, G) raw azimuth of each firing group (G = blocks / returns), degrees.
+        azimuth_terms_deg: float64 (T, C) per-channel azimuth terms (offset + firing-time shift), one row per
+            (motor speed, firing sequence) seen in the batch.
+        term_index: int64 (P, G) row of ``azimuth_terms_deg`` that applies to each firing group.
         points: float32 (N, 4): x, y, z in metres (in the configured axes) and intensity.
         intensity: uint8 (N,) reflectivity.
         ring: uint16 (N,) 0-based channel.
@@ -183,7 +185,9 @@ class DecodedBatch:
     """
 
     packets: PacketInfo
-    firing_azimuth_deg: npt.NDArray[np.float64]
+    group_azimuth_deg: npt.NDArray[np.float64]
+    azimuth_terms_deg: npt.NDArray[np.float64]
+    term_index: npt.NDArray[np.int64]
     points: npt.NDArray[np.float32]
     intensity: npt.NDArray[np.uint8]
     ring: npt.NDArray[np.uint16]
@@ -203,6 +207,27 @@ class DecodedBatch:
     def xyz(self) -> npt.NDArray[np.float32]:
         """(N, 3) view of the coordinates."""
         return self.points[:, :3]
+
+    @property
+    def n_groups(self) -> int:
+        """Firing groups per packet (G)."""
+        return int(self.group_azimuth_deg.shape[1])
+
+    def firing_azimuth(self, rows: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+        """Corrected azimuth in [0, 360) of every channel of the given firing rows (flat index p * G + g)."""
+        out = (
+            self.group_azimuth_deg.reshape(-1)[rows][:, None]
+            + self.azimuth_terms_deg[self.term_index.reshape(-1)[rows]]
+        )
+        np.subtract(out, 360.0, out=out, where=out >= 360.0)  # the sum lies in (-360, 720)
+        np.add(out, 360.0, out=out, where=out < 0.0)
+        return out
+
+    @property
+    def firing_azimuth_deg(self) -> npt.NDArray[np.float64]:
+        """float64 (P, G, C): corrected azimuth of every channel of every firing group, returned or not."""
+        P, G = self.group_azimuth_deg.shape
+        return self.firing_azimuth(np.arange(P * G)).reshape(P, G, -1)
 
 
 def _u16(a: npt.NDArray[np.uint8], off: int) -> npt.NDArray[np.int64]:
@@ -630,21 +655,14 @@ class HesaiDecoder:
         # per (packet, group, channel): the channel's azimuth term (offset + firing time) and its sin/cos
         rpms = packets.motor_rpm.astype(np.int64)
         unique_rpm = _distinct(rpms)
-        if unique_rpm.shape[0] == 1:
-            s_t, c_t, t_t = self._trig(int(unique_rpm[0]))
-            sin_t, cos_t, term = s_t[loop], c_t[loop], t_t[loop]
-        else:
-            sin_t = np.empty((P, G, C), np.float32)
-            cos_t = np.empty((P, G, C), np.float32)
-            term = np.empty((P, G, C))
-            for value in unique_rpm:
-                s_t, c_t, t_t = self._trig(int(value))
-                rows = rpms == value
-                lp = loop[rows]
-                sin_t[rows], cos_t[rows], term[rows] = s_t[lp], c_t[lp], t_t[lp]
-        firing_az = group_az_deg[:, :, None] + term  # in (-360, 720): wrap into [0, 360)
-        np.subtract(firing_az, 360.0, out=firing_az, where=firing_az >= 360.0)
-        np.add(firing_az, 360.0, out=firing_az, where=firing_az < 0.0)
+        if unique_rpm.shape[0] <= 1:
+            s_t, c_t, terms = self._trig(int(unique_rpm[0]) if P else 600)
+            term_index = loop
+        else:  # stack the tables of every motor speed seen; each firing picks its row
+            tables = [self._trig(int(v)) for v in unique_rpm]
+            s_t, c_t, terms = (np.concatenate([t[k] for t in tables]) for k in range(3))
+            term_index = np.searchsorted(unique_rpm, rpms)[:, None] * spec.n_loops + loop
+        sin_t, cos_t = s_t[term_index], c_t[term_index]
 
         # validity: the raw distances in range form one interval per distance unit
         units = _distinct(dis_unit) if P else np.array([4], np.int64)
@@ -743,7 +761,9 @@ class HesaiDecoder:
         time_ns = packets.stamp_ns.take(packet_idx) + offsets
         return DecodedBatch(
             packets=packets,
-            firing_azimuth_deg=firing_az,
+            group_azimuth_deg=group_az_deg,
+            azimuth_terms_deg=terms,
+            term_index=term_index,
             points=xyz,
             intensity=intensity,
             ring=ring,
@@ -757,23 +777,16 @@ class HesaiDecoder:
 
 
 def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
-    """Concatenate decoded batches in order (packet indices are re-based). Firing grids must share G."""
+    """Concatenate decoded batches in order (packet indices re-based; fewer groups repeated up to the most)."""
     if len(parts) == 1:
         return parts[0]
     offsets = np.cumsum([0] + [b.packets.count for b in parts[:-1]])
+    term_offsets = np.cumsum([0] + [b.azimuth_terms_deg.shape[0] for b in parts[:-1]])
     pk = [b.packets for b in parts]
-    g_max = max(b.firing_azimuth_deg.shape[1] for b in parts)
+    g_max = max(b.n_groups for b in parts)
 
-    def pad_groups(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-        if a.shape[1] == g_max:
-            return a
-        reps = g_max // a.shape[1]
-        return np.repeat(a, reps, axis=1)
-
-    def pad_az(a: npt.NDArray[np.uint16]) -> npt.NDArray[np.uint16]:
-        if a.shape[1] == g_max:
-            return a
-        return np.repeat(a, g_max // a.shape[1], axis=1)
+    def pad(a: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        return a if a.shape[1] == g_max else np.repeat(a, g_max // a.shape[1], axis=1)
 
     drops: Counter[str] = Counter()
     for b in parts:
@@ -782,7 +795,7 @@ def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
         packets=PacketInfo(
             stamp_ns=np.concatenate([x.stamp_ns for x in pk]),
             recv_ns=np.concatenate([x.recv_ns for x in pk]),
-            azimuth_cdeg=np.concatenate([pad_az(x.azimuth_cdeg) for x in pk]),
+            azimuth_cdeg=np.concatenate([pad(x.azimuth_cdeg) for x in pk]),
             udp_sequence=np.concatenate([x.udp_sequence for x in pk]),
             return_mode=np.concatenate([x.return_mode for x in pk]),
             motor_rpm=np.concatenate([x.motor_rpm for x in pk]),
@@ -791,7 +804,9 @@ def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
             fault_count=np.concatenate([x.fault_count for x in pk]),
             source_index=np.concatenate([x.source_index for x in pk]),
         ),
-        firing_azimuth_deg=np.concatenate([pad_groups(b.firing_azimuth_deg) for b in parts]),
+        group_azimuth_deg=np.concatenate([pad(b.group_azimuth_deg) for b in parts]),
+        azimuth_terms_deg=np.concatenate([b.azimuth_terms_deg for b in parts]),
+        term_index=np.concatenate([pad(b.term_index) + off for b, off in zip(parts, term_offsets, strict=True)]),
         points=np.concatenate([b.points for b in parts]),
         intensity=np.concatenate([b.intensity for b in parts]),
         ring=np.concatenate([b.ring for b in parts]),
@@ -799,6 +814,6 @@ def concat_batches(parts: Sequence[DecodedBatch]) -> DecodedBatch:
         return_index=np.concatenate([b.return_index for b in parts]),
         time_ns=np.concatenate([b.time_ns for b in parts]),
         packet=np.concatenate([b.packet + off for b, off in zip(parts, offsets, strict=True)]).astype(np.int32),
-        group=np.concatenate([b.group * (g_max // b.firing_azimuth_deg.shape[1]) for b in parts]).astype(np.int16),
+        group=np.concatenate([b.group * (g_max // b.n_groups) for b in parts]).astype(np.int16),
         drops=drops,
     )
