@@ -379,7 +379,7 @@ class IngestService:
             lost = c.lost_packets - prev.get("lost", 0)
             loss = min(1.0, lost / (got + lost)) if got + lost > 0 else 0.0
             st.last_health.update(packets=c.packets, lost=c.lost_packets)
-        faults = sorted(c.fault_codes)[:32] if c else []
+        faults = sorted(dict(c.fault_codes))[:32] if c else []  # dict(): an atomic copy (another thread writes)
         lidar_state = c.lidar_state if c and c.lidar_state >= 0 else None
         fault_state = lidar_state is not None and 2 <= lidar_state <= 6
         status = HealthStatus.OK
@@ -421,7 +421,7 @@ class IngestService:
             rates[f"{sid}.frames"] = (st.frames - prev_frames) / period
             st.last_health["frames_seen"] = st.frames
             if st.ingestor is not None:
-                for reason, n in st.ingestor.counters.drops.items():
+                for reason, n in dict(st.ingestor.counters.drops).items():
                     drops[f"{sid}.{reason}"] = n
                 decode_ms[f"{sid}.decode_batch"] = st.ingestor.counters.decode_ms_last_batch
         worst = HealthStatus.OK
