@@ -81,6 +81,13 @@ class SimulationOptions(BaseModel):
     site: str | None = Field(None, description="Site id in the generated config; the scene name if unset")
     noise: NoiseOptions = Field(default_factory=NoiseOptions, description="Measurement effects")
     walkers: WalkerOptions = Field(default_factory=WalkerOptions, description="Walker behaviour")
+    noise_chunk_frames: int = Field(
+        50,
+        ge=1,
+        le=100_000,
+        description="Frames per seeded noise stream of a sensor; the unit of work shared among processes "
+        "(the output depends on it, never on the number of processes)",
+    )
 
 
 @dataclass
@@ -180,10 +187,6 @@ class _Progress:
                 self.stream.flush()
 
 
-#: Frames per noise stream. Fixed, so that the output does not depend on how the work is split.
-CHUNK_FRAMES = 50
-
-
 @dataclass(frozen=True)
 class _SensorJob:
     """Frames ``first_frame .. first_frame + n_frames - 1`` of one sensor, written to one piece of its pcap."""
@@ -207,7 +210,7 @@ def _init_worker(progress: Any) -> None:
 
 
 def _chunk_rng(seed: int, sensor_index: int, chunk: int) -> np.random.Generator:
-    """The noise stream of one sensor for frames ``chunk * CHUNK_FRAMES ...``."""
+    """The noise stream of one sensor for frames ``chunk * noise_chunk_frames ...``."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1 + sensor_index, chunk)))
 
 
@@ -234,12 +237,13 @@ def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int6
     everyone = np.arange(n_persons)
     hits = np.zeros((job.n_frames, n_persons), dtype=np.int64)
     src = (f"{SENSOR_BASE_IP}{SENSOR_FIRST_HOST + job.sensor_index}", SENSOR_SOURCE_PORT)
-    rng = _chunk_rng(options.seed, job.sensor_index, job.first_frame // CHUNK_FRAMES)
+    chunk = options.noise_chunk_frames
+    rng = _chunk_rng(options.seed, job.sensor_index, job.first_frame // chunk)
     with BatchPcapWriter(job.part_path, header=False, records_before=before) as writer:
         for i in range(job.n_frames):
             k = job.first_frame + i
-            if k % CHUNK_FRAMES == 0:
-                rng = _chunk_rng(options.seed, job.sensor_index, k // CHUNK_FRAMES)
+            if k % chunk == 0:
+                rng = _chunk_rng(options.seed, job.sensor_index, k // chunk)
             t_k = k * period_s
             now = traj.sample_many(t_k, everyone)
             present = everyone[now[0]]
@@ -290,11 +294,12 @@ def _split_jobs(
     """Cut every sensor's frames into pieces (whole noise chunks) so that ``workers`` processes share the work."""
     n_sensors = len(pcaps)
     pieces = 1 if workers <= 1 else workers // math.gcd(workers, n_sensors)
-    n_chunks = -(-n_frames // CHUNK_FRAMES)
+    chunk = options.noise_chunk_frames
+    n_chunks = -(-n_frames // chunk)
     pieces = max(1, min(pieces, n_chunks))
     jobs: list[_SensorJob] = []
     for j, pcap in enumerate(pcaps):
-        bounds = [round(n_chunks * q / pieces) * CHUNK_FRAMES for q in range(pieces + 1)]
+        bounds = [round(n_chunks * q / pieces) * chunk for q in range(pieces + 1)]
         for q in range(pieces):
             first, last = bounds[q], min(bounds[q + 1], n_frames)
             if last > first:
@@ -346,7 +351,7 @@ def generate(
     """Generate a scene into ``out_dir`` (created; existing generated files are overwritten).
 
     The output does not depend on ``workers``: each sensor draws its noise from seeded streams of
-    :data:`CHUNK_FRAMES` frames, which the workers share out.
+    ``options.noise_chunk_frames`` frames, which the workers share out.
 
     Args:
         options: what to generate.

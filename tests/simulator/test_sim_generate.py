@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import shutil
 from pathlib import Path
@@ -132,7 +133,7 @@ def test_pcaps_decode_to_points_on_the_people(corridor: Path) -> None:
         assert {r.src for r in records} == {(f"192.168.1.{201 + j}", 10000)}
         ingest = Ingestor(IngestorConfig(clock="sensor", assembler=AssemblerConfig(cut="packet")))
         decoded = ingest.feed_many([r.payload for r in records], [r.ts_ns for r in records]) + ingest.flush()
-        assert ingest.counters.__dict__.get("lost_packets", 0) == 0
+        assert ingest.counters.lost_packets == 0
         assert len(decoded) == 40
         pose = sensor.pose.to_pose()
         total_hits = total_in = 0
@@ -163,17 +164,27 @@ def test_pcaps_decode_to_points_on_the_people(corridor: Path) -> None:
 
 
 def test_determinism_by_seed_and_worker_count(tmp_path: Path) -> None:
-    opts = SimulationOptions(scene="office", people=5, duration_s=0.5, seed=11)
+    # Noise chunks of 4 frames: 3 workers cut each of the 2 sensors into 3 pieces, 2 workers keep one per sensor.
+    opts = SimulationOptions(scene="office", people=5, duration_s=1.0, seed=11, noise_chunk_frames=4)
     generate(opts, tmp_path / "a", progress=None, workers=1)
-    generate(opts, tmp_path / "b", progress=None, workers=2)
-    generate(opts.model_copy(update={"seed": 12}), tmp_path / "c", progress=None, workers=1)
+    generate(opts, tmp_path / "b", progress=None, workers=3)
+    generate(opts.model_copy(update={"seed": 12}), tmp_path / "c", progress=None, workers=2)
     files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert len(files) == 7
+    assert len(files) == 7  # no pieces left behind
     for rel in files:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    assert sorted(p.name for p in (tmp_path / "b" / "pcap").iterdir()) == ["qt_east.pcap", "qt_west.pcap"]
     assert (tmp_path / "a" / "pcap" / "qt_west.pcap").read_bytes() != (
         tmp_path / "c" / "pcap" / "qt_west.pcap"
     ).read_bytes()
+    # The pieces join into one capture: UDP sequence, IP ids and times run on without a seam.
+    ingest = Ingestor(IngestorConfig(clock="sensor", assembler=AssemblerConfig(cut="packet")))
+    records = list(PcapReader(tmp_path / "b" / "pcap" / "qt_east.pcap"))
+    assert len(records) == 10 * 450
+    assert all(b.ts_ns > a.ts_ns for a, b in itertools.pairwise(records))
+    decoded = ingest.feed_many([r.payload for r in records], [r.ts_ns for r in records]) + ingest.flush()
+    assert len(decoded) == 10
+    assert ingest.counters.lost_packets == 0
 
 
 def test_cli_dual_return_at_5_hz(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
