@@ -31,9 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--hz", type=int, choices=(5, 10, 20), default=10, help="rotation rate = frame rate (default 10)")
     p.add_argument("--dual", action="store_true", help="dual-return packets (last + strongest)")
     p.add_argument("--site", default=None, help="site id in the generated config (default: the scene name)")
-    p.add_argument(
-        "--workers", type=int, default=None, help="processes rendering sensors in parallel (default: per sensor)"
-    )
+    p.add_argument("--workers", type=int, default=None, help="processes rendering in parallel (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
