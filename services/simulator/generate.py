@@ -32,7 +32,7 @@ from typing import Any, Literal, TextIO
 import numpy as np
 import numpy.typing as npt
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from services.simulator.beams import ROUNDS_PER_S, Qt128Calibration, rotation_schedule
 from services.simulator.pcap_batch import BatchPcapWriter, pcap_global_header
@@ -49,6 +49,7 @@ from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
 from services.simulator.scenes import SCENES, CountingLine, Scene, build_scene
 from shared.config import LineConfig, PcapSource, PoseConfig, SensorConfig, SiteConfig, ZoneConfig
 from shared.geometry import points_in_polygon
+from shared.messages import NAME_PATTERN
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -78,7 +79,9 @@ class SimulationOptions(BaseModel):
     firetime_correction: bool = Field(
         True, description="Beam azimuths include the per-channel firing delay (as the decoder assumes by default)"
     )
-    site: str | None = Field(None, description="Site id in the generated config; the scene name if unset")
+    site: str | None = Field(
+        None, pattern=NAME_PATTERN, description="Site id in the generated config; the scene name if unset"
+    )
     noise: NoiseOptions = Field(default_factory=NoiseOptions, description="Measurement effects")
     walkers: WalkerOptions = Field(default_factory=WalkerOptions, description="Walker behaviour")
     noise_chunk_frames: int = Field(
@@ -88,6 +91,13 @@ class SimulationOptions(BaseModel):
         description="Frames per seeded noise stream of a sensor; the unit of work shared among processes "
         "(the output depends on it, never on the number of processes)",
     )
+
+    @field_validator("scene")
+    @classmethod
+    def _known_scene(cls, value: str) -> str:
+        if value not in SCENES:
+            raise ValueError(f"unknown scene {value!r}; valid: {sorted(SCENES)}")
+        return value
 
 
 @dataclass
@@ -371,6 +381,7 @@ def generate(
     t_walkers = time.perf_counter() - t_start
 
     pcap_paths = {s.id: f"pcap/{s.id}.pcap" for s in scene.sensors}
+    site = site_config(scene, site_id, pcap_paths)
     period_ns = 1_000_000_000 // options.rotation_hz
     period_s = period_ns / 1e9
     n_frames = max(1, round(options.duration_s * options.rotation_hz))
@@ -450,7 +461,6 @@ def generate(
                         crossings_fh.write(json.dumps(event, separators=(",", ":")) + "\n")
             prev_centre = centres
 
-    site = site_config(scene, site_id, pcap_paths)
     with (out_dir / "site.yaml").open("w", encoding="utf-8") as fh:
         yaml.safe_dump(site.model_dump(mode="json"), fh, sort_keys=False)
     people_meta = [

@@ -209,6 +209,10 @@ def test_cli_dual_return_at_5_hz(tmp_path: Path, capsys: pytest.CaptureFixture[s
 def test_cli_rejects_bad_arguments(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert spbtrack(["simulate", "--people", "-1", "--out", str(tmp_path / "x")]) == 2
     assert "people" in capsys.readouterr().err
+    assert spbtrack(["simulate", "--site", "two words", "--out", str(tmp_path / "x")]) == 2
+    assert "site" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="valid"):
+        SimulationOptions(scene="garage")
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     assert spbtrack(["simulate", "--duration", "0.1", "--quiet", "--out", str(blocker / "x")]) == 1
