@@ -98,6 +98,11 @@ class DetectorService:
         names = default_registry().names()
         if cfg.backend not in names:
             raise ValueError(f"unknown detector backend {cfg.backend!r}; valid names: {', '.join(names)}")
+        if cfg.backend == "geometric":
+            from services.detector.geometric import GeometricConfig
+
+            for sensor in self.sensors.values():  # bad detector options fail at start, not at the first frame
+                GeometricConfig.model_validate(self._options(sensor))
         self.ctx = ServiceContext(transport, site.site, SERVICE, cfg.instance, cfg.metrics, collect_health=self._health)
         self.instance = self.ctx.instance
         self._watch = transport.liveliness_watch(keys.liveliness_pattern(site.site, SERVICE))

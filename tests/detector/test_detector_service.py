@@ -144,3 +144,34 @@ def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
             assert not background_path(bg_dir, SITE, "a").exists()
         finally:
             service.close()
+
+
+def test_documented_example_config_validates(tmp_path: Path) -> None:
+    import re
+
+    import yaml
+
+    from services.detector.geometric import GeometricConfig
+    from services.detector.presets import with_preset
+    from shared.config import load_config
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "detector.md").read_text()
+    block = re.search(r"```yaml\n(.*?)```", doc, re.S)
+    assert block is not None
+    path = tmp_path / "detect.yaml"
+    path.write_text(block.group(1))
+    cfg = load_config(DetectorServiceConfig, path)
+    assert cfg.backend == "geometric" and cfg.input_capacity == 1
+    GeometricConfig.model_validate(with_preset("qt128", dict(cfg.detector)))  # the detector options are valid too
+    assert yaml.safe_load(block.group(1))["detector"]["max_range_m"] == 30.0
+
+
+def test_bad_detector_options_fail_at_start(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    with MemoryTransport(MemoryBus()) as t, pytest.raises(ValidationError, match="max_range_m"):
+        DetectorService(
+            DetectorServiceConfig(instance="x", metrics={"enabled": False}, detector={"max_range_m": -1}),
+            _site(tmp_path),
+            t,
+        )
