@@ -152,3 +152,15 @@ def test_config_is_frozen_and_strict() -> None:
     cfg = TrackerConfig()
     with pytest.raises(ValueError):
         cfg.life.omega_lpf = 0.3  # type: ignore[misc]
+
+
+def test_features_may_come_and_go() -> None:
+    tr = Tracker()
+    tr.step(0, people(0.0, 2), np.full(2, 0.9))
+    tr.step(int(0.1 * NS), people(0.1, 3), np.full(3, 0.9), features=np.eye(3, 8))
+    out = tr.step(int(0.2 * NS), people(0.2, 3), np.full(3, 0.9))
+    assert len({o.id for o in out}) == 3
+    with pytest.raises(ValueError, match="dimension"):
+        tr.step(int(0.3 * NS), people(0.3, 3), np.full(3, 0.9), features=np.eye(3, 4))
+    out = tr.step(int(0.3 * NS), people(0.3, 3), np.full(3, 0.9), features=np.eye(3, 8))
+    assert all(o.state == "active" for o in out)

@@ -114,12 +114,12 @@ class _Pool:
         )
 
     def extend(self, other: _Pool) -> _Pool:
-        if self.feature is None and other.feature is not None and len(self) == 0:
-            feat: FloatArray | None = other.feature
-        elif self.feature is None or other.feature is None:
-            feat = None if self.feature is None else np.concatenate([self.feature, other.feature_or_zeros(self)])
-        else:
-            feat = np.concatenate([self.feature, other.feature])
+        feat: FloatArray | None = None
+        if self.feature is not None or other.feature is not None:
+            dim = (self.feature if self.feature is not None else other.feature).shape[1]  # type: ignore[union-attr]
+            mine = self.feature if self.feature is not None else np.zeros((len(self), dim))
+            theirs = other.feature if other.feature is not None else np.zeros((len(other), dim))
+            feat = np.concatenate([mine, theirs])
         return _Pool(
             ids=np.concatenate([self.ids, other.ids]),
             fs=FilterState(
@@ -138,12 +138,6 @@ class _Pool:
             sensors=self.sensors + other.sensors,
             det=np.concatenate([self.det, other.det]),
         )
-
-    def feature_or_zeros(self, like: _Pool) -> FloatArray:
-        assert like.feature is not None
-        if self.feature is not None:
-            return self.feature
-        return np.zeros((len(self), like.feature.shape[1]))
 
 
 class Tracker:
