@@ -140,8 +140,8 @@ def issue(
     Args:
         ca: the issuing authority.
         name: subject common name (the identity the router's access control matches for clients).
-        server: True for the router (server authentication, needs ``dns_names`` or ``ip_addresses``), False for a
-            client (client authentication).
+        server: True for a router (server and client authentication: routers of linked buildings connect to
+            each other; needs ``dns_names`` or ``ip_addresses``), False for a service (client authentication).
         dns_names: DNS subject alternative names the router is reached by.
         ip_addresses: IP subject alternative names the router is reached by.
         valid_days: validity from now, days.
@@ -155,7 +155,12 @@ def issue(
         raise ValueError("a server certificate needs at least one DNS name or IP address")
     key = _new_key()
     start, end = _validity(valid_days)
-    usage = ExtendedKeyUsageOID.SERVER_AUTH if server else ExtendedKeyUsageOID.CLIENT_AUTH
+    # A router also authenticates as a client when it connects to another building's router (mutual TLS).
+    usages = (
+        [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+        if server
+        else [ExtendedKeyUsageOID.CLIENT_AUTH]
+    )
     builder = (
         x509.CertificateBuilder()
         .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
@@ -179,7 +184,7 @@ def issue(
             ),
             critical=True,
         )
-        .add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+        .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
         .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca.key.public_key()), critical=False)
     )
     if sans:

@@ -67,6 +67,29 @@ def router_config_for_test(certs: Certs, port: int) -> dict[str, Any]:
     return cfg
 
 
+def router_config_for_site(
+    certs: Certs, port: int, site: str, linked: list[str], connect: list[str] | None = None
+) -> dict[str, Any]:
+    """The production router config turned into another site's, as the file's header tells operators to do.
+
+    Every ``hq`` key segment and ``-hq`` common name becomes ``site``; the linked routers' names are ``linked``;
+    ``connect`` lists the routers this one links to.
+    """
+    cfg = router_config_for_test(certs, port)
+    acl = cfg["access_control"]
+    for rule in acl["rules"]:
+        rule["key_exprs"] = ["/".join(site if p == SITE else p for p in ke.split("/")) for ke in rule["key_exprs"]]
+    for subject in acl["subjects"]:
+        if subject["id"] == "linked-routers":
+            subject["cert_common_names"] = list(linked)
+        else:
+            subject["cert_common_names"] = [
+                cn.removesuffix(f"-{SITE}") + f"-{site}" for cn in subject["cert_common_names"]
+            ]
+    cfg["connect"]["endpoints"] = list(connect or [])
+    return cfg
+
+
 def tls_client(endpoint: str, ca: Path, cert: Path | None, key: Path | None, timeout_ms: int = 5000) -> TransportConfig:
     """A client transport config with mutual TLS."""
     return TransportConfig(
@@ -96,10 +119,18 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, period_s: float 
 
 
 @contextmanager
-def running_router(certs: Certs) -> Iterator[str]:
-    """The production router config running in this process on a free loopback port; yields its endpoint."""
-    port = free_port()
-    session = zenoh.open(zenoh.Config.from_json5(json.dumps(router_config_for_test(certs, port))))
+def running_router(certs: Certs, config: dict[str, Any] | None = None, port: int | None = None) -> Iterator[str]:
+    """A router in this process on loopback, by default the production config on a free port; yields its endpoint.
+
+    Args:
+        certs: the certificates it uses (when ``config`` is None).
+        config: a full router config (its listen port must be ``port``).
+        port: the listen port of ``config``.
+    """
+    if config is None:
+        port = free_port()
+        config = router_config_for_test(certs, port)
+    session = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
     try:
         yield f"tls/127.0.0.1:{port}"
     finally:

@@ -40,7 +40,9 @@ def test_writes_a_ca_a_router_and_one_certificate_per_service(tmp_path: Path) ->
     sans = router.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     assert sans.get_values_for_type(x509.DNSName) == ["zenoh-router"]
     assert [str(a) for a in sans.get_values_for_type(x509.IPAddress)] == ["127.0.0.1"]
-    assert ExtendedKeyUsageOID.SERVER_AUTH in router.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    router_usages = router.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    # Server for its clients, client when it links to another building's router.
+    assert set(router_usages) == {ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH}
     for svc in SERVICES:
         cert = load(out / f"{svc}-north.pem")
         assert cn(cert) == f"{svc}-north"

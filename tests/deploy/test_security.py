@@ -265,7 +265,7 @@ def test_router_config_is_tls_only_with_mtls_and_default_deny() -> None:
 
 
 def test_router_acl_ids_and_references_are_consistent() -> None:
-    """Rule, subject and policy ids are unique; policies name existing ones; every rule is used; allow-only."""
+    """Ids unique; policies name existing rules and subjects; every one used; allow rules but one linked deny."""
     acl = production_router_config()["access_control"]
     rule_ids = [r["id"] for r in acl["rules"]]
     subject_ids = [s["id"] for s in acl["subjects"]]
@@ -275,13 +275,26 @@ def test_router_acl_ids_and_references_are_consistent() -> None:
     used_subjects = {s for p in acl["policies"] for s in p["subjects"]}
     assert used_rules == set(rule_ids)
     assert used_subjects == set(subject_ids)
+    linked_rules = {r for p in acl["policies"] if p["subjects"] == ["linked-routers"] for r in p["rules"]}
     for rule in acl["rules"]:
-        assert rule["permission"] == "allow", rule["id"]  # default deny: rules only open what a service needs
+        # Default deny: rules open what a service needs; the one deny keeps linked routers off this site's keys.
+        if rule["permission"] == "deny":
+            assert rule["id"] in linked_rules and rule["flows"] == ["ingress"], rule["id"]
+            assert sorted(rule["key_exprs"]) == sorted([f"spb/{SITE}/**", f"spb/@live/{SITE}/**"])
+        else:
+            assert rule["permission"] == "allow", rule["id"]
         assert rule["flows"], rule["id"]
         for ke in rule["key_exprs"]:
             assert ke.startswith("spb/"), (rule["id"], ke)
             zenoh.KeyExpr(ke)  # a valid key expression
-    assert {s["id"]: s["cert_common_names"] for s in acl["subjects"]} == {svc: [f"{svc}-{SITE}"] for svc in SERVICES}
+        if rule["id"] in linked_rules and rule["permission"] == "allow":
+            # Raw points and detections never leave the building.
+            for key in (POINTS, DETECTIONS):
+                assert not any(zenoh.KeyExpr(ke).intersects(zenoh.KeyExpr(key)) for ke in rule["key_exprs"])
+    subjects = {s["id"]: s["cert_common_names"] for s in acl["subjects"]}
+    linked = subjects.pop("linked-routers")
+    assert subjects == {svc: [f"{svc}-{SITE}"] for svc in SERVICES}
+    assert linked and all(cn.startswith("router-") and cn != f"router-{SITE}" for cn in linked)
 
 
 def test_router_acl_grants_publications_exactly_as_the_security_test_expects() -> None:
