@@ -14,40 +14,39 @@ FloatArray = npt.NDArray[np.float64]
 _TINY = 1e-12
 
 
-def _safe_inverse(d: FloatArray) -> FloatArray:
-    with np.errstate(divide="ignore"):
-        return np.where(np.abs(d) > _TINY, 1.0 / np.where(np.abs(d) > _TINY, d, 1.0), np.inf)
+def inverse_directions(dirs: FloatArray) -> FloatArray:
+    """``1 / dirs`` for the slab tests, with components below 1e-12 nudged to +-1e-12.
+
+    A nudged component acts as a ray parallel to that slab: inside the slab its interval spans about +-1e12 m,
+    outside it lies about 1e12 m away, so it never decides a hit of a unit direction.
+    """
+    d = np.asarray(dirs, dtype=np.float64)
+    safe = np.where(np.abs(d) < _TINY, np.where(d < 0.0, -_TINY, _TINY), d)
+    return np.asarray(1.0 / safe)
 
 
-def ray_box_entry(origin: FloatArray, dirs: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+def ray_box_entry(
+    origin: FloatArray, dirs: FloatArray, lo: FloatArray, hi: FloatArray, inv: FloatArray | None = None
+) -> FloatArray:
     """Distance to the first hit of an axis-aligned solid box ``[lo, hi]`` (slab method).
 
     A ray starting inside the box gets ``inf`` (it does not see its own enclosure's inner side; use
-    :func:`ray_box_exit` for that).
+    :func:`ray_box_exit` for that). ``inv`` is :func:`inverse_directions` of ``dirs``, when already at hand.
     """
-    inv = _safe_inverse(dirs)
-    with np.errstate(invalid="ignore"):
-        t0 = (lo - origin) * inv
-        t1 = (hi - origin) * inv
-    # Rays parallel to a slab: inside the slab -> (-inf, inf); outside -> empty.
-    par = ~np.isfinite(inv)
-    inside_slab = (origin >= lo) & (origin <= hi)
-    tmin = np.where(par, np.where(inside_slab, -np.inf, np.inf), np.minimum(t0, t1))
-    tmax = np.where(par, np.where(inside_slab, np.inf, -np.inf), np.maximum(t0, t1))
-    t_near = tmin.max(axis=1)
-    t_far = tmax.min(axis=1)
-    hit = (t_near <= t_far) & (t_near > 0.0)
-    return np.where(hit, t_near, np.inf)
+    inv = inverse_directions(dirs) if inv is None else inv
+    t0 = (lo - origin) * inv
+    t1 = (hi - origin) * inv
+    t_near = np.minimum(t0, t1).max(axis=1)
+    t_far = np.maximum(t0, t1).min(axis=1)
+    return np.where((t_near <= t_far) & (t_near > 0.0), t_near, np.inf)
 
 
-def ray_box_exit(origin: FloatArray, dirs: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+def ray_box_exit(
+    origin: FloatArray, dirs: FloatArray, lo: FloatArray, hi: FloatArray, inv: FloatArray | None = None
+) -> FloatArray:
     """Distance at which a ray starting inside the box ``[lo, hi]`` leaves it (its inner walls)."""
-    inv = _safe_inverse(dirs)
-    with np.errstate(invalid="ignore"):
-        t0 = (lo - origin) * inv
-        t1 = (hi - origin) * inv
-    tmax = np.where(np.isfinite(inv), np.maximum(t0, t1), np.inf)
-    return np.asarray(tmax.min(axis=1))
+    inv = inverse_directions(dirs) if inv is None else inv
+    return np.asarray(np.maximum((lo - origin) * inv, (hi - origin) * inv).min(axis=1))
 
 
 def box_hit_normal_axis(

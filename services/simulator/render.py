@@ -22,6 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.simulator.beams import RotationSchedule
 from services.simulator.raycast import (
     box_hit_normal_axis,
+    inverse_directions,
     ray_box_entry,
     ray_box_exit,
     ray_ellipsoids,
@@ -147,7 +148,8 @@ class SensorRenderer:
     def _render_static(self) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray]:
         scene, o, d = self.scene, self.origin, self.dirs
         lo, hi = np.asarray(scene.bounds_lo, dtype=np.float64), np.asarray(scene.bounds_hi, dtype=np.float64)
-        t = ray_box_exit(o, d, lo, hi)
+        inv = inverse_directions(d)
+        t = ray_box_exit(o, d, lo, hi, inv)
         axis = box_hit_normal_axis(o, d, t, lo, hi)
         refl = np.where(
             axis == 2,
@@ -157,7 +159,7 @@ class SensorRenderer:
         cos = np.abs(d[np.arange(len(d)), axis])
         for box in scene.boxes:
             blo, bhi = np.asarray(box.lo, dtype=np.float64), np.asarray(box.hi, dtype=np.float64)
-            tb = ray_box_entry(o, d, blo, bhi)
+            tb = ray_box_entry(o, d, blo, bhi, inv)
             closer = tb < t
             if not closer.any():
                 continue
