@@ -7,10 +7,10 @@ LiDAR sees only the side of a person that faces it, so footprints thinner than a
 
 Score: a logistic function of soft window penalties on shape features, each zero inside a person-like window and
 growing quadratically outside it: height, major and minor BEV extent, gap between floor and lowest point, the share
-of the height covered by points, the head-to-torso width ratio, the share of points touching tall structure, and
-the point count against the count expected at that range for the sensor's angular resolution; plus a smooth
-preference for the typical person that ranks the clusters fitting every window. No cut is applied: unlikely shapes
-get low scores and are still returned.
+of the height covered by points, the head-to-torso width ratio, the share of points touching tall structure, the
+depth spread along the viewing ray, and the point count against the count expected at that range for the sensor's
+angular resolution; plus a smooth preference for the typical person that ranks the clusters fitting every window.
+No cut is applied: unlikely shapes get low scores and are still returned.
 """
 
 from __future__ import annotations
@@ -82,6 +82,13 @@ class ScoreConfig(BaseModel):
         0.35, ge=0.0, le=1.0, description="Largest share of a person's points next to tall structure."
     )
     tall_share_scale: float = Field(0.15, gt=0.0, description="Soft scale of the tall-structure share.")
+    radial_std_max_m: float = Field(
+        0.14,
+        gt=0.0,
+        le=2.0,
+        description="Largest depth spread (std of the BEV distance from the sensor) of a person's points, metres.",
+    )
+    radial_std_scale_m: float = Field(0.05, gt=0.0, description="Soft scale of the depth spread, metres.")
     split_residual_penalty: float = Field(
         1.0, ge=0.0, le=20.0, description="Logit penalty of a cluster cut from a larger, unexplained component."
     )
@@ -131,6 +138,7 @@ class ClusterShapes:
         fill: share of 0.2 m height slices between the lowest and the highest point that hold points (0..1).
         range_m: BEV distance from the sensor to the cluster centroid, metres.
         sensor_above_m: height of the sensor above the box centre, metres.
+        radial_std_m: standard deviation of the points' BEV distance from the sensor (depth spread), metres.
         head_ratio: BEV extent (major axis) of the top band over that of the torso band.
         tall_share: share of points in cells next to tall structure (walls, poles, vehicles).
         split_residual: cut out of a larger component that head peaks did not explain.
@@ -146,6 +154,7 @@ class ClusterShapes:
     fill: F32
     range_m: F32
     sensor_above_m: F32
+    radial_std_m: F32
     head_ratio: F32
     tall_share: F32
     split_residual: npt.NDArray[np.bool_]
@@ -229,6 +238,11 @@ def cluster_shapes(
 
     major = (u_hi - u_lo).astype(np.float64)
     minor = (v_hi - v_lo).astype(np.float64)
+    # Depth spread along the viewing ray: a person's visible side is a thin curved surface; vegetation and
+    # clutter are volumetric.
+    r_pt = np.hypot(x - sensor_xy_m[0], y - sensor_xy_m[1])
+    r_mean = np.bincount(labels, r_pt, k) / n
+    radial_std = np.sqrt(np.bincount(labels, (r_pt - r_mean[labels]) ** 2, k) / n)
     cu = 0.5 * (u_hi + u_lo).astype(np.float64)
     cv = 0.5 * (v_hi + v_lo).astype(np.float64)
     cx = mx + cu * ct - cv * st
@@ -261,6 +275,7 @@ def cluster_shapes(
         fill=fill.astype(np.float32),
         range_m=rng.astype(np.float32),
         sensor_above_m=(sensor_z_m - cz).astype(np.float32),
+        radial_std_m=radial_std.astype(np.float32),
         head_ratio=head_ratio.astype(np.float32),
         tall_share=tall_share.astype(np.float32),
         split_residual=np.zeros(k, dtype=bool) if split_residual is None else split_residual.astype(bool),
@@ -311,6 +326,9 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
     pen += _window_penalty(log_density, config.density_min_log, config.density_max_log, config.density_scale_log)
     pen -= config.density_weight * np.clip(log_density, -3.0, 0.0)
     pen += config.split_residual_penalty * shapes.split_residual
+    pen += _window_penalty(
+        shapes.radial_std_m.astype(np.float64), -np.inf, config.radial_std_max_m, config.radial_std_scale_m
+    )
     # Smooth preference for the typical person inside the windows (ranks the many clusters that fit them all).
     w = config.typical_weight
     if w > 0.0:
