@@ -5,7 +5,7 @@ assembly + stamping) again and again and reports the best of several timed passe
 inflates the figure as little as possible (the time is this thread's CPU time). Also reports the decoder alone
 and the XT32 / QT64 captures.
 
-    .venv/bin/python benchmarks/ingest_decode.py [--passes 20] [--batch 256] [--json FILE]
+    .venv/bin/python benchmarks/ingest_decode.py [--passes 30] [--batch 512] [--json FILE]
 """
 
 from __future__ import annotations
@@ -72,8 +72,8 @@ def measure(model: str, passes: int, batch: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     """Print the figures (and optionally write them as JSON)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--passes", type=int, default=20, help="timed passes per figure (best is kept)")
-    p.add_argument("--batch", type=int, default=256, help="datagrams decoded together")
+    p.add_argument("--passes", type=int, default=30, help="timed passes per figure (best is kept)")
+    p.add_argument("--batch", type=int, default=512, help="datagrams decoded together")
     p.add_argument("--json", type=Path, help="write the figures here")
     args = p.parse_args(argv)
     results = {}
