@@ -12,7 +12,8 @@ Rules (see ``docs/site.md``):
   committed to and its path crossed the line between ``a`` and ``b``. Right of ``a -> b`` to left is ``in``.
   Lingering or zig-zagging inside the band therefore counts once at most.
 * A track enters a zone when its BEV centre is inside the polygon and exits when it is outside by more than
-  ``zone_exit_margin_m``, or when it has not been seen active for ``absent_exit_s``.
+  ``zone_exit_margin_m``, when the tracker stops publishing it (deleted), or when it has been published without
+  being active (lost, candidate) for ``absent_exit_s``.
 * Occupancy above a zone's ``limit`` raises one ``occupancy_limit`` event ("exceeded"); dropping back to the limit
   raises one more ("cleared").
 * Totals reset when the :class:`ResetSchedule` period changes (daily at local midnight by default), judged on the
@@ -275,7 +276,7 @@ class SiteCounter:
                 events.extend(self._update_line(line, ids, xy, stamp))
             for zone in self.zones:
                 events.extend(self._update_zone(zone, ids, xy, stamp))
-        events.extend(self._expire(stamp))
+        events.extend(self._expire(stamp, {t.id for t in frame.tracks}))
         events.extend(self._check_limits(stamp))
         return events
 
@@ -375,7 +376,10 @@ class SiteCounter:
             detail=f"track {t_id} {why} {zone.id} after {dwell_s:.1f} s",
         )
 
-    def _expire(self, stamp: int) -> list[Event]:
+    def _expire(self, stamp: int, present: set[int]) -> list[Event]:
+        # A track the tracker no longer publishes was deleted by its life cycle: it leaves its zones now. A track
+        # still published but not active (lost, or back to candidate) keeps its zones for absent_exit_s, so brief
+        # occlusions do not make occupancy flicker.
         events = []
         absent_ns = int(self.options.absent_exit_s * 1e9)
         forget_ns = int(self.options.forget_s * 1e9)
@@ -383,7 +387,7 @@ class SiteCounter:
         for t_id in list(self._tracks):
             mem = self._tracks[t_id]
             last_active = mem.last_active_ns if mem.last_active_ns is not None else mem.last_seen_ns
-            if mem.zones and stamp - last_active > absent_ns:
+            if mem.zones and (t_id not in present or stamp - last_active > absent_ns):
                 for zone_id in sorted(mem.zones):
                     if zone_id in zones:
                         events.append(self._exit_event(zones[zone_id], t_id, stamp, "was lost in"))

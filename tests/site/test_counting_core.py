@@ -147,12 +147,23 @@ def test_zone_boundary_jitter_is_one_visit_and_lost_tracks_leave() -> None:
     path = [(-1.0 + 0.2 * (-1) ** k, 0.0) for k in range(40)]
     ev = run(c, {5: path})
     assert [e.kind for e in ev] == [EventKind.ZONE_ENTER]
-    # The track then disappears from the frames: it leaves after absent_exit_s (2 s).
+    # The track stays published but lost: it keeps its zone for absent_exit_s (2 s), then leaves.
+    lost = track(5, *path[-1], state=TrackState.LOST)
     later = []
     for i in range(40, 80):
-        later += c.process(frame(i, []))
+        later += c.process(frame(i, [lost]))
     exits = [e for e in later if e.kind == EventKind.ZONE_EXIT]
     assert len(exits) == 1 and exits[0].stamp_ns - (T0_NS + 39 * DT_NS) > 2_000_000_000
+
+
+def test_deleted_track_leaves_its_zone_at_once() -> None:
+    """A track the tracker stops publishing was deleted: occupancy must not keep it."""
+    c = SiteCounter(SITE)
+    run(c, {5: [(-3.0, 0.0)] * 10, 6: [(-3.5, 0.5)] * 10})
+    ev = c.process(frame(10, [track(6, -3.5, 0.5)]))
+    exits = [e for e in ev if e.kind == EventKind.ZONE_EXIT]
+    assert [e.track_id for e in exits] == [5]
+    assert exits[0].stamp_ns == T0_NS + 10 * DT_NS
 
 
 def test_restart_mid_crossing_keeps_exact_counts() -> None:
