@@ -61,6 +61,9 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         print(f"spbtrack simulate: cannot write to {args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("\nspbtrack simulate: interrupted; the output folder is incomplete", file=sys.stderr)
+        return 130
     realtime = options.duration_s / report.wall_s if report.wall_s > 0 else float("inf")
     print(
         f"{options.scene}: {report.n_frames} frames x {report.n_sensors} sensors, {report.n_persons} people "

@@ -390,7 +390,13 @@ def generate(
     jobs = _split_jobs(options, traj, pcaps, n_frames, n_workers)
     bar = _Progress(n_frames, progress, f"simulate {scene.name}")
     t_render0 = time.perf_counter()
-    job_hits = _render_all(jobs, len(scene.sensors), n_workers, bar)
+    try:
+        job_hits = _render_all(jobs, len(scene.sensors), n_workers, bar)
+    except BaseException:
+        # Interrupted or failed: leave no pieces behind (the pcaps themselves are written only at the end).
+        for job in jobs:
+            job.part_path.unlink(missing_ok=True)
+        raise
     hits = [np.zeros((n_frames, len(traj.ids)), dtype=np.int64) for _ in scene.sensors]
     for job, h in zip(jobs, job_hits, strict=True):
         hits[job.sensor_index][job.first_frame : job.first_frame + job.n_frames] = h
