@@ -344,32 +344,8 @@ class Trajectories:
 
     def sample(self, t_s: float, person: int) -> tuple[bool, float, float, float, float, float]:
         """State of one person at time ``t_s`` (linear interpolation): ``(present, x, y, yaw, phase, swing)``."""
-        f = t_s / self.dt_s
-        i0 = int(np.clip(np.floor(f), 0, self.n_steps - 1))
-        i1 = min(i0 + 1, self.n_steps - 1)
-        w = float(np.clip(f - i0, 0.0, 1.0))
-        if not (self.present[i0, person] and self.present[i1, person]):
-            i = i0 if w < 0.5 else i1
-            return (
-                bool(self.present[i, person]),
-                float(self.xy[i, person, 0]),
-                float(self.xy[i, person, 1]),
-                float(self.yaw[i, person]),
-                float(self.phase[i, person]),
-                float(self.swing[i, person]),
-            )
-        xy = (1.0 - w) * self.xy[i0, person] + w * self.xy[i1, person]
-        dyaw = np.arctan2(
-            np.sin(self.yaw[i1, person] - self.yaw[i0, person]), np.cos(self.yaw[i1, person] - self.yaw[i0, person])
-        )
-        return (
-            True,
-            float(xy[0]),
-            float(xy[1]),
-            float(self.yaw[i0, person] + w * dyaw),
-            float((1.0 - w) * self.phase[i0, person] + w * self.phase[i1, person]),
-            float((1.0 - w) * self.swing[i0, person] + w * self.swing[i1, person]),
-        )
+        present, x, y, yaw, phase, swing = self.sample_many(t_s, np.array([person]))
+        return bool(present[0]), float(x[0]), float(y[0]), float(yaw[0]), float(phase[0]), float(swing[0])
 
 
 class _Graph:

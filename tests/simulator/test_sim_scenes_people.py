@@ -149,6 +149,18 @@ def test_walker_options_are_validated() -> None:
         WalkerOptions(speed=1.0)  # type: ignore[call-arg]
 
 
+def test_trajectory_sampling_interpolates() -> None:
+    traj = WalkerSimulation(build_scene("corridor"), 6, 6.0, np.random.default_rng(4)).run()
+    p = int(np.flatnonzero(traj.present[40] & traj.present[41])[0])
+    one = traj.sample(40.5 * traj.dt_s, p)
+    assert one[0] and np.allclose(one[1:3], (traj.xy[40, p] + traj.xy[41, p]) / 2)
+    many = traj.sample_many(np.array([40.0, 40.5]) * traj.dt_s, np.array([p, p]))
+    assert np.allclose(many[1][1], one[1]) and np.allclose(many[1][0], traj.xy[40, p, 0])
+    absent = np.flatnonzero(~traj.present[40])
+    if len(absent):
+        assert not traj.sample(40 * traj.dt_s, int(absent[0]))[0]
+
+
 def test_walkers_deterministic_by_seed() -> None:
     scene = build_scene("lobby")
     a = WalkerSimulation(scene, 10, 10.0, np.random.default_rng(1)).run()
