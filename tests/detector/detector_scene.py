@@ -19,6 +19,7 @@ class Person:
     y_m: float
     height_m: float = 1.75
     radius_m: float = 0.22
+    base_z_m: float = 0.0
 
 
 @dataclass
@@ -33,6 +34,8 @@ class Room:
     az_step_deg: float = 0.8
     el_range_deg: tuple[float, float] = (-60.0, 5.0)
     el_step_deg: float = 1.6
+    ramp_start_x_m: float | None = None  # floor rises as z = ramp_slope * (x - start) beyond this x
+    ramp_slope: float = 0.0
     noise_m: float = 0.01
     dropout: float = 0.03
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(7))
@@ -53,7 +56,13 @@ class Room:
         with np.errstate(divide="ignore", invalid="ignore"):
             for z in (0.0, self.height_m):
                 tz = (z - o[2]) / d[:, 2]
+                if z == 0.0 and self.ramp_start_x_m is not None:
+                    tz = np.where(o[0] + tz * d[:, 0] <= self.ramp_start_x_m, tz, np.inf)
                 t = np.where((tz > 0) & (tz < t), tz, t)
+            if self.ramp_start_x_m is not None:
+                s, x0 = self.ramp_slope, self.ramp_start_x_m
+                tr = (s * (o[0] - x0) - o[2]) / (d[:, 2] - s * d[:, 0])
+                t = np.where((tr > 0) & (o[0] + tr * d[:, 0] > x0) & (tr < t), tr, t)
             # Walls (inside faces).
             for axis, half in ((0, self.half_x_m), (1, self.half_y_m)):
                 for sign in (-1.0, 1.0):
@@ -61,8 +70,9 @@ class Room:
                     t = np.where((tw > 0) & (tw < t), tw, t)
         t = np.minimum(t, self._box(o, d))
         for p in people:
-            t = np.minimum(t, self._cylinder(o, d, p.x_m, p.y_m, p.radius_m, 0.0, p.height_m - 0.25))
-            t = np.minimum(t, self._cylinder(o, d, p.x_m, p.y_m, 0.1, p.height_m - 0.25, p.height_m))
+            z0 = p.base_z_m
+            t = np.minimum(t, self._cylinder(o, d, p.x_m, p.y_m, p.radius_m, z0, z0 + p.height_m - 0.25))
+            t = np.minimum(t, self._cylinder(o, d, p.x_m, p.y_m, 0.1, z0 + p.height_m - 0.25, z0 + p.height_m))
         hit = np.isfinite(t) & (self.rng.random(len(t)) > self.dropout)
         t = t[hit] + self.rng.normal(0.0, self.noise_m, hit.sum())
         pts = d[hit] * t[:, None]  # sensor frame = site frame minus the sensor position

@@ -111,6 +111,19 @@ def test_floor_follows_an_undescribed_sensor_tilt() -> None:
     assert out.scores[hits[0]] > 0.5
 
 
+def test_floor_follows_a_ramp() -> None:
+    """A 10 % ramp rising from x = 1 m: a person standing on it at 0.35 m is measured from the ramp, not z = 0."""
+    room = Room(ramp_start_x_m=1.0, ramp_slope=0.1)
+    base = 0.1 * (4.5 - 1.0)
+    out = _detector().detect(room.scan([Person(4.5, -1.0, base_z_m=base)]), Pose(position_m=room.sensor_m), 0)
+    hits = _near(out, 4.5, -1.0, 0.35)
+    assert len(hits) == 1
+    x, y, z, _l, _w, h, _yaw = out.boxes[hits[0]]
+    assert abs(h - 1.75) < 0.1
+    assert abs((z - h / 2) - base) < 0.1  # the box stands on the ramp (a global plane alone is 0.2 m off)
+    assert out.scores[hits[0]] > 0.5
+
+
 def test_exclusion_polygon_drops_its_points() -> None:
     room = Room()
     square = ((1.5, 0.5), (2.5, 0.5), (2.5, 1.5), (1.5, 1.5))
