@@ -118,7 +118,7 @@ def test_floor_follows_a_ramp() -> None:
     out = _detector().detect(room.scan([Person(4.5, -1.0, base_z_m=base)]), Pose(position_m=room.sensor_m), 0)
     hits = _near(out, 4.5, -1.0, 0.35)
     assert len(hits) == 1
-    x, y, z, _l, _w, h, _yaw = out.boxes[hits[0]]
+    _x, _y, z, _l, _w, h, _yaw = out.boxes[hits[0]]
     assert abs(h - 1.75) < 0.1
     assert abs((z - h / 2) - base) < 0.1  # the box stands on the ramp (a global plane alone is 0.2 m off)
     assert out.scores[hits[0]] > 0.5
