@@ -41,13 +41,20 @@ def _time(det: GeometricDetector, frames: list[np.ndarray], pose: Pose, repeat: 
 
 def main() -> int:
     """Print the figures."""
-    room = Room(half_x_m=12.0, half_y_m=9.0, az_step_deg=0.4, el_step_deg=0.8, el_range_deg=(-52.0, 52.0))
     rng = np.random.default_rng(3)
     people = [Person(float(rng.uniform(-10, 10)), float(rng.uniform(-7, 7))) for _ in range(12)]
-    frames = [room.scan(people) for _ in range(3)]
-    pose = Pose(position_m=room.sensor_m)
-    for static in (False, True):
-        opts = with_preset("qt128", {"static_sensor": static, "background": {"learning_s": 0.05}})
+    for el_step_deg, static in ((0.8, False), (0.8, True), (0.55, True)):
+        room = Room(half_x_m=12.0, half_y_m=9.0, az_step_deg=0.4, el_step_deg=el_step_deg, el_range_deg=(-52.0, 52.0))
+        frames = [room.scan(people) for _ in range(3)]
+        pose = Pose(position_m=room.sensor_m)
+        opts = with_preset(
+            "qt128",
+            {
+                "static_sensor": static,
+                "background": {"learning_s": 0.05},
+                "score": {"horizontal_resolution_deg": 0.4, "vertical_resolution_deg": el_step_deg},
+            },
+        )
         det = GeometricDetector(GeometricConfig.model_validate(opts))
         med, p95, cpu = _time(det, frames, pose, 30)
         label = "with background model" if static else "no background model"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -41,9 +42,13 @@ CLASSES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 
 
 def resolve_data_dir(path: str | None) -> Path:
-    """``--data`` as given (relative to the working directory), or the kit's sequence relative to the repo."""
+    """``--data`` as given (relative to the working directory), else the kit's sequence: under
+    ``$SPBTRACK_KIT_DIR`` when set, otherwise ``../shared`` beside the repo."""
     if path:
         return Path(path)
+    kit = os.environ.get("SPBTRACK_KIT_DIR")
+    if kit:
+        return Path(kit) / "data" / "kitti_seq0000"
     return (REPO_ROOT / DEFAULT_DATA).resolve()
 
 
