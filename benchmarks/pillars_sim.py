@@ -11,6 +11,7 @@ people (mean of each, and the AUC: the chance that a same-person pair scores abo
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Callable
@@ -113,18 +114,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache-dir", default=None, help="cache of rendered frames")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--backends", default="geometric,pillars", help="comma-separated backends to run")
     args = p.parse_args(argv)
     sources = default_sources(range(2000, 2000 + args.seeds), args.frames)
     frames: list[FrameSample] = []
     for src in sources:
         frames.extend(load_or_render(src, Path(args.cache_dir) if args.cache_dir else None))
     print(f"{len(frames)} held-out frames from {len(sources)} sources", file=sys.stderr)
-    geo = create_detector("geometric", **with_preset("qt128"))
-    pil = create_detector("pillars", weights=args.weights, threads=args.threads)
-    results = [
-        evaluate("geometric", lambda f: run_detector(geo, f), frames, args.min_hits),
-        evaluate("pillars", lambda f: run_detector(pil, f), frames, args.min_hits),
-    ]
+    results = []
+    for name in args.backends.split(","):
+        if name == "pillars":
+            det = create_detector("pillars", weights=args.weights, threads=args.threads)
+        else:
+            det = create_detector(name, **with_preset("qt128"))
+        results.append(evaluate(name, functools.partial(run_detector, det), frames, args.min_hits))
+        det.close()
     for r in results:
         bf = r["best_f1"]
         reid = r["reid"]

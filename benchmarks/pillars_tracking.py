@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cache-dir", default=None, help="cache of rendered frames")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
+    p.add_argument("--backends", default="geometric,pillars", help="comma-separated backends to run")
     args = p.parse_args(argv)
     n = round(args.seconds * 10)
     recordings = []
@@ -89,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         "pillars": lambda: create_detector("pillars", weights=args.weights, threads=args.threads),
     }
     report: dict[str, dict[str, float]] = {}
-    for name, make in detectors.items():
-        det = make()
+    for name in args.backends.split(","):
+        det = detectors[name]()
         per_rec = []
         for frames in recordings:
             outs = []
