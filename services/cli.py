@@ -35,9 +35,20 @@ EVAL_MODULES: tuple[str, ...] = (
 SERVICE_CONFIGS: dict[str, str] = {
     "router": "services.router:RouterConfig",
     "ingest": "services.ingestor.service:IngestServiceConfig",
+    "detect": "services.detector.service:DetectorServiceConfig",
     "track": "services.tracker.service:TrackerServiceConfig",
     "count": "services.counting.service:CountingServiceConfig",
     "dashboard": "services.dashboard.app:DashboardConfig",
+}
+
+#: The example config of each service command in ``deploy/config/`` (the files docker-compose mounts).
+EXAMPLE_CONFIGS: dict[str, str] = {
+    "router": "router.yaml",
+    "ingest": "ingestor.yaml",
+    "detect": "detector.yaml",
+    "track": "tracker.yaml",
+    "count": "counting.yaml",
+    "dashboard": "dashboard.yaml",
 }
 
 

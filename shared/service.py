@@ -125,6 +125,7 @@ class HealthPublisher:
         self._state: dict[str, Any] = {"status": HealthStatus.OK}
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._final_status: HealthStatus | None = None
         self._thread = threading.Thread(target=self._run, name=f"health-{service}", daemon=True)
         self.published = 0
 
@@ -161,6 +162,9 @@ class HealthPublisher:
             self.update(**self._collect())
         with self._lock:
             state = dict(self._state)
+        if self._final_status is not None:
+            # After close() the final status wins over whatever the service's collector reports.
+            state["status"] = self._final_status
         return Health(
             site=self.site, service=self.service, instance=self.instance, stamp_ns=time.time_ns(), **state
         )
@@ -182,7 +186,7 @@ class HealthPublisher:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
-        self.update(status=final_status)
+        self._final_status = final_status
         self.publish_now()
 
 

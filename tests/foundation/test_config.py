@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from services.cli import SERVICE_CONFIGS
+from services.cli import EXAMPLE_CONFIGS, SERVICE_CONFIGS
 from services.router import RouterConfig
 from shared.config import ConfigError, SiteConfig, TransportConfig, load_config, load_site
 
@@ -92,7 +92,8 @@ def test_example_site_configs_validate() -> None:
 
 
 def test_example_service_configs_validate() -> None:
-    for command in SERVICE_CONFIGS:
-        f = REPO / "deploy" / "config" / f"{command}.yaml"
-        assert f.is_file(), f"deploy/config/{command}.yaml is missing"
+    assert set(EXAMPLE_CONFIGS) == set(SERVICE_CONFIGS), "every service command needs an example config"
+    for command, name in EXAMPLE_CONFIGS.items():
+        f = REPO / "deploy" / "config" / name
+        assert f.is_file(), f"deploy/config/{name} is missing"
         load_config(_config_class(command), f)

@@ -42,7 +42,10 @@ def test_context_serves_metrics_health_and_liveliness(transport_factory: Callabl
     health_sub = watcher.subscribe(keys.health_key("hq", "tracker", "t1"), capacity=16)
     watch = watcher.liveliness_watch(keys.liveliness_pattern("hq"))
     time.sleep(0.3)
-    ctx = ServiceContext(svc_t, "hq", "tracker", "t1", MetricsConfig(port=0), health_period_s=0.1)
+    ctx = ServiceContext(
+        svc_t, "hq", "tracker", "t1", MetricsConfig(port=0), health_period_s=0.1,
+        collect_health=lambda: {"rates": {"frames_in": 10.0}},
+    )
     try:
         assert ctx.metrics_address is not None
         host, port = ctx.metrics_address
@@ -70,7 +73,8 @@ def test_context_serves_metrics_health_and_liveliness(transport_factory: Callabl
         if s is None:
             break
         last = decode(s.payload, Health)
-    assert last is not None and last.status == "down"
+    assert last is not None and last.status == "down", "the collector must not overwrite the final status"
+    assert last.rates == {"frames_in": 10.0}
     v = watch.version
     if keys.liveliness_key("hq", "tracker", "t1") in watch.alive():
         watch.wait_change(v, 3.0)
