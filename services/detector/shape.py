@@ -120,6 +120,13 @@ class ScoreConfig(BaseModel):
     vertical_resolution_deg: float = Field(
         0.4, gt=0.0, le=10.0, description="Sensor vertical angular resolution, degrees (expected point counts)."
     )
+    fov_min_elevation_deg: float = Field(
+        -90.0,
+        ge=-90.0,
+        le=0.0,
+        description="Elevation of the sensor's lowest beam, degrees (negative; -90 = no limit): parts of a person "
+        "below it are not missing, just unseen.",
+    )
     person_area_m2: float = Field(0.7, gt=0.0, le=5.0, description="Side area of a standing person, m^2.")
     person_top_area_m2: float = Field(
         0.15, ge=0.0, le=2.0, description="Area of a person seen from straight above (head, shoulders), m^2."
@@ -313,7 +320,14 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
     pen = _window_penalty(shapes.top_m.astype(np.float64), *config.height_window_m, config.height_scale_m)
     pen += _window_penalty(shapes.major_m.astype(np.float64), *config.major_window_m, config.major_scale_m)
     pen += _window_penalty(shapes.minor_m.astype(np.float64), *config.minor_window_m, config.minor_scale_m)
-    pen += _window_penalty(shapes.bottom_m.astype(np.float64), -np.inf, config.bottom_max_m, config.bottom_scale_m)
+    # Below the sensor's lowest beam nothing is seen: close to a ceiling sensor the legs are out of view. Measure
+    # the floor gap and the expected count from the lowest visible height.
+    top = shapes.top_m.astype(np.float64)
+    sensor_h = shapes.sensor_above_m.astype(np.float64) + 0.5 * np.maximum(top, 0.3)
+    blind_m = np.clip(sensor_h - shapes.range_m * np.tan(np.deg2rad(-config.fov_min_elevation_deg)), 0.0, None)
+    bottom_seen = np.maximum(shapes.bottom_m.astype(np.float64) - blind_m, 0.0)
+    visible = np.clip((top - blind_m) / np.maximum(top, 0.3), 0.2, 1.0)
+    pen += _window_penalty(bottom_seen, -np.inf, config.bottom_max_m, config.bottom_scale_m)
     pen += _window_penalty(shapes.fill.astype(np.float64), config.fill_min, np.inf, config.fill_scale)
     pen += _window_penalty(
         shapes.head_ratio.astype(np.float64), -np.inf, config.head_ratio_max, config.head_ratio_scale
@@ -321,7 +335,7 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
     pen += _window_penalty(
         shapes.tall_share.astype(np.float64), -np.inf, config.tall_share_max, config.tall_share_scale
     )
-    expected = expected_points(shapes.range_m, config, shapes.sensor_above_m)
+    expected = expected_points(shapes.range_m, config, shapes.sensor_above_m) * visible
     log_density = np.log(np.maximum(shapes.counts, 1) / expected)
     pen += _window_penalty(log_density, config.density_min_log, config.density_max_log, config.density_scale_log)
     pen -= config.density_weight * np.clip(log_density, -3.0, 0.0)

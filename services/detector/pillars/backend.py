@@ -146,6 +146,16 @@ class PillarsDetector:
         site[:, 2] -= cfg.floor_z_m
         site[:, 3] = pts[:, 3] * cfg.intensity_gain
         sensor_xy = (float(pose.position_m[0]), float(pose.position_m[1]))
+        if self._predictor is not None:  # drop what the grid ignores before it reaches torch (ceiling, far walls)
+            net_cfg = self._predictor.net.config
+            band = (site[:, 2] >= net_cfg.z_min_m) & (site[:, 2] < net_cfg.z_max_m)
+            band &= (site[:, 0] >= sensor_xy[0] + net_cfg.grid_min_m[0]) & (
+                site[:, 0] < sensor_xy[0] + net_cfg.grid_max_m[0]
+            )
+            band &= (site[:, 1] >= sensor_xy[1] + net_cfg.grid_min_m[1]) & (
+                site[:, 1] < sensor_xy[1] + net_cfg.grid_max_m[1]
+            )
+            site = site[band]
         boxes, scores, features = self._run(site, sensor_xy)
         if len(boxes):
             boxes[:, 2] += cfg.floor_z_m

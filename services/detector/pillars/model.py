@@ -144,18 +144,17 @@ class PillarNet(nn.Module):
         mean = torch.zeros(n_cells, 3, device=dev, dtype=pts.dtype).index_add_(0, lin, xyz)
         mean = mean / count.clamp(min=1.0)[:, None]
         centre = (ij.to(pts.dtype) + 0.5) * vs
+        dev_mean = xyz - mean[lin]
         sensor_rel = pts[:, :2] - batch.sensors_xy[bidx]
-        intensity = pts[:, 3] / cfg.intensity_scale if cfg.use_intensity else torch.zeros_like(pts[:, 3])
-        feats = torch.stack(
+        intensity = pts[:, 3:4] / cfg.intensity_scale if cfg.use_intensity else torch.zeros_like(pts[:, 3:4])
+        feats = torch.cat(
             [
-                (rel[:, 0] - centre[:, 0]) / vs,
-                (rel[:, 1] - centre[:, 1]) / vs,
-                (xyz[:, 0] - mean[lin, 0]) / vs,
-                (xyz[:, 1] - mean[lin, 1]) / vs,
-                xyz[:, 2] - mean[lin, 2],
-                xyz[:, 2],
+                (rel - centre) / vs,
+                dev_mean[:, :2] / vs,
+                dev_mean[:, 2:3],
+                xyz[:, 2:3],
                 intensity,
-                torch.linalg.vector_norm(sensor_rel, dim=1) / cfg.range_scale_m,
+                torch.linalg.vector_norm(sensor_rel, dim=1, keepdim=True) / cfg.range_scale_m,
             ],
             dim=1,
         )
