@@ -7,18 +7,27 @@ synthetic people walking in a 60 m x 60 m hall with detection noise, misses and 
 
 from __future__ import annotations
 
-import argparse
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+# The tracker multiplies many tiny matrices: BLAS worker threads only add contention on a shared machine.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from services.tracker.core import Tracker, TrackerConfig
-from services.tracker.kitti.run import default_data_dir, list_sequences, load_sequence
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from services.tracker.core import Tracker, TrackerConfig  # noqa: E402
+from services.tracker.kitti.run import default_data_dir, list_sequences, load_sequence  # noqa: E402
 
 
-def kitti_loop_fps(data: Path, repeat: int) -> tuple[int, float]:
-    """Frames and best-of-``repeat`` seconds for the tracker loop over every sequence at 10 Hz."""
+def kitti_loop_fps(data: Path, repeat: int) -> tuple[int, float, float]:
+    """Frames, best-of-``repeat`` wall seconds and CPU seconds of the tracker loop over every sequence at 10 Hz.
+
+    CPU time is printed too because the machines are shared: wall time under load overstates the cost.
+    """
     seqs = [load_sequence(data, s, 10) for s in list_sequences(data)]
     per_frame = []
     for seq in seqs:
@@ -28,24 +37,25 @@ def kitti_loop_fps(data: Path, repeat: int) -> tuple[int, float]:
         b, s = seq.det_boxes[order], seq.det_scores[order]
         per_frame.append([(b[bounds[i] : bounds[i + 1]], s[bounds[i] : bounds[i + 1]]) for i in range(seq.n_frames)])
     frames = sum(len(p) for p in per_frame)
-    best = float("inf")
+    best = best_cpu = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for frames_of_seq in per_frame:
             tr = Tracker(TrackerConfig())
             for i, (b, s) in enumerate(frames_of_seq):
                 tr.step(i * 100_000_000, b, s)
         best = min(best, time.perf_counter() - t0)
-    return frames, best
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return frames, best, best_cpu
 
 
-def crowd_ms_per_frame(n_people: int, n_frames: int = 100, seed: int = 0) -> float:
-    """Mean ms per step for ``n_people`` walking people observed at 10 Hz."""
+def crowd_ms_per_frame(n_people: int, n_frames: int = 100, seed: int = 0) -> tuple[float, float]:
+    """Mean wall and CPU ms per step for ``n_people`` walking people observed at 10 Hz."""
     rng = np.random.default_rng(seed)
     pos = rng.uniform(0, 60, (n_people, 2))
     vel = rng.normal(0, 0.8, (n_people, 2))
     tr = Tracker(TrackerConfig())
-    times = []
+    times, cpu = [], []
     for k in range(n_frames):
         pos += vel * 0.1
         vel += rng.normal(0, 0.05, vel.shape)
@@ -60,11 +70,12 @@ def crowd_ms_per_frame(n_people: int, n_frames: int = 100, seed: int = 0) -> flo
         clutter[:, 2:6] = [0.9, 0.6, 0.7, 1.75]
         boxes = np.concatenate([b, clutter])
         scores = np.concatenate([rng.uniform(0.5, 1.0, b.shape[0]), rng.uniform(0.3, 0.6, clutter.shape[0])])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         tr.step(k * 100_000_000, boxes, scores)
         if k >= 10:
             times.append(time.perf_counter() - t0)
-    return 1e3 * float(np.mean(times))
+            cpu.append(time.process_time() - c0)
+    return 1e3 * float(np.mean(times)), 1e3 * float(np.mean(cpu))
 
 
 def main() -> None:
@@ -75,12 +86,16 @@ def main() -> None:
     args = ap.parse_args()
     data = args.data or default_data_dir()
     if (data / "labels").is_dir():
-        frames, secs = kitti_loop_fps(data, args.repeat)
-        print(f"KITTI val tracking loop: {frames} frames in {secs:.2f} s = {frames / secs:.0f} frames/s")
+        frames, secs, cpu = kitti_loop_fps(data, args.repeat)
+        print(
+            f"KITTI val tracking loop: {frames} frames in {secs:.2f} s = {frames / secs:.0f} frames/s "
+            f"(CPU {cpu:.2f} s = {frames / cpu:.0f} frames/s)"
+        )
     else:
         print(f"KITTI data not found under {data}: skipping the loop benchmark")
     for n in (10, 50, 200, 500):
-        print(f"crowd {n:4d} people: {crowd_ms_per_frame(n):7.2f} ms/frame")
+        wall, cpu = crowd_ms_per_frame(n)
+        print(f"crowd {n:4d} people: {wall:7.2f} ms/frame (CPU {cpu:6.2f} ms)")
 
 
 if __name__ == "__main__":
