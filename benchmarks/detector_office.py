@@ -63,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         out = renderer.render([], rng)
         det.detect(points_of(out.range_m, out.intensity), pose, k * period_ns)
     acc = Accumulator()
+    reid: list[tuple[int, int, np.ndarray]] = []
     times = []
     n_frames = int(args.seconds * 10)
     n_gt_total = 0
@@ -74,8 +75,14 @@ def main(argv: list[str] | None = None) -> int:
         body_now = bodies.take(present)
         posed = pose_bodies(body_now, *state)
         poses = [
-            PersonPose(int(p), np.array([state[0][i], state[1][i]]), float(body_now.height_m[i]),
-                       posed.centres[i], posed.scale_rot[i], posed.reflectivity[i])
+            PersonPose(
+                int(p),
+                np.array([state[0][i], state[1][i]]),
+                float(body_now.height_m[i]),
+                posed.centres[i],
+                posed.scale_rot[i],
+                posed.reflectivity[i],
+            )
             for i, p in enumerate(present)
         ]
         out = renderer.render(poses, rng)
@@ -88,6 +95,12 @@ def main(argv: list[str] | None = None) -> int:
         boxes, scores = d.boxes.astype(np.float64), d.scores.astype(np.float64)
         tp, ign = match_frame(boxes, scores, gt[visible], gt[~visible], CENTRE_05)
         acc.add(scores, tp, ign, int(visible.sum()))
+        if d.features is not None and len(gt) and len(boxes):
+            dist = np.hypot(boxes[:, None, 0] - gt[None, :, 0], boxes[:, None, 1] - gt[None, :, 1])
+            for i in np.flatnonzero(scores >= 0.5):
+                j = int(np.argmin(dist[i]))
+                if dist[i, j] <= 0.3 and visible[j]:
+                    reid.append((int(traj.ids[present[j]]), k, d.features[i]))
         n_gt_total += len(present)
     res = summarise(acc, CENTRE_05, (0.1, 0.3, 0.5, 0.7, 0.8, 0.9))
     print(
@@ -102,6 +115,25 @@ def main(argv: list[str] | None = None) -> int:
     print("  threshold  recall  precision  FP/frame")
     for p in res.points:
         print(f"  {p.threshold:9.2f}  {p.recall:6.3f}  {p.precision:9.3f}  {p.fp_per_frame:8.2f}")
+    if len(reid) > 10:
+        # Re-ID: descriptors of the same person at least 1 s apart vs descriptors of two people in the same frame
+        # (the pairs a tracker has to tell apart).
+        ids = np.array([r[0] for r in reid])
+        frames = np.array([r[1] for r in reid])
+        feats = np.stack([r[2] for r in reid])
+        cos = feats @ feats.T
+        iu = np.triu_indices(len(feats), 1)
+        same = cos[iu][(ids[iu[0]] == ids[iu[1]]) & (np.abs(frames[iu[0]] - frames[iu[1]]) >= 10)]
+        diff = cos[iu][(ids[iu[0]] != ids[iu[1]]) & (frames[iu[0]] == frames[iu[1]])]
+        if len(same) and len(diff):
+            s_sorted = np.sort(diff)
+            lo = np.searchsorted(s_sorted, same, side="left")
+            hi = np.searchsorted(s_sorted, same, side="right")
+            auc = float(np.mean((lo + hi) / 2.0 / len(s_sorted)))
+            print(
+                f"re-ID: {len(set(ids.tolist()))} people, same person >= 1 s apart mean cos {same.mean():.3f}, "
+                f"different people in one frame {diff.mean():.3f}, AUC {auc:.3f}"
+            )
     return 0
 
 
