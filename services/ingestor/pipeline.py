@@ -5,7 +5,9 @@ vectorised decoder runs over many packets at once; ``poll(now_ns)`` decodes a pa
 ``batch_max_delay_s`` old and flushes the pending frames after ``idle_flush_s`` without packets, so a
 stalled sensor never holds a frame back. Stamps follow the Contracts: ``clock="sensor"`` uses the scan's
 sensor time, ``clock="host"`` maps it onto the host receive time of its first packet; with ``replay=True``
-sensor stamps are shifted to the present (re-anchored after every clock jump, e.g. a looped capture).
+sensor stamps are shifted to the present by the offset of a :class:`~services.ingestor.replay_clock.ReplayClock`
+(pass one clock to every sensor of a recording so they share it): one constant per replay pass, moved only
+when the recording loops (``restart()``) or its sensor time goes backwards, never because pacing lags.
 Packet loss is counted from the u32 UDP sequence, which wraps.
 """
 
@@ -22,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.ingestor.frames import AssembledFrame, AssemblerConfig, FrameAssembler
 from services.ingestor.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
+from services.ingestor.replay_clock import ReplayClock
 
 _U32 = 1 << 32
 _MAX_FAULT_CODES = 64
@@ -116,9 +119,16 @@ class Ingestor:
     Args:
         config: pipeline options.
         decoder: a decoder to use instead of building one from ``config.decoder``.
+        replay_clock: the replay time base shared with the other sensors of the recording (``replay`` with
+            ``clock="sensor"``); a private one when None.
     """
 
-    def __init__(self, config: IngestorConfig | None = None, decoder: HesaiDecoder | None = None) -> None:
+    def __init__(
+        self,
+        config: IngestorConfig | None = None,
+        decoder: HesaiDecoder | None = None,
+        replay_clock: ReplayClock | None = None,
+    ) -> None:
         self.config = config or IngestorConfig()
         self.decoder = decoder or HesaiDecoder(self.config.decoder)
         self.assembler = FrameAssembler(self.decoder.spec.n_channels, self.config.assembler)
@@ -126,7 +136,10 @@ class Ingestor:
         self._buf: list[bytes] = []
         self._buf_recv: list[int] = []
         self._last_seq: int | None = None
-        self._replay_offset_ns: int | None = None
+        self.replay_clock = replay_clock or ReplayClock()
+        self._pass = 0
+        self._discontinuities = 0
+        self._last_sensor_stamp_ns: int | None = None
         self._seq = 0
 
     # ------------------------------------------------------------------ input
@@ -173,10 +186,12 @@ class Ingestor:
         return out
 
     def restart(self) -> list[IngestFrame]:
-        """Flush, then forget the sequence and replay anchors (e.g. before a looped capture starts again)."""
+        """Flush, then forget the UDP sequence and start a new replay pass (before a looped capture restarts)."""
         out = self.flush()
         self._last_seq = None
-        self._replay_offset_ns = None
+        self._pass += 1
+        self._discontinuities = 0
+        self._last_sensor_stamp_ns = None
         return out
 
     # ------------------------------------------------------------------ internals
@@ -256,12 +271,14 @@ class Ingestor:
         if cfg.clock == "host":
             stamp = frame.first_recv_ns + packet_offset
         elif cfg.replay:
-            # keep one anchor while the recording plays on; re-anchor when it drifts (a loop, a jump)
-            candidate = frame.first_recv_ns - frame.first_packet_stamp_ns
-            anchor = self._replay_offset_ns
-            if anchor is None or abs(candidate - anchor) > cfg.assembler.max_gap_s * 1e9:
-                anchor = self._replay_offset_ns = candidate
-            stamp = sensor_stamp + anchor
+            # one offset per epoch, shared with the other sensors; only the recording's own time moves it
+            last = self._last_sensor_stamp_ns
+            if last is not None and sensor_stamp < last - cfg.assembler.max_backward_s * 1e9:
+                self._discontinuities += 1
+            self._last_sensor_stamp_ns = sensor_stamp
+            epoch = (self._pass, self._discontinuities)
+            stamp = sensor_stamp + self.replay_clock.offset_ns(epoch, frame.first_recv_ns, frame.first_packet_stamp_ns)
+            self.replay_clock.note_stamp(stamp)
         else:
             stamp = sensor_stamp
         offsets = np.clip(frame.time_ns - sensor_stamp, 0, _U32 - 1).astype(np.uint32)

@@ -25,7 +25,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.hesai.decoder import DecoderConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
-from services.ingestor.sources import KittiFrame, UdpReceiver, replay_kitti, replay_pcap
+from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.sources import KittiFrame, UdpReceiver, first_record_ns, replay_kitti, replay_pcap
 from shared import keys
 from shared.codec import encode
 from shared.config import (
@@ -141,7 +142,12 @@ class IngestService:
             if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
                 raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
         self._udp_groups = udp_groups(chosen)
-        pipelines = {s.id: Ingestor(ingestor_config(s, cfg.pipeline)) for s in chosen if s.model != "kitti"}
+        self.replay_clocks = replay_clocks(chosen)
+        pipelines = {
+            s.id: Ingestor(ingestor_config(s, cfg.pipeline), replay_clock=self.replay_clocks.get(s.id))
+            for s in chosen
+            if s.model != "kitti"
+        }
         self.cfg = cfg
         self.site = site
         self.transport = transport
@@ -323,7 +329,8 @@ class IngestService:
         log.info("sensor %s: replaying %s at speed %s%s", st.sensor.id, src.path, src.speed, " (loop)" * src.loop)
         current = 0
         last_poll = next_sync = time.monotonic()
-        for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop):
+        clock = self.replay_clocks.get(st.sensor.id)
+        for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock):
             frames: list[IngestFrame] = []
             if d.loop != current:
                 frames += st.ingestor.restart()
@@ -464,6 +471,32 @@ class IngestService:
         self.join()
         self._closing = True
         self.ctx.close()
+
+
+def replay_clocks(sensors: list[SensorConfig]) -> dict[str, ReplayClock]:
+    """One shared :class:`ReplayClock` for the pcap sensors replayed at the same speed, by sensor id.
+
+    Every file's first record is registered, so the earliest one sets the pacing origin of all of them. (The
+    recordings of one site are normally replayed at one speed, hence one clock; files at other speeds cannot
+    keep a common timing and get a clock per speed.) A file that cannot be read is left to its sensor thread,
+    which reports the error.
+    """
+    by_speed: dict[float, ReplayClock] = {}
+    out: dict[str, ReplayClock] = {}
+    for s in sensors:
+        src = s.source
+        if not isinstance(src, PcapSource):
+            continue
+        clock = by_speed.setdefault(src.speed, ReplayClock(src.speed))
+        out[s.id] = clock
+        try:
+            first = first_record_ns(src.path, src.udp_port, src.source_ip)
+        except (OSError, ValueError) as exc:
+            log.debug("sensor %s: no first record time from %s: %s", s.id, src.path, exc)
+            continue
+        if first is not None:
+            clock.add_recording(first)
+    return out
 
 
 def udp_groups(sensors: list[SensorConfig]) -> list[list[str]]:

@@ -3,8 +3,10 @@
 Each source is pure Python + sockets/files (no transport); the service drives them. Replay pacing:
 ``speed=1`` plays at the recorded rate, ``speed=k`` k times faster, ``speed=0`` as fast as possible; with
 ``loop=True`` the recording starts again at its end (``Datagram.loop`` counts the passes, so the consumer
-can restart its pipeline between passes). Receive times are host times (``time.time_ns``) at the moment a
-datagram is handed out, so a replay looks live.
+can restart its pipeline between passes). Several files replayed side by side share one
+:class:`~services.ingestor.replay_clock.ReplayClock` (``clock=``): one start time and one recorded origin for
+all of them, so they keep the recording's relative timing. Receive times are host times (``time.time_ns``) at
+the moment a datagram is handed out, so a replay looks live.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.ingestor.pcap import PcapReader
+from services.ingestor.replay_clock import ReplayClock
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,7 @@ def replay_pcap(
     max_loops: int | None = None,
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    clock: ReplayClock | None = None,
 ) -> Iterator[Datagram]:
     """Replay a capture's UDP payloads with pacing (see the module docstring).
 
@@ -144,25 +148,41 @@ def replay_pcap(
         path: classic pcap file.
         udp_port: keep only datagrams to this port.
         source_ip: keep only datagrams from this address.
-        speed: 1 = recorded rate, k = k times faster, 0 = as fast as possible.
+        speed: 1 = recorded rate, k = k times faster, 0 = as fast as possible (ignored with ``clock``).
         loop: start again at the end.
         max_loops: stop after this many passes (None = no limit while looping).
         stop: set to end the replay early.
         sleep: the sleep function (tests may pass a fake).
+        clock: the pacing shared with other files replayed alongside; a private one of ``speed`` when None.
     """
+    pacer = clock or ReplayClock(speed)
     passes = 0
     while True:
-        wait = _pace(speed, stop, sleep)
-        first: int | None = None
+        seen = False
         for rec in PcapReader(path, udp_port, source_ip):
-            if first is None:
-                first = rec.ts_ns
-            if not wait(first, rec.ts_ns):
+            seen = True
+            if stop is not None and stop.is_set():
                 return
+            due = pacer.due_monotonic_ns(passes, rec.ts_ns)
+            if due is not None:
+                delay = (due - time.monotonic_ns()) / 1e9
+                if delay > 0:
+                    if stop is not None:
+                        if stop.wait(delay):
+                            return
+                    else:
+                        sleep(delay)
             yield Datagram(rec.payload, time.time_ns(), passes)
         passes += 1
-        if not loop or first is None or (max_loops is not None and passes >= max_loops):
+        if not loop or not seen or (max_loops is not None and passes >= max_loops):
             return
+
+
+def first_record_ns(path: str | Path, udp_port: int | None = None, source_ip: str | None = None) -> int | None:
+    """Recorded time of a capture's first kept UDP record (None if it has none)."""
+    for rec in PcapReader(path, udp_port, source_ip):
+        return rec.ts_ns
+    return None
 
 
 @dataclass(frozen=True)
