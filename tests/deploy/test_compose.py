@@ -143,6 +143,15 @@ def test_compose_runs_the_router_prometheus_and_our_services() -> None:
     assert SERVICES, "no spbtrack service in docker-compose.yml"
 
 
+def test_every_long_running_service_is_deployed_with_its_example_config() -> None:
+    """Each service command of ``services.cli.SERVICE_CONFIGS`` runs in compose (the embedded router aside,
+    production uses the eclipse/zenoh router), with the example config ``EXAMPLE_CONFIGS`` names for it."""
+    deployed = {svc["command"][1]: svc["command"] for svc in spbtrack_services().values()}
+    assert set(deployed) == set(cli.SERVICE_CONFIGS) - {"router"}
+    for command, argv in deployed.items():
+        assert PurePosixPath(option(argv, "--config")).name == cli.EXAMPLE_CONFIGS[command], command
+
+
 @pytest.mark.parametrize("name", SERVICES)
 def test_service_command_is_a_real_spbtrack_command(name: str) -> None:
     command = spbtrack_services()[name]["command"]
