@@ -29,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", default=None, help="KITTI sequence folder (default: the kit's kitti_seq0000)")
     p.add_argument("--weights", default=None, help="pillars weights (default: the shipped model)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--intensity-gain", type=float, default=255.0, help="KITTI reflectance [0, 1] is multiplied by this")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     args = p.parse_args(argv)
     data = resolve_data_dir(args.data)
@@ -43,7 +44,12 @@ def main(argv: list[str] | None = None) -> int:
     network = base._predictor.net.config.model_copy(update=KITTI_NETWORK_GRID).model_dump()
     base.close()
     pillars = create_detector(
-        "pillars", weights=args.weights, threads=args.threads, floor_z_m=-1.73, intensity_gain=255.0, network=network
+        "pillars",
+        weights=args.weights,
+        threads=args.threads,
+        floor_z_m=-1.73,
+        intensity_gain=args.intensity_gain,
+        network=network,
     )
     runs = {
         "pillars": detector_callable(pillars),

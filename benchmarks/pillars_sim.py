@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.add_argument("--backends", default="geometric,pillars", help="comma-separated backends to run")
+    p.add_argument("--options", default=None, help="JSON of extra pillars backend options (e.g. roi_scale)")
     args = p.parse_args(argv)
     sources = default_sources(range(2000, 2000 + args.seeds), args.frames)
     frames: list[FrameSample] = []
@@ -124,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for name in args.backends.split(","):
         if name == "pillars":
-            det = create_detector("pillars", weights=args.weights, threads=args.threads)
+            extra = json.loads(args.options) if args.options else {}
+            det = create_detector("pillars", weights=args.weights, threads=args.threads, **extra)
         else:
             det = create_detector(name, **with_preset("qt128"))
         results.append(evaluate(name, functools.partial(run_detector, det), frames, args.min_hits))

@@ -1,7 +1,9 @@
 """CPU inference time of the pillars backend per QT128 frame, and the size of the shipped model.
 
 Renders full single-return QT128 frames (every return, ceiling included) of the office and the lobby with people,
-and times ``detect`` (pose, pillars, network, decoding, ROI features, NMS) after the backend's warm-up.
+and times ``detect`` (pose, pillars, network, decoding, ROI features, NMS) after the backend's warm-up. Wall time
+depends on what else runs on the machine; the process CPU time per frame (all threads) is printed too: divided by
+the thread count it is the wall time the frame would take on otherwise idle cores with perfect parallel scaling.
 
     .venv/bin/python benchmarks/pillars_speed.py [--threads 2] [--frames 20] [--weights FILE]
 """
@@ -47,20 +49,23 @@ def main(argv: list[str] | None = None) -> int:
             half_extent_m=1000.0,
         )
         ms: list[float] = []
+        cpu_ms: list[float] = []
         n_pts: list[int] = []
         for f in frames:
             sx, sy = float(f.sensor_xy[0]), float(f.sensor_xy[1])
             pts = f.points.copy()
             pts[:, 0] -= sx
             pts[:, 1] -= sy
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             out = det.detect(pts, Pose((sx, sy, 0.0)), 0)
             ms.append((time.perf_counter() - t0) * 1e3)
+            cpu_ms.append((time.process_time() - c0) * 1e3)
             n_pts.append(len(pts))
             assert len(out) >= 0
         a = np.asarray(ms)
         print(f"{scene:>7}: {np.mean(n_pts):.0f} points/frame, detect ms median {np.median(a):.1f} "
-              f"p90 {np.percentile(a, 90):.1f} max {a.max():.1f} over {len(a)} frames")  # fmt: skip
+              f"p90 {np.percentile(a, 90):.1f} max {a.max():.1f}; CPU ms median {np.median(cpu_ms):.1f} "
+              f"over {len(a)} frames")  # fmt: skip
     return 0
 
 

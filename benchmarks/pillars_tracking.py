@@ -79,7 +79,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.add_argument("--backends", default="geometric,pillars", help="comma-separated backends to run")
+    p.add_argument(
+        "--f1-thresholds",
+        default=None,
+        help="per-backend tracker F1 thresholds, e.g. geometric=0.5,pillars=0.46 (the detector's best-F1 score on "
+        "validation data, as the paper sets it); default: the tracker's default",
+    )
     args = p.parse_args(argv)
+    f1: dict[str, float] = {}
+    if args.f1_thresholds:
+        for item in args.f1_thresholds.split(","):
+            key, _, value = item.partition("=")
+            f1[key] = float(value)
     n = round(args.seconds * 10)
     recordings = []
     for i, (scene, people) in enumerate((("office", 14), ("lobby", 30), ("corridor", 8))):
@@ -106,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         for use_fs in (False, True):
             totals = {"ids": 0.0, "fp": 0.0, "fn": 0.0, "tp": 0.0, "n_gt": 0.0}
             for frames, outs in zip(recordings, per_rec, strict=True):
-                tracker = Tracker(TrackerConfig())
+                life = {"f1_threshold": f1[name]} if name in f1 else {}
+                tracker = Tracker(TrackerConfig.model_validate({"life": life}))
                 tracks: list[list[tuple[int, F64]]] = []
                 for k, (f, d) in enumerate(zip(frames, outs, strict=True)):
                     feats = d.features if use_fs else None
