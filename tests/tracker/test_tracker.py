@@ -164,3 +164,21 @@ def test_features_may_come_and_go() -> None:
         tr.step(int(0.3 * NS), people(0.3, 3), np.full(3, 0.9), features=np.eye(3, 4))
     out = tr.step(int(0.3 * NS), people(0.3, 3), np.full(3, 0.9), features=np.eye(3, 8))
     assert all(o.state == "active" for o in out)
+
+
+def test_lpf_and_distance_decay() -> None:
+    cfg = TrackerConfig.model_validate({"life": {"score_hits_scale": 0.0, "omega_lpf": 0.7, "max_coast_s": 5.0}})
+    tr = Tracker(cfg)
+    tr.step(0, people(0.0, 1), np.array([0.9]))
+    out = tr.step(int(0.1 * NS), people(0.1, 1), np.array([0.5]))
+    assert out[0].score == pytest.approx(0.7 * 0.9 + 0.3 * 0.5)
+    # CDD: the same unmatched track decays faster when the sensor is farther away.
+    decayed = []
+    for ego in ((0.0, 0.0), (60.0, 0.0)):
+        t2 = Tracker(cfg)
+        t2.step(0, people(0.0, 1), np.array([0.9]), ego_xy_m=np.array(ego))
+        o = t2.step(int(0.1 * NS), np.zeros((0, 7)), np.zeros(0), ego_xy_m=np.array(ego))
+        decayed.append(0.9 - o[0].score)
+    life = cfg.life
+    assert decayed[0] == pytest.approx(life.decay_per_frame + life.cdd_weight * 0.0 / life.max_range_m, abs=0.02)
+    assert decayed[1] > decayed[0]
