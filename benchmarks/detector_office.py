@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from services.detector.evaluate import CENTRE_05, Accumulator, match_frame, summarise
+from services.detector.evaluate import CENTRE_05, Accumulator, fit_platt, match_frame, reliability, summarise
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.presets import with_preset
 from services.simulator.beams import Qt128Calibration, rotation_schedule
@@ -115,6 +115,13 @@ def main(argv: list[str] | None = None) -> int:
     print("  threshold  recall  precision  FP/frame")
     for p in res.points:
         print(f"  {p.threshold:9.2f}  {p.recall:6.3f}  {p.precision:9.3f}  {p.fp_per_frame:8.2f}")
+    bins = reliability(acc.scores, acc.true_positive)
+    platt_a, platt_b = fit_platt(acc.scores, acc.true_positive)
+    print(
+        "calibration, mean score / share true / count per bin: "
+        + "; ".join(f"{m:.2f} / {t:.3f} / {n}" for m, t, n in bins)
+    )
+    print(f"  Platt fit: a={platt_a:.3f} b={platt_b:.3f}")
     if len(reid) > 10:
         # Re-ID: descriptors of the same person at least 1 s apart vs descriptors of two people in the same frame
         # (the pairs a tracker has to tell apart).

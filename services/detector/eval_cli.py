@@ -22,7 +22,16 @@ import numpy as np
 import numpy.typing as npt
 
 from services.detector.base import Detector
-from services.detector.evaluate import CENTRE_05, IOU3D_025, Accumulator, ClassResult, match_frame, summarise
+from services.detector.evaluate import (
+    CENTRE_05,
+    IOU3D_025,
+    Accumulator,
+    ClassResult,
+    fit_platt,
+    match_frame,
+    reliability,
+    summarise,
+)
 from services.detector.evaluate import in_camera_fov as _in_fov
 from services.detector.kitti_data import KittiSequence, read_bin, read_kitti_detections
 from services.detector.presets import with_preset
@@ -185,6 +194,13 @@ def run_eval(args: argparse.Namespace) -> int:
     finally:
         close()
     _print_report(results, stats, sys.stdout)
+    outcomes = results["pedestrian"][CENTRE_05.kind].outcomes
+    if outcomes is not None and outcomes.scores:
+        a, b = fit_platt(outcomes.scores, outcomes.true_positive)
+        bins = reliability(outcomes.scores, outcomes.true_positive)
+        print("\nscore calibration (pedestrians, centre distance): mean score / share true / count per bin:")
+        print("  " + "; ".join(f"{m:.2f} / {t:.3f} / {n}" for m, t, n in bins))
+        print(f"  Platt fit on this data: a={a:.3f} b={b:.3f} (compose with the configured score.platt)")
     if args.json:
         Path(args.json).write_text(json.dumps(summary_json(results, stats), indent=2) + "\n")
     return 0

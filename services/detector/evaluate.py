@@ -119,6 +119,7 @@ class ClassResult:
     points: list[OperatingPoint]
     max_recall_at_3_fp: float
     at_3_fp: OperatingPoint | None = None
+    outcomes: Accumulator | None = None  # the per-detection outcomes (for calibration); not in as_dict
 
     def as_dict(self) -> dict[str, object]:
         """A JSON-ready form."""
@@ -171,7 +172,67 @@ def summarise(acc: Accumulator, criterion: Criterion, thresholds: Iterable[float
             max_recall_3fp = p.recall
             at_3fp = p
     points = [_operating_point(scores, tp, acc.n_gt, acc.n_frames, float(t)) for t in thresholds]
-    return ClassResult(criterion.label, acc.n_gt, acc.n_frames, ap, best, points, max_recall_3fp, at_3fp)
+    return ClassResult(criterion.label, acc.n_gt, acc.n_frames, ap, best, points, max_recall_3fp, at_3fp, acc)
+
+
+def fit_platt(scores: npt.ArrayLike, positive: npt.ArrayLike, iterations: int = 50) -> tuple[float, float]:
+    """Platt scaling: ``(a, b)`` such that ``sigmoid(a * logit(score) + b)`` is calibrated on these outcomes.
+
+    Newton's method on the logistic log-likelihood with a small ridge term (stable when the classes barely overlap).
+    Composes with a score that already carries a calibration ``(a0, b0)`` as ``(a * a0, a * b0 + b)``.
+    """
+    s = np.clip(np.asarray(scores, dtype=np.float64), 1e-6, 1.0 - 1e-6)
+    y = np.asarray(positive, dtype=np.float64)
+    if len(s) == 0 or y.min() == y.max():
+        return 1.0, 0.0
+    x = np.log(s / (1.0 - s))
+    prior = np.array([1.0, 0.0])
+    ridge = 1.0  # a unit Gaussian prior on (a - 1, b): finite when the classes do not overlap at all
+
+    def loss(w: F64) -> float:
+        z = w[0] * x + w[1]
+        nll = np.sum(np.logaddexp(0.0, z) - y * z)
+        return float(nll + 0.5 * ridge * np.sum((w - prior) ** 2))
+
+    w = prior.copy()
+    current = loss(w)
+    for _ in range(iterations):
+        z = np.clip(w[0] * x + w[1], -30.0, 30.0)
+        p = 1.0 / (1.0 + np.exp(-z))
+        g = np.array([np.sum((p - y) * x), np.sum(p - y)]) + ridge * (w - prior)
+        h_diag = p * (1.0 - p)
+        hess = np.array(
+            [[np.sum(h_diag * x * x) + ridge, np.sum(h_diag * x)], [np.sum(h_diag * x), np.sum(h_diag) + ridge]]
+        )
+        step = np.linalg.solve(hess, g)
+        t = 1.0
+        while t > 1e-6:  # damped Newton: halve the step until the loss decreases
+            trial = w - t * step
+            trial_loss = loss(trial)
+            if trial_loss <= current:
+                break
+            t *= 0.5
+        else:
+            break
+        w, delta = trial, current - trial_loss
+        current = trial_loss
+        if delta < 1e-10:
+            break
+    return float(w[0]), float(w[1])
+
+
+def reliability(scores: npt.ArrayLike, positive: npt.ArrayLike, bins: int = 5) -> list[tuple[float, float, int]]:
+    """Per score bin ``(mean score, share positive, count)``: a calibrated score has the two close."""
+    s = np.asarray(scores, dtype=np.float64)
+    y = np.asarray(positive, dtype=bool)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.digitize(s, edges) - 1, 0, bins - 1)
+    out = []
+    for b in range(bins):
+        m = idx == b
+        if m.any():
+            out.append((float(s[m].mean()), float(y[m].mean()), int(m.sum())))
+    return out
 
 
 def in_camera_fov(

@@ -92,6 +92,11 @@ class ScoreConfig(BaseModel):
     split_residual_penalty: float = Field(
         1.0, ge=0.0, le=20.0, description="Logit penalty of a cluster cut from a larger, unexplained component."
     )
+    platt: tuple[float, float] = Field(
+        (1.0, 0.0),
+        description="Platt calibration (a, b): score = sigmoid(a * logit + b). Fit it on labelled frames of the "
+        "site with `spbtrack eval detector` (it prints the fit); (1, 0) keeps the hand-set scale.",
+    )
     typical_person: tuple[float, float, float] = Field(
         (1.7, 0.6, -0.3), description="Typical height (m), BEV major extent (m) and log density of a person."
     )
@@ -357,7 +362,8 @@ def person_logit(shapes: ClusterShapes, config: ScoreConfig) -> F64:
 
 
 def person_score(shapes: ClusterShapes, config: ScoreConfig) -> F32:
-    """Person probability of each cluster (logistic of :func:`person_logit`)."""
-    logit = np.clip(person_logit(shapes, config), -30.0, 30.0)
+    """Person probability of each cluster: the logistic of :func:`person_logit` after the Platt calibration."""
+    a, b = config.platt
+    logit = np.clip(a * person_logit(shapes, config) + b, -30.0, 30.0)
     out: F32 = (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
     return out

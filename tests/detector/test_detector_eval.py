@@ -47,6 +47,21 @@ def test_ap_recall_and_fp_per_frame() -> None:
     assert summarise(perfect, CENTRE_05, ()).ap == pytest.approx(1.0)
 
 
+def test_platt_fit_recovers_a_known_calibration() -> None:
+    from services.detector.evaluate import fit_platt, reliability
+
+    rng = np.random.default_rng(0)
+    raw = rng.uniform(0.01, 0.99, 20_000)
+    logit = np.log(raw / (1 - raw))
+    truth = rng.random(raw.size) < 1.0 / (1.0 + np.exp(-(0.5 * logit - 1.0)))
+    a, b = fit_platt(raw, truth)
+    assert a == pytest.approx(0.5, abs=0.05) and b == pytest.approx(-1.0, abs=0.08)
+    calibrated = 1.0 / (1.0 + np.exp(-(a * logit + b)))
+    for mean_score, share_true, _n in reliability(calibrated, truth):
+        assert abs(mean_score - share_true) < 0.05
+    assert fit_platt([0.2, 0.9], [True, True]) == (1.0, 0.0)  # one class only: identity
+
+
 def test_camera_box_round_trip_to_lidar(tmp_path: Path) -> None:
     calib = tmp_path / "calib.txt"
     calib.write_text(
