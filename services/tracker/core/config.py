@@ -191,6 +191,11 @@ class LifeCycleConfig(BaseModel):
         description="Published score = smoothed score * (1 - exp(-hits / score_hits_scale)): short tracks are "
         "less certain than long ones (0 disables).",
     )
+    coast_score: Literal["decayed", "last_update"] = Field(
+        "decayed",
+        description="Score published for a coasting track: its decayed life-cycle score, or the score of its "
+        "last update (the decay then only governs the life cycle).",
+    )
     coast_overlap_iou: float = Field(
         1.0,
         ge=0,

@@ -518,7 +518,8 @@ class Tracker:
         age = (stamp_ns - pool.born_ns) * 1e-9
         k = self.config.life.score_hits_scale
         hit_factor = 1.0 - np.exp(-pool.hits / k) if k > 0 else np.ones(len(pool))
-        score = np.clip(pool.score * hit_factor, 0.0, 1.0)
+        base = pool.score_at_update if self.config.life.coast_score == "last_update" else pool.score
+        score = np.clip(base * hit_factor, 0.0, 1.0)
         live = np.nonzero(~pool.in_memory)[0]
         # Convert once to python values (per-element numpy scalars are slow in a crowd).
         ids_l, det_l, hits_l = pool.ids[live].tolist(), pool.det[live].tolist(), pool.hits[live].tolist()
