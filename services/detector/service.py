@@ -119,6 +119,7 @@ class DetectorService:
         self.last_inference_ms = 0.0
         self.rebalances = 0
         self.relearns = 0
+        self._health_mark = (time.monotonic(), 0, 0)
         self._last_relearn_check = 0.0
         r = self.ctx.registry
         self.m_frames = Counter("spb_detector_frames", "Point frames detected", ["sensor"], registry=r)
@@ -289,9 +290,18 @@ class DetectorService:
                 self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
 
     def _health(self) -> dict[str, Any]:
+        now = time.monotonic()
+        last_t, last_frames, last_dets = self._health_mark
+        dt = max(now - last_t, 1e-6)
+        rates = {
+            "frames_per_s": (self.frames_in - last_frames) / dt,
+            "detections_per_s": (self.detections - last_dets) / dt,
+            "owned_sensors": float(len(self._subs)),
+        }
+        self._health_mark = (now, self.frames_in, self.detections)
         return {
             "status": HealthStatus.OK,
-            "rates": {"frames_total": float(self.frames_in), "owned_sensors": float(len(self._subs))},
+            "rates": rates,
             "drops": {"skipped": self.skipped, "decode": self.decode_errors, "detect": self.detect_errors},
             "latency_ms": {"inference_last": self.last_inference_ms},
             "detail": f"owns {','.join(sorted(self._subs)) or '-'}; {len(self.live_workers())} live workers",

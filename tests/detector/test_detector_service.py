@@ -75,6 +75,7 @@ def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path
             assert decode(out.recv(1.0).payload, DetectionFrame).seq == 10  # type: ignore[union-attr]
             health = service._health()
             assert health["drops"]["skipped"] == 2 and health["rates"]["owned_sensors"] == 2.0
+            assert health["rates"]["frames_per_s"] > 0.0
         finally:
             service.close()
 

@@ -64,7 +64,13 @@ class PillarsBackendConfig(BaseModel):
         None, description="Network/grid of a bare state dict, or a grid override for shipped weights (same layers)."
     )
     device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N.")
-    threads: int | None = Field(None, ge=1, le=256, description="torch CPU threads (None leaves torch's default).")
+    threads: int | None = Field(
+        1,
+        ge=1,
+        le=256,
+        description="torch CPU threads for the process (None leaves torch's default). One thread per worker scales "
+        "best on shared CPUs (a second thread waits on a busy core); run more workers for more throughput.",
+    )
     floor_z_m: float = Field(
         0.0, ge=-10.0, le=10.0, description="Floor height in the site frame, m (0 by the contracts; -1.73 for KITTI)."
     )
