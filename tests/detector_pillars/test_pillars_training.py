@@ -106,3 +106,31 @@ def test_augmentation_moves_points_and_boxes_together() -> None:
             u, v = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
             inside = (np.abs(u) < box[3] / 2 + 0.05) & (np.abs(v) < box[4] / 2 + 0.05) & (aug.points[:, 2] > 0.3)
             assert inside.sum() >= 10  # every box still holds its person's points
+
+
+def test_the_train_detector_command_renders_trains_resumes_and_exports(tmp_path: Path) -> None:
+    """``spbtrack train-detector`` end to end on a tiny simulated data set with a small network."""
+    import argparse
+
+    import yaml
+
+    from services.detector.pillars.cli import register
+
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump({"crop_m": 6.4, "batch_size": 2, "network": {**NET, "grid_min_m": [-9.6, -9.6],
+                                      "grid_max_m": [9.6, 9.6]}}))  # fmt: skip
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers())
+    common = ["train-detector", "--out", str(tmp_path / "run"), "--config", str(config), "--cache-dir",
+              str(tmp_path / "cache"), "--scenes", "corridor", "--train-seeds", "1", "--val-seeds", "1",
+              "--frames-per-source", "2", "--val-frames-per-source", "1", "--threads", "1"]  # fmt: skip
+    args = parser.parse_args([*common, "--epochs", "1"])
+    assert args.func(args) == 0
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
+    export = tmp_path / "exported.pt"
+    args = parser.parse_args([*common, "--epochs", "2", "--export", str(export)])
+    assert args.func(args) == 0
+    history = (tmp_path / "run" / "history.json").read_text()
+    assert '"epoch": 2' in history
+    net, meta = load_weights(export)
+    assert net.config.grid_min_m == (-9.6, -9.6) and "val_ap" in meta
