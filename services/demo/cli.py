@@ -21,7 +21,8 @@ from typing import Any, TextIO
 import numpy as np
 
 from services.demo.pipeline import Pipeline, PipelineOptions
-from services.demo.scene_eval import GroundTruth, RunRecord, evaluate_run, load_ground_truth
+from services.demo.scene_eval import RunRecord, evaluate_run
+from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
 from shared.messages import TrackState
 
@@ -101,7 +102,7 @@ def run_pipeline(
     """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures."""
     pipeline = Pipeline(
         options,
-        gt_first_stamp_ns=None if gt is None else gt.first_stamp_ns,
+        gt_first_stamp_ns=None if gt is None else int(gt.meta["first_stamp_ns"]),
         gt_period_ns=0 if gt is None else gt.period_ns,
     )
     with pipeline:
@@ -139,9 +140,10 @@ def record_to_run(p: Pipeline, gt: GroundTruth) -> RunRecord:
     offset = p.replay_offset_ns() or 0
     run = RunRecord()
     for tf in p.record.track_frames:
-        k = gt.frame_index(tf.stamp_ns - offset)
-        if k is None:
+        fr = gt.frame_at(tf.stamp_ns - offset)
+        if fr is None:
             continue
+        k = fr.frame
         act = [t for t in tf.tracks if t.state == TrackState.ACTIVE]
         run.tracks[k] = (
             np.array([t.id for t in act], dtype=np.int64),
@@ -150,9 +152,9 @@ def record_to_run(p: Pipeline, gt: GroundTruth) -> RunRecord:
         )
     run.crossings = [(e.line, e.direction) for e in p.record.crossings if e.line and e.direction]
     for occ in p.record.occupancy_history:
-        k = gt.frame_index(occ.stamp_ns - offset)
-        if k is not None:
-            run.occupancy.setdefault(occ.zone, {})[k] = occ.count
+        fr = gt.frame_at(occ.stamp_ns - offset)
+        if fr is not None:
+            run.occupancy.setdefault(occ.zone, {})[fr.frame] = occ.count
     return run
 
 
@@ -234,7 +236,7 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
     scene_dir = Path(args.scene_dir)
     try:
         gt = load_ground_truth(scene_dir)
-    except FileNotFoundError as exc:
+    except GroundTruthError as exc:
         print(f"spbtrack eval scene: {exc}", file=sys.stderr)
         return 2
     run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-eval-"))

@@ -14,15 +14,14 @@ and the ground truth, per zone, over the frames where both exist.
 
 from __future__ import annotations
 
-import json
 from collections import Counter
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
+from services.simulator.groundtruth import GroundTruth, GroundTruthFrame
 from services.tracker.kitti.evaluate import FrameData, SequenceData, clear_metrics, hota_metrics
 from shared.boxes import iou3d_matrix
 
@@ -32,60 +31,6 @@ FloatArray = npt.NDArray[np.float64]
 CENTRE_DISTANCE_M = 0.5
 #: Matching threshold of the IoU variant.
 MIN_IOU_3D = 0.25
-
-
-@dataclass
-class GroundTruth:
-    """A generated scene's ground truth (see the simulator's output layout)."""
-
-    site: str
-    first_stamp_ns: int
-    period_ns: int
-    frames: list[dict[str, Any]]
-    crossings: list[dict[str, Any]]
-    lines: list[str]
-    zones: list[str]
-
-    @property
-    def n_frames(self) -> int:
-        """Number of ground-truth frames."""
-        return len(self.frames)
-
-    def frame_index(self, stamp_ns: int) -> int | None:
-        """The frame whose scan starts at ``stamp_ns`` (within half a period), or None."""
-        k = round((stamp_ns - self.first_stamp_ns) / self.period_ns)
-        if 0 <= k < len(self.frames) and abs(stamp_ns - self.frames[k]["stamp_ns"]) <= self.period_ns // 2:
-            return int(k)
-        return None
-
-
-def load_ground_truth(scene_dir: Path) -> GroundTruth:
-    """Read ``ground_truth/`` of a generated scene.
-
-    Raises:
-        FileNotFoundError: when the folder is not a generated scene.
-    """
-    gt = Path(scene_dir) / "ground_truth"
-    meta_path = gt / "scene.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{scene_dir} is not a generated scene (no ground_truth/scene.json)")
-    meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    with (gt / "frames.jsonl").open(encoding="utf-8") as f:
-        frames = [json.loads(line) for line in f if line.strip()]
-    crossings_path = gt / "crossings.jsonl"
-    crossings = []
-    if crossings_path.is_file():
-        with crossings_path.open(encoding="utf-8") as f:
-            crossings = [json.loads(line) for line in f if line.strip()]
-    return GroundTruth(
-        site=meta["site"],
-        first_stamp_ns=int(meta["first_stamp_ns"]),
-        period_ns=int(meta["period_ns"]),
-        frames=frames,
-        crossings=crossings,
-        lines=list(meta.get("lines", [])),
-        zones=list(meta.get("zones", [])),
-    )
 
 
 @dataclass
@@ -104,16 +49,14 @@ class RunRecord:
 
 
 def _frame_data(
-    gt_frame: dict[str, Any],
+    gt_frame: GroundTruthFrame,
     trk: tuple[npt.NDArray[np.int64], FloatArray, FloatArray] | None,
     metric: str,
     min_points: int,
 ) -> FrameData:
-    people = gt_frame["people"]
-    gt_ids = np.array([p["id"] for p in people], dtype=np.int64)
-    gt_boxes = np.array([p["box"] for p in people], dtype=np.float64).reshape(-1, 7)
-    hits = np.array([sum(p.get("hits", {}).values()) for p in people], dtype=np.int64)
-    ignored = hits < min_points
+    gt_ids = gt_frame.ids
+    gt_boxes = gt_frame.boxes
+    ignored = ~gt_frame.visible(min_points)
     if trk is None:
         trk = (np.zeros(0, np.int64), np.zeros((0, 7)), np.zeros(0))
     ids, boxes, scores = trk
@@ -145,7 +88,7 @@ def tracking_metrics(gt: GroundTruth, run: RunRecord, metric: str, min_points: i
     if metric not in ("distance", "iou"):
         raise ValueError(f"metric must be 'distance' or 'iou', got {metric!r}")
     frames = [_frame_data(fr, run.tracks.get(k), metric, min_points) for k, fr in enumerate(gt.frames)]
-    seq = [SequenceData(name=gt.site, frames=frames)]
+    seq = [SequenceData(name=str(gt.meta.get("site", "scene")), frames=frames)]
     min_sim = 1e-9 if metric == "distance" else MIN_IOU_3D
     res = clear_metrics(seq, None, min_sim)
     hota = hota_metrics(seq, min_sim)
@@ -168,11 +111,11 @@ def tracking_metrics(gt: GroundTruth, run: RunRecord, metric: str, min_points: i
 
 def counting_metrics(gt: GroundTruth, run: RunRecord) -> dict[str, Any]:
     """Per-line and per-direction counts against the ground truth, ``count_error_pct`` and zone occupancy error."""
-    true = Counter((c["line"], c["direction"]) for c in gt.crossings)
+    true = Counter((c.line, c.direction) for c in gt.crossings)
     counted = Counter(run.crossings)
     per_line: dict[str, dict[str, int]] = {}
     err = 0
-    for line in sorted(set(gt.lines) | {k[0] for k in true} | {k[0] for k in counted}):
+    for line in sorted(set(gt.meta.get("lines", [])) | {k[0] for k in true} | {k[0] for k in counted}):
         row: dict[str, int] = {}
         for direction in ("in", "out"):
             row[f"true_{direction}"] = true[(line, direction)]
@@ -181,9 +124,9 @@ def counting_metrics(gt: GroundTruth, run: RunRecord) -> dict[str, Any]:
         per_line[line] = row
     n_true = sum(true.values())
     occupancy_mae: dict[str, float] = {}
-    for zone in gt.zones:
+    for zone in gt.meta.get("zones", []):
         published = run.occupancy.get(zone, {})
-        diffs = [abs(published[k] - gt.frames[k]["occupancy"].get(zone, 0)) for k in published if k < gt.n_frames]
+        diffs = [abs(published[k] - gt.frames[k].occupancy.get(zone, 0)) for k in published if k < len(gt.frames)]
         if diffs:
             occupancy_mae[zone] = float(np.mean(diffs))
     return {
@@ -203,5 +146,5 @@ def evaluate_run(gt: GroundTruth, run: RunRecord) -> dict[str, Any]:
     out["iou"] = tracking_metrics(gt, run, "iou")
     out.update(counting_metrics(gt, run))
     out["frames_evaluated"] = len(run.tracks)
-    out["frames_total"] = gt.n_frames
+    out["frames_total"] = len(gt.frames)
     return out
