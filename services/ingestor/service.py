@@ -5,8 +5,10 @@ UDP, a pcap replay, a KITTI folder), runs the pure :class:`~services.ingestor.pi
 ``PointFrame`` messages on ``spb/<site>/<sensor>/points``. The process holds a liveliness token, serves
 Prometheus metrics (packets, drops by reason, frames, points per frame, decode time, loss) and publishes
 health every second with a per-sensor state (no packets, packet loss, incomplete frames, fault codes, lidar
-state, clock offset). SIGINT/SIGTERM stop it cleanly: sources end, the last health says ``down``, the token
-goes away.
+state, clock offset). The pcap sensors share one replay clock (``services.ingestor.replay_clock``), so they
+keep the recording's relative timing; with ``flow_control`` replayed sensors publish only as fast as their
+detections come back (``services.ingestor.flow``). SIGINT/SIGTERM stop it cleanly: sources end, the last
+health says ``down``, the token goes away.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.ingestor.flow import FlowControlOptions, FlowGate
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.hesai.decoder import DecoderConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
@@ -80,6 +83,10 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
+    flow_control: FlowControlOptions = Field(
+        default_factory=FlowControlOptions,
+        description="Hold replayed frames until the detector has caught up (off by default; see docs/ingestor.md)",
+    )
 
 
 def ingestor_config(sensor: SensorConfig, opts: PipelineOptions) -> IngestorConfig:
@@ -118,6 +125,9 @@ class _SensorState:
     last_input_ns: int = 0
     ended: bool = False
     error: str = ""
+    gate: FlowGate | None = None
+    clock: ReplayClock | None = None
+    flow_timeouts: int = 0
     synced: dict[str, int] = field(default_factory=dict)
     last_health: dict[str, int] = field(default_factory=dict)
 
@@ -160,11 +170,28 @@ class IngestService:
             st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
+        self._setup_flow_control()
         self._setup_metrics()
         self._threads: list[threading.Thread] = []
         self._health_at = time.monotonic()
         self._closing = False
         self.udp_unknown_source = 0
+
+    def _setup_flow_control(self) -> None:
+        fc = self.cfg.flow_control
+        if fc.max_in_flight_frames is None:
+            return
+        for sid, st in self.states.items():
+            if isinstance(st.sensor.source, UdpSource):
+                log.info("sensor %s: live, no flow control", sid)
+                continue
+            sub = self.transport.subscribe(keys.detections_key(self.site.site, sid), "ring", 16)
+            st.gate = FlowGate(sub, self.site.site, sid, fc.max_in_flight_frames, fc.timeout_s)
+            clock = self.replay_clocks.get(sid)
+            if fc.align_sensors and clock is not None:
+                clock.join(sid)
+                st.clock = clock
+            log.info("sensor %s: flow control, at most %d frames in flight", sid, fc.max_in_flight_frames)
 
     # ------------------------------------------------------------------ metrics
     def _setup_metrics(self) -> None:
@@ -189,6 +216,13 @@ class IngestService:
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1),
         )  # fmt: skip
         self.m_fault = Gauge("spb_ingest_fault_codes", "Distinct sensor fault codes seen", labels, registry=r)
+        self.m_flow_timeouts = Counter(
+            "spb_ingest_flow_timeouts", "Frames published after a flow-control timeout, by what was awaited",
+            [*labels, "wait"], registry=r,
+        )  # fmt: skip
+        self.m_flow_wait = Counter(
+            "spb_ingest_flow_wait_seconds", "Time frames were held by flow control", labels, registry=r
+        )
 
     def _sync_metrics(self, st: _SensorState) -> None:
         """Add the pipeline's counter increments since the last sync to the Prometheus counters."""
@@ -222,7 +256,39 @@ class IngestService:
         self.m_fault.labels(*sid).set(len(c.fault_codes))
 
     # ------------------------------------------------------------------ publishing
+    def _hold(self, st: _SensorState, stamp_ns: int) -> None:
+        """Flow control: wait for the other sensors (aligned replays) and for this sensor's detections."""
+        fc = self.cfg.flow_control
+        stop = self.ctx.stop
+        sid = (self.site.site, st.sensor.id)
+        t0 = time.monotonic()
+        lead_ns = int(fc.max_lead_s * 1e9)
+        if (
+            st.clock is not None
+            and not st.clock.wait_turn(st.sensor.id, stamp_ns, lead_ns, fc.timeout_s, stop)
+            and not stop.is_set()
+        ):
+            st.flow_timeouts += 1
+            self.m_flow_timeouts.labels(*sid, "sensors").inc()
+            log.warning("sensor %s: other sensors %.1f s late; publishing frame %d", sid[1], fc.timeout_s, st.seq)
+        if st.gate is not None:
+            before = st.gate.timeouts
+            st.gate.wait(st.seq, stop)
+            if st.gate.timeouts > before:
+                st.flow_timeouts += 1
+                self.m_flow_timeouts.labels(*sid, "detection").inc()
+        self.m_flow_wait.labels(*sid).inc(time.monotonic() - t0)
+
     def _publish(self, st: _SensorState, frame: IngestFrame) -> None:
+        if st.gate is not None:
+            self._hold(st, frame.stamp_ns)
+        try:
+            self._put_frame(st, frame)
+        finally:
+            if st.clock is not None:
+                st.clock.published(st.sensor.id, frame.stamp_ns)
+
+    def _put_frame(self, st: _SensorState, frame: IngestFrame) -> None:
         t0 = time.perf_counter()
         msg = PointFrame(
             site=self.site.site,
@@ -248,6 +314,8 @@ class IngestService:
         self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
 
     def _publish_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
+        if st.gate is not None:
+            self._hold(st, kf.stamp_ns)
         try:
             msg = PointFrame(
                 site=self.site.site,
@@ -373,6 +441,8 @@ class IngestService:
         finally:
             for st in group:
                 st.ended = True
+                if st.clock is not None:
+                    st.clock.leave(st.sensor.id)  # the other sensors no longer wait for this one
                 self._sync_metrics(st)
 
     # ------------------------------------------------------------------ health
@@ -431,6 +501,8 @@ class IngestService:
                 for reason, n in dict(st.ingestor.counters.drops).items():
                     drops[f"{sid}.{reason}"] = n
                 decode_ms[f"{sid}.decode_batch"] = st.ingestor.counters.decode_ms_last_batch
+            if st.gate is not None:
+                drops[f"{sid}.flow_timeouts"] = st.flow_timeouts
         worst = HealthStatus.OK
         if self._closing:  # the last message at shutdown says down
             return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}
@@ -471,6 +543,9 @@ class IngestService:
         self.join()
         self._closing = True
         self.ctx.close()
+        for st in self.states.values():
+            if st.gate is not None:
+                st.gate.close()
 
 
 def replay_clocks(sensors: list[SensorConfig]) -> dict[str, ReplayClock]:
