@@ -46,7 +46,7 @@ class ClusterConfig(BaseModel):
         description="Cells holding points above this height are structure (walls, poles), not people, metres.",
     )
     tall_check_m: float = Field(
-        3.0,
+        2.5,
         gt=0.5,
         le=10.0,
         description="Points up to this height above the floor mark tall cells (higher ones, such as tree crowns "

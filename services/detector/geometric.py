@@ -127,7 +127,9 @@ class GeometricDetector:
         ground = estimate_ground(xyz, cfg.ground)
         floor = ground.height_at(xyz[:, :2])
         height = xyz[:, 2] - floor
-        band = (height >= cfg.cluster.min_height_m) & (height <= cfg.cluster.max_height_m)
+        # Up to tall_check_m: the clustering uses the points above the person band to find tall structure.
+        top_m = max(cfg.cluster.max_height_m, cfg.cluster.tall_check_m)
+        band = (height >= cfg.cluster.min_height_m) & (height <= top_m)
         bxyz, bh, bint = xyz[band], height[band], intensity[band]
         background = self._background_for(pose)
         if background is not None:

@@ -35,6 +35,13 @@ class PillarsConfig(BaseModel):
     feature_channels: int = Field(
         32, ge=4, le=256, description="Width of the BEV map shared by the head and ROI features."
     )
+    embedding_channels: int = Field(
+        0,
+        ge=0,
+        le=256,
+        description="Width of a separate re-ID embedding map (a small head trained for identity); 0 = the ROI "
+        "embedding reads the shared BEV map.",
+    )
     heatmap_sigma_m: float = Field(0.25, gt=0.02, le=2.0, description="Gaussian radius of the target heatmap, m.")
 
     @model_validator(mode="after")

@@ -134,7 +134,7 @@ class Predictor:
             out = self.net(batch)
             det = decode(cfg, out, batch.origins_xy, self.max_boxes, self.min_score)[0]
             feats = roi_features(
-                cfg, out["features"][0], det.boxes, batch.origins_xy[0], self.net.feature_mean, self.roi_grid,
+                cfg, out["embedding"][0], det.boxes, batch.origins_xy[0], self.net.feature_mean, self.roi_grid,
                 self.roi_scale,
             )  # fmt: skip
         return FrameResult(

@@ -8,7 +8,9 @@ Layout of the output maps (stride 2 over the pillar grid, ``cell = 2 * pillar_si
 * ``regression`` ``(B, 8, H', W')``: centre offset in the cell ``(dx, dy)`` in cells in [0, 1), box-centre height
   above the floor (m), ``log`` of ``(l, w, h)`` (m), ``sin 2 yaw`` and ``cos 2 yaw``. People look alike from the
   front and the back, so the heading is learned modulo pi (decoded yaw lies in (-pi/2, pi/2]);
-* ``features`` ``(B, F, H', W')``: the BEV map both the head and the ROI embedding read.
+* ``features`` ``(B, F, H', W')``: the BEV map the head reads;
+* ``embedding`` ``(B, E, H', W')``: the map the ROI embedding reads (``features`` itself unless the config adds a
+  separate embedding head of ``embedding_channels``).
 
 Grid coordinates: row ``i`` covers ``y`` in ``[o_y + i * cell, o_y + (i + 1) * cell)``, column ``j`` likewise in
 ``x``, where the origin ``o = sensor_xy + grid_min_m``.
@@ -102,6 +104,8 @@ class PillarNet(nn.Module):
         )
         self.neck = _conv(2 * c1, f)
         self.head = nn.Sequential(_conv(f, f), nn.Conv2d(f, 1 + N_REGRESSION, 1))
+        e = config.embedding_channels
+        self.embed = nn.Sequential(_conv(f, f), nn.Conv2d(f, e, 1)) if e > 0 else None
         out_conv = self.head[1]
         assert isinstance(out_conv, nn.Conv2d) and out_conv.bias is not None
         with torch.no_grad():
@@ -110,7 +114,7 @@ class PillarNet(nn.Module):
             bias[0] = -2.19  # prior probability 0.1 of a centre cell (focal-loss initialisation)
         # Mean ROI embedding of a person (set after training), subtracted before L2-normalising so that the cosine
         # between two embeddings measures how the two people differ from the average person.
-        self.register_buffer("feature_mean", torch.zeros(f))
+        self.register_buffer("feature_mean", torch.zeros(e if e > 0 else f))
 
     # ----------------------------------------------------------------------------------------------------------- #
     def pillar_canvas(self, batch: Batch, config: PillarsConfig | None = None) -> Tensor:
@@ -171,7 +175,8 @@ class PillarNet(nn.Module):
         up = self.up2(s2)
         feat = self.neck(torch.cat([s1, up], dim=1))
         out = self.head(feat)
-        return {"heatmap": out[:, :1], "regression": out[:, 1:], "features": feat}
+        emb = self.embed(feat) if self.embed is not None else feat
+        return {"heatmap": out[:, :1], "regression": out[:, 1:], "features": feat, "embedding": emb}
 
 
 # --------------------------------------------------------------------------------------------------------------- #

@@ -31,7 +31,7 @@ from services.detector.pillars.data import (
     crop,
     person_bank,
 )
-from services.detector.pillars.infer import Predictor, evaluate_samples, save_weights
+from services.detector.pillars.infer import Predictor, evaluate_samples, load_weights, save_weights
 from services.detector.pillars.model import Batch, PillarNet, build_targets, detection_loss, roi_features
 
 
@@ -56,6 +56,18 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0, description="Seed of shuffling, augmentation and initialisation.")
     max_minutes: float = Field(
         0.0, ge=0.0, description="Stop (after checkpointing) once this much wall time has passed; 0 = no limit."
+    )
+    reid_weight: float = Field(
+        0.0,
+        ge=0.0,
+        description="Weight of the re-ID (supervised contrastive) loss on ROI embeddings; 0 = off. When on, each "
+        "batch pairs every frame with another frame of the same recording, both crops centred on one shared person.",
+    )
+    reid_temperature: float = Field(0.1, gt=0.0, le=10.0, description="Temperature of the contrastive loss.")
+    reid_max_gap_frames: int = Field(3, ge=1, description="A partner frame is at most this many frames away.")
+    reid_min_hits: int = Field(10, ge=1, description="People with fewer returns take no part in the re-ID loss.")
+    init_weights: str | None = Field(
+        None, description="Start from these weights (a file of this project's format; new layers stay initialised)."
     )
     augment: AugmentConfig = Field(default_factory=AugmentConfig, description="Augmentation.")
     network: PillarsConfig = Field(default_factory=PillarsConfig, description="The network and its BEV grid.")
@@ -99,26 +111,106 @@ def make_batch(
     cfg: TrainConfig,
     bank: Sequence[PersonPatch],
     device: torch.device,
-) -> tuple[Batch, list[torch.Tensor]]:
-    """Augmented, cropped training batch and its target boxes."""
+    partners: Sequence[FrameSample] | None = None,
+) -> tuple[Batch, list[torch.Tensor], list[torch.Tensor]]:
+    """Augmented, cropped training batch, its target boxes and each box's identity label.
+
+    With ``partners`` (one per frame, same recording) every frame is followed by its partner in the batch, both
+    crops centred on one person seen in both; the label of a person is ``pair * 1_000_000 + id`` (-1 for people
+    pasted in or with fewer than ``reid_min_hits`` returns: they are only negatives).
+    """
     pts_list: list[torch.Tensor] = []
     boxes_list: list[torch.Tensor] = []
+    labels_list: list[torch.Tensor] = []
     centres: list[np.ndarray] = []
     sensors: list[np.ndarray] = []
     half = cfg.crop_m / 2
-    for f in frames:
-        aug = augment(f, rng, cfg.augment, bank)
-        keep = aug.hits >= cfg.min_train_hits
-        aug = type(aug)(aug.points, aug.sensor_xy, aug.boxes[keep], aug.hits[keep], aug.person_ids[keep], aug.source)
-        for _ in range(cfg.crops_per_frame):
-            c = _crop_centre(aug, rng, cfg, cfg.min_train_hits)
-            pts, boxes = crop(aug, c, half)
-            pts_list.append(torch.from_numpy(np.ascontiguousarray(pts)))
-            boxes_list.append(torch.from_numpy(np.ascontiguousarray(boxes)))
-            centres.append(c)
-            sensors.append(aug.sensor_xy)
+    groups: list[list[FrameSample]] = (
+        [[f] for f in frames] if partners is None else [[f, p] for f, p in zip(frames, partners, strict=True)]
+    )
+    for pair, group in enumerate(groups):
+        augs = []
+        for f in group:
+            aug = augment(f, rng, cfg.augment, bank)
+            keep = aug.hits >= cfg.min_train_hits
+            augs.append(
+                type(aug)(aug.points, aug.sensor_xy, aug.boxes[keep], aug.hits[keep], aug.person_ids[keep], aug.source)
+            )
+        shared: int | None = None
+        if len(augs) == 2:
+            ok = [set(a.person_ids[(a.hits >= cfg.reid_min_hits) & (a.person_ids >= 0)].tolist()) for a in augs]
+            common = sorted(ok[0] & ok[1])
+            shared = int(rng.choice(common)) if common else None
+        for aug in augs:
+            for _ in range(cfg.crops_per_frame if shared is None else 1):
+                if shared is None:
+                    c = _crop_centre(aug, rng, cfg, cfg.min_train_hits)
+                else:
+                    b = aug.boxes[int(np.flatnonzero(aug.person_ids == shared)[0])]
+                    c = np.asarray(b[:2], dtype=np.float64) + rng.uniform(-0.25, 0.25, 2) * cfg.crop_m
+                inside = (np.abs(aug.boxes[:, 0] - c[0]) < half) & (np.abs(aug.boxes[:, 1] - c[1]) < half)
+                pts, boxes = crop(aug, c, half)
+                ids, hits = aug.person_ids[inside], aug.hits[inside]
+                labels = np.where((ids >= 0) & (hits >= cfg.reid_min_hits), pair * 1_000_000 + ids, -1)
+                pts_list.append(torch.from_numpy(np.ascontiguousarray(pts)))
+                boxes_list.append(torch.from_numpy(np.ascontiguousarray(boxes)))
+                labels_list.append(torch.from_numpy(labels.astype(np.int64)))
+                centres.append(c)
+                sensors.append(aug.sensor_xy)
     batch = Batch.from_frames(pts_list, centres, device, sensors)  # type: ignore[arg-type]
-    return batch, boxes_list
+    return batch, boxes_list, labels_list
+
+
+def reid_loss(
+    config: PillarsConfig,
+    embedding: torch.Tensor,
+    boxes: Sequence[torch.Tensor],
+    labels: Sequence[torch.Tensor],
+    origins_xy: torch.Tensor,
+    temperature: float,
+) -> torch.Tensor:
+    """Supervised contrastive loss over the ROI embeddings of every labelled person of the batch.
+
+    For each person with another view of itself in the batch, the other views are the positives and every other
+    box (people of other pairs included) the negatives.
+    """
+    embs: list[torch.Tensor] = []
+    labs: list[torch.Tensor] = []
+    for b, (bx, lab) in enumerate(zip(boxes, labels, strict=True)):
+        if len(bx) == 0:
+            continue
+        e = roi_features(config, embedding[b], bx.to(embedding.device).float(), origins_xy[b], normalise=False)
+        embs.append(torch.nn.functional.normalize(e, dim=1, eps=1e-9))
+        labs.append(lab.to(embedding.device))
+    if not embs:
+        return embedding.sum() * 0.0
+    z = torch.cat(embs)
+    y = torch.cat(labs)
+    sim = z @ z.T / temperature
+    eye = torch.eye(len(z), dtype=torch.bool, device=z.device)
+    pos = (y[:, None] == y[None, :]) & (y[:, None] >= 0) & ~eye
+    has_pos = pos.any(dim=1)
+    if not has_pos.any():
+        return embedding.sum() * 0.0
+    logits = sim.masked_fill(eye, float("-inf"))
+    log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)
+    per_anchor = -(log_prob.masked_fill(~pos, 0.0).sum(dim=1) / pos.sum(dim=1).clamp(min=1))
+    return per_anchor[has_pos].mean()
+
+
+def _partners(
+    frames: Sequence[FrameSample], idx: Sequence[int], rng: np.random.Generator, gap: int
+) -> list[FrameSample]:
+    """For each frame index, another frame of the same recording at most ``gap`` frames away (frames of a
+    recording are contiguous and in time order in ``frames``)."""
+    out: list[FrameSample] = []
+    for i in idx:
+        cands = [
+            j for j in range(max(0, i - gap), min(len(frames), i + gap + 1))
+            if j != i and frames[j].source == frames[i].source
+        ]  # fmt: skip
+        out.append(frames[int(rng.choice(cands))] if cands else frames[i])
+    return out
 
 
 def crop_config(cfg: TrainConfig) -> PillarsConfig:
@@ -141,7 +233,7 @@ def _validation_ap(net: PillarNet, frames: Sequence[FrameSample], min_hits: int)
 def feature_mean(net: PillarNet, frames: Sequence[FrameSample], min_hits: int) -> torch.Tensor:
     """The average raw ROI embedding of the visible people of ``frames`` (full grid)."""
     dev = next(net.parameters()).device
-    total = torch.zeros(net.config.feature_channels, device=dev)
+    total = torch.zeros_like(net.feature_mean)
     n = 0
     net.eval()
     with torch.inference_mode():
@@ -152,7 +244,7 @@ def feature_mean(net: PillarNet, frames: Sequence[FrameSample], min_hits: int) -
             batch = Batch.from_frames([torch.from_numpy(f.points)], [f.sensor_xy.tolist()], dev)
             out = net(batch)
             boxes = torch.from_numpy(f.boxes[seen]).to(dev)
-            emb = roi_features(net.config, out["features"][0], boxes, batch.origins_xy[0], normalise=False)
+            emb = roi_features(net.config, out["embedding"][0], boxes, batch.origins_xy[0], normalise=False)
             total += emb.sum(dim=0)
             n += len(emb)
     return total / max(n, 1)
@@ -177,6 +269,12 @@ def train(
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
     net = PillarNet(cfg.network).to(device)
+    if cfg.init_weights:
+        start, _ = load_weights(Path(cfg.init_weights))
+        missing, unexpected = net.load_state_dict(start.state_dict(), strict=False)
+        if unexpected:
+            raise ValueError(f"{cfg.init_weights} has layers this network does not: {unexpected}")
+        log(f"initialised from {cfg.init_weights} ({len(missing)} tensors left new)")
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_frames) / cfg.batch_size)
     start_epoch = 0
@@ -211,14 +309,22 @@ def train(
         net.train()
         bar = _Progress(steps_per_epoch, f"epoch {epoch + 1}/{cfg.epochs}", progress)
         run_loss = 0.0
-        parts = {"heatmap": 0.0, "regression": 0.0}
+        parts = {"heatmap": 0.0, "regression": 0.0, "reid": 0.0}
         t0 = time.perf_counter()
         for step in range(steps_per_epoch):
             idx = order[step * cfg.batch_size : (step + 1) * cfg.batch_size]
-            batch, boxes = make_batch([train_frames[i] for i in idx], rng, cfg, bank, device)
+            partners = (
+                _partners(train_frames, idx.tolist(), rng, cfg.reid_max_gap_frames) if cfg.reid_weight > 0 else None
+            )
+            batch, boxes, labels = make_batch([train_frames[i] for i in idx], rng, cfg, bank, device, partners)
             out = net(batch, ccfg)
             targets = build_targets(ccfg, boxes, batch.origins_xy)
             losses = detection_loss(out, targets)
+            if cfg.reid_weight > 0:
+                losses["reid"] = reid_loss(
+                    ccfg, out["embedding"], boxes, labels, batch.origins_xy, cfg.reid_temperature
+                )
+                losses["total"] = losses["total"] + cfg.reid_weight * losses["reid"]
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 10.0)
@@ -226,7 +332,8 @@ def train(
             sched.step()
             run_loss += float(losses["total"].detach())
             for k in parts:
-                parts[k] += float(losses[k].detach())
+                if k in losses:
+                    parts[k] += float(losses[k].detach())
             bar.update(step + 1, run_loss / (step + 1))
         train_s = time.perf_counter() - t0
         net.eval()
@@ -236,6 +343,7 @@ def train(
             "loss": run_loss / steps_per_epoch,
             "loss_heatmap": parts["heatmap"] / steps_per_epoch,
             "loss_regression": parts["regression"] / steps_per_epoch,
+            "loss_reid": parts["reid"] / steps_per_epoch,
             "val_ap": ap,
             "train_s": train_s,
             "val": val,
