@@ -189,20 +189,21 @@ class BackgroundModel:
         hits = self._hits.reshape(-1)
         idx = flat[inside]
         if not self.learned:
-            if self._learn_start_ns is None:
+            if self._learn_start_ns is None or stamp_ns < self._learn_start_ns:  # first frame, or the clock went back
                 self._learn_start_ns = stamp_ns
             hits[idx] = np.minimum(hits[idx], np.uint16(65534)) + np.uint16(1)
             self._learn_frames += 1
             if (stamp_ns - self._learn_start_ns) * 1e-9 >= self.config.learning_s and self._learn_frames >= 2:
                 self._finish_learning(stamp_ns)
             return
-        if self._interval_start_ns is None:
+        if self._interval_start_ns is None or stamp_ns < self._interval_start_ns:
             self._interval_start_ns = stamp_ns
         hits[idx] = np.minimum(hits[idx], np.uint16(65534)) + np.uint16(1)
         self._interval_frames += 1
         elapsed_s = (stamp_ns - self._interval_start_ns) * 1e-9
         if elapsed_s >= self.config.update_interval_s:
-            self._update(elapsed_s)
+            # A gap without frames (sensor off, worker paused) is no evidence: count at most two intervals.
+            self._update(min(elapsed_s, 2.0 * self.config.update_interval_s))
             self._interval_start_ns = stamp_ns
         self._maybe_save(stamp_ns)
 

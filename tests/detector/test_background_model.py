@@ -119,3 +119,24 @@ def test_background_persists_across_restarts_and_relearns(tmp_path: Path) -> Non
     )
     other.detect(room.scan([]), pose, 0)
     assert other.background is not None and not other.background.learned
+
+
+def test_a_gap_in_time_is_no_evidence_and_the_clock_may_go_back() -> None:
+    room = Room()
+    pose = Pose(position_m=room.sensor_m)
+    det = _detector(protect_score=1.0)  # no protection: only the long-term average guards the person
+    for i in range(42):
+        det.detect(room.scan([]), pose, i * DT_NS)
+    bg = det.background
+    assert bg is not None and bg.learned
+    # An hour without frames, then a few frames with a person: the person must not be absorbed at once.
+    t = 42 * DT_NS + 3600 * 10**9
+    for i in range(6):
+        out = det.detect(room.scan([Person(*STAND)]), pose, t + i * DT_NS)
+    assert (out.scores[np.hypot(out.boxes[:, 0] - STAND[0], out.boxes[:, 1] - STAND[1]) < 0.35] >= 0.5).any()
+    flat, _ = bg.voxel_index(np.array([[STAND[0], STAND[1], 1.0]], np.float32))
+    assert bg.ema.reshape(-1)[flat[0]] < 0.1
+    # The clock jumps back a day: the model keeps working.
+    for i in range(4):
+        det.detect(room.scan([]), pose, i * DT_NS)
+    assert bg.learned
