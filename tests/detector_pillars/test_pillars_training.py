@@ -42,7 +42,7 @@ def test_a_tiny_training_run_reduces_the_loss() -> None:
     rng = np.random.default_rng(0)
     fixed = make_batch(frames, rng, cfg.model_copy(update={"augment": AugmentConfig(rotate=False, flip_probability=0,
                        scale_range=(1, 1), dropout_range=(0, 0), paste_max=0)}), [], torch.device("cpu"))  # fmt: skip
-    batch, boxes = fixed
+    batch, boxes, _ = fixed
     losses = []
     for _ in range(25):
         net.train()
@@ -134,3 +134,22 @@ def test_the_train_detector_command_renders_trains_resumes_and_exports(tmp_path:
     assert '"epoch": 2' in history
     net, meta = load_weights(export)
     assert net.config.grid_min_m == (-9.6, -9.6) and "val_ap" in meta
+
+
+def test_the_reid_loss_rewards_telling_people_apart() -> None:
+    from services.detector.pillars.train import reid_loss
+
+    cfg = PillarsConfig.model_validate(NET)
+    boxes = [torch.tensor([[-2.0, 0.0, 0.9, 0.6, 0.4, 1.8, 0.0], [2.0, 0.0, 0.9, 0.6, 0.4, 1.8, 0.0]])] * 2
+    labels = [torch.tensor([7, 9]), torch.tensor([7, 9])]
+    origins = torch.zeros(2, 2)
+    rows, cols = cfg.grid_shape
+    left = torch.zeros(2, 4, rows // 2, cols // 2)
+    left[:, 0, :, : cols // 4] = 1.0  # person 7 (x < 0) reads channel 0, person 9 channel 1
+    left[:, 1, :, cols // 4 :] = 1.0
+    same = torch.ones(2, 4, rows // 2, cols // 2)  # everyone looks alike
+    good = reid_loss(cfg, left, boxes, labels, origins, 0.1)
+    bad = reid_loss(cfg, same, boxes, labels, origins, 0.1)
+    assert float(good) < 0.01 < float(bad)
+    none = reid_loss(cfg, same, boxes, [torch.tensor([-1, -1])] * 2, origins, 0.1)
+    assert float(none) == 0.0
