@@ -5,7 +5,8 @@ loses frames. With ``flow_control.max_in_flight_frames = N`` the ingest subscrib
 ``spb/<site>/<sensor>/detections`` and holds frame ``seq`` back until a DetectionFrame with ``seq >= seq - N``
 has arrived (or ``timeout_s`` passes: the frame goes out anyway and the timeout is counted). At most N frames
 are then published and not yet detected, so with ``N <=`` the detector's ring capacity (``input_capacity``)
-none is overwritten. The replay's pace is the detector's; at speed 0 this is lock-step.
+none is overwritten. The replay's pace is the detector's; at speed 0 this is lock-step. The waiting itself
+lives in the service (``IngestService._hold``), which also keeps the replayed sensors in step.
 """
 
 from __future__ import annotations
@@ -40,36 +41,35 @@ class FlowControlOptions(BaseModel):
     )
     align_sensors: bool = Field(
         True,
-        description="Also keep the replayed sensors of one replay clock in step: a frame waits while it is "
-        "more than max_lead_s ahead of another sensor's next frame (the tracker groups sensors by stamp)",
+        description="Also keep the pcap sensors of one replay clock in step: a frame waits while another of "
+        "them has a frame stamped more than max_lead_s earlier not yet detected (the tracker groups by stamp)",
     )
     max_lead_s: float = Field(
-        0.1, ge=0.0, le=60.0, description="Recorded time one sensor may run ahead of the others, s"
+        0.05,
+        ge=0.0,
+        le=60.0,
+        description="Recorded time a sensor's frame may be ahead of another sensor's oldest undetected frame, s; "
+        "below the frame period (0.1 s at 10 Hz) a sensor's next scan waits for the others' previous one",
     )
 
 
 class FlowGate:
-    """The detections of one sensor, read to decide when its next frame may go out.
+    """The detections of one sensor: the highest DetectionFrame seq seen (thread-safe).
 
     Args:
         subscription: the sensor's ``detections`` subscription (a ring channel: only the highest seq matters).
         site: site id (detections of another site are ignored).
         sensor: sensor id (detections of another sensor are ignored).
-        max_in_flight: ``N``: frame ``seq`` waits for a detection with ``seq >= seq - N``.
-        timeout_s: longest wait, s.
     """
 
-    def __init__(self, subscription: Subscription, site: str, sensor: str, max_in_flight: int, timeout_s: float):
+    def __init__(self, subscription: Subscription, site: str, sensor: str) -> None:
         self.subscription = subscription
         self.site = site
         self.sensor = sensor
-        self.max_in_flight = max_in_flight
-        self.timeout_s = timeout_s
+        self._lock = threading.Lock()
         self.latest_seq = -1
         """Highest detection seq seen (-1 before the first)."""
-        self.timeouts = 0
         self.bad_detections = 0
-        self.wait_s_total = 0.0
 
     def _take(self, payload: bytes) -> None:
         try:
@@ -81,41 +81,24 @@ class FlowGate:
         if det.site == self.site and det.sensor == self.sensor and det.seq > self.latest_seq:
             self.latest_seq = det.seq
 
-    def _drain(self) -> None:
-        for sample in self.subscription.drain():
-            self._take(sample.payload)
+    def poll(self) -> int:
+        """Read the detections queued so far; returns the highest seq seen."""
+        with self._lock:
+            for sample in self.subscription.drain():
+                self._take(sample.payload)
+            return self.latest_seq
 
-    def wait(self, seq: int, stop: threading.Event | None = None) -> bool:
-        """Wait until frame ``seq`` may be published; False on a timeout (counted, logged) or a stop."""
-        need = seq - self.max_in_flight
-        if need < 0:
-            return True
-        self._drain()
-        if self.latest_seq >= need:
-            return True
-        t0 = time.monotonic()
-        deadline = t0 + self.timeout_s
+    def wait_one(self, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` for one more detection; returns the highest seq seen."""
         try:
-            while self.latest_seq < need:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    self.timeouts += 1
-                    log.warning(
-                        "sensor %s: no detection of frame %d after %.1f s; publishing frame %d anyway",
-                        self.sensor, need, self.timeout_s, seq,
-                    )  # fmt: skip
-                    return False
-                if stop is not None and stop.is_set():
-                    return False
-                try:
-                    sample = self.subscription.recv(min(remaining, 0.05))
-                except ChannelClosed:
-                    return False
-                if sample is not None:
-                    self._take(sample.payload)
-            return True
-        finally:
-            self.wait_s_total += time.monotonic() - t0
+            sample = self.subscription.recv(timeout_s)
+        except ChannelClosed:
+            time.sleep(timeout_s)
+            sample = None
+        with self._lock:
+            if sample is not None:
+                self._take(sample.payload)
+            return self.latest_seq
 
     def close(self) -> None:
         """Close the subscription."""

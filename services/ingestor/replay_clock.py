@@ -13,10 +13,6 @@ gives that in two parts:
   sensor time); every other frame of the epoch, of every sensor, uses the same offset. Pacing that falls
   behind (CPU load, a slow consumer, flow control) never moves it. A new epoch's offset is raised if needed so
   that its stamps start after every stamp already handed out, so stamps never go backwards across a loop.
-* **Sensors in step** (:meth:`ReplayClock.wait_turn`, used under flow control, when the consumers set the pace):
-  a sensor holds a frame back while its stamp is more than ``max_lead_ns`` ahead of the next frame of another
-  sensor of the clock (the frame that sensor holds, or else the last one it published), so no sensor runs ahead
-  of the others in recorded time. The sensor whose frame is earliest never waits, so this cannot deadlock.
 
 Pure Python (threading + time); safe to share between the threads of the sensors.
 """
@@ -59,10 +55,6 @@ class ReplayClock:
         self._pass_start_ns: dict[int, int] = {}
         self._offsets: dict[Epoch, int] = {}
         self._max_stamp_ns: int | None = None
-        self._turns = threading.Condition(threading.Lock())
-        self._members: set[str] = set()
-        self._pending: dict[str, int] = {}
-        self._last: dict[str, int] = {}
         self.anchors = 0
         """Epochs anchored so far (one per pass of a looped replay, plus recorded-time discontinuities)."""
 
@@ -112,50 +104,3 @@ class ReplayClock:
         """A copy of the anchored offsets by epoch, ns."""
         with self._lock:
             return dict(self._offsets)
-
-    # ------------------------------------------------------------------ sensors in step
-    def join(self, sensor: str) -> None:
-        """Take part in :meth:`wait_turn` (before the sensor's replay starts)."""
-        with self._turns:
-            self._members.add(sensor)
-
-    def leave(self, sensor: str) -> None:
-        """Stop taking part (the sensor's replay ended); the others no longer wait for it."""
-        with self._turns:
-            self._members.discard(sensor)
-            self._pending.pop(sensor, None)
-            self._turns.notify_all()
-
-    def wait_turn(
-        self,
-        sensor: str,
-        stamp_ns: int,
-        max_lead_ns: int,
-        timeout_s: float,
-        stop: threading.Event | None = None,
-    ) -> bool:
-        """Hold a frame stamped ``stamp_ns`` until no other member's next frame is more than ``max_lead_ns``
-        behind it; False when ``timeout_s`` passed first (or ``stop`` was set).
-
-        A member that has neither a frame held nor one published yet is waited for (it is starting up). Call
-        :meth:`published` once the frame is out.
-        """
-        deadline = time.monotonic() + timeout_s
-        with self._turns:
-            self._pending[sensor] = int(stamp_ns)
-            self._turns.notify_all()
-            while True:
-                others = [self._pending.get(m, self._last.get(m)) for m in self._members if m != sensor]
-                if all(o is not None and stamp_ns - o <= max_lead_ns for o in others):
-                    return True
-                remaining = deadline - time.monotonic()
-                if remaining <= 0 or (stop is not None and stop.is_set()):
-                    return False
-                self._turns.wait(min(remaining, 0.05))
-
-    def published(self, sensor: str, stamp_ns: int) -> None:
-        """The frame held in :meth:`wait_turn` is out: the sensor's next frame comes after ``stamp_ns``."""
-        with self._turns:
-            self._pending.pop(sensor, None)
-            self._last[sensor] = int(stamp_ns)
-            self._turns.notify_all()

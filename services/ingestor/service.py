@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -126,7 +127,10 @@ class _SensorState:
     ended: bool = False
     error: str = ""
     gate: FlowGate | None = None
-    clock: ReplayClock | None = None
+    aligned_with: list[_SensorState] = field(default_factory=list)
+    pending_ns: int | None = None
+    last_ns: int | None = None
+    in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
     flow_timeouts: int = 0
     synced: dict[str, int] = field(default_factory=dict)
     last_health: dict[str, int] = field(default_factory=dict)
@@ -170,6 +174,7 @@ class IngestService:
             st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
+        self._flow_lock = threading.Lock()
         self._setup_flow_control()
         self._setup_metrics()
         self._threads: list[threading.Thread] = []
@@ -186,12 +191,16 @@ class IngestService:
                 log.info("sensor %s: live, no flow control", sid)
                 continue
             sub = self.transport.subscribe(keys.detections_key(self.site.site, sid), "ring", 16)
-            st.gate = FlowGate(sub, self.site.site, sid, fc.max_in_flight_frames, fc.timeout_s)
-            clock = self.replay_clocks.get(sid)
-            if fc.align_sensors and clock is not None:
-                clock.join(sid)
-                st.clock = clock
+            st.gate = FlowGate(sub, self.site.site, sid)
             log.info("sensor %s: flow control, at most %d frames in flight", sid, fc.max_in_flight_frames)
+        if fc.align_sensors:
+            for sid, st in self.states.items():
+                clock = self.replay_clocks.get(sid)
+                st.aligned_with = [
+                    o
+                    for oid, o in self.states.items()
+                    if oid != sid and o.gate is not None and clock is not None and self.replay_clocks.get(oid) is clock
+                ]
 
     # ------------------------------------------------------------------ metrics
     def _setup_metrics(self) -> None:
@@ -256,37 +265,79 @@ class IngestService:
         self.m_fault.labels(*sid).set(len(c.fault_codes))
 
     # ------------------------------------------------------------------ publishing
+    def _progress_ns(self, other: _SensorState) -> int | None:
+        """Stamp up to which ``other`` is done: its oldest published frame not yet detected, else the frame it
+        holds, else its last published frame (None before its first frame). Caller holds ``_flow_lock``."""
+        assert other.gate is not None
+        detected = other.gate.poll()
+        while other.in_flight and other.in_flight[0][0] <= detected:
+            other.in_flight.popleft()
+        if other.in_flight:
+            return other.in_flight[0][1]
+        return other.pending_ns if other.pending_ns is not None else other.last_ns
+
+    def _others_behind(self, st: _SensorState, stamp_ns: int) -> list[str]:
+        """The aligned sensors still busy with a frame more than ``max_lead_s`` older than ``stamp_ns``."""
+        lead_ns = int(self.cfg.flow_control.max_lead_s * 1e9)
+        behind = []
+        with self._flow_lock:
+            for other in st.aligned_with:
+                if other.ended:
+                    continue
+                done = self._progress_ns(other)
+                if done is None or stamp_ns - done > lead_ns:
+                    behind.append(other.sensor.id)
+        return behind
+
     def _hold(self, st: _SensorState, stamp_ns: int) -> None:
-        """Flow control: wait for the other sensors (aligned replays) and for this sensor's detections."""
+        """Flow control: wait for this sensor's detections and for the sensors replayed alongside.
+
+        The sensor with the earliest frame never waits for the others (their frames are all later or already
+        out and bound to be detected), so the replayed sensors cannot wait on each other in a circle.
+        """
         fc = self.cfg.flow_control
+        assert st.gate is not None and fc.max_in_flight_frames is not None
         stop = self.ctx.stop
         sid = (self.site.site, st.sensor.id)
+        need = st.seq - fc.max_in_flight_frames
+        with self._flow_lock:
+            st.pending_ns = stamp_ns
         t0 = time.monotonic()
-        lead_ns = int(fc.max_lead_s * 1e9)
-        if (
-            st.clock is not None
-            and not st.clock.wait_turn(st.sensor.id, stamp_ns, lead_ns, fc.timeout_s, stop)
-            and not stop.is_set()
-        ):
-            st.flow_timeouts += 1
-            self.m_flow_timeouts.labels(*sid, "sensors").inc()
-            log.warning("sensor %s: other sensors %.1f s late; publishing frame %d", sid[1], fc.timeout_s, st.seq)
-        if st.gate is not None:
-            before = st.gate.timeouts
-            st.gate.wait(st.seq, stop)
-            if st.gate.timeouts > before:
+        deadline = t0 + fc.timeout_s
+        detected = st.gate.poll()
+        while not stop.is_set():
+            behind = self._others_behind(st, stamp_ns) if st.aligned_with else []
+            if detected >= need and not behind:
+                break
+            if time.monotonic() >= deadline:
+                what = "detection" if detected < need else "sensors"
                 st.flow_timeouts += 1
-                self.m_flow_timeouts.labels(*sid, "detection").inc()
+                self.m_flow_timeouts.labels(*sid, what).inc()
+                waited = f"a detection of frame {need}" if detected < need else f"sensors {', '.join(behind)}"
+                log.warning(
+                    "sensor %s: waited %.1f s for %s; publishing frame %d", sid[1], fc.timeout_s, waited, st.seq
+                )
+                break
+            detected = st.gate.wait_one(0.005 if st.aligned_with else 0.05)
         self.m_flow_wait.labels(*sid).inc(time.monotonic() - t0)
 
     def _publish(self, st: _SensorState, frame: IngestFrame) -> None:
+        seq = st.seq
         if st.gate is not None:
             self._hold(st, frame.stamp_ns)
         try:
             self._put_frame(st, frame)
         finally:
-            if st.clock is not None:
-                st.clock.published(st.sensor.id, frame.stamp_ns)
+            self._published(st, seq, frame.stamp_ns)
+
+    def _published(self, st: _SensorState, seq: int, stamp_ns: int) -> None:
+        """Flow control book-keeping once frame ``seq`` is out (or failed: a later detection clears it)."""
+        if st.gate is None:
+            return
+        with self._flow_lock:
+            st.pending_ns = None
+            st.last_ns = stamp_ns
+            st.in_flight.append((seq, stamp_ns))
 
     def _put_frame(self, st: _SensorState, frame: IngestFrame) -> None:
         t0 = time.perf_counter()
@@ -314,8 +365,15 @@ class IngestService:
         self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
 
     def _publish_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
+        seq = st.seq
         if st.gate is not None:
             self._hold(st, kf.stamp_ns)
+        try:
+            self._put_kitti(st, kf)
+        finally:
+            self._published(st, seq, kf.stamp_ns)
+
+    def _put_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
         try:
             msg = PointFrame(
                 site=self.site.site,
@@ -441,8 +499,6 @@ class IngestService:
         finally:
             for st in group:
                 st.ended = True
-                if st.clock is not None:
-                    st.clock.leave(st.sensor.id)  # the other sensors no longer wait for this one
                 self._sync_metrics(st)
 
     # ------------------------------------------------------------------ health

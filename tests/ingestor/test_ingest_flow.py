@@ -77,6 +77,7 @@ class SlowDetector:
         self.answered: dict[str, int] = dict.fromkeys(delays_s, -1)  # highest detection seq published
         self.ahead: list[int] = []  # seq of each received frame minus the highest detection seq answered then
         self.spread: list[int] = []  # frames received per sensor: max - min, after each frame
+        self.others_ahead: list[int] = []  # seq of each received frame minus the other sensors' answered seqs
 
     def run(self, until: threading.Event, n_frames: int, timeout_s: float = 30.0) -> None:
         due: list[tuple[float, int, PointFrame]] = []
@@ -94,6 +95,8 @@ class SlowDetector:
             frame = decode(sample.payload, PointFrame)
             self.frames.append(frame)
             self.ahead.append(frame.seq - self.answered[frame.sensor])
+            others = [a for s, a in self.answered.items() if s != frame.sensor]
+            self.others_ahead.append(frame.seq - min(others) if others else 0)
             counts[frame.sensor] += 1
             self.spread.append(max(counts.values()) - min(counts.values()))
             heapq.heappush(due, (time.monotonic() + self.delays_s[frame.sensor], len(self.frames), frame))
@@ -163,7 +166,7 @@ def test_a_missing_detection_times_out_and_is_counted(router: str, tmp_path: Pat
 def test_replayed_sensors_stay_in_step_under_flow_control(router: str, tmp_path: Path) -> None:
     """Sensor b's detector is slower: sensor a waits for it instead of running ahead in recorded time."""
     site = load_site(_site(tmp_path, ("qt-a", "qt-b"), loop=True))
-    cfg = _service_config(router, max_in_flight_frames=1, timeout_s=10.0, max_lead_s=0.1)
+    cfg = _service_config(router, max_in_flight_frames=1, timeout_s=10.0, max_lead_s=0.05)
     with open_transport(client_config(router)) as sub_t, open_transport(cfg.transport) as pub_t:
         consumer = SlowDetector(sub_t, {"qt-a": 0.0, "qt-b": 0.04})
         time.sleep(0.3)
@@ -179,6 +182,9 @@ def test_replayed_sensors_stay_in_step_under_flow_control(router: str, tmp_path:
     for frames in by_sensor.values():
         assert [f.seq for f in frames] == list(range(len(frames)))
     assert max(consumer.spread) <= 2  # a never gets more than a frame or two ahead of b
+    # scan k of a sensor goes out only once the other sensor's scan k - 1 is detected (the tracker's slot k - 1
+    # is complete before slot k begins)
+    assert max(consumer.others_ahead) <= 1
     # one shared replay clock: the same recorded scan has the same stamp on both sensors
     pairs = zip(by_sensor["qt-a"], by_sensor["qt-b"], strict=False)
     assert all(a.stamp_ns == b.stamp_ns for a, b in pairs)
