@@ -47,9 +47,7 @@ def main() -> None:
         f"PointFrame {args.points}x4 float32: {len(payload) / 1e6:.2f} MB, encode {enc_ms:.2f} ms, "
         f"decode {dec_ms:.2f} ms (validation included)"
     )
-    print(
-        f"baseline list-of-floats msgpack encode: {base_enc_ms:.1f} ms ({base_enc_ms / enc_ms:.0f}x slower)"
-    )
+    print(f"baseline list-of-floats msgpack encode: {base_enc_ms:.1f} ms ({base_enc_ms / enc_ms:.0f}x slower)")
 
     for shm in (False, True):
         with open_router(["tcp/127.0.0.1:0"]) as r:

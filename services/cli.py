@@ -27,9 +27,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 #: Modules that add ``spbtrack eval`` commands.
-EVAL_MODULES: tuple[str, ...] = (
-    "services.demo.cli",
-    "services.tracker.kitti.command", "services.detector.eval_cli")
+EVAL_MODULES: tuple[str, ...] = ("services.demo.cli", "services.tracker.kitti.command", "services.detector.eval_cli")
 
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {

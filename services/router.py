@@ -32,9 +32,7 @@ class RouterConfig(ServiceSettings, env_prefix="SPB_ROUTER__"):
         default_factory=lambda: ["tcp/127.0.0.1:7447"],
         description="Endpoints to listen on (port 0 = any free)",
     )
-    connect: list[str] = Field(
-        default_factory=list, description="Other routers to link with (other buildings)"
-    )
+    connect: list[str] = Field(default_factory=list, description="Other routers to link with (other buildings)")
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
 
 
@@ -159,9 +157,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--listen", nargs="+", help="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
     p.add_argument("--connect", nargs="+", help="other routers to link with")
     p.set_defaults(func=_cmd_router)
-    c = subparsers.add_parser(
-        "check", help="check an installation: a round trip of messages through a router"
-    )
+    c = subparsers.add_parser("check", help="check an installation: a round trip of messages through a router")
     c.add_argument("--endpoint", help="use this running router instead of starting one")
     c.add_argument("--frames", type=int, default=20, help="PointFrames to send (115k points each)")
     c.set_defaults(func=_cmd_check)

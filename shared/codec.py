@@ -105,9 +105,7 @@ def _unpack_array(obj: dict[str, Any]) -> np.ndarray:
         raise CodecError(f"array of {count} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     dt = np.dtype(dtype)
     if count * dt.itemsize != len(data):
-        raise CodecError(
-            f"array data has {len(data)} bytes, shape {shape} of {dtype} needs {count * dt.itemsize}"
-        )
+        raise CodecError(f"array data has {len(data)} bytes, shape {shape} of {dtype} needs {count * dt.itemsize}")
     return np.frombuffer(data, dtype=dt).reshape(shape)
 
 

@@ -44,9 +44,7 @@ class TransportConfig(Fragment):
         default_factory=lambda: ["tcp/127.0.0.1:7447"],
         description="Endpoints to connect to, e.g. tcp/127.0.0.1:7447 or tls/router:7447",
     )
-    listen: list[str] = Field(
-        default_factory=list, description="Endpoints to listen on (router or peer mode)"
-    )
+    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on (router or peer mode)")
     connect_timeout_ms: int = Field(
         10_000,
         ge=0,
@@ -63,12 +61,8 @@ class TransportConfig(Fragment):
         le=1 << 31,
         description="Largest message accepted; same across a deployment",
     )
-    shared_memory: bool = Field(
-        True, description="Use Zenoh shared memory between processes on the same host"
-    )
-    tls_root_ca: Path | None = Field(
-        None, description="CA certificate (PEM) that signed the router's certificate"
-    )
+    shared_memory: bool = Field(True, description="Use Zenoh shared memory between processes on the same host")
+    tls_root_ca: Path | None = Field(None, description="CA certificate (PEM) that signed the router's certificate")
     tls_cert: Path | None = Field(None, description="Client certificate (PEM) for mutual TLS")
     tls_key: Path | None = Field(None, description="Client private key (PEM) for mutual TLS")
 
@@ -110,9 +104,7 @@ class LogConfig(Fragment):
 class PoseConfig(Fragment):
     """A sensor's pose in the site frame: maps sensor coordinates to site coordinates."""
 
-    position_m: tuple[float, float, float] = Field(
-        (0.0, 0.0, 0.0), description="Sensor origin (x, y, z), metres"
-    )
+    position_m: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="Sensor origin (x, y, z), metres")
     rotation_deg: tuple[float, float, float] = Field(
         (0.0, 0.0, 0.0), description="(roll, pitch, yaw) in degrees; R = Rz(yaw) Ry(pitch) Rx(roll)"
     )
@@ -169,21 +161,16 @@ class SensorConfig(Fragment):
     id: str = Field(pattern=NAME_PATTERN, description="Sensor id, unique in the site")
     model: Literal["qt128", "xt32", "qt64", "kitti"] = Field(description="Sensor model (decoder to use)")
     source: SourceConfig = Field(discriminator="kind", description="Where the packets or frames come from")
-    pose: PoseConfig = Field(
-        default_factory=PoseConfig, description="Pose in the site frame (identity if moving)"
-    )
+    pose: PoseConfig = Field(default_factory=PoseConfig, description="Pose in the site frame (identity if moving)")
     clock: Literal["sensor", "host"] = Field("host", description="Stamp frames with sensor time or host time")
-    calibration: Path | None = Field(
-        None, description="Unit's angle-correction CSV; the nominal file if unset"
-    )
+    calibration: Path | None = Field(None, description="Unit's angle-correction CSV; the nominal file if unset")
     max_range_m: float | None = Field(None, gt=0.0, description="Drop returns beyond this range, metres")
     min_range_m: float | None = Field(None, ge=0.0, description="Drop returns closer than this, metres")
 
 
 def _polygon_area(poly: Sequence[Point2]) -> float:
     return 0.5 * sum(
-        poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
-        for i in range(len(poly))
+        poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1] for i in range(len(poly))
     )
 
 
@@ -227,9 +214,7 @@ class SiteConfig(Fragment):
     """A site (building floor): its sensors, zones and counting lines."""
 
     site: str = Field(pattern=NAME_PATTERN, description="Site id")
-    timezone: str = Field(
-        "UTC", description="IANA time zone for schedules (count resets), e.g. Europe/Berlin"
-    )
+    timezone: str = Field("UTC", description="IANA time zone for schedules (count resets), e.g. Europe/Berlin")
     sensors: list[SensorConfig] = Field(default_factory=list, description="Sensors of the site")
     zones: list[ZoneConfig] = Field(default_factory=list, description="Zones with live occupancy")
     lines: list[LineConfig] = Field(default_factory=list, description="Counting lines")
@@ -254,17 +239,13 @@ class SiteConfig(Fragment):
         for s in self.sensors:
             if s.id == sensor_id:
                 return s
-        raise KeyError(
-            f"sensor {sensor_id!r} not in site {self.site!r}; known: {[s.id for s in self.sensors]}"
-        )
+        raise KeyError(f"sensor {sensor_id!r} not in site {self.site!r}; known: {[s.id for s in self.sensors]}")
 
 
 class ServiceSettings(BaseSettings):
     """Base of every service config: frozen, strict, YAML file plus environment variables."""
 
-    model_config = SettingsConfigDict(
-        frozen=True, extra="forbid", env_nested_delimiter="__", env_prefix="SPB_"
-    )
+    model_config = SettingsConfigDict(frozen=True, extra="forbid", env_nested_delimiter="__", env_prefix="SPB_")
 
     @classmethod
     def settings_customise_sources(
@@ -303,9 +284,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise ConfigError(
-            f"config file {path} must hold a mapping at the top level, got {type(data).__name__}"
-        )
+        raise ConfigError(f"config file {path} must hold a mapping at the top level, got {type(data).__name__}")
     return data
 
 

@@ -141,9 +141,7 @@ def parse_key(key: str) -> ParsedKey:
             raise ValueError(f"key {key!r}: unknown event kind {rest[1]!r}") from None
         return ParsedKey("event", site, kind=kind)
     if len(rest) == 3 and rest[0] == "health":
-        return ParsedKey(
-            "health", site, service=_name(rest[1], "service"), instance=_name(rest[2], "instance")
-        )
+        return ParsedKey("health", site, service=_name(rest[1], "service"), instance=_name(rest[2], "instance"))
     if len(rest) == 2 and rest[1] in ("points", "detections"):
         topic: Topic = "points" if rest[1] == "points" else "detections"
         return ParsedKey(topic, site, sensor=_name(rest[0], "sensor"))

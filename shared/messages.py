@@ -112,9 +112,7 @@ def check_name(value: str, what: str) -> str:
     return value
 
 
-Name = Annotated[
-    str, Field(pattern=NAME_PATTERN, description="A name: letters, digits, '_' or '-', 1-64 chars")
-]
+Name = Annotated[str, Field(pattern=NAME_PATTERN, description="A name: letters, digits, '_' or '-', 1-64 chars")]
 StampNs = Annotated[int, Field(ge=0, lt=2**63, description="Unix epoch time, nanoseconds")]
 
 
@@ -158,9 +156,7 @@ class PointFrame(Message):
     sensor: Name = Field(description="Sensor id from the site config")
     seq: int = Field(ge=0, description="Frame sequence number per sensor, increasing by one")
     received_ns: StampNs = Field(description="Host time when the frame was complete, Unix epoch ns")
-    replay: bool = Field(
-        False, description="True when the frame comes from a recording shifted to the present"
-    )
+    replay: bool = Field(False, description="True when the frame comes from a recording shifted to the present")
     clock: Clock = Field(Clock.HOST, description="Clock of stamp_ns: sensor (trusted PTP/GPS) or host")
     model: str = Field(max_length=32, description="Sensor model, e.g. qt128, xt32, qt64, kitti")
     points: NDArray = Field(description="float32 (N, 4): x, y, z [m], intensity")

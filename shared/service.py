@@ -41,8 +41,7 @@ class JsonFormatter(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         out: dict[str, Any] = {
-            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
-            + f".{int(record.msecs):03d}Z",
+            "ts": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
             "level": record.levelname.lower(),
             "logger": record.name,
             "service": self.service,
@@ -119,9 +118,7 @@ class HealthPublisher:
         self.site, self.service, self.instance = site, service, instance
         self.period_s = period_s
         self._collect = collect
-        self._pub: Publisher = transport.publisher(
-            keys.health_key(site, service, instance), congestion="drop"
-        )
+        self._pub: Publisher = transport.publisher(keys.health_key(site, service, instance), congestion="drop")
         self._state: dict[str, Any] = {"status": HealthStatus.OK}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -165,9 +162,7 @@ class HealthPublisher:
         if self._final_status is not None:
             # After close() the final status wins over whatever the service's collector reports.
             state["status"] = self._final_status
-        return Health(
-            site=self.site, service=self.service, instance=self.instance, stamp_ns=time.time_ns(), **state
-        )
+        return Health(site=self.site, service=self.service, instance=self.instance, stamp_ns=time.time_ns(), **state)
 
     def publish_now(self) -> None:
         """Publish the current state once."""
@@ -232,9 +227,7 @@ class ServiceContext:
         self.registry = CollectorRegistry()
         self._metrics = start_metrics(metrics or MetricsConfig(), self.registry)
         self.metrics_address: tuple[str, int] | None = self._metrics.address if self._metrics else None
-        self.up = Gauge(
-            "spb_service_up", "1 while the service runs", ["site", "service"], registry=self.registry
-        )
+        self.up = Gauge("spb_service_up", "1 while the service runs", ["site", "service"], registry=self.registry)
         self.up.labels(site, service).set(1)
         self.errors = Counter(
             "spb_service_errors",

@@ -21,13 +21,28 @@ def _gt(n_frames: int = 20, hidden: set[tuple[int, int]] | None = None) -> Groun
         hits = np.array([0 if (k, i) in (hidden or set()) else 50 for i in (1, 2)], dtype=np.int64)
         frames.append(
             GroundTruthFrame(
-                frame=k, stamp_ns=T0_NS + k * PERIOD_NS, ids=ids, boxes=boxes, zones=[["room"], ["room"]],
-                hits={"s1": hits}, standing=np.zeros(2, bool), occupancy={"room": 2},
+                frame=k,
+                stamp_ns=T0_NS + k * PERIOD_NS,
+                ids=ids,
+                boxes=boxes,
+                zones=[["room"], ["room"]],
+                hits={"s1": hits},
+                standing=np.zeros(2, bool),
+                occupancy={"room": 2},
             )
         )
-    meta = {"site": "office", "first_stamp_ns": T0_NS, "period_ns": PERIOD_NS, "lines": ["door"], "zones": ["room"],
-            "sensors": ["s1"]}
-    crossings = [Crossing(5, T0_NS + 5 * PERIOD_NS, "door", 1, "in"), Crossing(9, T0_NS + 9 * PERIOD_NS, "door", 2, "out")]
+    meta = {
+        "site": "office",
+        "first_stamp_ns": T0_NS,
+        "period_ns": PERIOD_NS,
+        "lines": ["door"],
+        "zones": ["room"],
+        "sensors": ["s1"],
+    }
+    crossings = [
+        Crossing(5, T0_NS + 5 * PERIOD_NS, "door", 1, "in"),
+        Crossing(9, T0_NS + 9 * PERIOD_NS, "door", 2, "out"),
+    ]
     return GroundTruth(meta=meta, frames=frames, crossings=crossings, people=[])
 
 

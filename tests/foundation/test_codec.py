@@ -109,9 +109,7 @@ healths = st.builds(
     status=st.sampled_from(["ok", "degraded", "down"]),
     rates=st.dictionaries(names, st.floats(0, 1e6), max_size=3),
     drops=st.dictionaries(names, st.integers(0, 10**6), max_size=3),
-    sensors=st.dictionaries(
-        names, st.builds(SensorHealth, fault_codes=st.lists(st.integers(0, 255))), max_size=2
-    ),
+    sensors=st.dictionaries(names, st.builds(SensorHealth, fault_codes=st.lists(st.integers(0, 255))), max_size=2),
 )
 any_message = st.one_of(point_frames(), detection_frames(), track_frames, occupancies, events, healths)
 
@@ -232,9 +230,7 @@ def test_object_dtype_and_pickles_are_refused() -> None:
     body["points"]["dtype"] = "|O"
     with pytest.raises(CodecError, match="not allowed"):
         decode(msgpack.packb(body, use_bin_type=True), PointFrame)
-    ext = msgpack.packb(
-        {"type": "PointFrame", "x": msgpack.ExtType(42, b"\x80\x04pickle")}, use_bin_type=True
-    )
+    ext = msgpack.packb({"type": "PointFrame", "x": msgpack.ExtType(42, b"\x80\x04pickle")}, use_bin_type=True)
     with pytest.raises(CodecError, match="extension"):
         decode_any(ext)
 

@@ -60,6 +60,4 @@ def test_wildcards_match_what_they_should() -> None:
     assert not key_matches(keys.all_sites_key("tracks"), keys.snapshot_key("b2"))
     assert key_matches(keys.all_sites_key("health"), keys.health_key("hq", "ingestor", "i1"))
     assert key_matches(keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "detector", "w1"))
-    assert not key_matches(
-        keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "tracker", "t")
-    )
+    assert not key_matches(keys.liveliness_pattern("hq", "detector"), keys.liveliness_key("hq", "tracker", "t"))

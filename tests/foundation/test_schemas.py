@@ -18,7 +18,5 @@ def test_schema_files_are_current() -> None:
         if not (out / rel).is_file() or (out / rel).read_text(encoding="utf-8") != text
     ]
     assert not stale, f"stale or missing schema files (run `spbtrack schemas`): {stale}"
-    extra = sorted(
-        str(p.relative_to(out)) for p in out.rglob("*.json") if str(p.relative_to(out)) not in expected
-    )
+    extra = sorted(str(p.relative_to(out)) for p in out.rglob("*.json") if str(p.relative_to(out)) not in expected)
     assert not extra, f"schema files with no model behind them: {extra}"

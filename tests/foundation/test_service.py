@@ -43,7 +43,12 @@ def test_context_serves_metrics_health_and_liveliness(transport_factory: Callabl
     watch = watcher.liveliness_watch(keys.liveliness_pattern("hq"))
     time.sleep(0.3)
     ctx = ServiceContext(
-        svc_t, "hq", "tracker", "t1", MetricsConfig(port=0), health_period_s=0.1,
+        svc_t,
+        "hq",
+        "tracker",
+        "t1",
+        MetricsConfig(port=0),
+        health_period_s=0.1,
         collect_health=lambda: {"rates": {"frames_in": 10.0}},
     )
     try:
