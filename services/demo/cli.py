@@ -233,6 +233,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval_scene(args: argparse.Namespace) -> int:
+    if args.offline:
+        from services.demo.offline import offline_command
+
+        return offline_command(args)
     scene_dir = Path(args.scene_dir)
     try:
         gt = load_ground_truth(scene_dir)
@@ -299,4 +303,7 @@ def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the figures to this JSON file")
     p.add_argument("--quiet", action="store_true", help="no live status lines")
+    from services.demo.offline import add_offline_arguments
+
+    add_offline_arguments(p)
     p.set_defaults(func=_cmd_eval_scene)

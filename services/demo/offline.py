@@ -1,0 +1,388 @@
+"""The whole pipeline in one process, deterministically: the tuning harness of ``spbtrack eval scene --offline``.
+
+The same pure cores as the multi-process pipeline, in the same order, without Zenoh, codecs or wall-clock effects:
+
+1. each sensor's pcap -> :class:`~services.ingestor.pipeline.Ingestor` (the ingest service's decoder and
+   frame-cut options), stamped with the recorded **sensor** time (no replay shift), so a frame lines up with the
+   ground truth exactly;
+2. each frame -> the detector backend of that sensor (the detector service's per-model preset and options, with
+   the sensor's site pose);
+3. every frame -> the tracker service's :class:`~services.tracker.fusion.SlotBuffer` (all sensors' frames of a
+   slot, as if none were ever late) -> :func:`~services.tracker.fusion.fuse` -> :meth:`Tracker.step`;
+4. each TrackFrame -> the counting core's :class:`~services.counting.core.SiteCounter`;
+5. :func:`~services.demo.scene_eval.evaluate_run`.
+
+Detections are cached per scene, backend and options as ``.npz`` files (steps 1-2 are most of the cost), so tuning
+the tracker, the fusion or the counting reruns in seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+import numpy.typing as npt
+
+from services.counting.core import CountingOptions, SiteCounter
+from services.demo.scene_eval import RunRecord, evaluate_run
+from services.detector.presets import with_preset
+from services.detector.registry import create_detector
+from services.ingestor.pcap import PcapReader
+from services.ingestor.pipeline import IngestFrame, Ingestor
+from services.ingestor.service import PipelineOptions as IngestOptions
+from services.ingestor.service import ingestor_config
+from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
+from services.tracker.core import Tracker, TrackOutput
+from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from services.tracker.service import TrackerServiceConfig
+from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, load_config, load_site
+from shared.messages import Event, Track, TrackFrame, TrackState
+
+#: Bump when the cached detections of the same inputs would differ (a change of this module's detection step).
+CACHE_VERSION = 1
+
+
+@dataclass
+class SensorDetections:
+    """One sensor's detections over a whole recording, frame by frame.
+
+    Attributes:
+        sensor: sensor id.
+        stamps_ns: (F,) scan stamps (sensor time).
+        boxes: per frame, (M, 7) site-frame boxes.
+        scores: per frame, (M,).
+        features: per frame, (M, D) or None when the backend emits none.
+        points: per frame, the number of points the detector was given.
+    """
+
+    sensor: str
+    stamps_ns: list[int] = field(default_factory=list)
+    boxes: list[npt.NDArray[np.float32]] = field(default_factory=list)
+    scores: list[npt.NDArray[np.float32]] = field(default_factory=list)
+    features: list[npt.NDArray[np.float32] | None] = field(default_factory=list)
+    points: list[int] = field(default_factory=list)
+
+    def save(self, path: Path) -> None:
+        """Write to ``path`` (npz; atomically)."""
+        counts = np.array([len(s) for s in self.scores], dtype=np.int64)
+        arrays: dict[str, Any] = {
+            "stamps_ns": np.array(self.stamps_ns, dtype=np.int64),
+            "counts": counts,
+            "points": np.array(self.points, dtype=np.int64),
+            "boxes": np.concatenate(self.boxes) if self.boxes else np.zeros((0, 7), np.float32),
+            "scores": np.concatenate(self.scores) if self.scores else np.zeros(0, np.float32),
+        }
+        if self.features and all(f is not None for f in self.features):
+            arrays["features"] = np.concatenate([f for f in self.features if f is not None])
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(path)
+
+    @staticmethod
+    def load(path: Path, sensor: str) -> SensorDetections:
+        """Read a file written by :meth:`save`."""
+        with np.load(path) as z:
+            counts = z["counts"]
+            ends = np.cumsum(counts)
+            starts = ends - counts
+            boxes, scores = z["boxes"], z["scores"]
+            feats = z["features"] if "features" in z.files else None
+            out = SensorDetections(sensor, [int(s) for s in z["stamps_ns"]], points=[int(p) for p in z["points"]])
+            for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+                out.boxes.append(boxes[a:b])
+                out.scores.append(scores[a:b])
+                out.features.append(None if feats is None else feats[a:b])
+        return out
+
+
+@dataclass
+class OfflineResult:
+    """What an offline run produced.
+
+    Attributes:
+        figures: :func:`~services.demo.scene_eval.evaluate_run` of the run.
+        run: the run record that was scored.
+        track_frames: every TrackFrame in order.
+        events: every counting event in order.
+        detections: per sensor, the detections fed to the fusion.
+    """
+
+    figures: dict[str, Any]
+    run: RunRecord
+    track_frames: list[TrackFrame]
+    events: list[Event]
+    detections: dict[str, SensorDetections]
+
+
+def ingest_frames(sensor: SensorConfig, options: IngestOptions | None = None) -> list[IngestFrame]:
+    """Every frame of a sensor's pcap through the ingest pipeline, stamped with the recorded sensor time."""
+    if not isinstance(sensor.source, PcapSource):
+        raise ValueError(f"sensor {sensor.id}: offline runs need a pcap source, got {sensor.source.kind}")
+    cfg = ingestor_config(sensor, options or IngestOptions())
+    cfg = cfg.model_copy(update={"clock": "sensor", "replay": False})
+    ingestor = Ingestor(cfg)
+    src = sensor.source
+    frames: list[IngestFrame] = []
+    for rec in PcapReader(src.path, src.udp_port, src.source_ip):
+        frames.extend(ingestor.feed(rec.payload, rec.ts_ns))
+    frames.extend(ingestor.flush())
+    return frames
+
+
+def detector_options(sensor: SensorConfig, backend: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The backend options the detector service would use for this sensor (preset, static sensor; no background
+    file: the model is learned from the recording's start as in a fresh run)."""
+    opts = with_preset(sensor.model, dict(options or {}))
+    if backend == "geometric":
+        opts.setdefault("static_sensor", sensor.model != "kitti")
+    return opts
+
+
+def _cache_key(sensor: SensorConfig, backend: str, opts: dict[str, Any], version: str) -> str:
+    assert isinstance(sensor.source, PcapSource)
+    st = Path(sensor.source.path).stat()
+    body = json.dumps(
+        {
+            "v": CACHE_VERSION,
+            "sensor": sensor.model_dump(mode="json"),
+            "pcap_size": st.st_size,
+            "pcap_mtime_ns": st.st_mtime_ns,
+            "backend": backend,
+            "version": version,
+            "options": opts,
+        },
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(body.encode()).hexdigest()[:16]
+
+
+def detect_sensor(
+    sensor: SensorConfig,
+    backend: str = "geometric",
+    options: dict[str, Any] | None = None,
+    cache_dir: Path | None = None,
+) -> SensorDetections:
+    """One sensor's detections over its recording (read from ``cache_dir`` when cached there, else computed and
+    cached)."""
+    opts = detector_options(sensor, backend, options)
+    detector = create_detector(backend, **opts)
+    try:
+        path = None
+        if cache_dir is not None:
+            key = _cache_key(sensor, backend, opts, f"{detector.name}-{detector.version}")
+            path = Path(cache_dir) / f"{sensor.id}-{backend}-{key}.npz"
+            if path.is_file():
+                return SensorDetections.load(path, sensor.id)
+        pose = sensor.pose.to_pose()
+        out = SensorDetections(sensor.id)
+        for fr in ingest_frames(sensor):
+            det = detector.detect(fr.points, pose, fr.stamp_ns)
+            out.stamps_ns.append(fr.stamp_ns)
+            out.boxes.append(np.asarray(det.boxes, np.float32))
+            out.scores.append(np.asarray(det.scores, np.float32))
+            out.features.append(None if det.features is None else np.asarray(det.features, np.float32))
+            out.points.append(int(fr.points.shape[0]))
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            out.save(path)
+        return out
+    finally:
+        detector.close()
+
+
+def _ego_xy(site: SiteConfig, cfg: TrackerServiceConfig) -> npt.NDArray[np.float64]:
+    if cfg.ego_xy_m is not None:
+        return np.asarray(cfg.ego_xy_m, dtype=np.float64)
+    if site.sensors:
+        return np.mean([s.pose.position_m[:2] for s in site.sensors], axis=0)
+    return np.zeros(2)
+
+
+def _tracks(outputs: list[TrackOutput], fused_sensors: list[list[str]]) -> list[Track]:
+    out = []
+    for o in outputs:
+        if not all(np.isfinite(o.box)):
+            continue
+        sensors = fused_sensors[o.detection_index] if o.detection_index is not None else []
+        out.append(
+            Track(
+                id=o.id,
+                state=TrackState(o.state),
+                box=o.box,
+                velocity_mps=o.velocity_mps,
+                acceleration_mps2=o.acceleration_mps2,
+                score=o.score,
+                age_s=max(0.0, o.age_s),
+                hits=o.hits,
+                since_update_s=max(0.0, o.since_update_s),
+                sensors=sensors,
+            )
+        )
+    return out
+
+
+def track_and_count(
+    site: SiteConfig,
+    detections: dict[str, SensorDetections],
+    tracker_cfg: TrackerServiceConfig | None = None,
+    counting: CountingOptions | None = None,
+) -> tuple[list[TrackFrame], list[Event], list[tuple[int, dict[str, int]]]]:
+    """Fuse, track and count: the tracker service's slot logic with every frame on time, then the counting core.
+
+    Returns the TrackFrames, the counting events, and per TrackFrame the zone occupancy ``(stamp_ns, {zone:
+    count})``.
+    """
+    cfg = tracker_cfg or TrackerServiceConfig()
+    period_ns = round(1e9 / cfg.rate_hz)
+    buffer = SlotBuffer(period_ns, int(cfg.reorder_window_ms * 1e6), cfg.max_buffered_slots)
+    tracker = Tracker(cfg.tracker)
+    counter = SiteCounter(site, counting)
+    ego = _ego_xy(site, cfg)
+    expected = set(detections)
+    inputs = sorted((stamp, sensor, i) for sensor, d in detections.items() for i, stamp in enumerate(d.stamps_ns))
+    track_frames: list[TrackFrame] = []
+    events: list[Event] = []
+    occupancy: list[tuple[int, dict[str, int]]] = []
+
+    def run_slot(frames: list[SensorFrame]) -> None:
+        fused = fuse(frames, cfg.merge_distance_m)
+        outputs = tracker.step(
+            fused.stamp_ns,
+            fused.boxes,
+            fused.scores,
+            fused.features,
+            sensor_ids=[",".join(s) for s in fused.sensors],
+            ego_xy_m=ego,
+        )
+        tf = TrackFrame(
+            site=site.site,
+            stamp_ns=fused.stamp_ns,
+            seq=len(track_frames) + 1,
+            published_ns=fused.stamp_ns,
+            tracks=_tracks(outputs, fused.sensors),
+        )
+        track_frames.append(tf)
+        events.extend(counter.process(tf))
+        occupancy.append((tf.stamp_ns, {o.zone: o.count for o in counter.occupancy(tf.stamp_ns)}))
+
+    for seq, (stamp, sensor, i) in enumerate(inputs):
+        d = detections[sensor]
+        buffer.push(SensorFrame(sensor, seq, stamp, stamp, d.boxes[i], d.scores[i], d.features[i]))
+        for frames in buffer.pop_ready(stamp, expected):
+            run_slot(frames)
+    for frames in buffer.pop_ready(2**62, expected):
+        run_slot(frames)
+    return track_frames, events, occupancy
+
+
+def to_run(
+    gt: GroundTruth, track_frames: list[TrackFrame], events: list[Event], occupancy: list[tuple[int, dict[str, int]]]
+) -> RunRecord:
+    """The run record of an offline run (stamps are sensor time: no offset to remove)."""
+    run = RunRecord()
+    for tf in track_frames:
+        fr = gt.frame_at(tf.stamp_ns)
+        if fr is None:
+            continue
+        act = [t for t in tf.tracks if t.state == TrackState.ACTIVE]
+        run.tracks[fr.frame] = (
+            np.array([t.id for t in act], dtype=np.int64),
+            np.array([t.box for t in act], dtype=np.float64).reshape(-1, 7),
+            np.array([t.score for t in act], dtype=np.float64),
+        )
+    run.crossings = [(e.line, e.direction) for e in events if e.line and e.direction]
+    for stamp, counts in occupancy:
+        fr = gt.frame_at(stamp)
+        if fr is not None:
+            for zone, n in counts.items():
+                run.occupancy.setdefault(zone, {})[fr.frame] = n
+    return run
+
+
+def run_offline(
+    scene_dir: Path | str,
+    backend: str = "geometric",
+    detector: dict[str, Any] | None = None,
+    tracker_cfg: TrackerServiceConfig | None = None,
+    counting: CountingOptions | None = None,
+    cache_dir: Path | None = None,
+    site: SiteConfig | None = None,
+) -> OfflineResult:
+    """Run the whole pipeline offline on a generated scene and score it.
+
+    Args:
+        scene_dir: a folder written by ``spbtrack simulate``.
+        backend: detector backend name.
+        detector: backend options (merged over the sensor model's preset, as the detector service does).
+        tracker_cfg: the tracker service's config (tracker core options, rate, fusion).
+        counting: counting rules.
+        cache_dir: folder of cached detections (None: no cache).
+        site: the site config to use instead of ``<scene_dir>/site.yaml``.
+    """
+    scene = Path(scene_dir)
+    gt = load_ground_truth(scene)
+    site = site or load_site(scene / "site.yaml")
+    dets = {s.id: detect_sensor(s, backend, detector, cache_dir) for s in site.sensors}
+    frames, events, occupancy = track_and_count(site, dets, tracker_cfg, counting)
+    run = to_run(gt, frames, events, occupancy)
+    return OfflineResult(evaluate_run(gt, run), run, frames, events, dets)
+
+
+def add_offline_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of ``spbtrack eval scene --offline`` (added to the ``eval scene`` parser)."""
+    parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="run the same cores in this one process, deterministically (no Zenoh, recorded sensor stamps)",
+    )
+    parser.add_argument(
+        "--cache-dir", help="with --offline: folder of cached detections (.npz per sensor, backend and options)"
+    )
+    parser.add_argument(
+        "--detect-config", help="with --offline: a 'spbtrack detect' config (backend, detector options)"
+    )
+    parser.add_argument("--track-config", help="with --offline: a 'spbtrack track' config (tracker, rate, fusion)")
+    parser.add_argument("--count-config", help="with --offline: a 'spbtrack count' config (counting rules)")
+
+
+def offline_command(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
+    """``spbtrack eval scene DIR --offline``: print the summary (and write ``--json``); 0, or 1/2 on errors."""
+    from services.counting.service import CountingServiceConfig
+    from services.demo.cli import format_summary
+    from services.detector.service import DetectorServiceConfig
+
+    try:
+        backend, det_opts = args.backend, {}
+        if args.detect_config:
+            det_cfg = load_config(DetectorServiceConfig, args.detect_config)
+            backend, det_opts = det_cfg.backend, dict(det_cfg.detector)
+        track_cfg = load_config(TrackerServiceConfig, args.track_config)
+        counting = load_config(CountingServiceConfig, args.count_config).counting if args.count_config else None
+        t0 = time.perf_counter()
+        res = run_offline(
+            args.scene_dir,
+            backend,
+            det_opts,
+            track_cfg,
+            counting,
+            Path(args.cache_dir) if args.cache_dir else None,
+        )
+    except (ConfigError, GroundTruthError) as exc:
+        print(f"spbtrack eval scene: {exc}", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as exc:
+        print(f"spbtrack eval scene: {exc}", file=sys.stderr)
+        return 1
+    print(format_summary(res.figures), file=out)
+    print(f"offline run: {len(res.track_frames)} track frames in {time.perf_counter() - t0:.1f} s", file=out)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res.figures, indent=2) + "\n", encoding="utf-8")
+    return 0
