@@ -21,7 +21,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from services.demo.pipeline import Pipeline, PipelineOptions
-from services.demo.scene_eval import RunRecord, evaluate_run
+from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
 from shared.messages import TrackState
@@ -131,13 +131,34 @@ def run_pipeline(
             print(_status_line(pipeline, t0), file=out, flush=True)
     figures = None
     if gt is not None:
-        figures = evaluate_run(gt, record_to_run(pipeline, gt))
+        shift = best_alignment(pipeline, gt)
+        figures = evaluate_run(gt, record_to_run(pipeline, gt, shift))
+        figures["alignment_shift_periods"] = shift
     return pipeline, figures
 
 
-def record_to_run(p: Pipeline, gt: GroundTruth) -> RunRecord:
+def best_alignment(p: Pipeline, gt: GroundTruth, max_shift: int = 2) -> int:
+    """Whole frame periods to add to the replay offset so that tracks line up with the ground truth.
+
+    The offset from the detections' ``seq`` is exact up to whole frames (a recording may start with a partial
+    scan, which takes a sequence number); the shift whose matches are closest (highest MOTP by centre distance,
+    among shifts with nearly the most matches) is the right one.
+    """
+    best = (0, -1.0)
+    scored = []
+    for shift in range(-max_shift, max_shift + 1):
+        fig = tracking_metrics(gt, record_to_run(p, gt, shift), "distance")
+        scored.append((shift, fig["tp"], fig["motp"]))
+    most = max(tp for _, tp, _ in scored)
+    for shift, tp, motp in scored:
+        if tp >= 0.9 * most and motp > best[1]:
+            best = (shift, motp)
+    return best[0]
+
+
+def record_to_run(p: Pipeline, gt: GroundTruth, shift_periods: int = 0) -> RunRecord:
     """Align what the pipeline published with the ground-truth frames (removing the replay shift)."""
-    offset = p.replay_offset_ns() or 0
+    offset = (p.replay_offset_ns() or 0) + shift_periods * gt.period_ns
     run = RunRecord()
     for tf in p.record.track_frames:
         fr = gt.frame_at(tf.stamp_ns - offset)
@@ -250,7 +271,7 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
         speed=1.0 if args.realtime else args.speed,
         dashboard=False,
         detector_backend=args.backend,
-        detector_queue=16,
+        lockstep=not args.realtime,
     )
     try:
         _, figures = run_pipeline(options, gt, live=not args.quiet)
@@ -297,8 +318,12 @@ def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
         help="run the whole pipeline over Zenoh on a generated scene and score it against its ground truth",
     )
     p.add_argument("scene_dir", help="a folder written by 'spbtrack simulate'")
-    p.add_argument("--realtime", action="store_true", help="replay at real time (default: faster, see --speed)")
-    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor without --realtime")
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="replay at real time, as live (default: as fast as the detector keeps up, never skipping a frame)",
+    )
+    p.add_argument("--speed", type=float, default=0.0, help="replay speed cap without --realtime (default 0 = no cap)")
     p.add_argument("--backend", default="geometric", help="detector backend")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the figures to this JSON file")

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
 import yaml
 
 from shared import keys
@@ -58,6 +57,8 @@ class PipelineOptions:
         detector_backend: detector backend name.
         detector_workers: detector worker processes in the pool.
         detector_queue: frames queued per sensor in each worker (1 = latest frame wins).
+        lockstep: the ingest waits for each frame's detections before sending the next (flow control), so a
+            fast replay never makes the detector skip frames.
     """
 
     site_path: Path
@@ -68,6 +69,7 @@ class PipelineOptions:
     detector_backend: str = "geometric"
     detector_workers: int = 1
     detector_queue: int = 1
+    lockstep: bool = False
 
 
 @dataclass
@@ -221,7 +223,14 @@ class Pipeline:
             expected.add("dashboard")
         self._wait_live(watch, expected, timeout_s=60.0)
         watch.close()
-        self._spawn("ingestor", "ingest", self._write_config("ingest", {**common, "site": site, "exit_at_end": True}))
+        ingest: dict[str, Any] = {**common, "site": site, "exit_at_end": True}
+        if self.options.lockstep:
+            ingest["flow_control"] = {
+                "max_in_flight_frames": self.options.detector_queue,
+                "timeout_s": 2.0,
+                "align_sensors": True,
+            }
+        self._spawn("ingestor", "ingest", self._write_config("ingest", ingest))
 
     def _wait_live(self, watch: Any, services: set[str], timeout_s: float) -> None:
         deadline = time.monotonic() + timeout_s
@@ -322,11 +331,14 @@ class Pipeline:
         return self.record.track_frames[-1] if self.record.track_frames else None
 
     def replay_offset_ns(self) -> int | None:
-        """Published stamp minus scan time of the recording (the replay shift), from the detections' seq."""
+        """Published stamp minus scan time of the recording (the replay shift), from the detections' ``seq``.
+
+        Every replayed sensor shares one shift, but a sensor whose recording starts with a partial scan numbers its
+        frames one higher, so the estimates differ by whole frame periods; the smallest is returned (exact up to
+        whole periods, which :func:`services.demo.cli.best_alignment` settles).
+        """
         offs = self.record.detection_offsets_ns
-        if not offs:
-            return None
-        return int(np.median(np.asarray(offs, dtype=np.int64)))
+        return min(offs) if offs else None
 
     def active_count(self) -> int:
         """Active tracks in the newest TrackFrame."""
