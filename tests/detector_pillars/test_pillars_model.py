@@ -165,3 +165,27 @@ def test_folding_batch_norms_keeps_the_outputs() -> None:
         a, b = net(batch), fused(batch)
     for key in ("heatmap", "regression", "features"):
         assert torch.allclose(a[key], b[key], atol=1e-4, rtol=1e-4)
+
+
+def test_local_embeddings_match_the_full_map() -> None:
+    from services.detector.pillars.model import roi_embeddings_local
+
+    torch.manual_seed(0)
+    cfg = SMALL.model_copy(update={"embedding_channels": 6})
+    net = PillarNet(cfg).eval()
+    assert net.embed is not None
+    fmap = torch.randn(cfg.feature_channels, 40, 40)
+    boxes = torch.tensor(
+        [
+            [0.3, -0.2, 0.9, 0.6, 0.4, 1.8, 0.4],
+            [-6.2, 6.1, 0.9, 0.7, 0.5, 1.8, -1.0],  # at the map's corner: part of the lattice is outside
+            [4.0, -3.0, 0.9, 1.2, 0.8, 1.8, 2.0],
+        ]
+    )
+    mean = torch.randn(6) * 0.1
+    with torch.no_grad():
+        full = roi_features(cfg, net.embed(fmap[None])[0], boxes, torch.zeros(2), mean, grid=4, scale=1.2)
+        local = roi_embeddings_local(cfg, fmap, net.embed, boxes, torch.zeros(2), mean, grid=4, scale=1.2)
+        empty = roi_embeddings_local(cfg, fmap, net.embed, boxes[:0], torch.zeros(2))
+    assert torch.allclose(full, local, atol=1e-5)
+    assert empty.shape == (0, 6)

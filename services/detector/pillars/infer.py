@@ -17,7 +17,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 from services.detector.evaluate import CENTRE_05, Accumulator, ClassResult, match_frame, summarise
 from services.detector.pillars.config import PillarsConfig
 from services.detector.pillars.data import FrameSample
-from services.detector.pillars.model import Batch, PillarNet, decode, roi_features
+from services.detector.pillars.model import Batch, PillarNet, decode, roi_embeddings_local, roi_features
 
 F32 = npt.NDArray[np.float32]
 
@@ -131,12 +131,19 @@ class Predictor:
         with torch.inference_mode():
             pts = torch.from_numpy(np.ascontiguousarray(points_site[:, :4], dtype=np.float32))
             batch = Batch.from_frames([pts], [sensor_xy], dev)
-            out = self.net(batch)
+            head = self.net.embed
+            out = self.net(batch, embedding=head is None)
             det = decode(cfg, out, batch.origins_xy, self.max_boxes, self.min_score)[0]
-            feats = roi_features(
-                cfg, out["embedding"][0], det.boxes, batch.origins_xy[0], self.net.feature_mean, self.roi_grid,
-                self.roi_scale,
-            )  # fmt: skip
+            if head is None:
+                feats = roi_features(
+                    cfg, out["embedding"][0], det.boxes, batch.origins_xy[0], self.net.feature_mean, self.roi_grid,
+                    self.roi_scale,
+                )  # fmt: skip
+            else:  # run the embedding head only around the boxes
+                feats = roi_embeddings_local(
+                    cfg, out["features"][0], head, det.boxes, batch.origins_xy[0], self.net.feature_mean,
+                    self.roi_grid, self.roi_scale,
+                )  # fmt: skip
         return FrameResult(
             det.boxes.cpu().numpy().astype(np.float32),
             det.scores.cpu().numpy().astype(np.float32),

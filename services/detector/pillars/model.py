@@ -167,16 +167,24 @@ class PillarNet(nn.Module):
         canvas = canvas.scatter_reduce(0, lin[:, None].expand(-1, enc.shape[1]), enc, reduce="amax", include_self=True)
         return canvas.view(batch.size, rows, cols, -1).permute(0, 3, 1, 2).contiguous()
 
-    def forward(self, batch: Batch, config: PillarsConfig | None = None) -> dict[str, Tensor]:
-        """The output maps of a batch (see the module notes); ``config`` overrides the grid."""
+    def forward(self, batch: Batch, config: PillarsConfig | None = None, embedding: bool = True) -> dict[str, Tensor]:
+        """The output maps of a batch (see the module notes); ``config`` overrides the grid.
+
+        With ``embedding`` False a separate embedding head is not run over the whole map (``embedding`` is then
+        absent from the result; :func:`roi_embeddings_local` runs it around the boxes only).
+        """
         x = self.pillar_canvas(batch, config)
         s1 = self.stage1(x)
         s2 = self.stage2(s1)
         up = self.up2(s2)
         feat = self.neck(torch.cat([s1, up], dim=1))
         out = self.head(feat)
-        emb = self.embed(feat) if self.embed is not None else feat
-        return {"heatmap": out[:, :1], "regression": out[:, 1:], "features": feat, "embedding": emb}
+        result = {"heatmap": out[:, :1], "regression": out[:, 1:], "features": feat}
+        if self.embed is None:
+            result["embedding"] = feat
+        elif embedding:
+            result["embedding"] = self.embed(feat)
+        return result
 
 
 # --------------------------------------------------------------------------------------------------------------- #
@@ -364,6 +372,72 @@ def roi_features(
     emb = sampled[0].mean(dim=2).T  # (M, F)
     if not normalise:
         return emb
+    if feature_mean is not None:
+        emb = emb - feature_mean[None]
+    return F.normalize(emb, dim=1, eps=1e-9)
+
+
+def _roi_points(
+    config: PillarsConfig, boxes: Tensor, origin_xy: Tensor, grid: int, scale: float
+) -> tuple[Tensor, Tensor]:
+    """Lattice points inside each box footprint in output-map pixel units (pixel ``i`` centred at ``i``)."""
+    t = (torch.arange(grid, device=boxes.device, dtype=boxes.dtype) + 0.5) / grid - 0.5
+    u, v = torch.meshgrid(t, t, indexing="ij")
+    u, v = u.reshape(-1), v.reshape(-1)
+    cos, sin = torch.cos(boxes[:, 6:7]), torch.sin(boxes[:, 6:7])
+    lu, wv = u[None] * boxes[:, 3:4] * scale, v[None] * boxes[:, 4:5] * scale
+    x = boxes[:, 0:1] + lu * cos - wv * sin
+    y = boxes[:, 1:2] + lu * sin + wv * cos
+    cell = config.output_cell_m
+    px = (x - origin_xy[0] - config.grid_min_m[0]) / cell - 0.5
+    py = (y - origin_xy[1] - config.grid_min_m[1]) / cell - 0.5
+    return px, py
+
+
+def roi_embeddings_local(
+    config: PillarsConfig,
+    feature_map: Tensor,
+    head: nn.Module,
+    boxes: Tensor,
+    origin_xy: Tensor,
+    feature_mean: Tensor | None = None,
+    grid: int = 3,
+    scale: float = 1.0,
+) -> Tensor:
+    """The same as ``roi_features(config, head(feature_map), ...)``, running ``head`` only on patches around boxes.
+
+    ``head`` must be a per-pixel network with at most a 3x3 receptive field (one 3x3 convolution, then 1x1 layers,
+    batch norms folded or in eval mode). Each patch is cut with a margin of two pixels around the box's lattice and
+    the head's output outside the map is zeroed, so the result matches the full-map computation.
+    """
+    _, h, w = feature_map.shape
+    m = boxes.shape[0]
+    if m == 0:
+        out_ch = int(head(feature_map[None, :, :1, :1]).shape[1])
+        return feature_map.new_zeros((0, out_ch))
+    px, py = _roi_points(config, boxes, origin_xy, grid, scale)
+    cx = torch.round(px.mean(dim=1)).long()
+    cy = torch.round(py.mean(dim=1)).long()
+    reach = torch.maximum((px - cx[:, None]).abs().amax(), (py - cy[:, None]).abs().amax())
+    r = int(torch.ceil(reach).item()) + 2
+    size = 2 * r + 1
+    padded = F.pad(feature_map, (r, r, r, r))
+    valid = F.pad(torch.ones(1, h, w, device=feature_map.device, dtype=feature_map.dtype), (r, r, r, r))
+    # The patch of box k covers map rows cy-r .. cy+r, i.e. padded rows cy .. cy+2r (centres clamped to the map).
+    cyc = cy.clamp(0, h - 1)
+    cxc = cx.clamp(0, w - 1)
+    offs = torch.arange(size, device=feature_map.device)
+    rows = cyc[:, None] + offs[None]  # (M, size) padded row indices
+    cols = cxc[:, None] + offs[None]
+    patches = padded[:, rows[:, :, None], cols[:, None, :]].permute(1, 0, 2, 3)  # (M, F, size, size)
+    mask = valid[:, rows[:, :, None], cols[:, None, :]].permute(1, 0, 2, 3)  # (M, 1, size, size)
+    emb_map = head(patches) * mask
+    # Lattice points in patch pixel units: patch pixel j is map pixel (c - r + j).
+    gx = (px - (cxc[:, None] - r).to(px.dtype) + 0.5) / size * 2.0 - 1.0
+    gy = (py - (cyc[:, None] - r).to(py.dtype) + 0.5) / size * 2.0 - 1.0
+    sample_grid = torch.stack([gx, gy], dim=-1)[:, None]  # (M, 1, G, 2)
+    sampled = F.grid_sample(emb_map, sample_grid, mode="bilinear", align_corners=False)  # (M, E, 1, G)
+    emb = sampled[:, :, 0].mean(dim=2)
     if feature_mean is not None:
         emb = emb - feature_mean[None]
     return F.normalize(emb, dim=1, eps=1e-9)
