@@ -9,51 +9,50 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from shared.config import ConfigError, load_config
-from shared.service import install_stop_handlers, setup_logging
-from shared.transport import TransportError, open_transport
+from shared.config import ConfigError
+from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
+from shared.transport import Transport
 
 log = logging.getLogger(__name__)
 
 
+class _CountingWithApi:
+    """The counting service plus its history HTTP API, run and closed together."""
+
+    def __init__(self, service: Any, api: Any) -> None:
+        self.service = service
+        self.api = api
+        self.ctx = service.ctx
+
+    def run(self) -> None:
+        self.service.run(self.ctx.stop)
+
+    def close(self) -> None:
+        if self.api is not None:
+            self.api.close()
+        self.service.close()
+
+
 def _cmd_count(args: argparse.Namespace) -> int:
     from services.counting.api import HistoryApi
-    from services.counting.service import CountingService, CountingServiceConfig, load_sites
+    from services.counting.service import CountingService, CountingServiceConfig
 
-    overrides: dict[str, Any] = {}
-    if args.site:
-        overrides["sites"] = [str(p) for p in args.site]
-    if args.connect:
-        overrides["transport"] = {"connect": args.connect}
     try:
-        cfg = load_config(CountingServiceConfig, args.config, overrides=overrides)
-        sites = load_sites(cfg.sites)
+        cfg = load_service_config(CountingServiceConfig, args.config, common_overrides(args, sites_field="sites"))
+        sites = load_sites(cfg.sites, field="sites")
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    if not sites:
-        print("no site to count: give --site FILE (or 'sites' in the config)", file=sys.stderr)
-        return 2
-    setup_logging(cfg.log, "counting")
-    try:
-        with open_transport(cfg.transport) as transport:
-            service = CountingService(cfg, sites, transport)
-            install_stop_handlers(service.ctx.stop)
-            api = None
-            if cfg.api.enabled:
-                api = HistoryApi(service.history, service.counts, cfg.api.host, cfg.api.port, cfg.api.token)
-                print(f"count API on {api.url}/api/v1/counts", flush=True)
-            log.info("counting sites %s", ", ".join(service.counters))
-            try:
-                service.run(service.ctx.stop)
-            finally:
-                if api is not None:
-                    api.close()
-                service.close()
-    except TransportError as exc:
-        print(exc, file=sys.stderr)
-        return 1
-    return 0
+        return config_error(exc)
+
+    def build(transport: Transport) -> _CountingWithApi:
+        service = CountingService(cfg, sites, transport)
+        api = None
+        if cfg.api.enabled:
+            api = HistoryApi(service.history, service.counts, cfg.api.host, cfg.api.port, cfg.api.token)
+            print(f"count API on {api.url}/api/v1/counts", flush=True)
+        log.info("counting sites %s", ", ".join(service.counters))
+        return _CountingWithApi(service, api)
+
+    return serve("counting", cfg.log, cfg.transport, build, command="count")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

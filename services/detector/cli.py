@@ -5,11 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from typing import Any
 
-from shared.config import ConfigError, load_config, load_site
-from shared.service import install_stop_handlers, setup_logging
-from shared.transport import TransportError, open_transport
+from shared.config import ConfigError
+from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
 
 log = logging.getLogger(__name__)
 
@@ -17,56 +15,25 @@ log = logging.getLogger(__name__)
 def _cmd_detect(args: argparse.Namespace) -> int:
     from services.detector.service import DetectorService, DetectorServiceConfig
 
-    overrides: dict[str, Any] = {}
-    if args.site:
-        overrides["site"] = args.site
-    if args.connect:
-        overrides["transport"] = {"connect": args.connect}
-    if args.instance:
-        overrides["instance"] = args.instance
+    overrides = common_overrides(args)
     if args.backend:
         overrides["backend"] = args.backend
     try:
-        cfg = load_config(DetectorServiceConfig, args.config, overrides=overrides)
-        if cfg.site is None:
-            print("no site: give --site FILE (or 'site' in the config)", file=sys.stderr)
-            return 2
-        site = load_site(cfg.site)
+        cfg = load_service_config(DetectorServiceConfig, args.config, overrides)
+        (site,) = load_sites(cfg.site)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    setup_logging(cfg.log, "detector")
-    try:
-        with open_transport(cfg.transport) as transport:
-            try:
-                service = DetectorService(cfg, site, transport)
-            except ValueError as exc:
-                print(f"error: {exc}", file=sys.stderr)
-                return 2
-            install_stop_handlers(service.ctx.stop)
-            try:
-                service.run()
-            finally:
-                service.close()
-    except TransportError as exc:
-        print(exc, file=sys.stderr)
-        return 1
-    return 0
+        return config_error(exc)
+    return serve("detector", cfg.log, cfg.transport, lambda transport: DetectorService(cfg, site, transport))
 
 
 def _cmd_relearn(args: argparse.Namespace) -> int:
     from services.detector.service import DetectorServiceConfig, request_relearn
 
-    overrides: dict[str, Any] = {"site": args.site} if args.site else {}
     try:
-        cfg = load_config(DetectorServiceConfig, args.config, overrides=overrides)
-        if cfg.site is None:
-            print("no site: give --site FILE (or 'site' in the config)", file=sys.stderr)
-            return 2
-        site = load_site(cfg.site)
+        cfg = load_service_config(DetectorServiceConfig, args.config, common_overrides(args))
+        (site,) = load_sites(cfg.site)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
+        return config_error(exc)
     if cfg.background_dir is None:
         print("the config keeps no background files (background_dir is unset)", file=sys.stderr)
         return 2

@@ -92,44 +92,24 @@ def _decode_main(args: argparse.Namespace) -> int:
 
 def _ingest_main(args: argparse.Namespace) -> int:
     from services.ingestor.service import IngestService, IngestServiceConfig
-    from shared.config import ConfigError, load_config, load_site
-    from shared.service import install_stop_handlers, setup_logging
-    from shared.transport import TransportError, open_transport
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
+    from shared.transport import Transport
 
-    overrides: dict[str, Any] = {}
-    if args.site:
-        overrides["site"] = str(args.site)
+    overrides = common_overrides(args)
     if args.sensor:
         overrides["sensors"] = list(args.sensor)
-    if args.connect:
-        overrides["transport"] = {"connect": args.connect}
     if args.exit_at_end:
         overrides["exit_at_end"] = True
     try:
-        cfg = load_config(IngestServiceConfig, args.config, overrides=overrides)
-        if cfg.site is None:
-            print("no site to ingest: give --site FILE (or 'site' in the config)", file=sys.stderr)
-            return 2
-        site = load_site(cfg.site)
+        cfg = load_service_config(IngestServiceConfig, args.config, overrides)
+        (site,) = load_sites(cfg.site)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    setup_logging(cfg.log, "ingestor")
-    log = logging.getLogger("services.ingestor")
-    try:
-        with open_transport(cfg.transport) as transport:
-            try:
-                service = IngestService(cfg, site, transport)
-            except (ValueError, KeyError, OSError) as exc:
-                print(f"spbtrack ingest: {exc}", file=sys.stderr)
-                return 2
-            install_stop_handlers(service.ctx.stop)
-            log.info("ingesting %s: %s", site.site, ", ".join(service.states))
-            try:
-                service.run()
-            finally:
-                service.close()
-    except TransportError as exc:
-        print(exc, file=sys.stderr)
-        return 1
-    return 0
+        return config_error(exc)
+
+    def build(transport: Transport) -> IngestService:
+        service = IngestService(cfg, site, transport)
+        logging.getLogger("services.ingestor").info("ingesting %s: %s", site.site, ", ".join(service.states))
+        return service
+
+    return serve("ingestor", cfg.log, cfg.transport, build, command="ingest")

@@ -7,11 +7,10 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-from shared.config import ConfigError, load_config, load_site
-from shared.service import install_stop_handlers, setup_logging
-from shared.transport import TransportError, open_transport
+from shared.config import ConfigError
+from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
+from shared.transport import Transport
 
 log = logging.getLogger(__name__)
 
@@ -19,43 +18,28 @@ log = logging.getLogger(__name__)
 def _cmd_track(args: argparse.Namespace) -> int:
     from services.tracker.service import TrackerService, TrackerServiceConfig
 
-    overrides: dict[str, Any] = {}
-    if args.site:
-        overrides["site"] = str(args.site)
-    if args.connect:
-        overrides["transport"] = {"connect": args.connect}
+    overrides = common_overrides(args)
     if args.checkpoint:
         overrides["checkpoint_path"] = str(args.checkpoint)
     try:
-        cfg = load_config(TrackerServiceConfig, args.config, overrides=overrides)
-        if cfg.site is None:
-            print("no site: give --site FILE (or 'site' in the config)", file=sys.stderr)
-            return 2
-        site = load_site(cfg.site)
+        cfg = load_service_config(TrackerServiceConfig, args.config, overrides)
+        (site,) = load_sites(cfg.site)
     except ConfigError as exc:
-        print(exc, file=sys.stderr)
-        return 2
-    setup_logging(cfg.log, "tracker")
-    try:
-        with open_transport(cfg.transport) as transport:
-            service = TrackerService(cfg, site, transport)
-            install_stop_handlers(service.ctx.stop)
-            log.info(
-                "tracking site %s (%d sensors) at %.1f Hz%s",
-                site.site,
-                len(site.sensors),
-                cfg.rate_hz,
-                ", state restored" if service.restored else "",
-            )
-            print(f"tracker for site {site.site} running", flush=True)
-            try:
-                service.run()
-            finally:
-                service.close()
-    except TransportError as exc:
-        print(exc, file=sys.stderr)
-        return 1
-    return 0
+        return config_error(exc)
+
+    def build(transport: Transport) -> TrackerService:
+        service = TrackerService(cfg, site, transport)
+        log.info(
+            "tracking site %s (%d sensors) at %.1f Hz%s",
+            site.site,
+            len(site.sensors),
+            cfg.rate_hz,
+            ", state restored" if service.restored else "",
+        )
+        print(f"tracker for site {site.site} running", flush=True)
+        return service
+
+    return serve("tracker", cfg.log, cfg.transport, build)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
