@@ -456,11 +456,15 @@ class HesaiDecoder:
             first = lay.body_offset + 2
             d_view = np.ndarray((n, G, R, C), "<u2", buffer=arr, offset=first, strides=unit_strides)
             r_view = np.ndarray((n, G, R, C), np.uint8, buffer=arr, offset=first + 2, strides=unit_strides)
-            if channel_order:
-                d_view, r_view = d_view.transpose(0, 1, 3, 2), r_view.transpose(0, 1, 3, 2)
             target = slice(None) if len(groups) == 1 else rows
-            dist[target] = d_view
-            refl[target] = r_view
+            if channel_order:
+                # one copy per return: the copy loops run along the 128 channels, not along the R returns
+                for r in range(R):
+                    dist[target, :, :, r] = d_view[:, :, r, :]
+                    refl[target, :, :, r] = r_view[:, :, r, :]
+            else:
+                dist[target] = d_view
+                refl[target] = r_view
             dis_unit[rows] = arr[:, 9]
             mode[rows] = arr[:, lay.return_mode]
             rpm[rows] = _u16(arr, lay.motor_speed)
