@@ -84,6 +84,15 @@ for _mode, _kinds in RETURN_MODES.items():
     _RETURN_TABLE[_mode, : len(_kinds)] = _kinds
 
 
+_AZ_STEPS = 36000  # block azimuths per turn (0.01 deg)
+_UNIT_CACHE_BYTES = 16 << 20  # bound of the cached unit-direction rows per decoder
+_UNIT_CACHE_RPMS = 16  # motor speeds cached at once
+
+# dual return, per point index (code << 1) | r with code bit 0 = first echo kept, bit 1 = first dropped as a duplicate
+_PAIR_RETURN_INDEX = np.array([0, 0, 0, 1, 0, 0, 0, 1], np.uint8)  # echo 1 of a pair: r = 1 and the first kept
+_PAIR_IDENTICAL = np.array([0, 0, 0, 0, 0, 1, 0, 0], bool)  # r = 1, first dropped as a duplicate (not kept)
+
+
 class DecoderConfig(BaseModel):
     """Options of the Hesai decoder (one sensor)."""
 
@@ -309,6 +318,12 @@ class HesaiDecoder:
         self._raw_range_cache: dict[int, tuple[int, int]] = {}
         self._layouts: dict[int, Layout | None] = {}
         self._template_cache: dict[tuple[int, int], npt.NDArray[np.int64]] = {}
+        # unit directions of whole firing groups, one (C, 4) row per (motor speed, firing sequence, block
+        # azimuth) seen: the sensor fires at the same azimuths every turn, so a turn's rows are reused
+        self._unit_lut: dict[int, npt.NDArray[np.int32]] = {}  # rpm -> row by loop * 36000 + azimuth
+        self._unit_table = np.empty((0, spec.n_channels, 4), np.float32)
+        self._unit_count = 0
+        self._unit_max_rows = max(2048, _UNIT_CACHE_BYTES // (spec.n_channels * 16))
 
     # ------------------------------------------------------------------ validation / extraction
     def _layout(self, flags: int) -> Layout | None:
@@ -635,6 +650,117 @@ class HesaiDecoder:
         self._template_cache[key] = times
         return times
 
+    def _unit_rows(
+        self,
+        unique_rpm: npt.NDArray[np.int64],
+        rpms: npt.NDArray[np.int64],
+        loop: npt.NDArray[np.int64],
+        az_cdeg: npt.NDArray[np.int64],
+        s_t: npt.NDArray[np.float32],
+        c_t: npt.NDArray[np.float32],
+        term_index: npt.NDArray[np.int64],
+    ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+        """Unit directions of the firing groups (P, G): a (K, C, 4) float32 table and each group's row in it.
+
+        Rows come from the cache keyed by (motor speed, firing sequence, block azimuth); missing ones are
+        computed (the angle-sum identity in float64 for the block azimuth, float32 products with the per-channel
+        tables ``s_t``/``c_t`` that hold cos(el) sin/cos(term)) and stored. The cache is bounded: when full it
+        starts again, and a batch with more distinct firings than it holds is computed without it.
+        """
+        P, G = az_cdeg.shape
+        key = (loop * _AZ_STEPS + az_cdeg).reshape(-1)  # within one motor speed
+        single = unique_rpm.shape[0] <= 1
+        rpm_key = [int(unique_rpm[0]) if P else 600] if single else [int(v) for v in unique_rpm]
+        rpm_of_group = None if single else np.repeat(np.searchsorted(unique_rpm, rpms), G)
+        if len(self._unit_lut) + len(rpm_key) > _UNIT_CACHE_RPMS and any(v not in self._unit_lut for v in rpm_key):
+            self._reset_unit_cache()
+        luts = []
+        for v in rpm_key:
+            lut = self._unit_lut.get(v)
+            if lut is None:
+                lut = self._unit_lut[v] = np.full(self.spec.n_loops * _AZ_STEPS, -1, np.int32)
+            luts.append(lut)
+        if rpm_of_group is None:
+            rows = luts[0].take(key).astype(np.int64)
+        else:
+            rows = np.empty(P * G, np.int64)
+            for i, lut in enumerate(luts):
+                sel = rpm_of_group == i
+                rows[sel] = lut.take(key[sel])
+        missing = np.flatnonzero(rows < 0)
+        if missing.size == 0:
+            return self._unit_table, rows
+        full_key = key[missing] if rpm_of_group is None else rpm_of_group[missing] * (1 << 20) + key[missing]
+        uniq, first, inverse = np.unique(full_key, return_index=True, return_inverse=True)
+        src = missing[first]  # a firing group of each missing row
+        M = uniq.shape[0]
+        if self._unit_count + M > self._unit_max_rows:
+            if self._unit_count:  # full: start again with this batch's rows
+                self._reset_unit_cache()
+                return self._unit_rows(unique_rpm, rpms, loop, az_cdeg, s_t, c_t, term_index)
+            # more distinct firings in one batch than the cache holds: no caching
+            uniq_all, first_all, inverse_all = np.unique(key if rpm_of_group is None else
+                rpm_of_group * (1 << 20) + key, return_index=True, return_inverse=True)  # fmt: skip
+            table = np.empty((uniq_all.shape[0], self.spec.n_channels, 4), np.float32)
+            self._fill_unit_rows(table, first_all, az_cdeg, s_t, c_t, term_index)
+            return table, inverse_all.reshape(-1).astype(np.int64)
+        need = self._unit_count + M
+        if need > self._unit_table.shape[0]:
+            cap = min(self._unit_max_rows, max(need, 2 * self._unit_table.shape[0], 1024))
+            grown = np.empty((cap, self.spec.n_channels, 4), np.float32)
+            grown[: self._unit_count] = self._unit_table[: self._unit_count]
+            self._unit_table = grown
+        new_rows = np.arange(self._unit_count, need, dtype=np.int64)
+        self._fill_unit_rows(self._unit_table[self._unit_count : need], src, az_cdeg, s_t, c_t, term_index)
+        self._unit_count = need
+        if rpm_of_group is None:
+            luts[0][key[src]] = new_rows
+        else:
+            for i, lut in enumerate(luts):
+                sel = rpm_of_group[src] == i
+                lut[key[src][sel]] = new_rows[sel]
+        rows[missing] = new_rows[inverse.reshape(-1)]
+        return self._unit_table, rows
+
+    def _reset_unit_cache(self) -> None:
+        self._unit_lut.clear()
+        self._unit_count = 0
+
+    def _fill_unit_rows(
+        self,
+        out: npt.NDArray[np.float32],
+        groups: npt.NDArray[np.int64],
+        az_cdeg: npt.NDArray[np.int64],
+        s_t: npt.NDArray[np.float32],
+        c_t: npt.NDArray[np.float32],
+        term_index: npt.NDArray[np.int64],
+    ) -> None:
+        """Write the (ux, uy, uz, 0) rows of the given firing groups (flat p * G + g) into ``out`` (M, C, 4)."""
+        a_rad = np.deg2rad(az_cdeg.reshape(-1)[groups] / 100.0)
+        sa = np.sin(a_rad).astype(np.float32)[:, None]
+        ca = np.cos(a_rad).astype(np.float32)[:, None]
+        ti = term_index.reshape(-1)[groups]
+        sin_t, cos_t = s_t[ti], c_t[ti]
+        # cos(el) sin(phi) = sa cos_t + ca sin_t, cos(el) cos(phi) = ca cos_t - sa sin_t (tables hold cos(el))
+        if self.config.axes == "hesai":
+            np.multiply(sa, cos_t, out=out[..., 0])
+            out[..., 0] += ca * sin_t
+            np.multiply(ca, cos_t, out=out[..., 1])
+            out[..., 1] -= sa * sin_t
+        else:  # x forward = Hesai y, y left = -(Hesai x)
+            np.multiply(ca, cos_t, out=out[..., 0])
+            out[..., 0] -= sa * sin_t
+            np.multiply(-sa, cos_t, out=out[..., 1])
+            out[..., 1] -= ca * sin_t
+        out[..., 2] = self._sin_el
+        out[..., 3] = 0.0
+
+    def _pair_labels(self, labels: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+        """``return_id`` by dual-return pair index (code << 1) | r for one return mode's (block 0, block 1) labels."""
+        out = np.asarray([labels[0], labels[1]] * 4, np.uint8)
+        out[_PAIR_IDENTICAL] = ReturnKind.IDENTICAL
+        return out
+
     def _compute(
         self,
         packets: PacketInfo,
@@ -666,7 +792,6 @@ class HesaiDecoder:
             tables = [self._trig(int(v)) for v in unique_rpm]
             s_t, c_t, terms = (np.concatenate([t[k] for t in tables]) for k in range(3))
             term_index = np.searchsorted(unique_rpm, rpms)[:, None] * spec.n_loops + loop
-        sin_t, cos_t = s_t[term_index], c_t[term_index]
 
         # validity: the raw distances in range form one interval per distance unit
         units = _distinct(dis_unit) if P else np.array([4], np.int64)
@@ -679,33 +804,37 @@ class HesaiDecoder:
                 rows = dis_unit == u
                 valid[rows] = self._in_range(dist[rows], int(u))
         r_axis = 3 if channel_order else 2
+        first_ret = (slice(None),) * r_axis + (0,)
+        second_ret = (slice(None),) * r_axis + (1,)
         drop0: npt.NDArray[np.bool_] | None = None
         if R == 2 and cfg.dual_return_filter:
-            first_ret = (slice(None),) * r_axis + (0,)
-            second_ret = (slice(None),) * r_axis + (1,)
             d0, d1 = dist[first_ret], dist[second_ret]
             drop0 = self._near(d0, d1, dis_unit, units)  # identical distances are always near...
             if self._dual_threshold <= 0:  # ...unless the threshold is 0: then drop exact copies only
                 drop0 |= (d0 == d1) & (refl[first_ret] == refl[second_ret])
-            if channel_order:
-                valid[:, :, :, 0] &= ~drop0
-            else:
-                valid[:, :, 0, :] &= ~drop0
+            valid[first_ret] &= ~drop0
         if cfg.emit_zero_slots:
             valid |= dist == 0
-        # flat slot index of every point; all sizes are powers of two, so indices split by shifts
+        # flat slot index of every point; all sizes are powers of two, so indices split by shifts. Points come
+        # sorted by slot, so each firing group's points are one run: per-group values spread by np.repeat.
         S = G * C * R
         flat = np.flatnonzero(valid)
-        lg_r, lg_c, lg_s = R.bit_length() - 1, C.bit_length() - 1, S.bit_length() - 1
-        packet_idx = (flat >> lg_s).astype(np.int32)
+        lg_r, lg_c = R.bit_length() - 1, C.bit_length() - 1
+        bounds = np.searchsorted(flat, np.arange(0, P * S + 1, C * R))  # (P * G + 1,) run starts
+        group_counts = np.diff(bounds)
+        packet_counts = group_counts if G == 1 else np.diff(bounds[::G])
+        packet_idx = np.repeat(np.arange(P, dtype=np.int32), packet_counts)
         if channel_order:
-            fire = flat >> lg_r  # index into (P, G, C)
+            ring64 = (flat >> lg_r) & (C - 1)
             r = flat & (R - 1)
         else:
-            fire = ((flat >> (lg_r + lg_c)) << lg_c) | (flat & (C - 1))
+            ring64 = flat & (C - 1)
             r = (flat >> lg_c) & (R - 1)
-        ring = (fire & (C - 1)).astype(np.uint16)
-        group = ((fire >> lg_c) & (G - 1)).astype(np.int16) if G > 1 else np.zeros(flat.shape[0], np.int16)
+        ring = ring64.astype(np.uint16)
+        if G > 1:
+            group = np.repeat(np.tile(np.arange(G, dtype=np.int16), P), group_counts)
+        else:
+            group = np.zeros(flat.shape[0], np.int16)
         raw_d = dist.reshape(-1).take(flat)
         if one_unit:
             d = self._range_lut(int(units[0])).take(raw_d)
@@ -713,46 +842,45 @@ class HesaiDecoder:
             unit_m = dis_unit[packet_idx].astype(np.float64) / 1000.0
             d = (raw_d * unit_m).astype(np.float32)
         intensity = refl.reshape(-1).take(flat)
-        # unit direction of every firing (P, G, C) from sin/cos(block azimuth + channel term) by the angle-sum
-        # identity (float64), stored as float32 rows (ux, uy, uz, 0) and scaled by each point's distance
-        a_rad = np.deg2rad(group_az_deg)
-        sa = np.sin(a_rad).astype(np.float32)[:, :, None]
-        ca = np.cos(a_rad).astype(np.float32)[:, :, None]
-        unit = np.empty((P, G, C, 4), np.float32)
-        # cos(el) sin(phi) = sa cos_t + ca sin_t, cos(el) cos(phi) = ca cos_t - sa sin_t (tables hold cos(el))
-        if cfg.axes == "hesai":
-            np.multiply(sa, cos_t, out=unit[..., 0])
-            unit[..., 0] += ca * sin_t
-            np.multiply(ca, cos_t, out=unit[..., 1])
-            unit[..., 1] -= sa * sin_t
-        else:  # x forward = Hesai y, y left = -(Hesai x)
-            np.multiply(ca, cos_t, out=unit[..., 0])
-            unit[..., 0] -= sa * sin_t
-            np.multiply(-sa, cos_t, out=unit[..., 1])
-            unit[..., 1] -= ca * sin_t
-        unit[..., 2] = self._sin_el
-        unit[..., 3] = 0.0
-        xyz = unit.reshape(-1, 4).take(fire, axis=0)
-        xyz *= d[:, None]
+        # unit direction (ux, uy, uz, 0) of every channel of every firing group, from a table cached per
+        # (motor speed, firing sequence, block azimuth), scaled by each point's distance
+        table, group_row = self._unit_rows(unique_rpm, rpms, loop, az[:, ::R], s_t, c_t, term_index)
+        row_of_point = np.repeat(group_row << lg_c, group_counts)
+        row_of_point += ring64
+        xyz = table.reshape(-1, 4).take(row_of_point, axis=0)
+        for k in range(3):  # a column at a time: the multiply loops run along the points, not along 4 columns
+            np.multiply(xyz[:, k], d, out=xyz[:, k])
         xyz[:, 3] = intensity
         # return labels
         labels = _RETURN_TABLE[packets.return_mode][:, :R].copy()  # (P, R)
         if spec.reverse_first_last:
             flip = packets.return_mode == 0x3B
             labels[flip] = labels[flip][:, ::-1]
-        if P and (labels == labels[0]).all():  # one return mode in the batch: labels depend on r only
-            return_id = labels[0].take(r)
-        else:
-            return_id = labels.reshape(-1).take((packet_idx.astype(np.int64) << lg_r) | r)
-        return_index = r.astype(np.uint8)
+        uniform_labels = P > 0 and bool((labels == labels[0]).all())  # one return mode: labels depend on r only
         if R == 2:
-            # a second echo is the only one when its first was not kept (a duplicate, empty, out of range)
-            second = np.flatnonzero(return_index)
-            alone = second[~valid.reshape(-1).take(flat.take(second) - (1 if channel_order else C))]
-            return_index[alone] = 0
+            # per firing: bit 0 = its first echo is kept (the second is then echo 1 of a pair), bit 1 = its first
+            # echo was dropped as a duplicate of the second (IDENTICAL when the first is not kept); a second echo
+            # whose first is not kept (a duplicate, empty, out of range) is the only one
+            code = valid[first_ret].astype(np.uint8)
             if drop0 is not None:
-                return_id[alone[drop0.reshape(-1).take(fire.take(alone))]] = ReturnKind.IDENTICAL
-        # per-point time: packet time + block and channel offsets (per firing-sequence combination)
+                code |= drop0.view(np.uint8) << 1
+            fire = flat >> lg_r if channel_order else ((flat >> (lg_r + lg_c)) << lg_c) | ring64
+            pair = code.reshape(-1).take(fire).astype(np.intp)
+            pair <<= 1
+            pair |= r  # (code << 1) | r per point
+            return_index = _PAIR_RETURN_INDEX.take(pair)
+            if uniform_labels:
+                return_id = self._pair_labels(labels[0]).take(pair)
+            else:
+                return_id = labels.reshape(-1).take((packet_idx.astype(np.int64) << lg_r) | r)
+                return_id[_PAIR_IDENTICAL.take(pair)] = ReturnKind.IDENTICAL
+        else:
+            return_index = np.zeros(flat.shape[0], np.uint8)
+            if uniform_labels:
+                return_id = np.full(flat.shape[0], labels[0, 0], np.uint8)
+            else:
+                return_id = labels.reshape(-1).take(packet_idx)
+        # per-point time: packet time + the slot's block and channel offset (per firing-sequence combination)
         time_t = self._time_template(G, R)
         slot = flat & (S - 1)
         if time_t.shape[0] == 1:
@@ -761,8 +889,10 @@ class HesaiDecoder:
             combo = loop[:, 0].copy()
             for k in range(1, G):
                 combo += loop[:, k] * spec.n_loops**k
-            offsets = time_t.reshape(-1).take((combo.take(packet_idx) << lg_s) | slot)
-        time_ns = packets.stamp_ns.take(packet_idx) + offsets
+            slot |= np.repeat(combo * S, packet_counts)
+            offsets = time_t.reshape(-1).take(slot)
+        time_ns = np.repeat(packets.stamp_ns, packet_counts)
+        time_ns += offsets
         return DecodedBatch(
             packets=packets,
             group_azimuth_deg=group_az_deg,
