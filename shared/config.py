@@ -304,7 +304,7 @@ def load_config(cls: type[S], path: Path | str | None = None, overrides: dict[st
     """
     data: dict[str, Any] = read_yaml(Path(path)) if path is not None else {}
     if overrides:
-        data = _deep_merge(data, overrides)
+        data = deep_merge(data, overrides)
     source = str(path) if path is not None else "defaults"
     try:
         return cls(**data)
@@ -312,11 +312,12 @@ def load_config(cls: type[S], path: Path | str | None = None, overrides: dict[st
         raise ConfigError(_format_error(exc, source)) from exc
 
 
-def _deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``extra`` merged in: nested dicts merge key by key, anything else is replaced."""
     out = dict(base)
     for key, value in extra.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _deep_merge(out[key], value)
+            out[key] = deep_merge(out[key], value)
         else:
             out[key] = value
     return out

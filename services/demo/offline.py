@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from services.counting.core import CountingOptions, SiteCounter
 from services.demo.scene_eval import RunRecord, evaluate_run
-from services.detector.presets import with_preset
+from services.detector.presets import backend_options
 from services.detector.registry import create_detector
 from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import IngestFrame, Ingestor
@@ -139,10 +139,7 @@ def ingest_frames(sensor: SensorConfig, options: IngestOptions | None = None) ->
 def detector_options(sensor: SensorConfig, backend: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
     """The backend options the detector service would use for this sensor (preset, static sensor; no background
     file: the model is learned from the recording's start as in a fresh run)."""
-    opts = with_preset(sensor.model, dict(options or {}))
-    if backend == "geometric":
-        opts.setdefault("static_sensor", sensor.model != "kitti")
-    return opts
+    return backend_options(backend, sensor.model, options)
 
 
 def _cache_key(sensor: SensorConfig, backend: str, opts: dict[str, Any], version: str) -> str:

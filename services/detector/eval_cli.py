@@ -34,7 +34,7 @@ from services.detector.evaluate import (
 )
 from services.detector.evaluate import in_camera_fov as _in_fov
 from services.detector.kitti_data import KittiSequence, read_bin, read_kitti_detections
-from services.detector.presets import with_preset
+from services.detector.presets import backend_options
 from services.detector.registry import default_registry
 from shared.geometry import Pose
 
@@ -181,7 +181,7 @@ def run_eval(args: argparse.Namespace) -> int:
         detect = file_callable(seq, Path(args.detections))
         close: Callable[[], None] = lambda: None  # noqa: E731
     else:
-        options = with_preset("kitti", json.loads(args.options) if args.options else None)
+        options = backend_options(args.backend, "kitti", json.loads(args.options) if args.options else None)
         try:
             detector = default_registry().create(args.backend, **options)
         except ValueError as exc:

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from shared.config import deep_merge
+
 SENSOR_PRESETS: dict[str, dict[str, Any]] = {
     "kitti": {
         "score": {"horizontal_resolution_deg": 0.17, "vertical_resolution_deg": 0.4, "fov_min_elevation_deg": -24.8},
@@ -31,22 +33,26 @@ SENSOR_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def with_preset(model: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Detector options for a sensor model: the preset, overridden by ``options`` (nested dicts merge).
+    """Geometric detector options for a sensor model: the preset, overridden by ``options`` (nested dicts merge).
 
     Raises:
         ValueError: for an unknown model, listing the valid ones.
     """
     if model not in SENSOR_PRESETS:
         raise ValueError(f"unknown sensor model {model!r}; valid: {', '.join(sorted(SENSOR_PRESETS))}")
-    return _merge(SENSOR_PRESETS[model], options or {})
+    return deep_merge(SENSOR_PRESETS[model], options or {})
+
+
+def backend_options(backend: str, model: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The options a detector backend gets for a sensor model.
+
+    The geometric backend gets the sensor preset overridden by ``options``, and ``static_sensor`` (background
+    model on) unless the sensor is a moving KITTI vehicle; every other backend (e.g. ``pillars``) takes
+    ``options`` as given, since the presets are geometric settings.
+    """
+    if backend != "geometric":
+        return dict(options or {})
+    opts = with_preset(model, options)
+    opts.setdefault("static_sensor", model != "kitti")
+    return opts

@@ -20,7 +20,7 @@ from pydantic import Field
 
 from services.detector.base import Detector
 from services.detector.ownership import owned_by
-from services.detector.presets import with_preset
+from services.detector.presets import backend_options
 from services.detector.registry import default_registry
 from shared import keys
 from shared.codec import CodecError, decode, encode
@@ -175,10 +175,9 @@ class DetectorService:
     # -- frames ------------------------------------------------------------------------------------------------
     def _options(self, sensor: SensorConfig | None) -> dict[str, Any]:
         model = sensor.model if sensor is not None else "qt128"
-        opts = with_preset(model, dict(self.cfg.detector))
+        opts = backend_options(self.cfg.backend, model, dict(self.cfg.detector))
         if self.cfg.backend == "geometric" and sensor is not None:
-            static = model != "kitti"
-            opts.setdefault("static_sensor", static)
+            static = bool(opts.get("static_sensor"))
             if static and self.cfg.background_dir is not None:
                 bg = dict(opts.get("background", {}))
                 bg.setdefault("path", str(background_path(self.cfg.background_dir, self.site.site, sensor.id)))

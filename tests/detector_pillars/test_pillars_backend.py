@@ -128,3 +128,13 @@ def test_user_weights_and_torchscript_by_option(tmp_path: Path, sim_frame: Frame
     out = det.detect(pts, pose, 0)
     assert out.boxes.shape == (1, 7) and np.allclose(out.boxes[0, :2], sim_frame.sensor_xy, atol=1e-4)
     assert out.scores[0] == 1.0 and out.features is None
+
+
+def test_backend_options_apply_the_geometric_presets_to_the_geometric_backend_only() -> None:
+    from services.detector.presets import backend_options
+
+    geo = backend_options("geometric", "qt128", {"score": {"platt": [1.0, 0.0]}})
+    assert geo["static_sensor"] is True and geo["features"]["intensity_max"] == 255.0
+    assert geo["score"]["platt"] == [1.0, 0.0] and "horizontal_resolution_deg" in geo["score"]
+    assert backend_options("geometric", "kitti")["static_sensor"] is False
+    assert backend_options("pillars", "kitti", {"device": "cpu"}) == {"device": "cpu"}
