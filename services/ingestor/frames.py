@@ -17,7 +17,7 @@ State is bounded: at most ``max_pending_frames`` frames are held open.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -85,8 +85,22 @@ class AssembledFrame:
 
 
 @dataclass
+class _Chunk:
+    """Points of one batch that belong to a scan: ``batch`` arrays ``[lo, hi)``, or only rows ``picked``."""
+
+    batch: DecodedBatch
+    lo: int
+    hi: int
+    picked: npt.NDArray[np.int64] | None = None
+
+    @property
+    def size(self) -> int:
+        return self.hi - self.lo if self.picked is None else int(self.picked.shape[0])
+
+
+@dataclass
 class _Pending:
-    chunks: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+    chunks: list[_Chunk] = field(default_factory=list)
     first_recv_ns: int = -1
     first_stamp_ns: int = -1
     last_recv_ns: int = -1
@@ -229,37 +243,46 @@ class FrameAssembler:
         ring = batch.ring[lo:hi]
         uniform = not rows.size and int(start.min()) == int(start.max())
         # common case: no channel crosses and all are in one scan, so every point goes there
-        sid = start[:1] if uniform else start[ring]  # (unused when uniform: one scan takes everything)
         if uniform:
             s_lo = s_hi = int(start[0])
-        if rows.size:
-            row = (batch.packet[lo:hi].astype(np.int64) - i0) * G + batch.group[lo:hi]
-            per_chan = np.bincount(chans, minlength=C)
-            if per_chan.max() <= 1:  # each channel crosses at most once in this segment
-                cross_row = np.full(C, np.iinfo(np.int64).max, np.int64)
-                cross_row[chans] = rows
-                sid = sid + (row >= cross_row[ring])
-            else:
-                order = np.lexsort((rows, chans))
-                rows_s, chans_s = rows[order], chans[order]
-                first = np.searchsorted(chans_s, np.arange(C))
-                # per point: crossings of its channel at or before its row
-                key = chans_s * (1 << 40) + rows_s
-                sid = sid + (np.searchsorted(key, ring.astype(np.int64) * (1 << 40) + row, side="right") - first[ring])
+            sid: npt.NDArray[np.int64] | None = None
+        else:
+            start_uniform = int(start.min()) == int(start.max())
+            sid = None if start_uniform else start.take(ring)
+            if rows.size:
+                per_chan = np.bincount(chans, minlength=C)
+                if per_chan.max() <= 1:  # each channel crosses at most once in this segment
+                    # a point moves on when its row (packet * G + group, as in the batch) reaches its channel's
+                    cross_row = np.full(C, np.iinfo(np.int64).max, np.int64)
+                    cross_row[chans] = rows + i0 * G
+                    pk_pt = batch.packet[lo:hi]
+                    row = pk_pt if G == 1 else pk_pt.astype(np.int64) * G + batch.group[lo:hi]
+                    moved = row >= cross_row.take(ring)
+                    sid = moved.view(np.uint8).astype(np.int64) + int(start[0]) if sid is None else sid + moved
+                else:
+                    row = (batch.packet[lo:hi].astype(np.int64) - i0) * G + batch.group[lo:hi]
+                    order = np.lexsort((rows, chans))
+                    rows_s, chans_s = rows[order], chans[order]
+                    first = np.searchsorted(chans_s, np.arange(C))
+                    # per point: crossings of its channel at or before its row
+                    key = chans_s * (1 << 40) + rows_s
+                    crossed = np.searchsorted(key, ring.astype(np.int64) * (1 << 40) + row, side="right") - first[ring]
+                    sid = (start.take(ring) if sid is None else sid) + crossed
+            assert sid is not None
+            s_lo, s_hi = (int(sid.min()), int(sid.max())) if sid.size else (0, -1)
         recv = batch.packets.recv_ns
         stamps = batch.packets.stamp_ns
-        if not uniform:
-            s_lo, s_hi = (int(sid.min()), int(sid.max())) if sid.size else (0, -1)
         for s in range(s_lo, s_hi + 1):
-            if s_lo == s_hi:
-                sel: slice | npt.NDArray[np.int64] = slice(lo, hi)
+            if sid is None or s_lo == s_hi:
+                chunk = _Chunk(batch, int(lo), int(hi))
                 pk = batch.packet[lo:hi]
             else:
-                picked = np.flatnonzero(sid == s) + lo
+                picked = np.flatnonzero(sid == s)
                 if picked.size == 0:
                     continue
-                sel = picked
-                pk = batch.packet[picked]
+                picked += lo
+                chunk = _Chunk(batch, int(lo), int(hi), picked)
+                pk = batch.packet.take(picked)
             pend = self._pending.get(s)
             if pend is None:
                 pend = _Pending(starts_at_cut=s > self._seg_first_scan)
@@ -268,15 +291,7 @@ class FrameAssembler:
                 self._pending[s] = pend
             pend.last_recv_ns = int(recv[pk[-1]])
             pend.n_packets += int(np.count_nonzero(pk[1:] != pk[:-1])) + 1
-            pend.chunks.append(
-                (
-                    batch.points[sel],
-                    batch.ring[sel],
-                    batch.return_id[sel],
-                    batch.return_index[sel],
-                    batch.time_ns[sel],
-                )
-            )
+            pend.chunks.append(chunk)
         out: list[AssembledFrame] = []
         done_below = int(self._chan_scan.min())
         for s in range(min(done_before, *self._pending) if self._pending else done_before, done_below):
@@ -292,14 +307,7 @@ class FrameAssembler:
 
     def _emit(self, s: int, complete: bool) -> AssembledFrame:
         pend = self._pending.pop(s)
-        if pend.chunks:
-            pts, ring, ret, ret_i, t = (np.concatenate(parts) for parts in zip(*pend.chunks, strict=True))
-        else:
-            pts = np.zeros((0, 4), np.float32)
-            ring = np.zeros(0, np.uint16)
-            ret = np.zeros(0, np.uint8)
-            ret_i = np.zeros(0, np.uint8)
-            t = np.zeros(0, np.int64)
+        pts, ring, ret, ret_i, t = _gather(pend.chunks)
         stamp = int(t.min()) if t.size else pend.first_stamp_ns
         if not complete:
             self.incomplete_frames += 1
@@ -319,3 +327,30 @@ class FrameAssembler:
         )
         self._frames_out += 1
         return frame
+
+
+def _gather(chunks: list[_Chunk]) -> tuple[npt.NDArray[Any], ...]:
+    """The points, rings, return labels, return indices and times of a scan's chunks, each copied once."""
+    if len(chunks) == 1 and chunks[0].picked is None:  # one batch range: views, no copy
+        c = chunks[0]
+        b, sl = c.batch, slice(c.lo, c.hi)
+        return b.points[sl], b.ring[sl], b.return_id[sl], b.return_index[sl], b.time_ns[sl]
+    n = sum(c.size for c in chunks)
+    out: tuple[npt.NDArray[Any], ...] = (
+        np.empty((n, 4), np.float32),
+        np.empty(n, np.uint16),
+        np.empty(n, np.uint8),
+        np.empty(n, np.uint8),
+        np.empty(n, np.int64),
+    )
+    pos = 0
+    for c in chunks:
+        b, k = c.batch, c.size
+        srcs: tuple[npt.NDArray[Any], ...] = (b.points, b.ring, b.return_id, b.return_index, b.time_ns)
+        for src, dst in zip(srcs, out, strict=True):
+            if c.picked is None:
+                dst[pos : pos + k] = src[c.lo : c.hi]
+            else:  # mode="clip" writes straight into the output (the rows are in range)
+                src.take(c.picked, axis=0, out=dst[pos : pos + k], mode="clip")
+        pos += k
+    return out
