@@ -157,7 +157,7 @@ class Ingestor:
         """Add many datagrams at once; returns the frames they complete."""
         out: list[IngestFrame] = []
         n = self.config.batch_packets
-        recv = list(recv_ns)
+        recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else list(recv_ns)
         for i in range(0, len(payloads), n):
             self._buf.extend(payloads[i : i + n])
             self._buf_recv.extend(recv[i : i + n])
@@ -281,7 +281,9 @@ class Ingestor:
             self.replay_clock.note_stamp(stamp)
         else:
             stamp = sensor_stamp
-        offsets = np.clip(frame.time_ns - sensor_stamp, 0, _U32 - 1).astype(np.uint32)
+        offsets = np.subtract(frame.time_ns, sensor_stamp)
+        np.clip(offsets, 0, _U32 - 1, out=offsets)
+        offsets = offsets.astype(np.uint32)
         c.frames += 1
         c.incomplete_frames += 0 if frame.complete else 1
         c.points_last_frame = frame.n_points

@@ -88,10 +88,6 @@ _AZ_STEPS = 36000  # block azimuths per turn (0.01 deg)
 _UNIT_CACHE_BYTES = 16 << 20  # bound of the cached unit-direction rows per decoder
 _UNIT_CACHE_RPMS = 16  # motor speeds cached at once
 
-# dual return, per point index (code << 1) | r with code bit 0 = first echo kept, bit 1 = first dropped as a duplicate
-_PAIR_RETURN_INDEX = np.array([0, 0, 0, 1, 0, 0, 0, 1], np.uint8)  # echo 1 of a pair: r = 1 and the first kept
-_PAIR_IDENTICAL = np.array([0, 0, 0, 0, 0, 1, 0, 0], bool)  # r = 1, first dropped as a duplicate (not kept)
-
 
 class DecoderConfig(BaseModel):
     """Options of the Hesai decoder (one sensor)."""
@@ -395,16 +391,18 @@ class HesaiDecoder:
         recv = np.zeros(n_in, np.int64) if recv_ns is None else np.asarray(recv_ns, np.int64)
         if recv.shape != (n_in,):
             raise ValueError(f"recv_ns has shape {recv.shape}, expected ({n_in},)")
-        lengths = np.fromiter((len(p) for p in payloads), np.int64, n_in)
+        lengths = np.fromiter(map(len, payloads), np.int64, n_in)
         codes = np.zeros(n_in, np.int64)
         groups: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.uint8], Layout]] = []
-        for length in _distinct(lengths):
-            idx = np.flatnonzero(lengths == length)
+        distinct_lengths = _distinct(lengths)
+        for length in distinct_lengths:
+            one_length = distinct_lengths.shape[0] == 1  # the usual case: every datagram of the batch
+            idx = np.arange(n_in) if one_length else np.flatnonzero(lengths == length)
             length_i = int(length)
             if length_i == 0:
                 codes[idx] = _CODE["too_short"]
                 continue
-            joined = b"".join([payloads[int(i)] for i in idx])
+            joined = b"".join(payloads if one_length else [payloads[i] for i in idx.tolist()])
             arr = np.frombuffer(joined, np.uint8).reshape(idx.shape[0], length_i)
             sub_codes = self._classify(arr, length_i)
             codes[idx] = sub_codes
@@ -755,12 +753,6 @@ class HesaiDecoder:
         out[..., 2] = self._sin_el
         out[..., 3] = 0.0
 
-    def _pair_labels(self, labels: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
-        """``return_id`` by dual-return pair index (code << 1) | r for one return mode's (block 0, block 1) labels."""
-        out = np.asarray([labels[0], labels[1]] * 4, np.uint8)
-        out[_PAIR_IDENTICAL] = ReturnKind.IDENTICAL
-        return out
-
     def _compute(
         self,
         packets: PacketInfo,
@@ -824,12 +816,7 @@ class HesaiDecoder:
         group_counts = np.diff(bounds)
         packet_counts = group_counts if G == 1 else np.diff(bounds[::G])
         packet_idx = np.repeat(np.arange(P, dtype=np.int32), packet_counts)
-        if channel_order:
-            ring64 = (flat >> lg_r) & (C - 1)
-            r = flat & (R - 1)
-        else:
-            ring64 = flat & (C - 1)
-            r = (flat >> lg_c) & (R - 1)
+        ring64 = (flat >> lg_r) & (C - 1) if channel_order else flat & (C - 1)
         ring = ring64.astype(np.uint16)
         if G > 1:
             group = np.repeat(np.tile(np.arange(G, dtype=np.int16), P), group_counts)
@@ -858,22 +845,23 @@ class HesaiDecoder:
             labels[flip] = labels[flip][:, ::-1]
         uniform_labels = P > 0 and bool((labels == labels[0]).all())  # one return mode: labels depend on r only
         if R == 2:
-            # per firing: bit 0 = its first echo is kept (the second is then echo 1 of a pair), bit 1 = its first
-            # echo was dropped as a duplicate of the second (IDENTICAL when the first is not kept); a second echo
-            # whose first is not kept (a duplicate, empty, out of range) is the only one
-            code = valid[first_ret].astype(np.uint8)
-            if drop0 is not None:
-                code |= drop0.view(np.uint8) << 1
-            fire = flat >> lg_r if channel_order else ((flat >> (lg_r + lg_c)) << lg_c) | ring64
-            pair = code.reshape(-1).take(fire).astype(np.intp)
-            pair <<= 1
-            pair |= r  # (code << 1) | r per point
-            return_index = _PAIR_RETURN_INDEX.take(pair)
+            # per slot, then gathered: a second echo is echo 1 of a pair when its first is kept, else the only
+            # one (its first was a duplicate, empty or out of range); IDENTICAL when its first was a duplicate
+            kept0 = valid[first_ret]
+            ri_slot = np.empty(dist.shape, np.uint8)
+            ri_slot[first_ret] = 0
+            ri_slot[second_ret] = kept0
+            return_index = ri_slot.reshape(-1).take(flat)
+            rid_slot = np.empty(dist.shape, np.uint8)
             if uniform_labels:
-                return_id = self._pair_labels(labels[0]).take(pair)
+                rid_slot[first_ret] = labels[0, 0]
+                rid_slot[second_ret] = labels[0, 1]
             else:
-                return_id = labels.reshape(-1).take((packet_idx.astype(np.int64) << lg_r) | r)
-                return_id[_PAIR_IDENTICAL.take(pair)] = ReturnKind.IDENTICAL
+                rid_slot[first_ret] = labels[:, 0, None, None]
+                rid_slot[second_ret] = labels[:, 1, None, None]
+            if drop0 is not None:
+                np.copyto(rid_slot[second_ret], np.uint8(ReturnKind.IDENTICAL), where=drop0 & ~kept0)
+            return_id = rid_slot.reshape(-1).take(flat)
         else:
             return_index = np.zeros(flat.shape[0], np.uint8)
             if uniform_labels:
