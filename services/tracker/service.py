@@ -15,15 +15,16 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
-from pydantic import Field, ValidationError
+from pydantic import Field, ValidationError, model_validator
 
 from services.tracker.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.tracker.core import StaleFrameError, Tracker, TrackerConfig, TrackOutput
 from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from services.tracker.presets import TRACKER_PRESETS, preset_options
 from shared import keys
 from shared.codec import CodecError, decode, encode
 from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
@@ -45,7 +46,15 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
     transport: TransportConfig = Field(default_factory=TransportConfig, description="Zenoh connection")
     metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Prometheus endpoint")
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
-    tracker: TrackerConfig = Field(default_factory=TrackerConfig, description="Tracker core options")
+    tracker_preset: Literal["indoor", "core"] = Field(
+        "indoor",
+        description="Tracker core options that 'tracker' is merged onto: 'indoor' (tuned on the QT128 indoor "
+        "scenes, see services/tracker/presets.py) or 'core' (the core defaults, tuned on KITTI)",
+    )
+    tracker: TrackerConfig = Field(
+        default_factory=lambda: TrackerConfig.model_validate(TRACKER_PRESETS["indoor"]),
+        description="Tracker core options, merged over the tracker_preset's (nested keys merge)",
+    )
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="Output rate = slot rate, Hz")
     reorder_window_ms: float = Field(
         30.0, ge=0.0, le=1000.0, description="How long stragglers of a slot are waited for, milliseconds"
@@ -78,6 +87,19 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
     input_capacity: int = Field(1024, ge=1, le=1_000_000, description="DetectionFrames queued before drops")
     max_buffered_slots: int = Field(64, ge=1, le=10_000, description="Cap of slots in the reorder buffer")
     health_period_s: float = Field(1.0, gt=0.0, le=60.0, description="Health publishing period, seconds")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _apply_preset(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        preset = data.get("tracker_preset", "indoor")
+        given = data.get("tracker")
+        if isinstance(given, TrackerConfig) or preset not in TRACKER_PRESETS:
+            return data  # a built config is taken as is; an unknown preset fails on its own field
+        if given is not None and not isinstance(given, dict):
+            return data
+        return {**data, "tracker": preset_options(preset, given)}
 
 
 def _percentiles_ms(values: deque[float]) -> tuple[float, float]:

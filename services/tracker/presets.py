@@ -1,0 +1,50 @@
+"""Named sets of tracker core options for the tracker service (``tracker_preset``), and how they merge.
+
+The core defaults (:class:`~services.tracker.core.TrackerConfig`) are tuned on KITTI (a car-mounted HDL-64E and
+PointRCNN detections). The ``indoor`` preset is tuned on the simulated QT128 office scenes (seeds 1-2; checked on
+held-out seeds and the lobby, see docs/scenes.md) with the geometric detector, whose boxes are noisier and whose
+static false positives (furniture that looks like a standing person) are short-lived or flicker:
+
+* ``life.min_hits_active = 3``: a track is published as active after three matched detections (0.3 s at 10 Hz);
+  flickering false positives never get there, and duplicate boxes of one person die as candidates.
+* ``association.priority_min_hits = 3``: established tracks are assigned first, so a young duplicate track next to a
+  person cannot steal that person's detection (most identity switches in side-by-side groups).
+* ``life.f1_threshold = 0.45``: the smoothed score needed to be active; the geometric detector's scores on people
+  are high, on furniture low-to-middling.
+
+``core`` is the core defaults unchanged (use it for KITTI-like outdoor data).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+TRACKER_PRESETS: dict[str, dict[str, Any]] = {
+    "core": {},
+    "indoor": {
+        "association": {"priority_min_hits": 3},
+        "life": {"min_hits_active": 3, "f1_threshold": 0.45},
+    },
+}
+
+
+def merge_options(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``over`` merged onto ``base`` (nested dicts merge key by key; other values replace)."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge_options(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def preset_options(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The tracker core options of preset ``name`` with ``overrides`` merged on top.
+
+    Raises:
+        ValueError: for an unknown preset, listing the valid names.
+    """
+    if name not in TRACKER_PRESETS:
+        raise ValueError(f"unknown tracker preset {name!r}; valid: {', '.join(sorted(TRACKER_PRESETS))}")
+    return merge_options(TRACKER_PRESETS[name], overrides or {})
