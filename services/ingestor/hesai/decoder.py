@@ -816,8 +816,8 @@ class HesaiDecoder:
         group_counts = np.diff(bounds)
         packet_counts = group_counts if G == 1 else np.diff(bounds[::G])
         packet_idx = np.repeat(np.arange(P, dtype=np.int32), packet_counts)
-        ring64 = (flat >> lg_r) & (C - 1) if channel_order else flat & (C - 1)
-        ring = ring64.astype(np.uint16)
+        low = flat.astype(np.uint16)  # the slot index mod 2**16 keeps the channel bits (C * R divides 2**16)
+        ring = (low >> lg_r) & np.uint16(C - 1) if channel_order else low & np.uint16(C - 1)
         if G > 1:
             group = np.repeat(np.tile(np.arange(G, dtype=np.int16), P), group_counts)
         else:
@@ -833,7 +833,7 @@ class HesaiDecoder:
         # (motor speed, firing sequence, block azimuth), scaled by each point's distance
         table, group_row = self._unit_rows(unique_rpm, rpms, loop, az[:, ::R], s_t, c_t, term_index)
         row_of_point = np.repeat(group_row << lg_c, group_counts)
-        row_of_point += ring64
+        row_of_point += ring
         xyz = table.reshape(-1, 4).take(row_of_point, axis=0)
         for k in range(3):  # a column at a time: the multiply loops run along the points, not along 4 columns
             np.multiply(xyz[:, k], d, out=xyz[:, k])
@@ -870,15 +870,16 @@ class HesaiDecoder:
                 return_id = labels.reshape(-1).take(packet_idx)
         # per-point time: packet time + the slot's block and channel offset (per firing-sequence combination)
         time_t = self._time_template(G, R)
-        slot = flat & (S - 1)
         if time_t.shape[0] == 1:
-            offsets = time_t[0].take(slot)
+            offsets = time_t[0].take(flat & (S - 1))
         else:
             combo = loop[:, 0].copy()
             for k in range(1, G):
                 combo += loop[:, k] * spec.n_loops**k
-            slot |= np.repeat(combo * S, packet_counts)
-            offsets = time_t.reshape(-1).take(slot)
+            # row combo of the template, column = slot: flat + (combo - packet) * S
+            t_idx = np.repeat((combo - np.arange(P)) * S, packet_counts)
+            t_idx += flat
+            offsets = time_t.reshape(-1).take(t_idx)
         time_ns = np.repeat(packets.stamp_ns, packet_counts)
         time_ns += offsets
         return DecodedBatch(
