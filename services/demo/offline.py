@@ -137,9 +137,9 @@ def ingest_frames(sensor: SensorConfig, options: IngestOptions | None = None) ->
 
 
 def detector_options(sensor: SensorConfig, backend: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The backend options the detector service would use for this sensor (preset, static sensor; no background
-    file: the model is learned from the recording's start as in a fresh run)."""
-    return backend_options(backend, sensor.model, options)
+    """The backend options the detector service gives this sensor (:func:`backend_options`), without a
+    background file: the model is learned from the recording's start, as in a fresh run."""
+    return backend_options(backend, sensor.model, dict(options or {}))
 
 
 def _cache_key(sensor: SensorConfig, backend: str, opts: dict[str, Any], version: str) -> str:
@@ -357,10 +357,10 @@ def offline_command(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     from services.detector.service import DetectorServiceConfig
 
     try:
-        backend, det_opts = args.backend, {}
-        if args.detect_config:
-            det_cfg = load_config(DetectorServiceConfig, args.detect_config)
-            backend, det_opts = det_cfg.backend, dict(det_cfg.detector)
+        # Like the detector service: the config file (if any), then the environment (SPB_DETECT__...).
+        det_cfg = load_config(DetectorServiceConfig, args.detect_config)
+        backend = det_cfg.backend if args.detect_config else args.backend
+        det_opts = dict(det_cfg.detector)
         track_cfg = load_config(TrackerServiceConfig, args.track_config)
         counting = load_config(CountingServiceConfig, args.count_config).counting if args.count_config else None
         t0 = time.perf_counter()
