@@ -817,7 +817,7 @@ class HesaiDecoder:
         packet_counts = group_counts if G == 1 else np.diff(bounds[::G])
         packet_idx = np.repeat(np.arange(P, dtype=np.int32), packet_counts)
         low = flat.astype(np.uint16)  # the slot index mod 2**16 keeps the channel bits (C * R divides 2**16)
-        ring = (low >> lg_r) & np.uint16(C - 1) if channel_order else low & np.uint16(C - 1)
+        ring: npt.NDArray[np.uint16] = np.bitwise_and(low >> lg_r if channel_order else low, np.uint16(C - 1))
         if G > 1:
             group = np.repeat(np.tile(np.arange(G, dtype=np.int16), P), group_counts)
         else:
