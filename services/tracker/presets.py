@@ -11,6 +11,9 @@ static false positives (furniture that looks like a standing person) are short-l
   person cannot steal that person's detection (most identity switches in side-by-side groups).
 * ``life.f1_threshold = 0.45``: the smoothed score needed to be active; the geometric detector's scores on people
   are high, on furniture low-to-middling.
+* ``association.feature_momentum = 0.5`` and ``omega_affinity = 0.9``: the geometric re-ID descriptor changes with
+  the view (a person walking past a sensor), so a track's appearance follows its recent detections, and it weighs
+  a tenth of the stage-1 affinity (identity switches in groups halve; HOTA +2 on the tuning seeds).
 
 ``core`` is the core defaults unchanged (use it for KITTI-like outdoor data).
 """
@@ -22,7 +25,7 @@ from typing import Any
 TRACKER_PRESETS: dict[str, dict[str, Any]] = {
     "core": {},
     "indoor": {
-        "association": {"priority_min_hits": 3},
+        "association": {"priority_min_hits": 3, "feature_momentum": 0.5, "omega_affinity": 0.9},
         "life": {"min_hits_active": 3, "f1_threshold": 0.45},
     },
 }
