@@ -269,6 +269,9 @@ def _days_from_civil(
 class HesaiDecoder:
     """Decodes batches of one model's packets into points (see the module docstring).
 
+    A decoder keeps caches (per-speed angle tables, the unit directions of the firing azimuths it has seen), so
+    use one per thread (each ``Ingestor`` builds its own).
+
     Args:
         config: decoder options.
         calibration: angle calibration to use instead of ``config.angle_calibration_path`` / the nominal file.
