@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from services.detector.evaluate import CENTRE_05, IOU3D_025, Accumulator, match_frame, summarise
-from services.detector.kitti_data import KittiSequence, camera_box_to_lidar, read_calib
+from services.detector.kitti_data import KittiSequence, camera_box_to_lidar, read_calibration
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -69,16 +69,16 @@ def test_camera_box_round_trip_to_lidar(tmp_path: Path) -> None:
         "R0_rect: 1 0 0 0 1 0 0 0 1\n"
         "Tr_velo_to_cam: 0 -1 0 0 0 0 -1 -0.08 1 0 0 -0.27\n"
     )
-    c = read_calib(calib)
+    c = read_calibration(calib)
     # A 1.7 m person 10 m ahead of the camera, bottom at camera y = 1.65 (below the camera).
     box = camera_box_to_lidar([1.7, 0.7, 0.9, 0.0, 1.65, 10.0, 0.0], c)[0]
     assert box[0] == pytest.approx(10.27) and box[1] == pytest.approx(0.0)
     assert box[2] == pytest.approx(-(1.65 - 0.85) - 0.08)  # centre: half the height above the bottom
     assert box[6] == pytest.approx(-np.pi / 2)
-    with pytest.raises(ValueError, match="incomplete"):
+    with pytest.raises(ValueError, match="calibration"):
         bad = tmp_path / "bad.txt"
         bad.write_text("P2: 1 2 3\n")
-        read_calib(bad)
+        read_calibration(bad)
 
 
 @pytest.mark.kitti

@@ -49,6 +49,18 @@ class Calibration:
         """(4, 4) inverse of :attr:`velo_to_rect`."""
         return np.asarray(np.linalg.inv(self.velo_to_rect), dtype=np.float64)
 
+    def lidar_to_rect(self, xyz: npt.ArrayLike) -> FloatArray:
+        """``(N, 3)`` LiDAR points to the rectified camera-0 frame."""
+        p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        m = self.velo_to_rect
+        return np.asarray(p @ m[:3, :3].T + m[:3, 3], dtype=np.float64)
+
+    def project_rect(self, xyz_rect: npt.ArrayLike) -> FloatArray:
+        """``(N, 3)`` rectified camera points to ``(N, 2)`` image_02 pixels (undefined behind the camera)."""
+        p = np.asarray(xyz_rect, dtype=np.float64).reshape(-1, 3)
+        uvw = p @ self.p2[:, :3].T + self.p2[:, 3]
+        return np.asarray(uvw[:, :2] / np.where(np.abs(uvw[:, 2:3]) < 1e-9, 1e-9, uvw[:, 2:3]), dtype=np.float64)
+
 
 def read_calibration(path: Path) -> Calibration:
     """Read a KITTI calibration file (``P2``, ``R0_rect`` / ``R_rect``, ``Tr_velo_to_cam`` / ``Tr_velo_cam``)."""
