@@ -14,11 +14,11 @@ block 0 = last, block 1 = strongest; the mode flag is 1 for sequence 1 and 0 for
 from __future__ import annotations
 
 import datetime as dt
-import zlib
 
 import numpy as np
 import numpy.typing as npt
 
+from services.ingestor.hesai.crc import crc32_mpeg2_rows
 from services.simulator.beams import N_CHANNELS, ROUND_PERIOD_NS, RotationSchedule
 
 PACKET_SIZE = 1127
@@ -44,29 +44,11 @@ _OFF_FACTORY = 1086
 _OFF_SEQ = 1087
 _OFF_CRC3 = 1091
 
-# Bit reversal of every byte value: CRC-32/MPEG-2 (not reflected, init all ones, no final xor) equals the
-# bit-reversed zlib CRC-32 (reflected, init and final xor all ones) of the bit-reversed bytes, final xor undone.
-_BITREV8 = np.array([int(f"{i:08b}"[::-1], 2) for i in range(256)], dtype=np.uint8)
-
-
-def _bitrev32(value: int) -> int:
-    return int(f"{value:032b}"[::-1], 2)
-
-
-def crc32_mpeg2(data: bytes) -> int:
-    """CRC-32/MPEG-2 of ``data`` (poly 0x04C11DB7, init 0xFFFFFFFF, not reflected, no final xor)."""
-    rev = _BITREV8[np.frombuffer(data, dtype=np.uint8)].tobytes()
-    return _bitrev32(zlib.crc32(rev) ^ 0xFFFFFFFF)
-
 
 def _crc_rows(packets: npt.NDArray[np.uint8], start: int, stop: int, out_offset: int) -> None:
     """Write the CRC-32/MPEG-2 of ``packets[:, start:stop]`` at ``out_offset`` (little-endian), row by row."""
-    rev = _BITREV8[packets[:, start:stop]]
-    crcs = np.array([zlib.crc32(row.tobytes()) ^ 0xFFFFFFFF for row in rev], dtype=np.uint64)
-    # Reverse the 32 bits of every CRC at once.
-    bits = ((crcs[:, None] >> np.arange(32, dtype=np.uint64)) & 1).astype(np.uint64)
-    rev_crc = (bits << np.arange(31, -1, -1, dtype=np.uint64)).sum(axis=1).astype("<u4")
-    packets[:, out_offset : out_offset + 4] = rev_crc.view(np.uint8).reshape(-1, 4)
+    crcs = crc32_mpeg2_rows(packets[:, start:stop]).astype("<u4")
+    packets[:, out_offset : out_offset + 4] = crcs.view(np.uint8).reshape(-1, 4)
 
 
 class Qt128PacketEncoder:

@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.ingestor.hesai.crc import crc32_mpeg2 as ingestor_crc
+from services.ingestor.hesai.crc import crc32_mpeg2
 from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
 from services.ingestor.pcap import PcapReader
 from services.simulator.beams import Qt128Calibration, RotationSchedule, azimuth_step_cdeg, rotation_schedule
 from services.simulator.pcap_batch import BatchPcapWriter
 from services.simulator.people import BodyParams, body_primitives
-from services.simulator.qt128_encoder import PACKET_SIZE, Qt128PacketEncoder, crc32_mpeg2
+from services.simulator.qt128_encoder import PACKET_SIZE, Qt128PacketEncoder
 from services.simulator.render import NoiseOptions, PersonPose, RenderedRotation, SensorRenderer
 from services.simulator.scenes import build_scene
 
@@ -39,11 +39,20 @@ def _decode(tmp_path: Path, packets: np.ndarray, times_ns: np.ndarray, **cfg: ob
     return records, decoder.decode([r.payload for r in records])
 
 
-def test_crc_matches_the_ingestor_implementation() -> None:
+def _crc_bitwise(data: bytes) -> int:
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte << 24
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x04C11DB7) & 0xFFFFFFFF if crc & 0x80000000 else (crc << 1) & 0xFFFFFFFF
+    return crc
+
+
+def test_crc_matches_a_bitwise_reference() -> None:
     rng = np.random.default_rng(1)
     for n in (0, 1, 12, 30, 1028):
         data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        assert crc32_mpeg2(data) == ingestor_crc(data)
+        assert crc32_mpeg2(data) == _crc_bitwise(data)
     assert crc32_mpeg2(b"123456789") == 0x0376E6E7  # the CRC-32/MPEG-2 check value
 
 
