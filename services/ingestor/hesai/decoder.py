@@ -13,6 +13,7 @@ azimuth 0 along +y, clockwise seen from above. The default output axes are the C
 
 from __future__ import annotations
 
+import sys
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -84,6 +85,7 @@ for _mode, _kinds in RETURN_MODES.items():
     _RETURN_TABLE[_mode, : len(_kinds)] = _kinds
 
 
+_LITTLE_ENDIAN = sys.byteorder == "little"
 _AZ_STEPS = 36000  # block azimuths per turn (0.01 deg)
 _UNIT_CACHE_BYTES = 16 << 20  # bound of the cached unit-direction rows per decoder
 _UNIT_CACHE_RPMS = 16  # motor speeds cached at once
@@ -470,17 +472,31 @@ class HesaiDecoder:
             az[rows] = np.ndarray((n, B), "<u2", buffer=arr, offset=lay.body_offset, strides=(L, block_len))
             unit_strides = (L, R * block_len, block_len, u)
             first = lay.body_offset + 2
-            d_view = np.ndarray((n, G, R, C), "<u2", buffer=arr, offset=first, strides=unit_strides)
-            r_view = np.ndarray((n, G, R, C), np.uint8, buffer=arr, offset=first + 2, strides=unit_strides)
             target = slice(None) if len(groups) == 1 else rows
-            if channel_order:
-                # one copy per return: the copy loops run along the 128 channels, not along the R returns
-                for r in range(R):
-                    dist[target, :, :, r] = d_view[:, :, r, :]
-                    refl[target, :, :, r] = r_view[:, :, r, :]
+            d_view = np.ndarray((n, G, R, C), "<u2", buffer=arr, offset=first, strides=unit_strides)
+            if _LITTLE_ENDIAN and not d_view.flags.aligned:
+                # 3-byte units: byte by byte (distance low, high, reflectivity), as strided uint8 copies are about
+                # twice as fast as unaligned uint16 ones; the distance bytes land in the little-endian uint16 slots
+                b_view = np.ndarray((n, G, R, C, 3), np.uint8, buffer=arr, offset=first, strides=(*unit_strides, 1))
+                dist_b = dist.view(np.uint8).reshape((*dist.shape, 2))
+                if channel_order:  # one copy per return: the loops run along the channels, not the R returns
+                    for r in range(R):
+                        for k in range(2):
+                            dist_b[target, :, :, r, k] = b_view[:, :, r, :, k]
+                        refl[target, :, :, r] = b_view[:, :, r, :, 2]
+                else:
+                    for k in range(2):
+                        dist_b[target, :, :, :, k] = b_view[..., k]
+                    refl[target] = b_view[..., 2]
             else:
-                dist[target] = d_view
-                refl[target] = r_view
+                r_view = np.ndarray((n, G, R, C), np.uint8, buffer=arr, offset=first + 2, strides=unit_strides)
+                if channel_order:  # one copy per return: the loops run along the channels, not the R returns
+                    for r in range(R):
+                        dist[target, :, :, r] = d_view[:, :, r, :]
+                        refl[target, :, :, r] = r_view[:, :, r, :]
+                else:
+                    dist[target] = d_view
+                    refl[target] = r_view
             dis_unit[rows] = arr[:, 9]
             mode[rows] = arr[:, lay.return_mode]
             rpm[rows] = _u16(arr, lay.motor_speed)
