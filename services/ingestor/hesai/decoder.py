@@ -872,14 +872,16 @@ class HesaiDecoder:
             ri_slot[second_ret] = kept0
             return_index = ri_slot.reshape(-1).take(flat)
             rid_slot = np.empty(dist.shape, np.uint8)
-            if uniform_labels:
-                rid_slot[first_ret] = labels[0, 0]
-                rid_slot[second_ret] = labels[0, 1]
+            lab0, lab1 = (labels[0, 0], labels[0, 1]) if uniform_labels else (labels[:, :1, None], labels[:, 1:, None])
+            rid_slot[first_ret] = lab0
+            second_id = rid_slot[second_ret]
+            if drop0 is None:
+                second_id[...] = lab1
             else:
-                rid_slot[first_ret] = labels[:, 0, None, None]
-                rid_slot[second_ret] = labels[:, 1, None, None]
-            if drop0 is not None:
-                np.copyto(rid_slot[second_ret], np.uint8(ReturnKind.IDENTICAL), where=drop0 & ~kept0)
+                # lab1 + identical * (IDENTICAL - lab1) in uint8 (wrapping) arithmetic: no masked copy
+                identical = drop0 if not cfg.emit_zero_slots else drop0 & ~kept0  # a dropped first is not kept...
+                np.multiply(identical.view(np.uint8), np.uint8(ReturnKind.IDENTICAL) - lab1, out=second_id)
+                second_id += lab1  # ...unless the zero slots are emitted again
             return_id = rid_slot.reshape(-1).take(flat)
         else:
             return_index = np.zeros(flat.shape[0], np.uint8)
