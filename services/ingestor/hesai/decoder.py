@@ -632,11 +632,23 @@ class HesaiDecoder:
             f1 = (d1 * unit_m).astype(np.float32)
             return np.abs(f1 - f0) < self._dual_threshold
         unit_1 = int(units[0]) / 1000.0
-        diff = np.maximum(d0, d1) - np.minimum(d0, d1)
-        k_sure = int(np.ceil((thr - 1e-4) / unit_1))  # diff < k_sure: surely near
-        k_far = int(np.floor((thr + 1e-4) / unit_1)) + 1  # diff >= k_far: surely not
-        near = diff < max(k_sure, 0)
-        amb = np.flatnonzero(((diff >= max(k_sure, 0)) & (diff < k_far)).reshape(-1))
+        k_sure = max(int(np.ceil((thr - 1e-4) / unit_1)), 0)  # diff < k_sure: surely near
+        k_far = max(int(np.floor((thr + 1e-4) / unit_1)) + 1, 0)  # diff >= k_far: surely not
+        if k_far <= 1 << 15:
+            # |d0 - d1| < k  <=>  (d0 - d1 + k - 1) mod 2**16 <= 2 k - 2, all in wrapping uint16
+            delta = np.subtract(d0, d1)
+
+            def below(k: int) -> npt.NDArray[np.bool_]:
+                if k <= 0:
+                    return np.zeros(delta.shape, bool)
+                return np.less_equal(delta + np.uint16(k - 1), np.uint16(2 * k - 2))
+
+            near = below(k_sure)
+            amb = np.flatnonzero(np.greater(below(k_far), near))  # near at k_far, not surely near
+        else:
+            diff = np.maximum(d0, d1) - np.minimum(d0, d1)
+            near = diff < k_sure
+            amb = np.flatnonzero(((diff >= k_sure) & (diff < k_far)).reshape(-1))
         if amb.size:
             lut = self._range_lut(int(units[0]))
             f = np.abs(lut.take(d1.reshape(-1).take(amb)) - lut.take(d0.reshape(-1).take(amb)))
@@ -823,7 +835,7 @@ class HesaiDecoder:
             drop0 = self._near(d0, d1, dis_unit, units)  # identical distances are always near...
             if self._dual_threshold <= 0:  # ...unless the threshold is 0: then drop exact copies only
                 drop0 |= (d0 == d1) & (refl[first_ret] == refl[second_ret])
-            valid[first_ret] &= ~drop0
+            np.greater(valid[first_ret], drop0, out=valid[first_ret])  # valid and not dropped
         if cfg.emit_zero_slots:
             valid |= dist == 0
         # flat slot index of every point; all sizes are powers of two, so indices split by shifts. Points come
