@@ -15,6 +15,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 
+# Keep glibc from mapping a fresh region for every frame-sized array and returning it at once: the decoder and
+# detector allocate megabyte arrays per frame, and the page faults of fresh mappings cost the ingestor about an
+# eighth of its decode time (QT128 pipeline 20x -> 24x real time on one core, see docs/ingestor.md).
+ENV MALLOC_MMAP_THRESHOLD_=67108864 \
+    MALLOC_TRIM_THRESHOLD_=268435456
+
 # An unprivileged user with a fixed uid, so mounted key files can be granted to it (chown 10001).
 RUN groupadd --system --gid 10001 spbtrack \
     && useradd --system --uid 10001 --gid spbtrack --home-dir /var/lib/spbtrack --shell /usr/sbin/nologin spbtrack \
