@@ -6,7 +6,10 @@ neither loses nor double-counts a crossing.
 
 Rules (see ``docs/site.md``):
 
-* Only ``active`` tracks count. Candidate and lost tracks neither cross lines nor enter zones.
+* Only ``active`` tracks count. Candidate and lost tracks neither cross lines nor enter zones; with
+  ``line_sides_from_candidates`` a candidate track updated by a detection in the frame does move its committed side
+  of a line (a track becomes active a few hits after it appears, possibly already inside a line's band), and a
+  crossing it makes is counted once it is active (never, if it dies a candidate).
 * A line ``a -> b`` has a hysteresis band of ``line_band_m`` on each side. A track commits to a side only once it is
   farther than the band from the line; a crossing is counted when it commits to the side opposite the one it last
   committed to and its path crossed the line between ``a`` and ``b``. Right of ``a -> b`` to left is ``in``.
@@ -59,6 +62,11 @@ class CountingOptions(BaseModel):
     max_tracks: int = Field(
         20_000, ge=1, le=1_000_000, description="Cap of remembered tracks per site (oldest forgotten first)"
     )
+    line_sides_from_candidates: bool = Field(
+        True,
+        description="Candidate tracks updated by a detection commit line sides too; their crossings count once "
+        "the track is active (see the module docstring)",
+    )
 
 
 class ResetSchedule(BaseModel):
@@ -96,6 +104,7 @@ class _LineMemory:
     last_d: float | None = None
     last_t: float | None = None
     cross_t: float | None = None
+    pending: str | None = None  # direction of a crossing made before the track was active
 
 
 @dataclass
@@ -267,25 +276,56 @@ class SiteCounter:
             if mem is None:
                 mem = self._tracks[t.id] = _TrackMemory(last_seen_ns=stamp)
             mem.last_seen_ns = stamp
+        movers = list(active)
+        if self.options.line_sides_from_candidates:
+            movers += [t for t in frame.tracks if t.state == TrackState.CANDIDATE and t.since_update_s <= 0.0]
+        if movers:
+            m_ids = [t.id for t in movers]
+            m_xy = np.array([(t.box[0], t.box[1]) for t in movers], dtype=np.float64)
+            countable = [t.state == TrackState.ACTIVE for t in movers]
+            for line in self.lines:
+                events.extend(self._update_line(line, m_ids, m_xy, stamp, countable))
         if active:
             ids = [t.id for t in active]
             xy = np.array([(t.box[0], t.box[1]) for t in active], dtype=np.float64)
             for t_id in ids:
                 self._tracks[t_id].last_active_ns = stamp
-            for line in self.lines:
-                events.extend(self._update_line(line, ids, xy, stamp))
             for zone in self.zones:
                 events.extend(self._update_zone(zone, ids, xy, stamp))
         events.extend(self._expire(stamp, {t.id for t in frame.tracks}))
         events.extend(self._check_limits(stamp))
         return events
 
-    def _update_line(self, line: _Line, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
+    def _count(self, line: _Line, t_id: int, direction: Literal["in", "out"], stamp: int) -> Event:
+        totals = self.line_totals[line.id]
+        if direction == "in":
+            totals.n_in += 1
+            total = totals.n_in
+        else:
+            totals.n_out += 1
+            total = totals.n_out
+        return Event(
+            site=self.site,
+            stamp_ns=stamp,
+            kind=EventKind.LINE_CROSS,
+            line=line.id,
+            track_id=t_id,
+            direction=direction,
+            count=total,
+            detail=f"track {t_id} crossed {line.id} {direction}",
+        )
+
+    def _update_line(
+        self, line: _Line, ids: list[int], xy: npt.NDArray[np.float64], stamp: int, countable: list[bool]
+    ) -> list[Event]:
         band = self.options.line_band_m
         d_all, t_all = line.coords(xy)
         events = []
-        for t_id, d, t in zip(ids, d_all.tolist(), t_all.tolist(), strict=True):
+        for t_id, d, t, can in zip(ids, d_all.tolist(), t_all.tolist(), countable, strict=True):
             mem = self._tracks[t_id].lines.setdefault(line.id, _LineMemory())
+            if can and mem.pending is not None:
+                events.append(self._count(line, t_id, "in" if mem.pending == "in" else "out", stamp))
+                mem.pending = None
             if (
                 mem.last_d is not None
                 and mem.last_t is not None
@@ -302,25 +342,11 @@ class SiteCounter:
             side = 1 if d > 0.0 else -1
             if mem.side != 0 and side != mem.side and mem.cross_t is not None and 0.0 <= mem.cross_t <= 1.0:
                 direction: Literal["in", "out"] = "in" if side > 0 else "out"
-                totals = self.line_totals[line.id]
-                if direction == "in":
-                    totals.n_in += 1
-                    total = totals.n_in
+                if can:
+                    events.append(self._count(line, t_id, direction, stamp))
                 else:
-                    totals.n_out += 1
-                    total = totals.n_out
-                events.append(
-                    Event(
-                        site=self.site,
-                        stamp_ns=stamp,
-                        kind=EventKind.LINE_CROSS,
-                        line=line.id,
-                        track_id=t_id,
-                        direction=direction,
-                        count=total,
-                        detail=f"track {t_id} crossed {line.id} {direction}",
-                    )
-                )
+                    # a crossing and its return before activation cancel out
+                    mem.pending = None if mem.pending is not None and mem.pending != direction else direction
             if side != mem.side:
                 mem.cross_t = None
             mem.side = side
@@ -448,7 +474,7 @@ class SiteCounter:
                 str(t_id): {
                     "seen": m.last_seen_ns,
                     "active": m.last_active_ns,
-                    "lines": {k: [v.side, v.last_d, v.last_t, v.cross_t] for k, v in m.lines.items()},
+                    "lines": {k: [v.side, v.last_d, v.last_t, v.cross_t, v.pending] for k, v in m.lines.items()},
                     "zones": {k: v.enter_ns for k, v in m.zones.items()},
                 }
                 for t_id, m in self._tracks.items()
@@ -484,11 +510,19 @@ class SiteCounter:
                 self._tracks[int(t_key)] = _TrackMemory(
                     last_seen_ns=int(m["seen"]),
                     last_active_ns=None if m["active"] is None else int(m["active"]),
-                    lines={k: _LineMemory(int(s), d, t, c) for k, (s, d, t, c) in m["lines"].items() if k in lines},
+                    lines={k: _line_memory(v) for k, v in m["lines"].items() if k in lines},
                     zones={k: _ZoneMemory(int(v)) for k, v in m["zones"].items() if k in zones},
                 )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed counter state: {exc}") from exc
+
+
+def _line_memory(values: list[Any]) -> _LineMemory:
+    side, d, t, c = values[:4]
+    pending = values[4] if len(values) > 4 else None  # states saved before pending crossings existed have 4
+    if pending not in (None, "in", "out"):
+        raise ValueError(f"pending crossing direction {pending!r}")
+    return _LineMemory(int(side), d, t, c, pending)
 
 
 @dataclass

@@ -246,3 +246,31 @@ def test_history_aggregates_match_events(tmp_path) -> None:  # type: ignore[no-u
     reopened = SqliteHistory(tmp_path / "history.sqlite")
     assert reopened.aggregates("hq", "minute", 0, 2**40, kind="line") == rows
     reopened.close()
+
+
+def test_a_crossing_made_before_the_track_is_active_counts_once_it_is() -> None:
+    # Born a candidate outside the band (x = 0.6), crossing while still a candidate, active only inside the room.
+    path = walk(0.6, -1.5, steps=12)
+    for sides_from_candidates, expected in ((True, 1), (False, 0)):
+        counter = SiteCounter(SITE, CountingOptions(line_sides_from_candidates=sides_from_candidates))
+        events = []
+        for i, (x, y) in enumerate(path):
+            state = TrackState.CANDIDATE if x > -0.5 else TrackState.ACTIVE
+            events += counter.process(frame(i, [track(7, x, y, state=state)]))
+        crossings = [e for e in events if e.kind == EventKind.LINE_CROSS]
+        assert len(crossings) == expected
+        if expected:
+            assert crossings[0].direction == "in" and counter.line_totals["door"].n_in == 1
+
+
+def test_a_candidate_that_never_becomes_active_counts_nothing() -> None:
+    counter = SiteCounter(SITE)
+    events = run(counter, {3: walk(1.0, -1.0)}, state=TrackState.CANDIDATE)
+    assert not [e for e in events if e.kind == EventKind.LINE_CROSS]
+    # ... and a pending crossing survives a restart of the counter.
+    counter = SiteCounter(SITE)
+    run(counter, {4: walk(1.0, -1.0)}, state=TrackState.CANDIDATE)
+    restored = SiteCounter(SITE)
+    restored.load_state(json.loads(json.dumps(counter.state_dict())))
+    events = restored.process(frame(30, [track(4, -1.0, 0.0)]))
+    assert [e.direction for e in events if e.kind == EventKind.LINE_CROSS] == ["in"]
