@@ -9,7 +9,8 @@ sensor_timeout_s: 2.0         # a silent sensor is not waited for and is reporte
 idle_step_s: 0.5              # with no input at all, empty steps let tracks age out
 checkpoint_path: /var/lib/spbtrack/tracker-checkpoint.msgpack
 checkpoint_period_s: 2.0      # and on SIGTERM
-tracker: {}                   # tracker core options (services/tracker/core/config.py); defaults are the paper's
+tracker_preset: indoor        # core options tuned indoors (services/tracker/presets.py); core = KITTI-tuned
+tracker: {}                   # tracker core options (services/tracker/core/config.py), merged over the preset
 metrics:
   host: 127.0.0.1
   port: 9103
