@@ -29,6 +29,7 @@ from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import BaseModel
 
 from services.counting.core import CountingOptions, SiteCounter
 from services.demo.scene_eval import RunRecord, evaluate_run
@@ -46,7 +47,7 @@ from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, loa
 from shared.messages import Event, Track, TrackFrame, TrackState
 
 #: Bump when the cached detections of the same inputs would differ (a change of this module's detection step).
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass
@@ -174,7 +175,10 @@ def detect_sensor(
     try:
         path = None
         if cache_dir is not None:
-            key = _cache_key(sensor, backend, opts, f"{detector.name}-{detector.version}")
+            # The resolved config (defaults included) when the backend exposes it, so a changed default is a miss.
+            config = getattr(detector, "config", None)
+            resolved = config.model_dump(mode="json") if isinstance(config, BaseModel) else opts
+            key = _cache_key(sensor, backend, resolved, f"{detector.name}-{detector.version}")
             path = Path(cache_dir) / f"{sensor.id}-{backend}-{key}.npz"
             if path.is_file():
                 return SensorDetections.load(path, sensor.id)
