@@ -54,7 +54,11 @@ class BackgroundConfig(BaseModel):
     )
     learning_s: float = Field(30.0, gt=0.0, le=86400.0, description="Length of the learning period, seconds.")
     learn_min_fraction: float = Field(
-        0.15, gt=0.0, le=1.0, description="Fraction of learning frames a voxel must be hit in to be background."
+        0.65,
+        gt=0.0,
+        le=1.0,
+        description="Fraction of learning frames a voxel must be hit in to be background (high enough that a "
+        "person standing for part of the learning period is not learned; see docs/scenes.md).",
     )
     update_interval_s: float = Field(1.0, gt=0.0, le=3600.0, description="Period of the continuous update, seconds.")
     update_tau_s: float = Field(
