@@ -29,7 +29,7 @@ from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from services.counting.core import CountingOptions, SiteCounter
 from services.demo.scene_eval import RunRecord, evaluate_run
@@ -42,6 +42,7 @@ from services.ingestor.service import ingestor_config
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from services.tracker.core import Tracker, TrackOutput
 from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from services.tracker.output import track_message
 from services.tracker.service import TrackerServiceConfig
 from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, load_config, load_site
 from shared.messages import Event, Track, TrackFrame, TrackState
@@ -210,23 +211,11 @@ def _ego_xy(site: SiteConfig, cfg: TrackerServiceConfig) -> npt.NDArray[np.float
 def _tracks(outputs: list[TrackOutput], fused_sensors: list[list[str]]) -> list[Track]:
     out = []
     for o in outputs:
-        if not all(np.isfinite(o.box)):
-            continue
         sensors = fused_sensors[o.detection_index] if o.detection_index is not None else []
-        out.append(
-            Track(
-                id=o.id,
-                state=TrackState(o.state),
-                box=o.box,
-                velocity_mps=o.velocity_mps,
-                acceleration_mps2=o.acceleration_mps2,
-                score=o.score,
-                age_s=max(0.0, o.age_s),
-                hits=o.hits,
-                since_update_s=max(0.0, o.since_update_s),
-                sensors=sensors,
-            )
-        )
+        try:
+            out.append(track_message(o, sensors))
+        except ValidationError:  # as the service: a track the contract refuses is left out, never published
+            continue
     return out
 
 

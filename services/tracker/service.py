@@ -24,11 +24,12 @@ from pydantic import Field, ValidationError, model_validator
 from services.tracker.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from services.tracker.core import StaleFrameError, Tracker, TrackerConfig, TrackOutput
 from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from services.tracker.output import track_message
 from services.tracker.presets import TRACKER_PRESETS, preset_options
 from shared import keys
 from shared.codec import CodecError, decode, encode
 from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
-from shared.messages import DetectionFrame, HealthStatus, SensorHealth, Track, TrackFrame, TrackState
+from shared.messages import DetectionFrame, HealthStatus, SensorHealth, TrackFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Sample, Transport
 
@@ -461,18 +462,7 @@ class TrackerService:
                 self.track_sensors[o.id] = fused_sensors[o.detection_index]
             sensors = self.track_sensors.get(o.id, []) if o.detection_index is not None else []
             try:
-                track = Track(
-                    id=o.id,
-                    state=TrackState(o.state),
-                    box=o.box,
-                    velocity_mps=o.velocity_mps,
-                    acceleration_mps2=o.acceleration_mps2,
-                    score=o.score,
-                    age_s=max(0.0, o.age_s),
-                    hits=o.hits,
-                    since_update_s=max(0.0, o.since_update_s),
-                    sensors=sensors,
-                )
+                track = track_message(o, sensors)
             except ValidationError as exc:  # e.g. a diverged filter state: never publish NaN
                 self.ctx.errors.labels("invalid_track").inc()
                 log.warning("track %d left out of the frame: %s", o.id, exc.errors()[0].get("msg"))
