@@ -300,6 +300,7 @@ class TrackerService:
             body = load_checkpoint(path, self.site_id)
         except CheckpointError as exc:
             log.error("checkpoint %s not restored, starting fresh: %s", path, exc)
+            self._skip_unknown_ids()
             return False
         if body is None:
             return False
@@ -317,6 +318,7 @@ class TrackerService:
             max_id = int(svc.get("max_id_seen", 0))
         except (ValueError, TypeError, KeyError) as exc:
             log.error("checkpoint %s not usable, starting fresh: %s", path, exc)
+            self._skip_unknown_ids()
             return False
         self.tracker, self.seq, self.track_sensors, self._max_id_seen = tracker, seq, sensors, max_id
         self._prev_ids = set(sensors)
@@ -330,6 +332,18 @@ class TrackerService:
             seq,
         )
         return True
+
+    def _skip_unknown_ids(self) -> None:
+        """Start a fresh tracker's ids past any id an earlier instance can have given out.
+
+        A checkpoint file exists but cannot be used, so the ids already published are unknown; ids are never
+        reused, so new ones start at the current Unix time in milliseconds (an earlier instance would have had to
+        give out more than one id per millisecond of its life to reach it).
+        """
+        state = self.tracker.state_dict()
+        state["next_id"] = max(int(state["next_id"]), time.time_ns() // 1_000_000)
+        self.tracker = Tracker.from_state_dict(state)
+        log.warning("track ids start at %d (the checkpoint's ids are unknown)", state["next_id"])
 
     def checkpoint(self, clean: bool = False) -> None:
         """Write the checkpoint now (atomically); ``clean`` marks the last one of an orderly stop."""

@@ -118,6 +118,22 @@ def test_unclean_restore_skips_ids_clean_restore_continues(tmp_path: Path) -> No
     assert newest in ids2 and newest2 == newest + 1  # after a clean stop ids simply continue
 
 
+def test_a_damaged_checkpoint_never_leads_to_reused_ids(tmp_path: Path) -> None:
+    (tmp_path / "ckpt").write_bytes(b"\x93 this is not a checkpoint")
+    bus = MemoryBus()
+    before_ms = time.time_ns() // 1_000_000
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        assert not svc.restored
+        run_slots(svc, out, (time.time_ns() // PERIOD_NS) * PERIOD_NS, 5, [(0.0, 0.0)])
+        ids = {t.id for s in sub.drain() for t in decode(s.payload, TrackFrame).tracks}
+        assert ids and min(ids) >= before_ms  # past every id a previous instance could have published
+    finally:
+        svc.close()
+
+
 def test_a_failing_step_costs_one_slot_not_the_service(tmp_path: Path) -> None:
     bus = MemoryBus()
     svc = make(bus, tmp_path)
