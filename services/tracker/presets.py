@@ -11,6 +11,13 @@ static false positives (furniture that looks like a standing person) are short-l
   person cannot steal that person's detection (most identity switches in side-by-side groups).
 * ``life.f1_threshold = 0.45``: the smoothed score needed to be active; the geometric detector's scores on people
   are high, on furniture low-to-middling.
+* ``association.stage1_min_affinity = -0.2``: a match must overlap a little. With the core's -0.9 the
+  maximum-weight assignment gains from pairing as many tracks as it can, so when two side-by-side people give one
+  merged box, one track takes it and its neighbour's track jumps to a clutter box (an identity switch and, at a
+  door, a lost line crossing).
+* ``life.death_on_match = "all"``: a track whose smoothed score stays below the death threshold leaves the live
+  pool (to memory when it was active) even while matched: tracks living on zero-score clutter (a wall, a door
+  frame) could otherwise glide along it for seconds and later take a person, with a false crossing on the way.
 * ``association.feature_momentum = 0.5`` and ``omega_affinity = 0.9``: the geometric re-ID descriptor changes with
   the view (a person walking past a sensor), so a track's appearance follows its recent detections, and it weighs
   a tenth of the stage-1 affinity (identity switches in groups halve; HOTA +2 on the tuning seeds).
@@ -25,8 +32,13 @@ from typing import Any
 TRACKER_PRESETS: dict[str, dict[str, Any]] = {
     "core": {},
     "indoor": {
-        "association": {"priority_min_hits": 3, "feature_momentum": 0.5, "omega_affinity": 0.9},
-        "life": {"min_hits_active": 3, "f1_threshold": 0.45},
+        "association": {
+            "priority_min_hits": 3,
+            "feature_momentum": 0.5,
+            "omega_affinity": 0.9,
+            "stage1_min_affinity": -0.2,
+        },
+        "life": {"min_hits_active": 3, "f1_threshold": 0.45, "death_on_match": "all"},
     },
 }
 

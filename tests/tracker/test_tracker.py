@@ -71,6 +71,31 @@ def test_candidate_below_f1_threshold_and_death() -> None:
     assert out == []
 
 
+@pytest.mark.parametrize("mode", ["off", "candidates", "all"])
+def test_death_on_match(mode: str) -> None:
+    """Tracks fed only near-zero scores: matched or not, they die unless the option is off."""
+    cfg = TrackerConfig.model_validate({"life": {"death_on_match": mode, "min_hits_active": 1}})
+    # A candidate born at the birth score, then matched by clutter-like 0.01 detections.
+    tr = Tracker(cfg)
+    tr.step(0, people(0.0, 1), np.array([cfg.life.birth_min_score]))
+    for k in range(1, 6):
+        out = tr.step(int(0.1 * k * NS), people(0.1 * k, 1), np.array([0.01]))
+    assert len(out) == (1 if mode == "off" else 0)
+    # A track that was active, then matched by near-zero scores: cut only by "all" (parked in memory).
+    tr = Tracker(cfg)
+    for k in range(5):
+        tr.step(int(0.1 * k * NS), people(0.1 * k, 1), np.array([0.95]))
+    for k in range(5, 12):
+        out = tr.step(int(0.1 * k * NS), people(0.1 * k, 1), np.array([0.01]))
+    if mode == "all":
+        assert out == [] and list(tr.state_dict()["in_memory"]) == [True]
+    else:
+        assert [o.state for o in out] in (["candidate"], ["lost"]) and out[0].since_update_s == 0.0
+    # A good detection of the same person later recovers a track at once.
+    out = tr.step(int(1.2 * NS), people(1.2, 1), np.array([0.95]))
+    assert len([o for o in out if o.since_update_s == 0.0]) == 1
+
+
 def test_decay_is_per_second_not_per_frame() -> None:
     scores = []
     for hz in (10.0, 5.0):

@@ -168,6 +168,12 @@ class LifeCycleConfig(BaseModel):
     death_threshold: float = Field(
         0.2, ge=0, le=1, description="A track whose score falls below this leaves the live pool."
     )
+    death_on_match: Literal["off", "candidates", "all"] = Field(
+        "off",
+        description="Matched tracks whose smoothed score is below death_threshold also leave the live pool: "
+        "'candidates' (tracks never active: they live on clutter such as a wall or a screen), 'all' (also "
+        "tracks that were active, which go to memory), 'off' (only unmatched tracks die).",
+    )
     decay_per_frame: float = Field(
         0.1, ge=0, description="Score decay of an unmatched track per 0.1 s, independent of distance."
     )

@@ -406,6 +406,9 @@ class Tracker:
             pool.score[unmatched] -= (life.decay_per_frame + life.cdd_weight * cdd) * (dt_s / _REFERENCE_DT_S)
         since = self._since_update_s(stamp_ns)
         leaving = unmatched & ((pool.score < life.death_threshold) | (since > life.max_coast_s))
+        if life.death_on_match != "off":
+            weak = (pool.det >= 0) & ~pool.in_memory & (pool.score < life.death_threshold)
+            leaving |= weak & (~pool.ever_active if life.death_on_match == "candidates" else True)
         memorise = leaving & life.memory_enabled & (pool.hits >= life.memory_min_hits) & pool.ever_active
         pool.in_memory |= memorise
         expired = pool.in_memory & (since > life.memory_max_s)
