@@ -1,9 +1,9 @@
 """Named sets of tracker core options for the tracker service (``tracker_preset``), and how they merge.
 
 The core defaults (:class:`~services.tracker.core.TrackerConfig`) are tuned on KITTI (a car-mounted HDL-64E and
-PointRCNN detections). The ``indoor`` preset is tuned on the simulated QT128 office scenes (seeds 1-2; checked on
-held-out seeds and the lobby, see docs/scenes.md) with the geometric detector, whose boxes are noisier and whose
-static false positives (furniture that looks like a standing person) are short-lived or flicker:
+PointRCNN detections). The ``indoor`` preset is tuned on the simulated QT128 office scenes (seeds 1-2 and
+11-14; checked on unseen seeds and the lobby, see docs/scenes.md) with the geometric detector, whose boxes are
+noisier and whose static false positives (furniture that looks like a standing person) are short-lived or flicker:
 
 * ``life.min_hits_active = 3``: a track is published as active after three matched detections (0.3 s at 10 Hz);
   flickering false positives never get there, and duplicate boxes of one person die as candidates.
