@@ -5,8 +5,9 @@ graph path to its destination (a free standing spot, or a portal where it leaves
 at spots, and keeps to the right of its path. Group members keep a lateral offset from the unit's path; where the
 free space is narrow (doors, gaps between desks) the offsets shrink and the members fall in behind one another.
 A walking unit yields to a person just ahead of it (up to a bounded wait, so that two units never block each
-other for good), and people closer than their personal space (0.6 m between centres) are pushed apart a few
-centimetres per step, never into an obstacle. A unit that leaves is replaced, after a short delay, by a new
+other for good), and people closer than their personal space (0.6 m between centres) are pushed apart, never into
+an obstacle, by up to 0.18 m per step: more than a member's formation can pull it in one step, so that two bodies
+never overlap (people meeting head-on in a door pass side by side instead of through each other). A unit that leaves is replaced, after a short delay, by a new
 unit (new ids) entering at a portal, so that the population stays near the requested number.
 
 The body of a person is a set of ellipsoids (head, torso, two arms, two legs) posed by a walking gait: legs and
@@ -44,9 +45,9 @@ _TRAIL_M = 3.0
 _MEMBER_MAX_SPEED_MPS = 1.9
 _MIN_GAP_M = 0.6
 _MIN_GAP_GROUP_M = 0.55
-_MAX_PUSH_M = 0.04
+_MAX_PUSH_M = 0.06
 _MIN_WALL_GAP_M = 0.2
-_SEPARATION_ITERATIONS = 2
+_SEPARATION_ITERATIONS = 3
 BODY_PRIMITIVES = 6
 
 

@@ -133,13 +133,20 @@ def test_walkers_realistic_and_grouped() -> None:
     assert speed.max() < 2.0
     # People stop and stand.
     assert traj.standing[traj.present].mean() > 0.1
-    # Group members walk side by side: members of a walking group stay within 2 m of each other.
+    # Group members walk side by side: members of a walking group stay close (a crowd they pass through may push
+    # them apart for a moment, never far).
     for g in np.unique(traj.group[traj.group_size >= 2]):
         members = np.flatnonzero(traj.group == g)
         together = traj.present[:, members].all(axis=1)
         if together.any():
             span = np.linalg.norm(traj.xy[together][:, members[0]] - traj.xy[together][:, members[1]], axis=1)
-            assert span.max() < 2.0
+            assert np.quantile(span, 0.95) < 1.5 and span.max() < 2.5
+    # Bodies never overlap: no two people closer than 0.45 m between centres.
+    for t in range(0, traj.n_steps, 5):
+        xy = traj.xy[t, traj.present[t]]
+        d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        assert d.min(initial=np.inf) > 0.45
 
 
 def test_walker_options_are_validated() -> None:
