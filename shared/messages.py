@@ -181,6 +181,7 @@ class DetectionFrame(Message):
         boxes: float32 (M, 7): x, y, z (box centre), l, w, h [m], yaw [rad] in (-pi, pi].
         scores: float32 (M,): probabilities in [0, 1].
         features: float32 (M, D) or None: L2-normalised appearance embeddings.
+        time_offset_ns: uint32 (M,) or None: when each box was seen (the sweep passing it) minus ``stamp_ns``.
     """
 
     sensor: Name = Field(description="Sensor whose frame was detected")
@@ -190,6 +191,9 @@ class DetectionFrame(Message):
     boxes: NDArray = Field(description="float32 (M, 7) boxes in the site frame")
     scores: NDArray = Field(description="float32 (M,) probabilities")
     features: NDArray | None = Field(None, description="float32 (M, D) L2-normalised embeddings")
+    time_offset_ns: NDArray | None = Field(
+        None, description="uint32 (M,): time each box was seen - stamp_ns [ns] (None: all at stamp_ns)"
+    )
     received_ns: StampNs = Field(description="Host time when the source frame reached the detector")
     inference_ms: float = Field(ge=0.0, description="Detector run time for this frame, milliseconds")
 
@@ -206,6 +210,7 @@ class DetectionFrame(Message):
             check_array(self.features, "features", np.float32, (m, None), finite=True)
             if self.features.shape[1] > MAX_FEATURE_DIM:
                 raise ValueError(f"features: dimension {self.features.shape[1]} exceeds {MAX_FEATURE_DIM}")
+        check_array(self.time_offset_ns, "time_offset_ns", np.uint32, (m,))
         return self
 
 

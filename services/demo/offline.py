@@ -33,6 +33,7 @@ from pydantic import BaseModel, ValidationError
 
 from services.counting.core import CountingOptions, SiteCounter
 from services.demo.scene_eval import RunRecord, evaluate_run
+from services.detector.box_time import box_time_offsets_ns
 from services.detector.presets import backend_options
 from services.detector.registry import create_detector
 from services.ingestor.pcap import PcapReader
@@ -48,7 +49,7 @@ from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, loa
 from shared.messages import Event, Track, TrackFrame, TrackState
 
 #: Bump when the cached detections of the same inputs would differ (a change of this module's detection step).
-CACHE_VERSION = 2
+CACHE_VERSION = 3
 
 
 @dataclass
@@ -62,6 +63,7 @@ class SensorDetections:
         scores: per frame, (M,).
         features: per frame, (M, D) or None when the backend emits none.
         points: per frame, the number of points the detector was given.
+        offsets_ns: per frame, (M,) time each box was seen minus the frame stamp, or None without point times.
     """
 
     sensor: str
@@ -70,6 +72,7 @@ class SensorDetections:
     scores: list[npt.NDArray[np.float32]] = field(default_factory=list)
     features: list[npt.NDArray[np.float32] | None] = field(default_factory=list)
     points: list[int] = field(default_factory=list)
+    offsets_ns: list[npt.NDArray[np.uint32] | None] = field(default_factory=list)
 
     def save(self, path: Path) -> None:
         """Write to ``path`` (npz; atomically)."""
@@ -83,6 +86,8 @@ class SensorDetections:
         }
         if self.features and all(f is not None for f in self.features):
             arrays["features"] = np.concatenate([f for f in self.features if f is not None])
+        if self.offsets_ns and all(o is not None for o in self.offsets_ns):
+            arrays["offsets_ns"] = np.concatenate([o for o in self.offsets_ns if o is not None])
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         tmp.replace(path)
@@ -96,11 +101,13 @@ class SensorDetections:
             starts = ends - counts
             boxes, scores = z["boxes"], z["scores"]
             feats = z["features"] if "features" in z.files else None
+            offs = z["offsets_ns"] if "offsets_ns" in z.files else None
             out = SensorDetections(sensor, [int(s) for s in z["stamps_ns"]], points=[int(p) for p in z["points"]])
             for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
                 out.boxes.append(boxes[a:b])
                 out.scores.append(scores[a:b])
                 out.features.append(None if feats is None else feats[a:b])
+                out.offsets_ns.append(None if offs is None else offs[a:b])
         return out
 
 
@@ -192,6 +199,11 @@ def detect_sensor(
             out.scores.append(np.asarray(det.scores, np.float32))
             out.features.append(None if det.features is None else np.asarray(det.features, np.float32))
             out.points.append(int(fr.points.shape[0]))
+            out.offsets_ns.append(
+                None
+                if fr.time_offset_ns is None
+                else box_time_offsets_ns(fr.points, fr.time_offset_ns, det.boxes, pose)
+            )
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             out.save(path)
@@ -251,6 +263,7 @@ def track_and_count(
             fused.features,
             sensor_ids=[",".join(s) for s in fused.sensors],
             ego_xy_m=ego,
+            det_stamps_ns=fused.times_ns,
         )
         tf = TrackFrame(
             site=site.site,
@@ -265,7 +278,8 @@ def track_and_count(
 
     for seq, (stamp, sensor, i) in enumerate(inputs):
         d = detections[sensor]
-        buffer.push(SensorFrame(sensor, seq, stamp, stamp, d.boxes[i], d.scores[i], d.features[i]))
+        offsets = d.offsets_ns[i] if cfg.box_times and i < len(d.offsets_ns) else None
+        buffer.push(SensorFrame(sensor, seq, stamp, stamp, d.boxes[i], d.scores[i], d.features[i], offsets))
         for frames in buffer.pop_ready(stamp, expected):
             run_slot(frames)
     for frames in buffer.pop_ready(2**62, expected):

@@ -19,6 +19,7 @@ from prometheus_client import Counter, Gauge, Histogram
 from pydantic import Field
 
 from services.detector.base import Detector
+from services.detector.box_time import box_time_offsets_ns
 from services.detector.ownership import owned_by
 from services.detector.presets import backend_options
 from services.detector.registry import default_registry
@@ -212,6 +213,9 @@ class DetectorService:
             self.m_drops.labels("detect").inc()
             log.warning("detector rejected frame %d of %s: %s", frame.seq, sensor, exc)
             return None
+        offsets = None
+        if frame.time_offset_ns is not None and len(det):
+            offsets = box_time_offsets_ns(frame.points, frame.time_offset_ns, det.boxes, pose)
         ms = (time.perf_counter() - t0) * 1e3
         out = DetectionFrame(
             site=self.site.site,
@@ -223,6 +227,7 @@ class DetectorService:
             boxes=det.boxes,
             scores=det.scores,
             features=det.features,
+            time_offset_ns=offsets,
             received_ns=received_ns,
             inference_ms=ms,
         )

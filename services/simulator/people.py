@@ -7,8 +7,9 @@ free space is narrow (doors, gaps between desks) the offsets shrink and the memb
 A walking unit yields to a person just ahead of it (up to a bounded wait, so that two units never block each
 other for good), and people closer than their personal space (0.6 m between centres) are pushed apart, never into
 an obstacle, by up to 0.18 m per step: more than a member's formation can pull it in one step, so that two bodies
-never overlap (people meeting head-on in a door pass side by side instead of through each other). A unit that leaves is replaced, after a short delay, by a new
-unit (new ids) entering at a portal, so that the population stays near the requested number.
+never overlap (people meeting head-on in a door pass side by side instead of through each other). A unit that
+leaves is replaced, after a short delay, by a new unit (new ids) entering at a portal, so that the population stays
+near the requested number.
 
 The body of a person is a set of ellipsoids (head, torso, two arms, two legs) posed by a walking gait: legs and
 arms swing about the hip and shoulder with a phase driven by the distance walked.

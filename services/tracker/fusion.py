@@ -35,6 +35,7 @@ class SensorFrame:
         boxes: (M, 7) float boxes in the site frame.
         scores: (M,) probabilities.
         features: (M, D) embeddings or None.
+        offsets_ns: (M,) time each box was seen minus ``stamp_ns``, or None (all at ``stamp_ns``).
     """
 
     sensor: str
@@ -44,6 +45,7 @@ class SensorFrame:
     boxes: npt.NDArray[np.floating]
     scores: npt.NDArray[np.floating]
     features: npt.NDArray[np.floating] | None = None
+    offsets_ns: npt.NDArray[np.integer] | None = None
 
 
 @dataclass
@@ -58,6 +60,8 @@ class Fused:
         sensors: per fused detection, the sensors that saw it.
         frames: the frames that went in.
         merged: number of boxes absorbed into another sensor's box.
+        times_ns: (K,) int64 time each fused detection was seen (a merged one: the score-weighted mean of its
+            boxes' times, which is where a walker at constant velocity is at the score-weighted centre).
     """
 
     stamp_ns: int
@@ -67,6 +71,7 @@ class Fused:
     sensors: list[list[str]]
     frames: list[SensorFrame] = field(default_factory=list)
     merged: int = 0
+    times_ns: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
@@ -74,7 +79,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
 
     Frames are taken in sensor-id order. For each sensor's boxes, a minimum-cost assignment (BEV centre distance)
     against the fused set so far pairs each box with at most one fused detection not yet holding a box of that
-    sensor, within ``merge_distance_m``; paired boxes merge (score-weighted centre, size and yaw of the more
+    sensor, within ``merge_distance_m``; paired boxes merge (score-weighted centre and time, size and yaw of the more
     confident box, the larger score), the rest are appended.
 
     Raises:
@@ -90,6 +95,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
     boxes = np.zeros((0, 7))
     scores = np.zeros(0)
     feats = np.zeros((0, dim))
+    times = np.zeros(0, dtype=np.float64)
     sensors: list[list[str]] = []
     merged = 0
     for f in frames:
@@ -101,6 +107,12 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
         if fe is not None and fe.shape[0] != b.shape[0]:
             raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {fe.shape[0]} features")
         fe = fe if fe is not None else np.zeros((b.shape[0], dim))
+        tb = np.full(b.shape[0], float(f.stamp_ns))
+        if f.offsets_ns is not None:
+            off = np.asarray(f.offsets_ns, dtype=np.float64).reshape(-1)
+            if off.shape[0] != b.shape[0]:
+                raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {off.shape[0]} time offsets")
+            tb += off
         taken = np.zeros(b.shape[0], dtype=bool)
         if len(boxes) and b.shape[0] and merge_distance_m > 0:
             d = np.hypot(boxes[:, None, 0] - b[None, :, 0], boxes[:, None, 1] - b[None, :, 1])
@@ -117,6 +129,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
                 if s[c] > scores[r]:
                     boxes[r, 3:] = b[c, 3:]
                 boxes[r, :3] = centre
+                times[r] = (times[r] * w0 + tb[c] * w1) / (w0 + w1)
                 scores[r] = max(scores[r], s[c])
                 if use_features:
                     mix = feats[r] * w0 + fe[c] * w1
@@ -127,6 +140,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
         keep = ~taken
         boxes = np.concatenate([boxes, b[keep]])
         scores = np.concatenate([scores, s[keep]])
+        times = np.concatenate([times, tb[keep]])
         if use_features:
             fk = fe[keep]
             feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])
@@ -139,6 +153,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
         sensors=sensors,
         frames=frames,
         merged=merged,
+        times_ns=np.rint(times).astype(np.int64),
     )
 
 

@@ -63,6 +63,12 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
     merge_distance_m: float = Field(
         0.6, ge=0.0, le=5.0, description="Boxes of two sensors closer than this (BEV centres) are one person, m"
     )
+    box_times: bool = Field(
+        True,
+        description="Use the time each box was seen (DetectionFrame.time_offset_ns, from the points' times): "
+        "tracks are compared with a detection at its own time, so two sensors sweeping a walker at different "
+        "moments agree; off = every box at its frame's stamp",
+    )
     sensor_timeout_s: float = Field(
         2.0, gt=0.0, le=600.0, description="A sensor silent this long is not waited for and reported down, s"
     )
@@ -393,7 +399,16 @@ class TrackerService:
         if self._first_input_ns is None:
             self._first_input_ns = sample.received_ns
         self._last_input_wall_ns = sample.received_ns
-        frame = SensorFrame(msg.sensor, msg.seq, msg.stamp_ns, sample.received_ns, msg.boxes, msg.scores, msg.features)
+        frame = SensorFrame(
+            msg.sensor,
+            msg.seq,
+            msg.stamp_ns,
+            sample.received_ns,
+            msg.boxes,
+            msg.scores,
+            msg.features,
+            msg.time_offset_ns if self.cfg.box_times else None,
+        )
         superseded = self.buffer.superseded
         if not self.buffer.push(frame):
             self._drop("late")
@@ -431,6 +446,7 @@ class TrackerService:
                 fused.features,
                 sensor_ids=[",".join(s) for s in fused.sensors],
                 ego_xy_m=self.ego_xy_m,
+                det_stamps_ns=fused.times_ns,
             )
         except StaleFrameError:
             self._drop("stale", len(frames))

@@ -36,10 +36,19 @@ def _site(tmp: Path) -> SiteConfig:
     )
 
 
-def _frame(sensor: str, seq: int, points: np.ndarray) -> bytes:
+def _frame(sensor: str, seq: int, points: np.ndarray, times: np.ndarray | None = None) -> bytes:
     now = time.time_ns()
     return encode(
-        PointFrame(site=SITE, sensor=sensor, seq=seq, stamp_ns=now, received_ns=now, model="qt128", points=points)
+        PointFrame(
+            site=SITE,
+            sensor=sensor,
+            seq=seq,
+            stamp_ns=now,
+            received_ns=now,
+            model="qt128",
+            points=points,
+            time_offset_ns=times,
+        )
     )
 
 
@@ -63,16 +72,25 @@ def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path
             det = decode(out.recv(1.0).payload, DetectionFrame)  # type: ignore[union-attr]
             assert det.seq == 7 and det.sensor == "a" and det.detector == "geometric"
             assert det.boxes.shape[1] == 7 and det.features is not None
+            assert det.time_offset_ns is None  # no point times, no box times
+            # With point times (a sweep over 100 ms by azimuth), each box gets the time of its azimuth.
+            az = np.arctan2(points[:, 1], points[:, 0])
+            times = (((-az) % (2 * np.pi)) / (2 * np.pi) * 1e8).astype(np.uint32)
+            pub_a.put(_frame("a", 8, points, times))
+            assert service.step() == 1
+            det = decode(out.recv(1.0).payload, DetectionFrame)  # type: ignore[union-attr]
+            assert det.time_offset_ns is not None and det.time_offset_ns.shape == (len(det.boxes),)
+            assert det.time_offset_ns.max() <= 1e8
             # Garbage is counted and dropped; the worker keeps going.
             pub_a.put(b"not a frame")
             service.step()
             assert service.decode_errors == 1
             # Three frames queued before one step: the ring keeps the newest, two are counted as skipped.
-            for seq in (8, 9, 10):
+            for seq in (9, 10, 11):
                 pub_a.put(_frame("a", seq, points))
             service.step()
             assert service.skipped == 2
-            assert decode(out.recv(1.0).payload, DetectionFrame).seq == 10  # type: ignore[union-attr]
+            assert decode(out.recv(1.0).payload, DetectionFrame).seq == 11  # type: ignore[union-attr]
             health = service._health()
             assert health["drops"]["skipped"] == 2 and health["rates"]["owned_sensors"] == 2.0
             assert health["rates"]["frames_per_s"] > 0.0

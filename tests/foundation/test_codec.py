@@ -54,6 +54,7 @@ def detection_frames(draw: st.DrawFn) -> DetectionFrame:
     scores = draw(hnp.arrays(np.float32, (m,), elements=st.floats(0, 1, width=32)))
     d = draw(st.sampled_from([None, 8, 32]))
     feats = None if d is None else draw(hnp.arrays(np.float32, (m, d), elements=finite32))
+    offsets = draw(st.one_of(st.none(), hnp.arrays(np.uint32, (m,))))
     return DetectionFrame(
         site=draw(names),
         sensor=draw(names),
@@ -63,6 +64,7 @@ def detection_frames(draw: st.DrawFn) -> DetectionFrame:
         boxes=boxes,
         scores=scores,
         features=feats,
+        time_offset_ns=offsets,
         received_ns=draw(stamps),
         inference_ms=draw(st.floats(0, 1e4)),
     )
@@ -268,6 +270,14 @@ def test_scores_must_be_probabilities() -> None:
             received_ns=1,
             inference_ms=1.0,
         )
+
+
+def test_box_time_offsets_must_match_the_boxes() -> None:
+    common = dict(site="hq", sensor="s1", seq=0, stamp_ns=1, detector="g", received_ns=1, inference_ms=1.0)
+    boxes, scores = np.zeros((2, 7), np.float32), np.zeros(2, np.float32)
+    for bad in (np.zeros(3, np.uint32), np.zeros(2, np.float32)):
+        with pytest.raises(ValueError, match="time_offset_ns"):
+            DetectionFrame(boxes=boxes, scores=scores, time_offset_ns=bad, **common)  # type: ignore[arg-type]
 
 
 def test_big_frame_round_trips_as_raw_bytes() -> None:

@@ -124,3 +124,21 @@ def test_checkpoint_round_trip_keeps_ids(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="not a tracker checkpoint"):
         decode_checkpoint(b"\x81\xa1a\x01", "hq")
     assert load_checkpoint(tmp_path / "none", "hq") is None
+
+
+def test_box_times_merge_by_score_and_default_to_the_frame_stamp() -> None:
+    a = frame("a", [(0.0, 0.0), (5.0, 5.0)], stamp_ns=1000 * MS, scores=[0.9, 0.7])
+    a = SensorFrame("a", 0, a.stamp_ns, 0, a.boxes, a.scores, None, np.array([10 * MS, 40 * MS], dtype=np.uint32))
+    b = frame("b", [(0.1, 0.0)], stamp_ns=1002 * MS, scores=[0.3])
+    b = SensorFrame("b", 0, b.stamp_ns, 0, b.boxes, b.scores, None, np.array([90 * MS], dtype=np.uint32))
+    c = frame("c", [(9.0, 9.0)], stamp_ns=1001 * MS)  # a sensor without box times: its frame stamp
+    f = fuse([a, b, c], merge_distance_m=0.5)
+    assert f.stamp_ns == 1002 * MS and f.times_ns.shape == (3,)
+    merged = int(np.argmin(np.abs(f.boxes[:, 0])))
+    # Weighted like the centre: (0.9 * 1010 + 0.3 * 1092) / 1.2 ms.
+    assert f.times_ns[merged] == pytest.approx((0.9 * 1010 + 0.3 * 1092) / 1.2 * MS, abs=1000)
+    others = np.delete(f.times_ns, merged)
+    assert sorted(others.tolist()) == [1001 * MS, 1040 * MS]
+    bad = SensorFrame("a", 0, 0, 0, a.boxes, a.scores, None, np.zeros(3, dtype=np.uint32))
+    with pytest.raises(ValueError, match="time offsets"):
+        fuse([bad], 0.5)

@@ -96,6 +96,33 @@ def test_death_on_match(mode: str) -> None:
     assert len([o for o in out if o.since_update_s == 0.0]) == 1
 
 
+def test_detection_times_reconcile_two_sweeps() -> None:
+    """One walker at 1.4 m/s, 5 Hz, seen by two sensors whose sweeps pass it 10 ms and 190 ms after the stamp, in
+    turn: with each detection's own time the track stays on the true position at the frame stamp."""
+    speed, hz = 1.4, 5.0
+    errors: dict[bool, list[float]] = {}
+    for use_times in (False, True):
+        tr = Tracker()
+        err = []
+        for k in range(40):
+            t = k / hz
+            seen = t + (0.01 if k % 2 == 0 else 0.19)
+            box = people(0.0, 1)
+            box[0, 0] = speed * seen
+            stamps = np.array([round(seen * NS)]) if use_times else None
+            out = tr.step(round(t * NS), box, np.array([0.9]), det_stamps_ns=stamps)
+            if k >= 10:
+                err.append(abs(out[0].box[0] - speed * t))
+        errors[use_times] = err
+    assert np.mean(errors[True]) < 0.03
+    assert np.mean(errors[True]) < 0.25 * np.mean(errors[False])
+    tr = Tracker()
+    with pytest.raises(ValueError, match="det_stamps_ns"):
+        tr.step(0, people(0.0, 1), np.array([0.9]), det_stamps_ns=np.array([0, 1]))
+    with pytest.raises(ValueError, match="within"):
+        tr.step(0, people(0.0, 1), np.array([0.9]), det_stamps_ns=np.array([10 * NS]))
+
+
 def test_decay_is_per_second_not_per_frame() -> None:
     scores = []
     for hz in (10.0, 5.0):

@@ -35,6 +35,7 @@ BoolArray = npt.NDArray[np.bool_]
 TrackStateName = Literal["candidate", "active", "lost"]
 STATE_DICT_VERSION = 1
 _REFERENCE_DT_S = 0.1  # the paper's per-frame constants are per 0.1 s (10 Hz)
+_MAX_DET_DT_S = 2.0  # a detection's own time may differ from the frame stamp by at most this much
 
 
 class StaleFrameError(ValueError):
@@ -158,6 +159,7 @@ class Tracker:
         self._next_id = 1
         self._stamp_ns: int | None = None
         self._input_boxes: FloatArray = np.zeros((0, 7))
+        self._input_shift: FloatArray = np.zeros((0, 2))
 
     # ------------------------------------------------------------------ public API
     @property
@@ -183,6 +185,7 @@ class Tracker:
         features: npt.ArrayLike | None = None,
         sensor_ids: list[str] | None = None,
         ego_xy_m: npt.ArrayLike | None = None,
+        det_stamps_ns: npt.ArrayLike | None = None,
     ) -> list[TrackOutput]:
         """Process one frame of detections.
 
@@ -193,6 +196,10 @@ class Tracker:
             features: optional (M, D) appearance embeddings (D fixed per tracker instance).
             sensor_ids: optional per-detection sensor ids (length M).
             ego_xy_m: optional (2,) ego / sensor position for the distance decay (else the configured default).
+            det_stamps_ns: optional (M,) time each detection was seen (a spinning sensor sees a person when its
+                sweep passes, up to a rotation after the frame stamp). A track is compared with a detection at
+                the detection's time (moved by its velocity) and updated with the detection moved back to
+                ``stamp_ns``, so boxes of one walker seen at different moments agree. Default: all at ``stamp_ns``.
 
         Returns:
             The live tracks (candidate, active and lost), in ID order.
@@ -203,6 +210,14 @@ class Tracker:
         """
         b, s, f, sens, ego = self._validate(boxes, scores, features, sensor_ids, ego_xy_m)
         stamp_ns = int(stamp_ns)
+        det_dt: FloatArray = np.zeros(b.shape[0])
+        if det_stamps_ns is not None:
+            ds = np.asarray(det_stamps_ns, dtype=np.int64).reshape(-1)
+            if ds.shape[0] != b.shape[0]:
+                raise ValueError(f"det_stamps_ns must have shape ({b.shape[0]},), got {ds.shape}")
+            det_dt = np.asarray((ds - stamp_ns) * 1e-9, dtype=np.float64)
+            if np.any(np.abs(det_dt) > _MAX_DET_DT_S):
+                raise ValueError(f"det_stamps_ns must lie within {_MAX_DET_DT_S} s of stamp_ns")
         if self._stamp_ns is not None and stamp_ns < self._stamp_ns:
             raise StaleFrameError(f"frame at {stamp_ns} ns is older than the tracker time {self._stamp_ns} ns")
         dt_s = 0.0 if self._stamp_ns is None else (stamp_ns - self._stamp_ns) * 1e-9
@@ -210,20 +225,21 @@ class Tracker:
 
         det_index = np.arange(b.shape[0])
         self._input_boxes = b
+        self._input_shift = np.zeros((b.shape[0], 2))
         nms_thr = self.config.nms_iou_threshold
         if nms_thr is not None and b.shape[0] > 1:
             keep = np.sort(nms_bev(b, s, nms_thr))
-            b, s, det_index = b[keep], s[keep], det_index[keep]
+            b, s, det_index, det_dt = b[keep], s[keep], det_index[keep], det_dt[keep]
             f = None if f is None else f[keep]
             sens = [sens[i] for i in keep.tolist()]
 
         self._predict(dt_s, stamp_ns)
         track_det = np.full(len(self._pool), -1, dtype=np.int64)
         det_used = np.zeros(b.shape[0], dtype=bool)
-        self._stage1(b, f, stamp_ns, track_det, det_used)
+        self._stage1(b, f, stamp_ns, track_det, det_used, det_dt)
         if self.config.association.stage2_enabled:
             self._stage2(b, f, stamp_ns, track_det, det_used)
-        self._update_matched(b, s, f, sens, stamp_ns, track_det, det_index)
+        self._update_matched(b, s, f, sens, stamp_ns, track_det, det_index, det_dt)
         self._age_unmatched(dt_s, stamp_ns, ego)
         self._birth(b, s, f, stamp_ns, det_used, sens, det_index)
         self._enforce_caps()
@@ -284,7 +300,13 @@ class Tracker:
             pool.fs.x[np.ix_(np.nonzero(stale)[0], motion)] = 0.0
 
     def _stage1(
-        self, b: FloatArray, f: FloatArray | None, stamp_ns: int, track_det: IntArray, det_used: BoolArray
+        self,
+        b: FloatArray,
+        f: FloatArray | None,
+        stamp_ns: int,
+        track_det: IntArray,
+        det_used: BoolArray,
+        det_dt: FloatArray,
     ) -> None:
         ac = self.config.association
         pool = self._pool
@@ -300,10 +322,20 @@ class Tracker:
             lam_max = 0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
             gate = np.maximum(gate, ac.gate_sigma * np.sqrt(lam_max))
         gate = gate + ac.gate_growth_mps * self._since_update_s(stamp_ns)[live]
-        ti, di, _ = gated_pairs(pred[:, :2], b[:, :2], gate)
+        vel = pool.fs.x[live][:, [IVX, IVY]]
+        reach = np.hypot(vel[:, 0], vel[:, 1]) * float(np.max(np.abs(det_dt), initial=0.0))
+        ti, di, _ = gated_pairs(pred[:, :2], b[:, :2], gate + reach)
         if ti.size == 0:
             return
-        aff = self._affinity(pred[ti], b[di])
+        pred_at = pred[ti]
+        if np.any(det_dt != 0.0):
+            # Each prediction moved to the time its detection was seen, then gated again at the true gate.
+            pred_at[:, :2] += vel[ti] * det_dt[di, None]
+            near = np.hypot(*(pred_at[:, :2] - b[di, :2]).T) <= gate[ti]
+            ti, di, pred_at = ti[near], di[near], pred_at[near]
+            if ti.size == 0:
+                return
+        aff = self._affinity(pred_at, b[di])
         if f is not None and pool.feature is not None:
             fs = feature_similarity(pool.feature[live[ti]], f[di])
             aff = ac.omega_affinity * aff + (1 - ac.omega_affinity) * fs
@@ -361,6 +393,7 @@ class Tracker:
         stamp_ns: int,
         track_det: IntArray,
         det_index: IntArray,
+        det_dt: FloatArray,
     ) -> None:
         pool = self._pool
         pool.det[:] = -1
@@ -369,6 +402,10 @@ class Tracker:
             return
         di = track_det[ti]
         z = boxes_to_measurements(b[di])
+        # A detection seen dt after the frame stamp is moved back by the track's velocity.
+        shift = -pool.fs.x[ti][:, [IVX, IVY]] * det_dt[di, None]
+        z[:, :2] += shift
+        self._input_shift[det_index[di]] = shift
         z[:, 3] = correct_yaw(z[:, 3], pool.fs.x[ti, ITH])
         sub = FilterState(pool.fs.x[ti], pool.fs.p[ti], pool.fs.r[ti])
         upd = self._filter.update(sub, z, s[di])
@@ -514,9 +551,10 @@ class Tracker:
         upd = pool.det >= 0
         if self.config.publish_box == "detection":
             boxes[upd] = self._input_boxes[pool.det[upd]]
+            boxes[upd, :2] += self._input_shift[pool.det[upd]]
             boxes[upd, 6] = wrap_pi(boxes[upd, 6])
         elif self.config.publish_box == "detection_position":
-            boxes[upd, :2] = self._input_boxes[pool.det[upd], :2]
+            boxes[upd, :2] = self._input_boxes[pool.det[upd], :2] + self._input_shift[pool.det[upd]]
         since = self._since_update_s(stamp_ns)
         age = (stamp_ns - pool.born_ns) * 1e-9
         k = self.config.life.score_hits_scale

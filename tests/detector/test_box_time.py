@@ -1,0 +1,55 @@
+"""Per-box time offsets from the points' time offsets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.detector.box_time import box_time_offsets_ns
+from shared.geometry import Pose
+
+PERIOD_NS = 100_000_000
+
+
+def sweep(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Points all around a sensor, timed by a clockwise sweep starting at azimuth 0 over one period."""
+    rng = np.random.default_rng(seed)
+    az = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(1.0, 20.0, n)
+    pts = np.c_[r * np.cos(az), r * np.sin(az), rng.uniform(-1.0, 1.0, n)]
+    return pts, (((-az) % (2 * np.pi)) / (2 * np.pi) * PERIOD_NS).astype(np.uint32)
+
+
+def expected_ns(local_xy: np.ndarray) -> np.ndarray:
+    az = np.arctan2(local_xy[:, 1], local_xy[:, 0])
+    return ((-az) % (2 * np.pi)) / (2 * np.pi) * PERIOD_NS
+
+
+def test_box_takes_the_time_of_its_azimuth_in_the_sensor_frame() -> None:
+    pts, t = sweep(50_000)
+    pose = Pose(position_m=(5.0, 2.0, 2.7), rotation_deg=(0.0, 10.0, 90.0))
+    local = np.array([[3.0, 0.5, -2.0], [0.2, -4.0, -2.0], [-2.0, -2.0, -2.0], [6.0, 6.0, -2.0]])
+    site = local @ pose.rotation.T + pose.translation_m
+    boxes = np.c_[site, np.tile([0.5, 0.6, 1.7, 0.0], (4, 1))]
+    got = box_time_offsets_ns(pts, t, boxes, pose)
+    assert got.dtype == np.uint32 and got.shape == (4,)
+    # Within one 0.5-degree bin of the sweep (0.14 ms), but the azimuth is the tilted sensor's.
+    assert np.allclose(got, expected_ns(local[:, :2]), atol=0.3e6)
+
+
+def test_empty_bins_take_the_nearest_filled_one_and_edge_cases() -> None:
+    pts, t = sweep(20_000)
+    keep = np.abs(np.arctan2(pts[:, 1], pts[:, 0])) > 0.3  # nothing within 17 degrees of straight ahead
+    pose = Pose()
+    box = np.array([[5.0, 0.1, 0.0, 0.5, 0.6, 1.7, 0.0]])
+    got = box_time_offsets_ns(pts[keep], t[keep], box, pose)
+    # The nearest filled bins are just past +-0.3 rad: times of about 0.05 or 0.95 periods.
+    assert min(abs(int(got[0]) - 0.048 * PERIOD_NS), abs(int(got[0]) - 0.952 * PERIOD_NS)) < 0.01 * PERIOD_NS
+    assert box_time_offsets_ns(np.zeros((0, 4)), np.zeros(0), box, pose).tolist() == [0]
+    assert box_time_offsets_ns(pts, t, np.zeros((0, 7)), pose).shape == (0,)
+    with pytest.raises(ValueError, match="disagree"):
+        box_time_offsets_ns(pts, t[:-1], box, pose)
+    with pytest.raises(ValueError, match="boxes"):
+        box_time_offsets_ns(pts, t, np.zeros(7), pose)
+    with pytest.raises(ValueError, match="n_bins"):
+        box_time_offsets_ns(pts, t, box, pose, n_bins=0)
