@@ -14,6 +14,11 @@ Rules (see ``docs/site.md``):
   farther than the band from the line; a crossing is counted when it commits to the side opposite the one it last
   committed to and its path crossed the line between ``a`` and ``b``. Right of ``a -> b`` to left is ``in``.
   Lingering or zig-zagging inside the band therefore counts once at most.
+* Handover (``line_handover_s``, ``line_handover_m``): a person occluded in a doorway often loses their track and
+  gets a new one that is born already inside the band, between ``a`` and ``b``. When such a track first commits to
+  a side, and a track that had committed to the opposite side is no longer published, vanished at most
+  ``line_handover_s`` before the new one appeared, and was last within ``line_handover_m`` of where it appeared, the
+  crossing is counted for the new track; the old track can hand over to no other.
 * A track enters a zone when its BEV centre is inside the polygon and exits when it is outside by more than
   ``zone_exit_margin_m``, when the tracker stops publishing it (deleted), or when it has been published without
   being active (lost, candidate) for ``absent_exit_s``.
@@ -62,6 +67,16 @@ class CountingOptions(BaseModel):
     max_tracks: int = Field(
         20_000, ge=1, le=1_000_000, description="Cap of remembered tracks per site (oldest forgotten first)"
     )
+    line_handover_s: float = Field(
+        2.0,
+        ge=0.0,
+        le=60.0,
+        description="A track born inside a line's band inherits the committed side of a track that vanished this "
+        "long before, nearby (see the module docstring); seconds, 0 disables",
+    )
+    line_handover_m: float = Field(
+        1.0, gt=0.0, le=10.0, description="Largest distance between the vanished track and the new one, metres"
+    )
     line_sides_from_candidates: bool = Field(
         True,
         description="Candidate tracks updated by a detection commit line sides too; their crossings count once "
@@ -105,6 +120,11 @@ class _LineMemory:
     last_t: float | None = None
     cross_t: float | None = None
     pending: str | None = None  # direction of a crossing made before the track was active
+    born_in_band: bool = False  # the track's first position on this line was inside the band
+    born_ns: int = 0
+    born_d: float = 0.0
+    born_t: float = 0.0
+    handed_over: bool = False  # this (vanished) track already gave its side to a new one
 
 
 @dataclass
@@ -322,7 +342,11 @@ class SiteCounter:
         d_all, t_all = line.coords(xy)
         events = []
         for t_id, d, t, can in zip(ids, d_all.tolist(), t_all.tolist(), countable, strict=True):
-            mem = self._tracks[t_id].lines.setdefault(line.id, _LineMemory())
+            mem = self._tracks[t_id].lines.get(line.id)
+            if mem is None:
+                mem = self._tracks[t_id].lines[line.id] = _LineMemory(
+                    born_in_band=abs(d) <= band and band > 0.0 and 0.0 <= t <= 1.0, born_ns=stamp, born_d=d, born_t=t
+                )
             if can and mem.pending is not None:
                 events.append(self._count(line, t_id, "in" if mem.pending == "in" else "out", stamp))
                 mem.pending = None
@@ -340,6 +364,8 @@ class SiteCounter:
             if band == 0.0 and d == 0.0:
                 continue
             side = 1 if d > 0.0 else -1
+            if mem.side == 0 and mem.born_in_band and self._take_handover(line, t_id, mem, -side, stamp):
+                mem.side, mem.cross_t = -side, mem.born_t
             if mem.side != 0 and side != mem.side and mem.cross_t is not None and 0.0 <= mem.cross_t <= 1.0:
                 direction: Literal["in", "out"] = "in" if side > 0 else "out"
                 if can:
@@ -351,6 +377,30 @@ class SiteCounter:
                 mem.cross_t = None
             mem.side = side
         return events
+
+    def _take_handover(self, line: _Line, t_id: int, mem: _LineMemory, side: int, stamp: int) -> bool:
+        """Whether a vanished track on ``side`` of ``line`` hands its side over to the new track ``t_id``."""
+        window_ns = int(self.options.line_handover_s * 1e9)
+        if window_ns <= 0:
+            return False
+        born_xy = line.a + line.u * (mem.born_t * line.length_m) + line.n_left * mem.born_d
+        best: tuple[float, _LineMemory] | None = None
+        for other_id, other in self._tracks.items():
+            om = other.lines.get(line.id)
+            if other_id == t_id or om is None or om.handed_over or om.side != side or om.last_d is None:
+                continue
+            gone_ns = other.last_seen_ns
+            if gone_ns >= stamp or gone_ns < mem.born_ns - window_ns:
+                continue
+            assert om.last_t is not None
+            xy = line.a + line.u * (om.last_t * line.length_m) + line.n_left * om.last_d
+            dist = float(np.hypot(*(xy - born_xy)))
+            if dist <= self.options.line_handover_m and (best is None or dist < best[0]):
+                best = (dist, om)
+        if best is None:
+            return False
+        best[1].handed_over = True
+        return True
 
     def _update_zone(self, zone: _Zone, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
         inside = zone.inside(xy)
@@ -474,7 +524,17 @@ class SiteCounter:
                 str(t_id): {
                     "seen": m.last_seen_ns,
                     "active": m.last_active_ns,
-                    "lines": {k: [v.side, v.last_d, v.last_t, v.cross_t, v.pending] for k, v in m.lines.items()},
+                    "lines": {
+                        k: [
+                            v.side,
+                            v.last_d,
+                            v.last_t,
+                            v.cross_t,
+                            v.pending,
+                            [v.born_in_band, v.born_ns, v.born_d, v.born_t, v.handed_over],
+                        ]
+                        for k, v in m.lines.items()
+                    },
                     "zones": {k: v.enter_ns for k, v in m.zones.items()},
                 }
                 for t_id, m in self._tracks.items()
@@ -522,7 +582,12 @@ def _line_memory(values: list[Any]) -> _LineMemory:
     pending = values[4] if len(values) > 4 else None  # states saved before pending crossings existed have 4
     if pending not in (None, "in", "out"):
         raise ValueError(f"pending crossing direction {pending!r}")
-    return _LineMemory(int(side), d, t, c, pending)
+    mem = _LineMemory(int(side), d, t, c, pending)
+    if len(values) > 5:  # states saved before handovers existed have 5
+        in_band, born_ns, born_d, born_t, handed = values[5]
+        mem.born_in_band, mem.born_ns, mem.born_d = bool(in_band), int(born_ns), float(born_d)
+        mem.born_t, mem.handed_over = float(born_t), bool(handed)
+    return mem
 
 
 @dataclass

@@ -274,3 +274,48 @@ def test_a_candidate_that_never_becomes_active_counts_nothing() -> None:
     restored.load_state(json.loads(json.dumps(counter.state_dict())))
     events = restored.process(frame(30, [track(4, -1.0, 0.0)]))
     assert [e.direction for e in events if e.kind == EventKind.LINE_CROSS] == ["in"]
+
+
+def test_a_track_lost_in_the_doorway_hands_its_side_to_its_successor() -> None:
+    # Track 1 walks in from x = +3 and is lost at x = 0.1 (inside the band); track 2 appears 0.5 s later at x = 0.0
+    # and walks on to x = -3: one person, one "in".
+    c = SiteCounter(SITE)
+    first = walk(3.0, 0.1, steps=15)
+    ev = run(c, {1: first})
+    ev += run(c, {9: [(5.0, 5.0)] * 5}, start=15)  # 0.5 s without either track
+    ev += run(c, {2: walk(0.0, -3.0, steps=15)}, start=20)
+    assert crossings(ev) == [(2, "in")]
+    assert c.line_totals["door"].n_in == 1
+    # A second successor of the same vanished track inherits nothing (one handover per track).
+    ev = run(c, {3: walk(0.05, -3.0, steps=15)}, start=35)
+    assert crossings(ev) == []
+
+
+def test_no_handover_when_far_late_same_side_or_disabled() -> None:
+    base = walk(3.0, 0.1, steps=15)
+    cases = {
+        "far": (walk(0.0, -3.0, y=1.8, steps=15), 20, CountingOptions(line_handover_m=1.0)),
+        "late": (walk(0.0, -3.0, steps=15), 50, CountingOptions()),
+        "same side": (walk(0.0, 3.0, steps=15), 20, CountingOptions()),
+        "disabled": (walk(0.0, -3.0, steps=15), 20, CountingOptions(line_handover_s=0.0)),
+    }
+    for name, (succ, start, opts) in cases.items():
+        c = SiteCounter(SITE, opts)
+        ev = run(c, {1: base})
+        ev += run(c, {2: succ}, start=start)
+        assert crossings(ev) == [], name
+    # Born outside the line's segment (beyond its end): no handover either.
+    c = SiteCounter(SITE)
+    ev = run(c, {1: walk(3.0, 0.1, y=1.9, steps=15)})
+    ev += run(c, {2: walk(0.0, -3.0, y=2.5, steps=15)}, start=20)
+    assert crossings(ev) == []
+
+
+def test_handover_state_survives_a_restart() -> None:
+    c = SiteCounter(SITE)
+    run(c, {1: walk(3.0, 0.1, steps=15)})
+    state = json.loads(json.dumps(c.state_dict()))
+    c2 = SiteCounter(SITE)
+    c2.load_state(state)
+    ev = run(c2, {2: walk(0.0, -3.0, steps=15)}, start=20)
+    assert crossings(ev) == [(2, "in")]
