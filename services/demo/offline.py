@@ -255,7 +255,7 @@ def track_and_count(
     occupancy: list[tuple[int, dict[str, int]]] = []
 
     def run_slot(frames: list[SensorFrame]) -> None:
-        fused = fuse(frames, cfg.merge_distance_m)
+        fused = fuse(frames, cfg.merge_distance_m, tracker.velocity_near if cfg.box_times else None)
         outputs = tracker.step(
             fused.stamp_ns,
             fused.boxes,

@@ -14,6 +14,7 @@ detection per person and keeps one identity across the overlap.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,13 +75,21 @@ class Fused:
     times_ns: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
-def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
+def fuse(
+    frames: list[SensorFrame],
+    merge_distance_m: float,
+    velocity_at: Callable[[FloatArray], FloatArray] | None = None,
+) -> Fused:
     """Merge the frames of one slot into one set of detections.
 
     Frames are taken in sensor-id order. For each sensor's boxes, a minimum-cost assignment (BEV centre distance)
     against the fused set so far pairs each box with at most one fused detection not yet holding a box of that
     sensor, within ``merge_distance_m``; paired boxes merge (score-weighted centre and time, size and yaw of the more
     confident box, the larger score), the rest are appended.
+
+    With ``velocity_at`` (points (K, 2) -> velocities (K, 2), m/s; e.g. :meth:`Tracker.velocity_near`), the distance
+    test compares boxes moved to the slot's stamp by that velocity, so two sensors that saw one walker at different
+    moments of their sweeps (box times) still pair up; the merged box itself keeps the score-weighted centre and time.
 
     Raises:
         ValueError: when ``merge_distance_m`` is negative or a frame's arrays disagree in length.
@@ -96,6 +105,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
     scores = np.zeros(0)
     feats = np.zeros((0, dim))
     times = np.zeros(0, dtype=np.float64)
+    at_stamp = np.zeros((0, 2))  # positions moved to the slot stamp, for the distance test only
     sensors: list[list[str]] = []
     merged = 0
     for f in frames:
@@ -114,8 +124,11 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
                 raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {off.shape[0]} time offsets")
             tb += off
         taken = np.zeros(b.shape[0], dtype=bool)
+        b_at = b[:, :2].copy()
+        if velocity_at is not None and b.shape[0]:
+            b_at -= np.asarray(velocity_at(b[:, :2]), dtype=np.float64).reshape(-1, 2) * ((tb - stamp) * 1e-9)[:, None]
         if len(boxes) and b.shape[0] and merge_distance_m > 0:
-            d = np.hypot(boxes[:, None, 0] - b[None, :, 0], boxes[:, None, 1] - b[None, :, 1])
+            d = np.hypot(at_stamp[:, None, 0] - b_at[None, :, 0], at_stamp[:, None, 1] - b_at[None, :, 1])
             has_sensor = np.array([f.sensor in ss for ss in sensors])
             d[has_sensor, :] = np.inf
             big = 1e6
@@ -129,6 +142,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
                 if s[c] > scores[r]:
                     boxes[r, 3:] = b[c, 3:]
                 boxes[r, :3] = centre
+                at_stamp[r] = (at_stamp[r] * w0 + b_at[c] * w1) / (w0 + w1)
                 times[r] = (times[r] * w0 + tb[c] * w1) / (w0 + w1)
                 scores[r] = max(scores[r], s[c])
                 if use_features:
@@ -141,6 +155,7 @@ def fuse(frames: list[SensorFrame], merge_distance_m: float) -> Fused:
         boxes = np.concatenate([boxes, b[keep]])
         scores = np.concatenate([scores, s[keep]])
         times = np.concatenate([times, tb[keep]])
+        at_stamp = np.concatenate([at_stamp, b_at[keep]])
         if use_features:
             fk = fe[keep]
             feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])

@@ -434,7 +434,7 @@ class TrackerService:
         """Fuse, track and publish one slot."""
         site = self.site_id
         t0 = time.perf_counter()
-        fused = fuse(frames, self.cfg.merge_distance_m)
+        fused = fuse(frames, self.cfg.merge_distance_m, self.tracker.velocity_near if self.cfg.box_times else None)
         t1 = time.perf_counter()
         self.m_stage.labels(site, "fuse").observe(t1 - t0)
         self.m_merged.inc(fused.merged)

@@ -142,3 +142,46 @@ def test_box_times_merge_by_score_and_default_to_the_frame_stamp() -> None:
     bad = SensorFrame("a", 0, 0, 0, a.boxes, a.scores, None, np.zeros(3, dtype=np.uint32))
     with pytest.raises(ValueError, match="time offsets"):
         fuse([bad], 0.5)
+
+
+def test_velocity_brings_two_sweeps_of_one_walker_together() -> None:
+    # A walker at 1.5 m/s along x, seen by "a" 10 ms and by "b" 190 ms after the stamp: 0.27 m apart.
+    a = SensorFrame(
+        "a",
+        0,
+        0,
+        0,
+        frame("a", [(1.5 * 0.01, 0.0)]).boxes,
+        np.array([0.9], np.float32),
+        None,
+        np.array([10 * MS], dtype=np.uint32),
+    )
+    b = SensorFrame(
+        "b",
+        0,
+        0,
+        0,
+        frame("b", [(1.5 * 0.19, 0.0)]).boxes,
+        np.array([0.9], np.float32),
+        None,
+        np.array([190 * MS], dtype=np.uint32),
+    )
+    assert fuse([a, b], merge_distance_m=0.2).boxes.shape[0] == 2  # too far apart as seen
+
+    def walker(xy: np.ndarray) -> np.ndarray:
+        return np.tile([1.5, 0.0], (len(xy), 1))
+
+    f = fuse([a, b], merge_distance_m=0.2, velocity_at=walker)
+    assert f.boxes.shape[0] == 1 and f.merged == 1
+    assert f.boxes[0, 0] == pytest.approx(1.5 * 0.1, abs=1e-6) and f.times_ns[0] == 100 * MS
+
+
+def test_tracker_velocity_near() -> None:
+    tr = Tracker()
+    for k in range(5):
+        b = np.array([[1.2 * 0.1 * k, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0], [0.0, 5.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
+        tr.step(k * 100 * MS, b, np.array([0.9, 0.9]))
+    v = tr.velocity_near(np.array([[0.5, 0.2], [0.1, 5.0], [9.0, 9.0]]), max_distance_m=1.0)
+    assert v[0, 0] == pytest.approx(1.2, abs=0.25) and abs(v[1, 0]) < 0.2
+    assert v[2].tolist() == [0.0, 0.0]
+    assert tr.velocity_near(np.zeros((0, 2))).shape == (0, 2)

@@ -177,6 +177,22 @@ class Tracker:
         """Tracks parked in memory."""
         return int(np.count_nonzero(self._pool.in_memory))
 
+    def velocity_near(self, xy_m: npt.ArrayLike, max_distance_m: float = 1.0, min_hits: int = 2) -> FloatArray:
+        """Velocity (m/s) of the nearest live track with at least ``min_hits`` hits within ``max_distance_m`` of
+        each point (its last estimated position), zero where there is none: a motion estimate for boxes that are
+        not associated yet (the fusion uses it to bring two sensors' boxes of one walker to a common time)."""
+        q = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        out = np.zeros((q.shape[0], 2))
+        pool = self._pool
+        ok = np.nonzero(~pool.in_memory & (pool.hits >= min_hits))[0]
+        if q.shape[0] == 0 or ok.size == 0:
+            return out
+        d = np.hypot(q[:, None, 0] - pool.fs.x[ok, 0][None, :], q[:, None, 1] - pool.fs.x[ok, 1][None, :])
+        j = np.argmin(d, axis=1)
+        near = d[np.arange(q.shape[0]), j] <= max_distance_m
+        out[near] = pool.fs.x[ok[j[near]]][:, [IVX, IVY]]
+        return out
+
     def step(
         self,
         stamp_ns: int,
