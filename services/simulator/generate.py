@@ -54,12 +54,14 @@ from shared.messages import NAME_PATTERN
 FloatArray = npt.NDArray[np.float64]
 
 #: Bumped whenever the output for the same options changes (caches of generated scenes key on it).
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3
 DEFAULT_START_NS = 1_767_258_000_000_000_000  # 2026-01-01T09:00:00Z
 SENSOR_BASE_IP = "192.168.1."
 SENSOR_FIRST_HOST = 201
 HOST_ADDRESS = ("192.168.1.100", 2368)
 SENSOR_SOURCE_PORT = 10000
+#: People within this fraction of a rotation of its seam are posed twice (channel offsets: up to 10 deg, + body).
+_SEAM_FRACTION = 0.06
 
 
 class SimulationOptions(BaseModel):
@@ -260,10 +262,30 @@ def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int6
             present = everyone[now[0]]
             state = [a[present] for a in now[1:]]
             body_now = bodies.take(present)
+            who = present
+            rays: list[Literal["early", "late"] | None] = [None] * len(present)
             if options.sweep_motion and len(present):
                 frac = renderer.azimuth_fractions(state[0], state[1], body_now.height_m)
                 swept = traj.sample_many(t_k + frac * period_s, present)
+                at_start = state
                 state = [np.where(swept[0], a, b) for a, b in zip(swept[1:], state, strict=True)]
+                # At the rotation's seam a person is hit by rays fired at its start and at its end (channel
+                # azimuth offsets): posed at the start for the first, a period later for the others.
+                seam = (frac < _SEAM_FRACTION) | (frac > 1.0 - _SEAM_FRACTION)
+                if seam.any():
+                    late = traj.sample_many(t_k + period_s, present[seam])
+                    late_state = [np.where(late[0], a, b[seam]) for a, b in zip(late[1:], at_start, strict=True)]
+                    keep = ~seam
+                    state = [
+                        np.concatenate([a[keep], b[seam], c])
+                        for a, b, c in zip(state, at_start, late_state, strict=True)
+                    ]
+                    who = np.concatenate([present[keep], present[seam], present[seam]])
+                    n_seam = int(seam.sum())
+                    early: list[Literal["early", "late"] | None] = ["early"] * n_seam
+                    late_rays: list[Literal["early", "late"] | None] = ["late"] * n_seam
+                    rays = [None] * int(keep.sum()) + early + late_rays
+                    body_now = bodies.take(who)
             posed = pose_bodies(body_now, *state)
             poses = [
                 PersonPose(
@@ -273,8 +295,9 @@ def _render_sensor(job: _SensorJob, progress: Any = None) -> npt.NDArray[np.int6
                     posed.centres[n],
                     posed.scale_rot[n],
                     posed.reflectivity[n],
+                    rays[n],
                 )
-                for n, p in enumerate(present)
+                for n, p in enumerate(who)
             ]
             rendered = renderer.render(poses, rng)
             hits[i] = rendered.person_hits(n_persons)

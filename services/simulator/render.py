@@ -14,6 +14,7 @@ beams grazing a person's outline.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -74,6 +75,9 @@ class PersonPose:
         xy: (2,) floor position of the body axis.
         height_m: body height (for the bounding cylinder).
         centres, scale_rot, reflectivity: the body ellipsoids (see :func:`people.body_primitives`).
+        rays: which rays may hit this pose: ``None`` all, ``"early"`` only rays fired in the first half of the
+            rotation, ``"late"`` only those of the second half. A person at the rotation's seam is hit by rays fired
+            at its start and at its end, a period apart (channel azimuth offsets reach 10 degrees): it is posed twice.
     """
 
     index: int
@@ -82,6 +86,7 @@ class PersonPose:
     centres: FloatArray
     scale_rot: FloatArray
     reflectivity: npt.NDArray[np.int64]
+    rays: Literal["early", "late"] | None = None
 
 
 @dataclass
@@ -143,6 +148,7 @@ class SensorRenderer:
         safe_bev = np.maximum(bev_norm, 1e-9)
         self._slope_sorted = (self.dirs[:, 2] / safe_bev)[order]
         self._inv_bev = 1.0 / safe_bev
+        self._late_ray = schedule.ray_time_ns >= 0.5 * schedule.period_ns
 
     # ---- static room ------------------------------------------------------------------------------------
     def _render_static(self) -> tuple[FloatArray, npt.NDArray[np.int64], FloatArray]:
@@ -242,6 +248,8 @@ class SensorRenderer:
         edge = np.zeros(n_rays, dtype=np.float32) if self.dual else None
         for pp in people:
             idx = self._candidates(pp, t)
+            if pp.rays is not None and len(idx):
+                idx = idx[self._late_ray[idx] == (pp.rays == "late")]
             if len(idx) == 0:
                 continue
             th, which, e = ray_ellipsoids(self.origin, self.dirs[idx], pp.centres, pp.scale_rot)

@@ -137,3 +137,26 @@ def test_encoder_rejects_wrong_shapes() -> None:
     encoder = Qt128PacketEncoder(False, 10)
     with pytest.raises(ValueError, match="shape"):
         encoder.encode_rotation(schedule, np.zeros((1, 10)), np.zeros((1, 10), np.uint8), START_NS)
+
+
+def test_a_person_at_the_rotation_seam_is_posed_for_early_and_late_rays() -> None:
+    scene = build_scene("office")
+    schedule = rotation_schedule(Qt128Calibration.load(), 10, True)
+    renderer = SensorRenderer(scene, scene.sensors[0], schedule, False, NoiseOptions())
+    body = BodyParams(1.8, 1.0, 40, 20, 1.2)
+
+    def pose(x: float, rays: str | None) -> PersonPose:
+        p = body_primitives(body, x, 7.0, 0.0, 1.0, 1.0)  # straight ahead of the sensor at (6, 7): the seam
+        return PersonPose(0, np.array([x, 7.0]), 1.8, p.centres[0], p.scale_rot[0], p.reflectivity[0], rays)  # type: ignore[arg-type]
+
+    once = renderer.render([pose(9.0, None)], np.random.default_rng(0))
+    hit_t = schedule.ray_time_ns[once.person == 0] / schedule.period_ns
+    # Channel azimuth offsets: rays fired at the start and at the end of the rotation both reach this person.
+    assert (hit_t < 0.1).sum() > 20 and (hit_t > 0.9).sum() > 20
+    twice = renderer.render([pose(9.0, "early"), pose(9.4, "late")], np.random.default_rng(0))
+    on = twice.person == 0
+    t = schedule.ray_time_ns[on] / schedule.period_ns
+    r = twice.range_m[0][on]
+    assert (t < 0.5).any() and (t >= 0.5).any()
+    # Early rays see the early pose (about 3 m away), late rays the late one, 0.4 m further.
+    assert np.median(r[t >= 0.5]) - np.median(r[t < 0.5]) > 0.3
