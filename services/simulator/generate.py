@@ -54,7 +54,7 @@ from shared.messages import NAME_PATTERN
 FloatArray = npt.NDArray[np.float64]
 
 #: Bumped whenever the output for the same options changes (caches of generated scenes key on it).
-GENERATOR_VERSION = 3
+GENERATOR_VERSION = 4
 DEFAULT_START_NS = 1_767_258_000_000_000_000  # 2026-01-01T09:00:00Z
 SENSOR_BASE_IP = "192.168.1."
 SENSOR_FIRST_HOST = 201

@@ -21,7 +21,9 @@ Point3 = tuple[float, float, float]
 
 WALL_THICKNESS_M = 0.2
 _DOOR_NODE_OFFSET_M = 1.2
-_LINE_INSET_M = 0.3
+#: Counting lines lie across each door on the wall's inner face: a line further inside leaves people who walk along the
+#: wall just inside the door within the counting hysteresis band (0.3 m), never committing to the inner side.
+_LINE_INSET_M = 0.0
 
 
 @dataclass(frozen=True)
