@@ -12,7 +12,9 @@ Output folder layout (all paths relative to the output folder)::
 Frame ``k`` starts at ``start_ns + k * period``: every sensor's rotation ``k`` starts at block azimuth 0 at that
 time, and the ground truth of frame ``k`` is the state of the people at that instant. Boxes follow the Contracts:
 ``(x, y, z, l, w, h, yaw)`` in the site frame, z the box centre, yaw the walking heading. A crossing is detected
-between consecutive frames from the box centres: from the right of ``a -> b`` to its left is ``in``.
+between consecutive frames from the box centres: from the right of ``a -> b`` to its left is ``in``; it counts once
+the centre is ``GT_CROSSING_BAND_M`` (0.2 m) past the line on the far side (its frame is that of the last step over
+the segment), so a person rocking on a door's threshold crosses once.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ from shared.messages import NAME_PATTERN
 FloatArray = npt.NDArray[np.float64]
 
 #: Bumped whenever the output for the same options changes (caches of generated scenes key on it).
-GENERATOR_VERSION = 4
+GENERATOR_VERSION = 5
 DEFAULT_START_NS = 1_767_258_000_000_000_000  # 2026-01-01T09:00:00Z
 SENSOR_BASE_IP = "192.168.1."
 SENSOR_FIRST_HOST = 201
@@ -161,6 +163,42 @@ def crossing_direction(line: CountingLine, p0: FloatArray, p1: FloatArray) -> st
     if not 0.0 <= u <= 1.0:
         return None
     return "in" if s0 < 0.0 else "out"
+
+
+#: Ground truth: a person's centre must get this far past a counting line (metres) for the crossing to count, so that
+#: someone rocking on the threshold while waiting in a door crosses once, not at every step over the line.
+GT_CROSSING_BAND_M = 0.2
+
+
+@dataclass
+class _LineState:
+    side: int = 0  # side the person last stood on, at least the band away: +1 left, -1 right, 0 not yet
+    pending: tuple[int, int, str] | None = None  # (frame, stamp_ns, direction) of the last step over the segment
+
+
+def crossing_update(
+    state: _LineState, line: CountingLine, p0: FloatArray, p1: FloatArray, frame: int, stamp_ns: int
+) -> tuple[int, int, str] | None:
+    """One step of a person against a line; returns ``(frame, stamp_ns, direction)`` of a completed crossing.
+
+    A crossing is the person's last step over the segment before reaching ``GT_CROSSING_BAND_M`` past the line on the
+    side opposite the one it came from (the frame of that step is the crossing's frame).
+    """
+    direction = crossing_direction(line, p0, p1)
+    if direction is not None:
+        state.pending = (frame, stamp_ns, direction)
+    length = float(np.hypot(line.b[0] - line.a[0], line.b[1] - line.a[1]))
+    d_m = float(line_side(line, p1)[0]) / max(length, 1e-12)
+    if abs(d_m) < GT_CROSSING_BAND_M:
+        return None
+    side = 1 if d_m > 0 else -1
+    done = None
+    pending = state.pending
+    if state.side not in (0, side) and pending is not None and pending[2] == ("in" if side > 0 else "out"):
+        done = pending
+    state.side = side
+    state.pending = None
+    return done
 
 
 def _box_json(box: npt.NDArray[np.float64]) -> list[float]:
@@ -432,6 +470,7 @@ def generate(
     body_arrays = BodyArrays.of(traj.bodies)
     everyone = np.arange(n_persons)
     prev_centre: dict[int, FloatArray] = {}
+    line_states: dict[tuple[int, str], _LineState] = {}
     n_crossings = 0
     with (
         (out_dir / "ground_truth" / "frames.jsonl").open("w", encoding="utf-8") as frames_fh,
@@ -478,17 +517,19 @@ def generate(
                 if before is None:
                     continue
                 for line in scene.lines:
-                    direction = crossing_direction(line, before, c)
-                    if direction is not None:
+                    st = line_states.setdefault((p, line.id), _LineState())
+                    done = crossing_update(st, line, before, c, k, stamp_ns)
+                    if done is not None:
                         n_crossings += 1
                         event = {
-                            "frame": k,
-                            "stamp_ns": stamp_ns,
+                            "frame": done[0],
+                            "stamp_ns": done[1],
                             "line": line.id,
                             "id": int(traj.ids[p]),
-                            "direction": direction,
+                            "direction": done[2],
                         }
                         crossings_fh.write(json.dumps(event, separators=(",", ":")) + "\n")
+            line_states = {key: v for key, v in line_states.items() if key[0] in centres}
             prev_centre = centres
 
     with (out_dir / "site.yaml").open("w", encoding="utf-8") as fh:

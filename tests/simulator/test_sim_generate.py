@@ -82,20 +82,40 @@ def test_ground_truth_is_consistent(corridor: Path) -> None:
         for k in ks[1:]:
             step = np.linalg.norm(boxes[(k, pid)][:2] - boxes[(k - 1, pid)][:2])
             assert step < 0.3, (pid, k, step)  # < 3 m/s at 10 Hz
-    # Crossings match the trajectories.
+    # Crossings match the trajectories: the last step over the segment before the centre is 0.2 m past the line on
+    # the side opposite the one it last stood on (0.2 m away or more).
     expected = []
     lines = {ln.id: ln for ln in scene.lines}
+    side: dict[tuple[int, str], int] = {}
+    last_step: dict[tuple[int, str], tuple[int, str] | None] = {}
     for f in frames[1:]:
         for p in f["people"]:
             before = boxes.get((f["frame"] - 1, p["id"]))
             if before is None:
                 continue
+            now = np.asarray(p["box"][:2])
             for line_id, line in lines.items():
-                d = crossing_direction(line, before[:2], np.asarray(p["box"][:2]))
+                key = (p["id"], line_id)
+                d = crossing_direction(line, before[:2], now)
                 if d is not None:
-                    expected.append((f["frame"], line_id, p["id"], d))
+                    last_step[key] = (f["frame"], d)
+                a, b = np.asarray(line.a), np.asarray(line.b)
+                u = (b - a) / np.linalg.norm(b - a)
+                dist = float(u[0] * (now[1] - a[1]) - u[1] * (now[0] - a[0]))
+                if abs(dist) < 0.2:
+                    continue
+                s_now = 1 if dist > 0 else -1
+                step = last_step.get(key)
+                if (
+                    side.get(key, 0) not in (0, s_now)
+                    and step is not None
+                    and step[1] == ("in" if s_now > 0 else "out")
+                ):
+                    expected.append((step[0], line_id, p["id"], step[1]))
+                side[key] = s_now
+                last_step[key] = None
     got = [(c["frame"], c["line"], c["id"], c["direction"]) for c in _crossings(corridor)]
-    assert got == expected
+    assert sorted(got) == sorted(expected)
     assert len(got) >= 1
 
 
