@@ -14,7 +14,8 @@ noisier and whose static false positives (furniture that looks like a standing p
 * ``association.stage1_min_affinity = -0.2``: a match must overlap a little. With the core's -0.9 the
   maximum-weight assignment gains from pairing as many tracks as it can, so when two side-by-side people give one
   merged box, one track takes it and its neighbour's track jumps to a clutter box (an identity switch and, at a
-  door, a lost line crossing).
+  door, a lost line crossing). ``stage1_min_affinity_relax_per_s = 1.0`` brings it back towards the core value for
+  tracks that went without an update (coasting, or every track after a restart), whose predictions are less precise.
 * ``life.death_on_match = "all"``: a track whose smoothed score stays below the death threshold leaves the live
   pool (to memory when it was active) even while matched: tracks living on zero-score clutter (a wall, a door
   frame) could otherwise glide along it for seconds and later take a person, with a false crossing on the way.
@@ -37,6 +38,7 @@ TRACKER_PRESETS: dict[str, dict[str, Any]] = {
             "feature_momentum": 0.5,
             "omega_affinity": 0.9,
             "stage1_min_affinity": -0.2,
+            "stage1_min_affinity_relax_per_s": 1.0,
         },
         "life": {"min_hits_active": 3, "f1_threshold": 0.45, "death_on_match": "all"},
     },

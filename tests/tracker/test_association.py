@@ -94,3 +94,12 @@ def test_max_weight_does_not_force_chains() -> None:
     assert list(zip(r.tolist(), c.tolist(), strict=True)) == [(0, 0)]
     r, c = assign(2, 2, rows, cols, aff, -0.9, max_cardinality=True)
     assert sorted(zip(r.tolist(), c.tolist(), strict=True)) == [(0, 1), (1, 0)]
+
+
+def test_per_pair_thresholds() -> None:
+    rows, cols = np.array([0, 1]), np.array([0, 1])
+    aff = np.array([-0.5, -0.5])
+    r, c = assign(2, 2, rows, cols, aff, np.array([-0.2, -0.9]))
+    assert r.tolist() == [1] and c.tolist() == [1]  # only the pair whose threshold it clears
+    r, c = assign(2, 2, rows, cols, aff, -0.9)
+    assert sorted(r.tolist()) == [0, 1]

@@ -234,3 +234,22 @@ def test_lpf_and_distance_decay() -> None:
     life = cfg.life
     assert decayed[0] == pytest.approx(life.decay_per_frame + life.cdd_weight * 0.0 / life.max_range_m, abs=0.02)
     assert decayed[1] > decayed[0]
+
+
+def test_stage1_threshold_relaxes_for_tracks_without_updates() -> None:
+    """A track unseen for 0.8 s whose prediction is 1.2 m off: a strict threshold refuses the match, the relaxed one
+    (1 per second beyond 0.1 s) keeps the identity."""
+    ids = {}
+    for relax in (0.0, 1.0):
+        cfg = TrackerConfig.model_validate(
+            {"association": {"stage1_min_affinity": -0.2, "stage1_min_affinity_relax_per_s": relax}}
+        )
+        tr = Tracker(cfg)
+        for k in range(5):
+            tr.step(int(0.1 * k * NS), people(0.1 * k, 1), np.array([0.9]))
+        box = people(1.2, 1)
+        box[0, 1] += 1.2  # off the predicted path, inside the gate
+        out = tr.step(int(1.2 * NS), box, np.array([0.9]))
+        ids[relax] = {o.id for o in out if o.since_update_s == 0.0}
+    assert ids[1.0] == {1}
+    assert ids[0.0] != {1}

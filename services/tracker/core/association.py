@@ -37,7 +37,7 @@ def assign(
     rows: IntArray,
     cols: IntArray,
     affinity: FloatArray,
-    min_affinity: float,
+    min_affinity: float | FloatArray,
     max_cardinality: bool = False,
 ) -> tuple[IntArray, IntArray]:
     """Maximum-weight one-to-one assignment over sparse candidate pairs.
@@ -48,14 +48,17 @@ def assign(
     detection appears in a crowd). The Hungarian algorithm runs on the rows and columns that have at least one
     allowed pair, so the cost follows the real candidates.
 
+    ``min_affinity`` is one threshold or one per pair.
+
     ``max_cardinality=True`` instead fills disallowed pairs with a huge cost, which forces as many matches as
     possible before maximising affinity (kept only to measure the difference).
 
     Returns:
         ``(matched_rows, matched_cols)``, equal-length index arrays.
     """
-    keep = affinity >= min_affinity
-    rows, cols, affinity = rows[keep], cols[keep], affinity[keep]
+    thr = np.broadcast_to(np.asarray(min_affinity, dtype=np.float64), affinity.shape)
+    keep = affinity >= thr
+    rows, cols, affinity, thr = rows[keep], cols[keep], affinity[keep], thr[keep]
     if rows.size == 0:
         e = np.zeros(0, dtype=np.int64)
         return e, e.copy()
@@ -64,7 +67,7 @@ def assign(
     cost = np.full((ur.size, uc.size), 1e6 if max_cardinality else 0.0)
     allowed = np.zeros((ur.size, uc.size), dtype=bool)
     # Duplicate pairs keep their best affinity; the small epsilon keeps a pair at the threshold preferable to none.
-    np.minimum.at(cost, (rinv, cinv), -(affinity - min_affinity) - 1e-9)
+    np.minimum.at(cost, (rinv, cinv), -(affinity - thr) - 1e-9)
     allowed[rinv, cinv] = True
     r, c = linear_sum_assignment(cost)
     ok = allowed[r, c]

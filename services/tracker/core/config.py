@@ -98,6 +98,12 @@ class AssociationConfig(BaseModel):
     stage1_min_affinity: float = Field(
         -0.9, ge=-2, le=1, description="Lowest stage-1 affinity accepted as a match (GIoU scale, -1..1)."
     )
+    stage1_min_affinity_relax_per_s: float = Field(
+        0.0,
+        ge=0,
+        description="The stage-1 threshold falls by this much per second a track has gone without an update beyond "
+        "0.1 s (a coasting track, or all tracks after a restart, is predicted less precisely).",
+    )
     gate_m: float = Field(
         2.0,
         gt=0,

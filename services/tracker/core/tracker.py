@@ -356,20 +356,25 @@ class Tracker:
             fs = feature_similarity(pool.feature[live[ti]], f[di])
             aff = ac.omega_affinity * aff + (1 - ac.omega_affinity) * fs
         card = ac.assignment == "max_cardinality"
+        thr: float | FloatArray = ac.stage1_min_affinity
+        if ac.stage1_min_affinity_relax_per_s > 0:
+            late_s = np.maximum(self._since_update_s(stamp_ns)[live][ti] - _REFERENCE_DT_S, 0.0)
+            thr = ac.stage1_min_affinity - ac.stage1_min_affinity_relax_per_s * late_s
+        thr_pair = np.broadcast_to(np.asarray(thr, dtype=np.float64), aff.shape)
         if ac.priority_min_hits > 1:
             # Established tracks choose first; younger tracks (often duplicates) take what is left.
             senior = pool.hits[live] >= ac.priority_min_hits
             first = senior[ti]
-            rows, cols = assign(live.size, b.shape[0], ti[first], di[first], aff[first], ac.stage1_min_affinity, card)
+            rows, cols = assign(live.size, b.shape[0], ti[first], di[first], aff[first], thr_pair[first], card)
             taken_r = np.zeros(live.size, dtype=bool)
             taken_c = np.zeros(b.shape[0], dtype=bool)
             taken_r[rows] = True
             taken_c[cols] = True
             rest = ~first & ~taken_r[ti] & ~taken_c[di]
-            r2, c2 = assign(live.size, b.shape[0], ti[rest], di[rest], aff[rest], ac.stage1_min_affinity, card)
+            r2, c2 = assign(live.size, b.shape[0], ti[rest], di[rest], aff[rest], thr_pair[rest], card)
             rows, cols = np.concatenate([rows, r2]), np.concatenate([cols, c2])
         else:
-            rows, cols = assign(live.size, b.shape[0], ti, di, aff, ac.stage1_min_affinity, card)
+            rows, cols = assign(live.size, b.shape[0], ti, di, aff, thr_pair, card)
         track_det[live[rows]] = cols
         det_used[cols] = True
 
