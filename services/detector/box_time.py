@@ -59,16 +59,14 @@ def box_time_offsets_ns(
     count = np.bincount(bins, minlength=n_bins).astype(np.float64)
     total = np.bincount(bins, weights=t, minlength=n_bins)
     filled = np.flatnonzero(count > 0)
-    mean = np.zeros(n_bins)
-    mean[filled] = total[filled] / count[filled]
-    # Empty bins take the nearest filled bin around the circle.
-    if filled.size < n_bins:
-        idx = np.arange(n_bins)
-        gap = np.abs(idx[:, None] - filled[None, :])
-        gap = np.minimum(gap, n_bins - gap)
-        mean = mean[filled[np.argmin(gap, axis=1)]]
     # Box centres into the sensor frame (site = R @ sensor + t  =>  sensor = R^T (site - t)).
     local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
     baz = np.arctan2(local[:, 1], local[:, 0])
     bb = np.minimum(((baz + np.pi) / width).astype(np.int64), n_bins - 1)
-    return np.clip(np.rint(mean[bb]), 0, np.iinfo(np.uint32).max).astype(np.uint32)
+    # A box in an empty bin takes the nearest filled bin around the circle.
+    empty = count[bb] == 0
+    if empty.any():
+        gap = np.abs(bb[empty, None] - filled[None, :])
+        bb[empty] = filled[np.argmin(np.minimum(gap, n_bins - gap), axis=1)]
+    mean = total[bb] / count[bb]
+    return np.clip(np.rint(mean), 0, np.iinfo(np.uint32).max).astype(np.uint32)

@@ -30,6 +30,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from shared.config import deep_merge
+
 TRACKER_PRESETS: dict[str, dict[str, Any]] = {
     "core": {},
     "indoor": {
@@ -45,17 +47,6 @@ TRACKER_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def merge_options(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """``over`` merged onto ``base`` (nested dicts merge key by key; other values replace)."""
-    out = dict(base)
-    for key, value in over.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = merge_options(out[key], value)
-        else:
-            out[key] = value
-    return out
-
-
 def preset_options(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
     """The tracker core options of preset ``name`` with ``overrides`` merged on top.
 
@@ -64,4 +55,4 @@ def preset_options(name: str, overrides: dict[str, Any] | None = None) -> dict[s
     """
     if name not in TRACKER_PRESETS:
         raise ValueError(f"unknown tracker preset {name!r}; valid: {', '.join(sorted(TRACKER_PRESETS))}")
-    return merge_options(TRACKER_PRESETS[name], overrides or {})
+    return deep_merge(TRACKER_PRESETS[name], overrides or {})

@@ -26,10 +26,12 @@ def frame(
     stamp_ns: int = 0,
     received_ns: int = 0,
     scores: list[float] | None = None,
+    offsets_ms: list[float] | None = None,
 ) -> SensorFrame:
     boxes = np.array([[x, y, 0.85, 0.5, 0.6, 1.7, 0.0] for x, y in xy], dtype=np.float32).reshape(-1, 7)
     s = np.array(scores if scores is not None else [0.8] * len(xy), dtype=np.float32)
-    return SensorFrame(sensor, 0, stamp_ns, received_ns, boxes, s)
+    offsets = None if offsets_ms is None else (np.array(offsets_ms) * MS).astype(np.uint32)
+    return SensorFrame(sensor, 0, stamp_ns, received_ns, boxes, s, None, offsets)
 
 
 def test_duplicates_across_sensors_merge_but_neighbours_of_one_sensor_do_not() -> None:
@@ -127,10 +129,8 @@ def test_checkpoint_round_trip_keeps_ids(tmp_path: Path) -> None:
 
 
 def test_box_times_merge_by_score_and_default_to_the_frame_stamp() -> None:
-    a = frame("a", [(0.0, 0.0), (5.0, 5.0)], stamp_ns=1000 * MS, scores=[0.9, 0.7])
-    a = SensorFrame("a", 0, a.stamp_ns, 0, a.boxes, a.scores, None, np.array([10 * MS, 40 * MS], dtype=np.uint32))
-    b = frame("b", [(0.1, 0.0)], stamp_ns=1002 * MS, scores=[0.3])
-    b = SensorFrame("b", 0, b.stamp_ns, 0, b.boxes, b.scores, None, np.array([90 * MS], dtype=np.uint32))
+    a = frame("a", [(0.0, 0.0), (5.0, 5.0)], stamp_ns=1000 * MS, scores=[0.9, 0.7], offsets_ms=[10, 40])
+    b = frame("b", [(0.1, 0.0)], stamp_ns=1002 * MS, scores=[0.3], offsets_ms=[90])
     c = frame("c", [(9.0, 9.0)], stamp_ns=1001 * MS)  # a sensor without box times: its frame stamp
     f = fuse([a, b, c], merge_distance_m=0.5)
     assert f.stamp_ns == 1002 * MS and f.times_ns.shape == (3,)
@@ -146,26 +146,8 @@ def test_box_times_merge_by_score_and_default_to_the_frame_stamp() -> None:
 
 def test_velocity_brings_two_sweeps_of_one_walker_together() -> None:
     # A walker at 1.5 m/s along x, seen by "a" 10 ms and by "b" 190 ms after the stamp: 0.27 m apart.
-    a = SensorFrame(
-        "a",
-        0,
-        0,
-        0,
-        frame("a", [(1.5 * 0.01, 0.0)]).boxes,
-        np.array([0.9], np.float32),
-        None,
-        np.array([10 * MS], dtype=np.uint32),
-    )
-    b = SensorFrame(
-        "b",
-        0,
-        0,
-        0,
-        frame("b", [(1.5 * 0.19, 0.0)]).boxes,
-        np.array([0.9], np.float32),
-        None,
-        np.array([190 * MS], dtype=np.uint32),
-    )
+    a = frame("a", [(1.5 * 0.01, 0.0)], scores=[0.9], offsets_ms=[10])
+    b = frame("b", [(1.5 * 0.19, 0.0)], scores=[0.9], offsets_ms=[190])
     assert fuse([a, b], merge_distance_m=0.2).boxes.shape[0] == 2  # too far apart as seen
 
     def walker(xy: np.ndarray) -> np.ndarray:
