@@ -6,8 +6,9 @@ input as late, and counting would take it for a new day. Every service therefore
 :class:`StampGuard` before the stamp can touch any state:
 
 * ``-ahead_s <= received - stamp <= behind_s``: a stamp at most ``ahead_s`` ahead of the host clock and at most
-  ``behind_s`` old when it arrives. Outside that window the message is refused with reason ``clock``; the caller counts the drop, and the guard logs it
-  once per source per ``log_period_s`` (a flood of bad stamps is one log line a minute, with the count).
+  ``behind_s`` old when it arrives. Outside that window the message is refused with reason ``clock``; the caller
+  counts the drop, and the guard logs it once per source per ``log_period_s`` (a flood of bad stamps is one log
+  line a minute, with the count).
 * A source whose offset (receive time minus stamp) moves by more than ``jump_s`` between two accepted messages has
   *jumped*; a source that was refused or jumped within ``degraded_hold_s`` is reported by :meth:`degraded` so the
   service can show it degraded in its health.
