@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.spbtrack-installed
 
-.PHONY: demo test lint browser clean-venv
+.PHONY: demo test lint browser broker clean-venv
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,7 +26,15 @@ browser:
 	  else echo "chromium not found: the browser test will be skipped (install Debian's chromium)"; fi; \
 	fi
 
-test: $(STAMP) browser
+# The MQTT tests need Debian's mosquitto broker (the tests start their own on a free loopback port).
+broker:
+	@if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto >/dev/null; \
+	  else echo "mosquitto not found: the MQTT tests will be skipped (install Debian's mosquitto)"; fi; \
+	fi
+
+test: $(STAMP) browser broker
 	$(BIN)/python -m pytest -q -p no:cacheprovider
 
 lint: $(STAMP)

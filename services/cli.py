@@ -24,6 +24,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.tracker.calibrate",
     "services.counting.cli",
     "services.dashboard.cli",
+    "services.mqtt.cli",
 )
 
 #: Modules that add ``spbtrack eval`` commands.

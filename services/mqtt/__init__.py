@@ -1,0 +1,1 @@
+"""The MQTT bridge: a site's occupancy, line counts, events and (optionally) tracks as JSON on MQTT topics."""
