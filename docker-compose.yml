@@ -143,6 +143,38 @@ services:
       - ./deploy/certs/out/dashboard-hq.pem:/etc/spbtrack-tls/client.pem:ro
       - ./deploy/certs/out/dashboard-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
 
+  # The site's state for building systems (Home Assistant, BMS gateways) on the MQTT broker below; point it at
+  # the building's own broker instead by changing SPB_MQTT__BROKER__HOST (and its TLS settings in mqtt.yaml).
+  mqtt:
+    <<: *spbtrack
+    command: ["spbtrack", "mqtt", "--config", "/etc/spbtrack/mqtt.yaml"]
+    depends_on: [zenoh-router, mosquitto, counting]
+    environment:
+      SPB_MQTT__TRANSPORT__CONNECT: '["tls/zenoh-router:7447"]'
+      SPB_MQTT__TRANSPORT__SHARED_MEMORY: "false"
+      SPB_MQTT__TRANSPORT__TLS_ROOT_CA: /etc/spbtrack-tls/ca.pem
+      SPB_MQTT__TRANSPORT__TLS_CERT: /etc/spbtrack-tls/client.pem
+      SPB_MQTT__TRANSPORT__TLS_KEY: /etc/spbtrack-tls/client-key.pem
+      SPB_MQTT__METRICS__HOST: 0.0.0.0
+      SPB_MQTT__METRICS__PORT: "9106"
+      SPB_MQTT__BROKER__HOST: mosquitto
+      SPB_MQTT__COUNTS__URL: http://counting:8091
+    volumes:
+      - ./deploy/config:/etc/spbtrack:ro
+      - ./deploy/certs/out/ca.pem:/etc/spbtrack-tls/ca.pem:ro
+      - ./deploy/certs/out/mqtt-hq.pem:/etc/spbtrack-tls/client.pem:ro
+      - ./deploy/certs/out/mqtt-hq-key.pem:/etc/spbtrack-tls/client-key.pem:ro
+
+  # An MQTT broker for the site (published on the host's loopback only; see deploy/mosquitto/mosquitto.conf).
+  mosquitto:
+    image: eclipse-mosquitto:2.0.18
+    restart: unless-stopped
+    ports:
+      - "127.0.0.1:1883:1883"
+    volumes:
+      - ./deploy/mosquitto/mosquitto.conf:/mosquitto/config/mosquitto.conf:ro
+      - mosquitto-data:/mosquitto/data
+
   prometheus:
     image: prom/prometheus:v2.53.0
     command:
@@ -157,6 +189,7 @@ services:
       - prometheus-data:/prometheus
 
 volumes:
+  mosquitto-data:
   detector-state:
   tracker-state:
   counting-state:

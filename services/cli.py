@@ -38,6 +38,7 @@ SERVICE_CONFIGS: dict[str, str] = {
     "track": "services.tracker.service:TrackerServiceConfig",
     "count": "services.counting.service:CountingServiceConfig",
     "dashboard": "services.dashboard.app:DashboardConfig",
+    "mqtt": "services.mqtt.bridge:MqttBridgeConfig",
 }
 
 #: The example config of each service command in ``deploy/config/`` (the files docker-compose mounts).
@@ -48,6 +49,7 @@ EXAMPLE_CONFIGS: dict[str, str] = {
     "track": "tracker.yaml",
     "count": "counting.yaml",
     "dashboard": "dashboard.yaml",
+    "mqtt": "mqtt.yaml",
 }
 
 

@@ -39,7 +39,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 #: Services that connect to the router, each with its own certificate.
-SERVICES: tuple[str, ...] = ("ingestor", "detector", "tracker", "counting", "dashboard")
+SERVICES: tuple[str, ...] = ("ingestor", "detector", "tracker", "counting", "dashboard", "mqtt")
 
 PrivateKey = ec.EllipticCurvePrivateKey
 

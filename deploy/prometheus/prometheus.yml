@@ -39,3 +39,8 @@ scrape_configs:
     static_configs:
       - targets: ["dashboard:9105"]
         labels: {service: dashboard}
+
+  - job_name: mqtt
+    static_configs:
+      - targets: ["mqtt:9106"]
+        labels: {service: mqtt}

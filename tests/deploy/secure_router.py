@@ -23,7 +23,7 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 ROUTER_CONFIG = REPO_ROOT / "deploy" / "zenoh" / "router.json5"
 MAKE_CERTS = REPO_ROOT / "deploy" / "certs" / "make-certs.py"
 SITE = "hq"
-SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard")
+SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard", "mqtt")
 
 Certs = dict[str, tuple[Path, Path]]
 """``name -> (certificate, key)`` as ``make-certs.generate`` returns them."""

@@ -14,7 +14,7 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCRIPT = REPO_ROOT / "deploy" / "certs" / "make-certs.py"
-SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard")
+SERVICES = ("ingestor", "detector", "tracker", "counting", "dashboard", "mqtt")
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:

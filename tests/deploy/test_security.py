@@ -52,6 +52,7 @@ ALLOWED_PUT: dict[str, set[str]] = {
     "tracker": {TRACKS, HEALTH["tracker"]},
     "counting": {OCCUPANCY, EVENT, HEALTH["counting"]},
     "dashboard": {HEALTH["dashboard"]},
+    "mqtt": {HEALTH["mqtt"]},
 }
 
 
@@ -90,12 +91,16 @@ def test_each_service_publishes_only_its_own_keys(connect: Connect) -> None:
             dashboard_r.subscribe(keys.all_sites_key("health"), capacity=1024),
         ]
     )
-    # Unauthorised readers: raw points are not for the dashboard or counting; tracks are not for the ingestor.
+    # Unauthorised readers: raw points are not for the dashboard, counting or the MQTT bridge (nor detections);
+    # tracks are not for the ingestor.
     dashboard_s, counting_s, ingestor_s = connect("dashboard"), connect("counting"), connect("ingestor")
+    mqtt_s = connect("mqtt")
     snoopers = Collector(
         [
             dashboard_s.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
             counting_s.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
+            mqtt_s.subscribe(keys.all_sensors_key(SITE, "points"), capacity=1024),
+            mqtt_s.subscribe(keys.all_sensors_key(SITE, "detections"), capacity=1024),
             ingestor_s.subscribe(TRACKS, capacity=1024),
             ingestor_s.subscribe(DETECTIONS, capacity=1024),
         ]
@@ -310,3 +315,20 @@ def test_router_acl_grants_publications_exactly_as_the_security_test_expects() -
         for key in ALL_KEYS:
             matched = any(zenoh.KeyExpr(ke).includes(zenoh.KeyExpr(key)) for ke in granted)
             assert matched == (key in ALLOWED_PUT[svc]), (svc, key)
+
+
+def test_the_mqtt_bridge_reads_the_site_results_but_no_raw_data(connect: Connect) -> None:
+    """The bridge's certificate gets occupancy, events and tracks of its site; points and detections never."""
+    counting, tracker, ingestor, bridge = (connect(s) for s in ("counting", "tracker", "ingestor", "mqtt"))
+    results = [bridge.subscribe(k, capacity=64) for k in (OCCUPANCY, EVENT, TRACKS)]
+    raw = bridge.subscribe(POINTS, capacity=64)
+    pubs = [counting.publisher(OCCUPANCY), counting.publisher(EVENT), tracker.publisher(TRACKS)]
+    points = ingestor.publisher(POINTS)
+    assert wait_until(lambda: all(p.has_subscribers() for p in pubs), 5.0)
+    for p in pubs:
+        p.put(b"result")
+    points.put(b"raw")
+    for sub in results:
+        got = sub.recv(timeout_s=5.0)
+        assert got is not None and got.payload == b"result"
+    assert raw.recv(timeout_s=0.5) is None
