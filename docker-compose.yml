@@ -188,7 +188,25 @@ services:
       - ./deploy/prometheus:/etc/prometheus:ro
       - prometheus-data:/prometheus
 
+  # Dashboards for operators: deploy/grafana provisions the Prometheus datasource and the SpbTrack site dashboard
+  # (occupancy, counts, latency, drops, sensor health). Published on the host's loopback only; set the admin
+  # password with GF_SECURITY_ADMIN_PASSWORD before the first start.
+  grafana:
+    image: grafana/grafana:11.1.0
+    restart: unless-stopped
+    depends_on: [prometheus]
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "false"
+      GF_USERS_ALLOW_SIGN_UP: "false"
+    ports:
+      - "127.0.0.1:3000:3000"
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+
 volumes:
+  grafana-data:
   mosquitto-data:
   detector-state:
   tracker-state:
