@@ -1,8 +1,8 @@
 """The ``spbtrack`` command: one subcommand per service and tool.
 
 Each command lives in its own module exposing ``register(subparsers)``; ``spbtrack eval <what>`` commands expose
-``register_eval(eval_subparsers)``. Modules are imported when the parser is built, so ``spbtrack --help`` lists
-every command.
+``register_eval(eval_subparsers)``. ``spbtrack --help`` is built from the :data:`COMMANDS` table alone and
+``spbtrack <command>`` imports only its own module, so start-up costs one command's imports, not every one's.
 """
 
 from __future__ import annotations
@@ -12,23 +12,67 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+#: Every top-level command: the module whose ``register(subparsers)`` adds it, and its one-line help. The parser
+#: of ``spbtrack --help`` is built from this table alone, and ``spbtrack <command> ...`` imports only that command's
+#: module, so no command pays for the imports of the others (tests/foundation/test_cli.py keeps the table equal to
+#: what the modules register).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "router": ("services.router", "run a Zenoh router in this process (the embedded default)"),
+    "check": ("services.router", "check an installation: a round trip of messages through a router"),
+    "schemas": ("services.router", "write the JSON Schemas of the messages and configs"),
+    "demo": (
+        "services.demo.cli",
+        "run the whole pipeline (router, ingestor, detector, tracker, counting, dashboard) on a scene",
+    ),
+    "decode": ("services.ingestor.cli", "decode a Hesai pcap capture to .npz (one array per frame) or .pcd files"),
+    "ingest": (
+        "services.ingestor.cli",
+        "decode sensors (live UDP, pcap replay, KITTI folders) and publish PointFrames",
+    ),
+    "simulate": (
+        "services.simulator.cli",
+        "generate a scene of walking people as QT128 pcaps, ground truth and a site config",
+    ),
+    "train-detector": (
+        "services.detector.pillars.cli",
+        "train the pillar person detector on simulated scenes (resumes from <out>/last.pt)",
+    ),
+    "detect": ("services.detector.cli", "run one detector worker of a site's pool"),
+    "detect-relearn": (
+        "services.detector.cli",
+        "ask the detector workers to relearn the background of some or all sensors",
+    ),
+    "track": ("services.tracker.cli", "track the people of one site from every sensor's detections"),
+    "calibrate": (
+        "services.tracker.calibrate",
+        "estimate a static sensor's height, roll and pitch from the floor; prints the pose block",
+    ),
+    "count": ("services.counting.cli", "count people in zones and across lines; history API and metrics"),
+    "dashboard": ("services.dashboard.cli", "serve the web dashboard (top-down view, counts, health)"),
+    "mqtt": (
+        "services.mqtt.cli",
+        "bridge a site's occupancy, line counts, events and tracks to MQTT (Home Assistant discovery)",
+    ),
+}
+
+#: Every ``spbtrack eval`` command: the module whose ``register_eval(subparsers)`` adds it, and its help.
+EVAL_COMMANDS: dict[str, tuple[str, str]] = {
+    "scene": (
+        "services.demo.cli",
+        "run the whole pipeline over Zenoh on a generated scene and score it against its ground truth",
+    ),
+    "kitti": (
+        "services.tracker.kitti.command",
+        "KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker on KITTI-format detections",
+    ),
+    "detector": ("services.detector.eval_cli", "detection figures on a labelled KITTI sequence with points"),
+}
+
 #: Modules that add top-level commands.
-COMMAND_MODULES: tuple[str, ...] = (
-    "services.router",
-    "services.demo.cli",
-    "services.ingestor.cli",
-    "services.simulator.cli",
-    "services.detector.pillars.cli",
-    "services.detector.cli",
-    "services.tracker.cli",
-    "services.tracker.calibrate",
-    "services.counting.cli",
-    "services.dashboard.cli",
-    "services.mqtt.cli",
-)
+COMMAND_MODULES: tuple[str, ...] = tuple(dict.fromkeys(module for module, _ in COMMANDS.values()))
 
 #: Modules that add ``spbtrack eval`` commands.
-EVAL_MODULES: tuple[str, ...] = ("services.demo.cli", "services.tracker.kitti.command", "services.detector.eval_cli")
+EVAL_MODULES: tuple[str, ...] = tuple(dict.fromkeys(module for module, _ in EVAL_COMMANDS.values()))
 
 #: The config class each long-running service command loads with ``--config`` ("module:Class").
 SERVICE_CONFIGS: dict[str, str] = {
@@ -53,8 +97,14 @@ EXAMPLE_CONFIGS: dict[str, str] = {
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full argument parser of ``spbtrack``."""
+def build_parser(command: str | None = None, eval_command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of ``spbtrack``.
+
+    Args:
+        command: build only this command's full parser (its module is imported); the others are listed by name
+            and help only. None builds every command (imports every module).
+        eval_command: with ``command="eval"``, the ``eval`` command to build fully; the others are listed only.
+    """
     parser = argparse.ArgumentParser(
         prog="spbtrack",
         description=(
@@ -67,11 +117,28 @@ def build_parser() -> argparse.ArgumentParser:
     eval_parser = sub.add_parser("eval", help="accuracy evaluations (KITTI tracking, detector, scenes)")
     eval_sub = eval_parser.add_subparsers(dest="eval_command", metavar="<what>")
     eval_parser.set_defaults(func=lambda args: _missing(eval_parser))
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
-    for name in EVAL_MODULES:
-        importlib.import_module(name).register_eval(eval_sub)
+    full_build = command is None
+    for module in COMMAND_MODULES:
+        if full_build or COMMANDS.get(command or "", ("",))[0] == module:
+            importlib.import_module(module).register(sub)
+    for module in EVAL_MODULES:
+        if full_build or (command == "eval" and EVAL_COMMANDS.get(eval_command or "", ("",))[0] == module):
+            importlib.import_module(module).register_eval(eval_sub)
+    for name, (_, help_text) in COMMANDS.items():
+        if name not in sub.choices:
+            sub.add_parser(name, help=help_text)
+    for name, (_, help_text) in EVAL_COMMANDS.items():
+        if name not in eval_sub.choices:
+            eval_sub.add_parser(name, help=help_text)
     return parser
+
+
+def _chosen(argv: Sequence[str]) -> tuple[str | None, str | None]:
+    """The command (and eval command) named on a command line: the first words that are not options."""
+    words = [a for a in argv if not a.startswith("-")]
+    command = words[0] if words else None
+    eval_command = words[1] if command == "eval" and len(words) > 1 else None
+    return command, eval_command
 
 
 def _missing(parser: argparse.ArgumentParser) -> int:
@@ -81,7 +148,9 @@ def _missing(parser: argparse.ArgumentParser) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``spbtrack`` console script; returns the process exit code."""
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command, eval_command = _chosen(argv)
+    parser = build_parser(command or "", eval_command)
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)
     if func is None:

@@ -1,0 +1,63 @@
+"""The ``spbtrack`` command table: equal to what the command modules register, and ``--help`` imports none."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import subprocess
+import sys
+
+from services import cli
+from tests.conftest import REPO_ROOT
+
+
+def _registered(module: str, eval_commands: bool) -> dict[str, str]:
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    mod = importlib.import_module(module)
+    (mod.register_eval if eval_commands else mod.register)(sub)
+    return {a.dest: str(a.help) for a in sub._choices_actions}
+
+
+def test_the_command_table_is_what_the_modules_register() -> None:
+    for table, is_eval in ((cli.COMMANDS, False), (cli.EVAL_COMMANDS, True)):
+        modules = dict.fromkeys(module for module, _ in table.values())
+        registered: dict[str, tuple[str, str]] = {}
+        for module in modules:
+            for name, help_text in _registered(module, is_eval).items():
+                registered[name] = (module, help_text)
+        assert registered == table
+
+
+def test_every_command_of_the_full_parser_has_a_handler() -> None:
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == {"eval", *cli.COMMANDS}
+    for name, p in sub.choices.items():
+        assert p.get_default("func") is not None, name
+
+
+def _imported_after(argv: list[str]) -> tuple[int, set[str]]:
+    code = (
+        "import json, sys\n"
+        "from services import cli\n"
+        f"try:\n    rc = cli.main({argv!r})\nexcept SystemExit as exc:\n    rc = exc.code\n"
+        "print(json.dumps([rc, sorted(sys.modules)]))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO_ROOT, check=True
+    )
+    rc, modules = json.loads(out.stdout.strip().splitlines()[-1])
+    return int(rc or 0), set(modules)
+
+
+def test_help_imports_no_command_module_and_a_command_imports_only_its_own() -> None:
+    rc, modules = _imported_after(["--help"])
+    assert rc == 0
+    heavy = {"numpy", "scipy", "torch", "zenoh", "pydantic", "prometheus_client"}
+    assert not heavy & modules, heavy & modules
+    assert not {m for m in cli.COMMAND_MODULES + cli.EVAL_MODULES if m in modules}
+    rc, modules = _imported_after(["mqtt", "--help"])
+    assert rc == 0 and "services.mqtt.cli" in modules
+    assert not {"torch", "services.demo.cli", "services.tracker.kitti.command"} & modules
