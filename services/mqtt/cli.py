@@ -5,13 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from shared.config import ConfigError
-from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
-from shared.transport import Transport
-
 
 def _cmd_mqtt(args: argparse.Namespace) -> int:
+    # Imported here: 'spbtrack mqtt --help' needs none of it.
     from services.mqtt.bridge import MqttBridge, MqttBridgeConfig
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
+    from shared.transport import Transport
 
     overrides = common_overrides(args)
     if args.broker:

@@ -60,4 +60,4 @@ def test_help_imports_no_command_module_and_a_command_imports_only_its_own() -> 
     assert not {m for m in cli.COMMAND_MODULES + cli.EVAL_MODULES if m in modules}
     rc, modules = _imported_after(["mqtt", "--help"])
     assert rc == 0 and "services.mqtt.cli" in modules
-    assert not {"torch", "services.demo.cli", "services.tracker.kitti.command"} & modules
+    assert not heavy & modules, heavy & modules  # the command's own heavy imports wait for its handler
