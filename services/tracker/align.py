@@ -325,13 +325,17 @@ def icp_2d(
     t0_m: npt.ArrayLike,
     options: AlignOptions,
     target_tree: cKDTree | None = None,
+    distances_m: Sequence[float] | None = None,
 ) -> Icp2dResult:
-    """Align ``source`` onto ``target`` (point-to-line, trimmed, coarse to fine) from ``R(yaw0) p + t0``."""
+    """Align ``source`` onto ``target`` (point-to-line, trimmed, coarse to fine) from ``R(yaw0) p + t0``.
+
+    ``distances_m`` overrides the options' correspondence distances.
+    """
     tree = target_tree if target_tree is not None else cKDTree(target.xy)
     yaw = float(yaw0_rad)
     t = np.asarray(t0_m, dtype=np.float64).reshape(2).copy()
     src = source.xy
-    for dist in options.distances_m:
+    for dist in options.distances_m if distances_m is None else distances_m:
         for _ in range(options.iterations):
             cur = src @ _rot2(yaw).T + t
             d, j = tree.query(cur, distance_upper_bound=dist)
@@ -389,8 +393,16 @@ def _score(source: Plan, target: Plan, tree: cKDTree, yaw: float, t: FloatArray,
 
 
 def best_icp(source: Plan, target: Plan, yaw0_rad: float, t0_m: npt.ArrayLike, options: AlignOptions) -> Icp2dResult:
-    """:func:`icp_2d` from the rough pose turned by each yaw offset of the search grid; the most inliers wins."""
+    """:func:`icp_2d` from the rough pose turned by each yaw offset of the search grid; the most inliers wins.
+
+    Every start runs the coarse distances (0.25 m and up) on a subsample of the source; only the winner runs the fine
+    ones on all of it.
+    """
     tree = cKDTree(target.xy)
+    coarse = [d for d in options.distances_m if d >= 0.25] or list(options.distances_m[:1])
+    fine = [d for d in options.distances_m if d < 0.25]
+    stride = max(1, len(source.xy) // 3000)
+    sub = Plan(source.xy[::stride], source.normals[::stride])
     steps = int(options.yaw_search_deg // options.yaw_step_deg)
     offsets = [k * options.yaw_step_deg for k in range(-steps, steps + 1)]
     t0 = np.asarray(t0_m, dtype=np.float64).reshape(2)
@@ -401,11 +413,11 @@ def best_icp(source: Plan, target: Plan, yaw0_rad: float, t0_m: npt.ArrayLike, o
         yaw = yaw0_rad + math.radians(off)
         anchor = _rot2(yaw0_rad) @ centroid + t0
         t = anchor - _rot2(yaw) @ centroid
-        res = icp_2d(source, target, yaw, t, options, tree)
+        res = icp_2d(sub, target, yaw, t, options, tree, coarse)
         if best is None or (res.inlier_fraction, -res.rms_m) > (best.inlier_fraction, -best.rms_m):
             best = res
     assert best is not None
-    return best
+    return icp_2d(source, target, best.yaw_rad, best.t_m, options, tree, fine) if fine else best
 
 
 def _pose(tilt: FloatArray, height_m: float, yaw_rad: float, t_m: FloatArray) -> Pose:
