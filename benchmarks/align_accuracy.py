@@ -4,7 +4,7 @@ Every scene's sensors are rendered (static room, the simulator's QT128 beam geom
 the reference keeps its true pose and every other sensor starts from its true pose perturbed by a yaw offset, an x,
 y offset and small height, roll and pitch errors. The table gives, per scene and perturbation, the worst error over
 the non-reference sensors of the recovered yaw (deg), x, y (cm), height (cm), roll and pitch (deg), the residual and
-the wall-clock time of the alignment.
+the wall-clock and CPU time of the alignment (CPU time is the figure to compare on a shared machine).
 
     PYTHONPATH=. python benchmarks/align_accuracy.py [--frames 3] [--scenes office lobby corridor]
 """
@@ -118,17 +118,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     options = AlignOptions()
     print(
         "| scene | perturbation (yaw deg, x, y m; + height, roll, pitch) | yaw err deg | xy err cm | height err cm "
-        "| roll err deg | pitch err deg | residual rms cm | inliers | time s |"
+        "| roll err deg | pitch err deg | residual rms cm | inliers | wall s | cpu s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for scene in args.scenes:
         frames, truth = render_static_frames(scene, args.frames)
         reference = next(iter(truth))
         for pert in PERTURBATIONS:
             rough = perturbed(truth, reference, pert)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             results = align_site(frames, rough, reference, options)
-            wall_s = time.perf_counter() - t0
+            wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
             err = worst_errors(results, truth)
             icps = [r.icp for r in results if r.icp is not None]
             rms = max((i.rms_m for i in icps), default=math.nan)
@@ -139,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"| {scene} | {pert.yaw_deg:+.0f}, {pert.dx_m:+.1f}, {pert.dy_m:+.1f}; {pert.dz_m:+.1f}, "
                 f"{pert.droll_deg:+.1f}, {pert.dpitch_deg:+.1f} | {err['yaw_deg']:.3f} | {err['xy_m'] * 100:.2f} "
                 f"| {err['height_m'] * 100:.2f} | {err['roll_deg']:.3f} | {err['pitch_deg']:.3f} | {rms * 100:.2f} "
-                f"| {frac:.0%}{note} | {wall_s:.1f} |",
+                f"| {frac:.0%}{note} | {wall_s:.1f} | {cpu_s:.1f} |",
                 flush=True,
             )
     return 0

@@ -195,17 +195,21 @@ def load_frames(path: Path, model: str | None = None, frames: int = 10) -> list[
     from services.ingestor.pipeline import Ingestor, IngestorConfig
     from services.ingestor.profiles import profile_configs
 
-    dec_cfg, asm_cfg = profile_configs("default", model or detect_capture_model(path))
-    ingestor = Ingestor(IngestorConfig(decoder=dec_cfg, assembler=asm_cfg, clock="sensor", batch_packets=512))
     out: list[FloatArray] = []
-    for rec in PcapReader(path):
-        for fr in ingestor.feed(rec.payload, rec.ts_ns):
-            if fr.complete and len(fr.points):
-                out.append(fr.points[:, :3].astype(np.float64))
-        if len(out) >= frames:
-            break
-    if len(out) < frames:
-        out.extend(f.points[:, :3].astype(np.float64) for f in ingestor.flush() if f.complete and len(f.points))
+    try:
+        dec_cfg, asm_cfg = profile_configs("default", model or detect_capture_model(path))
+        ingestor = Ingestor(IngestorConfig(decoder=dec_cfg, assembler=asm_cfg, clock="sensor", batch_packets=512))
+        for rec in PcapReader(path):
+            for fr in ingestor.feed(rec.payload, rec.ts_ns):
+                if fr.complete and len(fr.points):
+                    out.append(fr.points[:, :3].astype(np.float64))
+            if len(out) >= frames:
+                break
+        if len(out) < frames:
+            out.extend(f.points[:, :3].astype(np.float64) for f in ingestor.flush() if f.complete and len(f.points))
+    except ValueError as exc:  # not a pcap, no Hesai packets, unknown model
+        msg = str(exc)
+        raise CalibrationError(msg if str(path) in msg else f"{path}: {msg}") from exc
     if not out:
         raise CalibrationError(f"{path}: no complete frames decoded")
     return out[:frames]

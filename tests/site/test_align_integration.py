@@ -110,6 +110,11 @@ def test_cli_usage_errors(scene: Path, tmp_path: Path, capsys: pytest.CaptureFix
     assert "two or more sensors" in capsys.readouterr().err
     assert main([str(scene / "pcap" / "qt_west.pcap"), str(scene / "pcap" / "qt_east.pcap")]) == 2
     assert "several only with --align" in capsys.readouterr().err
+    junk = tmp_path / "qt_east.pcap"
+    junk.write_bytes(b"not a capture at all")
+    assert main(["--align", "--config", site, str(scene / "pcap" / "qt_west.pcap"), str(junk)]) == 1
+    err = capsys.readouterr().err
+    assert "alignment failed" in err and str(junk) in err and "pcap global header" in err
 
 
 def test_a_walker_keeps_one_identity_with_the_aligned_poses(
