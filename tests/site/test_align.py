@@ -97,16 +97,12 @@ def test_too_little_overlap_fails_with_a_message(
 
 
 def test_rough_pose_too_far_off_fails(office: tuple[dict[str, list[FloatArray]], dict[str, Pose]]) -> None:
-    """A rough pose far outside the search (60 deg, 6 m) is reported as failed, not returned as a wrong pose."""
+    """A rough pose far outside the search (60 deg, 7 m) is reported as failed, not returned as if it were good."""
     frames, truth = office
     rough = perturbed(truth, "qt_west", Perturbation(60.0, 6.0, 4.0))
-    results = align_site(frames, rough, "qt_west", AlignOptions(yaw_search_deg=8.0))
-    bad = results[1]
-    if bad.ok:  # only acceptable if it nonetheless found the true pose
-        err = pose_errors(bad.pose, truth["qt_east"])
-        assert err["yaw_deg"] <= 0.5 and err["xy_m"] <= 0.05
-    else:
-        assert "overlap too small" in bad.message
+    bad = align_site(frames, rough, "qt_west", AlignOptions(yaw_search_deg=8.0))[1]
+    assert not bad.ok and "overlap too small" in bad.message
+    assert bad.icp is not None and bad.icp.inlier_fraction < 0.15
 
 
 def test_static_background_ignores_walkers() -> None:
