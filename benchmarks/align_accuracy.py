@@ -3,7 +3,7 @@
 Every scene's sensors are rendered (static room, the simulator's QT128 beam geometry and noise) at their true poses;
 the reference keeps its true pose and every other sensor starts from its true pose perturbed by a yaw offset, an x,
 y offset and small height, roll and pitch errors. The table gives, per scene and perturbation, the worst error over
-the non-reference sensors of the recovered yaw (deg), x, y (cm), height (cm), roll and pitch (deg), the residual and
+all sensors of the recovered yaw (deg), x, y (cm), height (cm), roll and pitch (deg), the worst residual and
 the wall-clock and CPU time of the alignment (CPU time is the figure to compare on a shared machine).
 
     PYTHONPATH=. python benchmarks/align_accuracy.py [--frames 3] [--scenes office lobby corridor]
