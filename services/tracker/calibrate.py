@@ -324,6 +324,8 @@ def _cmd_align(args: argparse.Namespace) -> int:
         overrides: dict[str, float | int] = {"yaw_search_deg": args.yaw_search_deg}
         if args.min_mutual_inliers is not None:
             overrides["min_mutual_inliers"] = args.min_mutual_inliers
+        if args.min_inlier_fraction is not None:
+            overrides["min_inlier_fraction"] = args.min_inlier_fraction
         options = AlignOptions.model_validate(overrides)
     except (ConfigError, ValueError, OSError) as exc:
         print(f"calibrate --align: {exc}", file=sys.stderr)
@@ -419,7 +421,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--yaw-search-deg", type=float, default=12.0, help="--align: largest yaw error of a rough pose, degrees"
     )
-    p.add_argument("--min-mutual-inliers", type=int, default=None, help="--align: fewer mutual inliers fails a sensor")
+    p.add_argument(
+        "--min-mutual-inliers",
+        type=int,
+        default=None,
+        help="--align: fewer mutual inliers with the reference fails a sensor (default 100)",
+    )
     p.add_argument("--model", help="sensor model of a pcap (detected when unset)")
     p.add_argument("--frames", type=int, default=10, help="frames to use (default 10)")
     p.add_argument("--site", help="live: site id")
@@ -432,6 +439,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         choices=["upright", "inverted", "any"],
         default="upright",
         help="upright (default), inverted (hung upside down from a ceiling) or any",
+    )
+    p.add_argument(
+        "--min-inlier-fraction",
+        type=float,
+        default=None,
+        help="--align: a smaller share of a sensor's wall points near the reference fails it (default 0.15)",
     )
     p.add_argument("--min-height-m", type=float, default=0.3, help="the floor is at least this far below, metres")
     p.add_argument("--threshold-m", type=float, default=0.03, help="RANSAC inlier distance, metres")
