@@ -45,7 +45,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "track": ("services.tracker.cli", "track the people of one site from every sensor's detections"),
     "calibrate": (
         "services.tracker.calibrate",
-        "estimate a static sensor's height, roll and pitch from the floor; prints the pose block",
+        "estimate a static sensor's height, roll and pitch from the floor, or with --align every sensor's full pose "
+        "against a reference sensor; prints the pose blocks",
     ),
     "count": ("services.counting.cli", "count people in zones and across lines; history API and metrics"),
     "dashboard": ("services.dashboard.cli", "serve the web dashboard (top-down view, counts, health)"),
