@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "services.counting.cli",
     "services.dashboard.cli",
     "services.mqtt.cli",
+    "services.validate.cli",
 )
 
 #: Modules that add ``spbtrack eval`` commands.
