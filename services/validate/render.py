@@ -178,15 +178,27 @@ def format_html(report: dict[str, Any]) -> str:
     if not occ["checked"]:
         occ_html = f"<p>Not checked: {e(occ['reason'])}.</p>"
     else:
-        zrows = "".join(
-            f"<tr><td class='l'>{e(z)}</td><td>{v['samples']}</td>"
-            f"<td>{'-' if v['mae'] is None else format(v['mae'], '.2f')}</td>"
-            f"<td>{'-' if v['max_abs_error'] is None else v['max_abs_error']}</td></tr>"
-            for z, v in occ["zones"].items()
-        )
+        judged = occ["target_mae"] is not None
+
+        def _zone_row(zone: str, v: dict[str, Any]) -> str:
+            mae = "-" if v["mae"] is None else format(v["mae"], ".2f")
+            worst = "-" if v["max_abs_error"] is None else v["max_abs_error"]
+            verdict = ""
+            if judged and not v["samples"]:
+                verdict = "<td>not checked</td>"
+            elif judged:
+                cls = "pass" if v["pass"] else "fail"
+                verdict = f'<td><span class="verdict {cls}">{_verdict(v["pass"])}</span></td>'
+            return (
+                f"<tr><td class='l'>{e(zone)}</td><td>{v['samples']}</td><td>{mae}</td><td>{worst}</td>{verdict}</tr>"
+            )
+
+        zrows = "".join(_zone_row(z, v) for z, v in occ["zones"].items())
+        target = f" / target {occ['target_mae']:g}" if judged else ""
         occ_html = (
-            "<table><tr><th>zone</th><th>samples</th><th>mean abs. error</th><th>largest error</th></tr>"
-            f"{zrows}</table>"
+            "<p>Persons in each zone, the pipeline against the reference samples at the nearest moment.</p>"
+            "<table><tr><th>zone</th><th>samples</th><th>mean abs. error</th><th>largest error</th>"
+            f"{'<th>' + target.lstrip(' /') + '</th>' if judged else ''}</tr>{zrows}</table>"
         )
     png = base64.b64encode(plot_png(report)).decode("ascii")
     ref = report["reference"]

@@ -52,6 +52,8 @@ def test_matching_takes_the_largest_number_of_pairs() -> None:
 def test_matching_tolerance_is_inclusive_and_counted_before_reference_is_extra() -> None:
     m = match_in_time([10 * S], [8 * S], 2 * S)
     assert m.matched == [(0, 0)]
+    assert match_in_time([10 * S], [12 * S], 2 * S).matched == [(0, 0)]
+    assert match_in_time([10 * S], [12 * S + 1], 2 * S).missed == [0]
     m = match_in_time([10 * S], [8 * S - 1], 2 * S)
     assert m.matched == [] and m.missed == [0] and m.extra == [0]
     assert match_in_time([], [], S).matched == []
