@@ -35,7 +35,7 @@ from services.validate.reference import (
     resolve_occupancy,
     site_zone,
 )
-from shared.config import ConfigError, SiteConfig, load_config, load_site
+from shared.config import ConfigError, PcapSource, SiteConfig, load_config, load_site
 
 PROG = "spbtrack validate"
 
@@ -54,6 +54,19 @@ def _site_and_truth(recording: Path) -> tuple[Path, SiteConfig, GroundTruth | No
     if not recording.is_file():
         raise InputError(f"{recording}: no such file or folder")
     return recording, load_site(recording), None
+
+
+def _check_recordings(site_path: Path, site: SiteConfig) -> None:
+    if not site.sensors:
+        raise InputError(f"{site_path}: the site has no sensors")
+    for sensor in site.sensors:
+        src = sensor.source
+        if not isinstance(src, PcapSource):
+            raise InputError(
+                f"{site_path}: sensor {sensor.id} has a {src.kind} source; validate runs on recordings (pcap sources)"
+            )
+        if not Path(src.path).is_file():
+            raise InputError(f"{src.path}: no such file (the recording of sensor {sensor.id} in {site_path})")
 
 
 def _line_targets(items: list[str], lines: list[str]) -> dict[str, float]:
@@ -108,6 +121,7 @@ def validate(args: argparse.Namespace) -> dict[str, Any]:
     ReferenceInputError on bad input)."""
     recording = Path(args.recording)
     site_path, site, gt = _site_and_truth(recording)
+    _check_recordings(site_path, site)
     lines = [line.id for line in site.lines]
     zones = [z.id for z in site.zones]
     try:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import yaml
 
 from services.cli import main as spbtrack
 from services.simulator.generate import SimulationOptions, generate
@@ -232,3 +233,37 @@ def test_bad_input_exits_2_naming_the_file(corridor: Path, tmp_path: Path) -> No
     assert spbtrack(["validate", str(corridor / "site.yaml")]) == 2
     assert spbtrack(["validate", str(tmp_path / "nowhere")]) == 2
     assert spbtrack(["validate", str(corridor), "--counts", str(bad), "--line-target", "lobby=3"]) == 2
+
+
+def test_a_site_config_with_its_recordings_gives_the_same_report(corridor: Path, cache: Path, tmp_path: Path) -> None:
+    counts = tmp_path / "manual.csv"
+    _manual_counts(corridor, counts, "end_west", (3.0, "end_east", "in"))
+    reports: list[dict[str, Any]] = []
+    for recording in (corridor, corridor / "site.yaml"):
+        out = tmp_path / f"{len(reports)}.json"
+        argv = ["validate", str(recording), "--counts", str(counts), "--cache-dir", str(cache), "--json", str(out)]
+        assert spbtrack(argv) == 1
+        reports.append(json.loads(out.read_text()))
+    assert reports[0]["counts"] == reports[1]["counts"]
+    assert reports[1]["occupancy"] == {
+        "checked": False,
+        "reason": "no --occupancy file was given",
+        "zones": {},
+        "pass": True,
+    }
+
+
+def test_a_site_without_recordings_exits_2_naming_it(corridor: Path, tmp_path: Path) -> None:
+    text = (corridor / "site.yaml").read_text(encoding="utf-8")
+    counts = tmp_path / "manual.csv"
+    counts.write_text("time,line,direction\n1,office_a,in\n", encoding="utf-8")
+    moved = tmp_path / "moved.yaml"
+    moved.write_text(text, encoding="utf-8")  # relative pcap paths now point into tmp_path
+    proc = _process("validate", str(moved), "--counts", str(counts))
+    assert proc.returncode == 2 and "qt_a.pcap: no such file (the recording of sensor" in proc.stderr
+    site = yaml.safe_load(text)
+    site["sensors"][0]["source"] = {"kind": "udp", "port": 2368}
+    live = tmp_path / "live.yaml"
+    live.write_text(yaml.safe_dump(site), encoding="utf-8")
+    proc = _process("validate", str(live), "--counts", str(counts))
+    assert proc.returncode == 2 and "has a udp source; validate runs on recordings" in proc.stderr
