@@ -50,6 +50,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "count": ("services.counting.cli", "count people in zones and across lines; history API and metrics"),
     "dashboard": ("services.dashboard.cli", "serve the web dashboard (top-down view, counts, health)"),
+    "validate": (
+        "services.validate.cli",
+        "acceptance check: a recording's counts against manual counts or a scene's ground truth",
+    ),
     "mqtt": (
         "services.mqtt.cli",
         "bridge a site's occupancy, line counts, events and tracks to MQTT (Home Assistant discovery)",
