@@ -25,7 +25,12 @@ Rules (see ``docs/site.md``):
 * Occupancy above a zone's ``limit`` raises one ``occupancy_limit`` event ("exceeded"); dropping back to the limit
   raises one more ("cleared").
 * Totals reset when the :class:`ResetSchedule` period changes (daily at local midnight by default), judged on the
-  frames' stamps in the site's time zone.
+  HOST clock in the site's time zone (:meth:`SiteCounter.check_reset`, called by the service with its own clock):
+  never on a message's stamp, so one frame stamped a day ahead cannot start a new day.
+* Order: frames are applied in stamp order. A frame older than the last one applied is *stale* (dropped, counted in
+  ``stale``) unless its ``seq`` went back too: that is a restarted tracker, whose stamps are taken from there on
+  (counted in ``tracker_restarts``), so a tracker restarted with an earlier clock never freezes counting. The
+  service only passes frames whose stamps are within its clock window of the host clock.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from shared.clock import clamp_to_host
 from shared.config import LineConfig, SiteConfig, ZoneConfig
 from shared.geometry import points_in_polygon
 from shared.messages import Event, EventKind, Occupancy, TrackFrame, TrackState
@@ -218,11 +224,13 @@ class SiteCounter:
         self.zone_totals: dict[str, ZoneTotals] = {z.id: ZoneTotals() for z in self.zones}
         self.period: str | None = None
         self.last_stamp_ns: int | None = None
+        self.last_seq: int | None = None
         self.active_tracks = 0
         self._tracks: dict[int, _TrackMemory] = {}
         self._over_limit: dict[str, bool] = {z.id: False for z in self.zones}
         self.frames = 0
-        self.out_of_order = 0
+        self.stale = 0
+        self.tracker_restarts = 0
 
     # ----------------------------------------------------------------------------------------------- queries
     def occupancy_ids(self, zone_id: str) -> list[int]:
@@ -261,9 +269,12 @@ class SiteCounter:
         for z in self.zones:
             self.zone_totals[z.id].max_occupancy = len(self.occupancy_ids(z.id))
 
-    def check_reset(self, stamp_ns: int) -> bool:
-        """Reset totals when ``stamp_ns`` falls in a new schedule period; True when it did."""
-        period = self.schedule.period_id(stamp_ns, self.tz)
+    def check_reset(self, now_ns: int) -> bool:
+        """Reset totals when the host time ``now_ns`` falls in a new schedule period; True when it did.
+
+        The caller passes its host clock (never a message's stamp); the first call only sets the period.
+        """
+        period = self.schedule.period_id(now_ns, self.tz)
         if self.period is None:
             self.period = period
             return False
@@ -276,16 +287,20 @@ class SiteCounter:
     def process(self, frame: TrackFrame) -> list[Event]:
         """Apply one TrackFrame; returns the events it causes, in order.
 
-        Frames older than the last one processed are ignored (counted in ``out_of_order``).
+        A frame older than the last one processed is stale and ignored (counted in ``stale``), unless its ``seq``
+        is lower than the last one's too: a restarted tracker, taken from here on (``tracker_restarts``). Totals do
+        not reset here: see :meth:`check_reset`.
         """
         if frame.site != self.site:
             raise ValueError(f"frame of site {frame.site!r} given to the counter of site {self.site!r}")
         stamp = frame.stamp_ns
         if self.last_stamp_ns is not None and stamp < self.last_stamp_ns:
-            self.out_of_order += 1
-            return []
-        self.check_reset(stamp)
+            if self.last_seq is None or frame.seq >= self.last_seq:
+                self.stale += 1
+                return []
+            self.tracker_restarts += 1
         self.last_stamp_ns = stamp
+        self.last_seq = frame.seq
         self.frames += 1
         events: list[Event] = []
 
@@ -517,6 +532,7 @@ class SiteCounter:
             "site": self.site,
             "period": self.period,
             "last_stamp_ns": self.last_stamp_ns,
+            "last_seq": self.last_seq,
             "lines": {k: [v.n_in, v.n_out] for k, v in self.line_totals.items()},
             "zones": {k: [v.enters, v.exits, v.dwell_total_s, v.max_occupancy] for k, v in self.zone_totals.items()},
             "over_limit": dict(self._over_limit),
@@ -541,8 +557,12 @@ class SiteCounter:
             },
         }
 
-    def load_state(self, state: dict[str, Any]) -> None:
+    def load_state(self, state: dict[str, Any], now_ns: int | None = None, ahead_s: float = 2.0) -> None:
         """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored.
+
+        With the host time ``now_ns``, a state whose time lies more than ``ahead_s`` ahead of it (saved after a
+        frame from the future) is restored without that time: the totals come back, the stamp and the per-track
+        memory (kept on that bad clock) do not, and the clock restarts from the next sane frame.
 
         Raises:
             ValueError: when the state is of another version or site, or malformed.
@@ -553,7 +573,15 @@ class SiteCounter:
             raise ValueError(f"counter state of site {state.get('site')!r}, expected {self.site!r}")
         try:
             self.period = state["period"]
-            self.last_stamp_ns = state["last_stamp_ns"]
+            self.last_stamp_ns = None if state["last_stamp_ns"] is None else int(state["last_stamp_ns"])
+            last_seq = state.get("last_seq")
+            self.last_seq = None if last_seq is None else int(last_seq)
+            from_future = False
+            if now_ns is not None and self.last_stamp_ns is not None:
+                from_future = clamp_to_host(self.last_stamp_ns, now_ns, ahead_s) is None
+                if from_future:
+                    self.last_stamp_ns = None
+                    self.last_seq = None
             for k, (n_in, n_out) in state["lines"].items():
                 if k in self.line_totals:
                     self.line_totals[k] = LineTotals(int(n_in), int(n_out))
@@ -567,6 +595,8 @@ class SiteCounter:
             zones = set(self.zone_totals)
             self._tracks = {}
             for t_key, m in state["tracks"].items():
+                if from_future:
+                    break
                 self._tracks[int(t_key)] = _TrackMemory(
                     last_seen_ns=int(m["seen"]),
                     last_active_ns=None if m["active"] is None else int(m["active"]),

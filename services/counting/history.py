@@ -6,6 +6,11 @@ WAL mode). A server database can replace it by implementing the same few methods
 Aggregates are kept per ``(site, kind, target, bucket)``: ``kind`` is ``line`` (columns ``n_in``, ``n_out``) or
 ``zone`` (``n_enter``, ``n_exit``, ``occupancy_max``); ``bucket_s`` is the bucket's start in Unix seconds (UTC
 minute or hour boundary). They are updated in the same transaction as the raw events, so they always agree.
+
+The store also keeps the counting service's live state (its totals and per-track memory, an opaque JSON text): a
+batch of events and the state that produced them are committed in ONE transaction (:meth:`HistoryStore.record_events`
+with ``state``), so after a crash at any moment the restored totals equal the stored events and no running count
+(``Event.count``) is handed out twice.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ import csv
 import io
 import sqlite3
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -65,8 +71,16 @@ class HistoryStore(ABC):
     """Where count history lives."""
 
     @abstractmethod
-    def record_events(self, events: Sequence[Event]) -> None:
-        """Store events and fold them into the aggregates (one transaction)."""
+    def record_events(self, events: Sequence[Event], state: str | None = None) -> None:
+        """Store events and fold them into the aggregates; with ``state``, save it too; all in one transaction."""
+
+    @abstractmethod
+    def save_state(self, state: str) -> None:
+        """Replace the saved live state (JSON text) on its own."""
+
+    @abstractmethod
+    def load_state(self) -> str | None:
+        """The saved live state, or None when none was saved."""
 
     @abstractmethod
     def record_occupancy(self, site: str, zone: str, stamp_ns: int, count: int) -> None:
@@ -111,6 +125,14 @@ CREATE TABLE IF NOT EXISTS aggregates (
     occupancy_max INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (site, kind, target, resolution, bucket_s)
 );
+CREATE TABLE IF NOT EXISTS live_state (
+    id INTEGER PRIMARY KEY CHECK (id = 1), saved_ns INTEGER NOT NULL, state TEXT NOT NULL
+);
+"""
+
+_SAVE_STATE = """
+INSERT INTO live_state (id, saved_ns, state) VALUES (1, ?, ?)
+ON CONFLICT (id) DO UPDATE SET saved_ns = excluded.saved_ns, state = excluded.state
 """
 
 _UPSERT = """
@@ -157,8 +179,10 @@ class SqliteHistory(HistoryStore):
             out.append((site, kind, target, res, bucket, *values))
         return out
 
-    def record_events(self, events: Sequence[Event]) -> None:
+    def record_events(self, events: Sequence[Event], state: str | None = None) -> None:
         if not events:
+            if state is not None:
+                self.save_state(state)
             return
         ev_rows = []
         agg_rows: list[tuple[object, ...]] = []
@@ -193,10 +217,21 @@ class SqliteHistory(HistoryStore):
                     ev_rows,
                 )
                 self._db.executemany(_UPSERT, agg_rows)
+                if state is not None:
+                    self._db.execute(_SAVE_STATE, (time.time_ns(), state))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
+
+    def save_state(self, state: str) -> None:
+        with self._lock:
+            self._db.execute(_SAVE_STATE, (time.time_ns(), state))
+
+    def load_state(self) -> str | None:
+        with self._lock:
+            row = self._db.execute("SELECT state FROM live_state WHERE id = 1").fetchone()
+        return None if row is None else str(row[0])
 
     def record_occupancy(self, site: str, zone: str, stamp_ns: int, count: int) -> None:
         rows = self._agg_rows(site, "zone", zone, stamp_ns, (0, 0, 0, 0, int(count)))

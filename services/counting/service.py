@@ -5,14 +5,29 @@
 every ``occupancy_period_s``) and ``spb/<site>/events/<kind>``, stores events and aggregates in the history, keeps
 Prometheus figures by site, zone and line plus a roll-up over all sites, persists its counters atomically and
 serves the history over HTTP (:mod:`services.counting.api`).
+
+Reliability (see ``docs/site.md``):
+
+* Each TrackFrame's stamp is checked against its receive time (:class:`~shared.clock.StampGuard`, window ``clock``);
+  outside it the frame is dropped as ``clock`` and never moves counting's clock. Day roll-over follows the host
+  clock in the site's time zone. A state saved with a time ahead of the host clock is restored without that time.
+* The live state (totals and per-track memory) is committed with the events it produced in one SQLite transaction
+  (in the history file), so a crash at any moment leaves totals equal to the history and no count is reused.
+* Occupancy and events are published with ``drop`` congestion: a stopped subscriber never stalls counting (the
+  history and ``/api/v1/counts`` are the durable record; ``Event.count`` makes a missed live event visible).
+* Every drop is a Prometheus counter ``spb_counting_drops_total{reason}`` (clock, decode, unknown_site, stale,
+  queue, missed) and in health, whose status is ``degraded`` with a reason past the ``degraded`` thresholds, when
+  the tracker's clock jumped, when no frame came for ``idle_s`` or when history writes fail.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import sqlite3
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -23,15 +38,60 @@ from services.counting.core import CountingOptions, ResetSchedule, SiteCounter, 
 from services.counting.history import HistoryStore, SqliteHistory
 from shared import keys
 from shared.atomic import atomic_write_bytes
+from shared.clock import StampGuard, StampWindow
 from shared.codec import CodecError, decode, encode
 from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig, load_site
-from shared.messages import Event, EventKind, HealthStatus, Occupancy, TrackFrame
+from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.messages import Event, EventKind, Occupancy, TrackFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Closeable, Publisher, Transport
 
 log = logging.getLogger(__name__)
 
 STATE_FILE_VERSION = 1
+
+#: Drop reasons of ``spb_counting_drops_total`` and of the health ``drops``.
+DROP_REASONS = ("clock", "decode", "unknown_site", "stale", "queue", "missed")
+
+
+class ClockConfig(BaseModel):
+    """Accepted TrackFrame stamps around the host receive time (see :class:`shared.clock.StampGuard`)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    ahead_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="A stamp may be this far ahead of the receive time, seconds"
+    )
+    behind_s: float = Field(30.0, ge=0.0, le=86_400.0, description="A stamp may be this old when it arrives, seconds")
+    jump_s: float = Field(
+        1.0, ge=0.0, le=3600.0, description="A tracker's offset moving more than this is a clock jump, seconds"
+    )
+    degraded_hold_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="Health stays degraded this long after a refused stamp or a jump, s"
+    )
+    log_period_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="At most one log line per site about bad stamps per period, seconds"
+    )
+
+    def window(self) -> StampWindow:
+        """The :class:`~shared.clock.StampWindow` of these settings."""
+        return StampWindow(self.ahead_s, self.behind_s, self.jump_s, self.degraded_hold_s, self.log_period_s)
+
+
+class DegradedConfig(BaseModel):
+    """When counting reports itself degraded in health."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window the drop fraction is taken over, seconds")
+    max_drop_fraction: float = Field(
+        0.02, ge=0.0, le=1.0, description="Dropped TrackFrames above this fraction of the window's are degraded"
+    )
+    min_drops: int = Field(3, ge=1, le=1_000_000, description="Fewer drops than this in the window never degrade")
+    max_lag_s: float = Field(
+        2.0, gt=0.0, le=3600.0, description="TrackFrames arriving later than this after their stamp degrade, seconds"
+    )
+    idle_s: float = Field(5.0, gt=0.0, le=3600.0, description="No TrackFrame for this long is degraded, seconds")
 
 
 class ApiConfig(BaseModel):
@@ -67,6 +127,8 @@ class CountingServiceConfig(ServiceSettings, env_prefix="SPB_COUNT__"):
         1.0, gt=0.0, le=60.0, description="Occupancy is republished at least this often, seconds"
     )
     input_capacity: int = Field(256, ge=1, le=100_000, description="TrackFrames queued before drops, frames")
+    clock: ClockConfig = Field(default_factory=ClockConfig, description="Accepted TrackFrame stamps")
+    degraded: DegradedConfig = Field(default_factory=DegradedConfig, description="Degraded-health thresholds")
     api: ApiConfig = Field(default_factory=ApiConfig, description="History HTTP API")
 
 
@@ -105,21 +167,33 @@ class CountingService:
             transport.liveliness_token(keys.liveliness_key(s.site, "counting", self.ctx.instance)) for s in sites[1:]
         ]
         self._setup_metrics()
+        # Live outputs never block: a stopped subscriber must not stall counting. Events are in the history too.
         self._occ_pubs: dict[tuple[str, str], Publisher] = {}
         self._event_pubs: dict[tuple[str, str], Publisher] = {}
         for s in sites:
             for z in s.zones:
-                self._occ_pubs[(s.site, z.id)] = transport.publisher(keys.occupancy_key(s.site, z.id), "block")
+                self._occ_pubs[(s.site, z.id)] = transport.publisher(keys.occupancy_key(s.site, z.id), "drop")
             for kind in EventKind:
-                self._event_pubs[(s.site, kind.value)] = transport.publisher(keys.event_key(s.site, kind), "block")
+                self._event_pubs[(s.site, kind.value)] = transport.publisher(keys.event_key(s.site, kind), "drop")
         self._last_occ: dict[tuple[str, str], tuple[int, ...]] = {}
         self._last_occ_publish = 0.0
         self._last_save = time.monotonic()
         self._last_prune = 0.0
+        self.guard = StampGuard(cfg.clock.window(), what="TrackFrame")
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(
+                window_s=cfg.degraded.window_s,
+                max_drop_fraction=cfg.degraded.max_drop_fraction,
+                min_drops=cfg.degraded.min_drops,
+                max_lag_s=cfg.degraded.max_lag_s,
+            )
+        )
         self.frames = 0
-        self.decode_errors = 0
-        self.unknown_site = 0
-        self._frame_times: list[float] = []
+        self._drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self._queue_seen = 0
+        self._lag_s: dict[str, float] = {}
+        self._frame_times: deque[float] = deque(maxlen=100_000)
+        self._history_failing = False
         self._load_state()
         self._subs = [transport.subscribe(keys.tracks_key(s.site), "fifo", cfg.input_capacity) for s in sites]
 
@@ -148,8 +222,18 @@ class CountingService:
         )
         self.m_people = Gauge("spb_site_people", "Active tracks of a site", ["site"], registry=r)
         self.m_frames = Counter("spb_counting_frames", "TrackFrames counted", ["site"], registry=r)
-        self.m_drops = Counter("spb_counting_drops", "TrackFrames dropped, by reason", ["reason"], registry=r)
-        self.m_lag = Gauge("spb_counting_lag_seconds", "Now minus the stamp of the last frame", ["site"], registry=r)
+        self.m_drops = Counter("spb_counting_drops", "TrackFrames dropped or missed, by reason", ["reason"], registry=r)
+        for reason in DROP_REASONS:
+            self.m_drops.labels(reason)
+        self.m_lag = Gauge(
+            "spb_counting_lag_seconds",
+            "Receive time minus stamp of the last counted TrackFrame (negative: it arrived before its stamp)",
+            ["site"],
+            registry=r,
+        )
+        self.m_restarts = Counter(
+            "spb_counting_tracker_restarts", "Tracker restarts seen (seq and stamp went back)", ["site"], registry=r
+        )
         self.m_roll_people = Gauge("spb_rollup_people", "Active tracks over all counted sites", registry=r)
         self.m_roll_occ = Gauge("spb_rollup_occupancy", "Zone occupancy summed over all counted sites", registry=r)
         self.m_roll_line = Gauge(
@@ -169,92 +253,187 @@ class CountingService:
             for line_id, t in c.line_totals.items():
                 self.m_line_count.labels(site, line_id, "in").set(t.n_in)
                 self.m_line_count.labels(site, line_id, "out").set(t.n_out)
-            if c.last_stamp_ns is not None:
-                self.m_lag.labels(site).set(max(0.0, (time.time_ns() - c.last_stamp_ns) / 1e9))
         ru = roll_up(self.counters)
         self.m_roll_people.set(ru.people)
         self.m_roll_occ.set(ru.occupancy)
         self.m_roll_line.labels("in").set(ru.n_in)
         self.m_roll_line.labels("out").set(ru.n_out)
 
+    def _drop(self, reason: str, n: int = 1) -> None:
+        """Count ``n`` dropped (or missed) TrackFrames; the caller holds ``self.lock``."""
+        self._drops[reason] = self._drops.get(reason, 0) + n
+        self.m_drops.labels(reason).inc(n)
+
+    def _sync_queue_drops(self) -> None:
+        """Fold the input queues' overflow drops into the drop counters."""
+        subs = getattr(self, "_subs", [])
+        total = sum(s.dropped for s in subs)
+        with self.lock:
+            if total > self._queue_seen:
+                self._drop("queue", total - self._queue_seen)
+                self._queue_seen = total
+
+    @property
+    def decode_errors(self) -> int:
+        """TrackFrames that could not be decoded."""
+        with self.lock:
+            return self._drops["decode"]
+
+    @property
+    def unknown_site(self) -> int:
+        """TrackFrames of a site this instance does not count."""
+        with self.lock:
+            return self._drops["unknown_site"]
+
+    def drops(self) -> dict[str, int]:
+        """Dropped or missed TrackFrames so far, by reason."""
+        self._sync_queue_drops()
+        with self.lock:
+            return dict(self._drops)
+
     def _health(self) -> dict[str, Any]:
+        # Runs on the health thread: every figure is read under the lock.
         now = time.monotonic()
-        recent = [t for t in self._frame_times if now - t < 5.0]
-        self._frame_times = recent
-        drops = {"decode": self.decode_errors, "unknown_site": self.unknown_site}
-        drops["queue"] = sum(s.dropped for s in self._subs) if hasattr(self, "_subs") else 0
-        status = HealthStatus.OK if recent else HealthStatus.DEGRADED
+        drops = self.drops()
+        idle_s = self.cfg.degraded.idle_s
+        with self.lock:
+            recent = sum(1 for t in self._frame_times if now - t < 5.0)
+            last = self._frame_times[-1] if self._frame_times else None
+            handled = self.frames
+            lags = dict(self._lag_s)
+            history_failing = self._history_failing
+        extra = [f"TrackFrames of {src}: {why}" for src, why in sorted(self.guard.degraded(time.time_ns()).items())]
+        if last is None or now - last > idle_s:
+            extra.append(f"no TrackFrames in the last {idle_s:g} s")
+        if history_failing:
+            extra.append("history writes failing: counts are not persisted")
+        lag = max(lags.values()) if lags else None
+        status, detail = self.monitor.evaluate(now, drops, handled, lag_s=lag, extra_reasons=extra)
+        latency = {f"lag_{site}": v * 1000.0 for site, v in lags.items()}
         return {
             "status": status,
-            "rates": {"frames_in": len(recent) / 5.0},
+            "rates": {"frames_in": recent / 5.0},
             "drops": drops,
-            "detail": "" if recent else "no TrackFrames in the last 5 s",
+            "latency_ms": latency,
+            "detail": detail,
         }
 
     # ------------------------------------------------------------------------------------------ state
     def _load_state(self) -> None:
-        path = self.cfg.state_path
-        if not path.exists():
-            return
+        """Restore the live state: from the history (committed with the events) or, without one, the state file."""
+        text: str | None = None
+        where = ""
         try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-            if data.get("version") != STATE_FILE_VERSION:
-                raise ValueError(f"state file version {data.get('version')!r} is not {STATE_FILE_VERSION}")
+            if self.history is not None:
+                text, where = self.history.load_state(), "the history"
+            if text is None and self.cfg.state_path.exists():
+                # No history, or a history written before the state moved into it.
+                text, where = self.cfg.state_path.read_text(encoding="utf-8"), str(self.cfg.state_path)
+            if text is None:
+                return
+            data = json.loads(text)
+            if not isinstance(data, dict) or data.get("version") != STATE_FILE_VERSION:
+                raise ValueError(f"state version {data.get('version') if isinstance(data, dict) else data!r}")
+            now_ns = time.time_ns()
             for site, state in data.get("sites", {}).items():
                 if site in self.counters:
-                    self.counters[site].load_state(state)
-            log.info("counter state restored from %s", path)
-        except (OSError, ValueError) as exc:
-            log.error("counter state %s not restored, starting from zero: %s", path, exc)
+                    counter = self.counters[site]
+                    counter.load_state(state, now_ns=now_ns, ahead_s=self.cfg.clock.ahead_s)
+                    if state.get("last_stamp_ns") is not None and counter.last_stamp_ns is None:
+                        log.warning(
+                            "counter state of %s was saved with a time ahead of the host clock: its time "
+                            "and per-track memory are dropped, its totals kept",
+                            site,
+                        )
+                    counter.check_reset(now_ns)
+            log.info("counter state restored from %s", where)
+        except (OSError, ValueError, AttributeError, sqlite3.Error) as exc:
+            log.error("counter state %s not restored, starting from zero: %s", where, exc)
             self.ctx.errors.labels("state_restore").inc()
 
-    def save_state(self) -> None:
-        """Write every site's counter state to ``state_path`` atomically."""
-        with self.lock:
-            data = {
-                "version": STATE_FILE_VERSION,
-                "saved_ns": time.time_ns(),
-                "sites": {site: c.state_dict() for site, c in self.counters.items()},
-            }
+    def _state_text(self) -> str:
+        """Every site's counter state as JSON text; the caller holds ``self.lock``."""
+        data = {
+            "version": STATE_FILE_VERSION,
+            "saved_ns": time.time_ns(),
+            "sites": {site: c.state_dict() for site, c in self.counters.items()},
+        }
+        return json.dumps(data)
+
+    def _persist(self, events: list[Event]) -> None:
+        """Commit ``events`` and the state that produced them together; the caller holds ``self.lock``.
+
+        With a history both go into one SQLite transaction; without one the state file is rewritten (atomically)
+        whenever a frame caused events, so a running count never goes back after a crash.
+        """
         try:
-            atomic_write_bytes(self.cfg.state_path, json.dumps(data).encode())
-        except OSError as exc:
-            log.error("counter state not saved to %s: %s", self.cfg.state_path, exc)
-            self.ctx.errors.labels("state_save").inc()
+            if self.history is not None:
+                self.history.record_events(events, state=self._state_text())
+            else:
+                atomic_write_bytes(self.cfg.state_path, self._state_text().encode())
+            self._history_failing = False
+        except Exception as exc:  # a full disk must not stop the counting
+            log.error("counter state and history not written: %s", exc)
+            self.ctx.errors.labels("history").inc()
+            self._history_failing = True
+
+    def save_state(self) -> None:
+        """Save every site's counter state (into the history, or to ``state_path`` without one)."""
+        with self.lock:
+            self._persist([])
 
     # ------------------------------------------------------------------------------------------ loop
-    def handle_frame(self, payload: bytes) -> list[Event]:
-        """Decode and count one TrackFrame payload; returns its events (empty on a dropped frame)."""
+    def handle_frame(self, payload: bytes, received_ns: int | None = None) -> list[Event]:
+        """Decode, check and count one TrackFrame payload; returns its events (empty on a dropped frame).
+
+        Args:
+            payload: the encoded TrackFrame.
+            received_ns: host time of receipt, Unix ns; now when None.
+        """
+        received = time.time_ns() if received_ns is None else received_ns
         try:
             frame = decode(payload, TrackFrame)
         except CodecError as exc:
-            self.decode_errors += 1
-            self.m_drops.labels("decode").inc()
+            with self.lock:
+                self._drop("decode")
             log.warning("TrackFrame dropped: %s", exc)
             return []
         counter = self.counters.get(frame.site)
         if counter is None:
-            self.unknown_site += 1
-            self.m_drops.labels("unknown_site").inc()
+            with self.lock:
+                self._drop("unknown_site")
+            return []
+        if not self.guard.check(frame.site, frame.stamp_ns, received):
+            with self.lock:
+                self._drop("clock")  # the guard logs it, once per site and minute
             return []
         with self.lock:
-            before = counter.out_of_order
+            counter.check_reset(received)  # the host clock rolls the day over, never a stamp
+            prev_seq, stale, restarts = counter.last_seq, counter.stale, counter.tracker_restarts
             events = counter.process(frame)
-            if counter.out_of_order != before:
-                self.m_drops.labels("out_of_order").inc()
-        self.frames += 1
-        self._frame_times.append(time.monotonic())
-        if len(self._frame_times) > 10_000:
-            self._frame_times = self._frame_times[-5_000:]
+            if counter.stale != stale:
+                self._drop("stale")
+                return []
+            if counter.tracker_restarts != restarts:
+                self.m_restarts.labels(frame.site).inc()
+                log.warning(
+                    "tracker of %s restarted (seq %s -> %d, stamp back): counting follows its new stamps",
+                    frame.site,
+                    prev_seq,
+                    frame.seq,
+                )
+            elif prev_seq is not None and frame.seq > prev_seq + 1:
+                self._drop("missed", frame.seq - prev_seq - 1)  # frames the tracker published that never came
+            if events:
+                self._persist(events)  # totals and history in one transaction, before anyone sees the events
+            self.frames += 1
+            self._frame_times.append(time.monotonic())
+            lag_s = (received - frame.stamp_ns) / 1e9
+            self._lag_s[frame.site] = lag_s
+        self.m_lag.labels(frame.site).set(lag_s)
         self.m_frames.labels(frame.site).inc()
         for e in events:
             self._publish_event(e)
-        if self.history is not None and events:
-            try:
-                self.history.record_events(events)
-            except Exception as exc:  # a full disk must not stop the counting
-                log.error("history write failed: %s", exc)
-                self.ctx.errors.labels("history").inc()
         self._publish_occupancy(frame.site, force=False)
         return events
 
@@ -286,8 +465,15 @@ class CountingService:
                     self.ctx.errors.labels("history").inc()
 
     def tick(self) -> None:
-        """Periodic work: occupancy republish, metrics, state save, history pruning."""
+        """Periodic work: day roll-over, occupancy republish, metrics, state save, history pruning."""
         now = time.monotonic()
+        now_ns = time.time_ns()
+        with self.lock:
+            reset = [site for site, c in self.counters.items() if c.check_reset(now_ns)]
+        if reset:
+            log.info("totals of %s reset for the new period", ", ".join(reset))
+            self.save_state()
+        self._sync_queue_drops()
         if now - self._last_occ_publish >= self.cfg.occupancy_period_s:
             self._last_occ_publish = now
             for site in self.counters:

@@ -195,14 +195,16 @@ def test_state_of_another_site_or_version_is_refused() -> None:
 def test_daily_reset_at_local_midnight() -> None:
     # 2023-11-14 22:50 UTC is 23:50 in Berlin; local midnight comes 10 minutes later.
     t0 = 1_700_002_200_000_000_000
+    # The service calls check_reset with its host clock (see test_counting_reliability for stamps vs host time).
     c = SiteCounter(SITE, schedule=ResetSchedule(period="daily", at="00:00"))
+    assert not c.check_reset(t0)
     c.process(TrackFrame(site="hq", stamp_ns=t0, tracks=[track(1, 3.0, 0.0)]))
     c.process(TrackFrame(site="hq", stamp_ns=t0 + DT_NS, tracks=[track(1, -3.0, 0.0)]))
     assert c.line_totals["door"].n_in == 1
     nine_min = 9 * 60 * 1_000_000_000
-    c.process(TrackFrame(site="hq", stamp_ns=t0 + nine_min, tracks=[]))
+    assert not c.check_reset(t0 + nine_min)
     assert c.line_totals["door"].n_in == 1 and c.period == "2023-11-14"
-    c.process(TrackFrame(site="hq", stamp_ns=t0 + nine_min + 61_000_000_000, tracks=[]))
+    assert c.check_reset(t0 + nine_min + 61_000_000_000)
     assert c.line_totals["door"].n_in == 0 and c.period == "2023-11-15"
 
 

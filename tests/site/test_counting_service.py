@@ -20,7 +20,6 @@ from shared.config import MetricsConfig, SiteConfig
 from shared.messages import Event, Occupancy, Track, TrackFrame, TrackState
 from shared.transport import Transport
 
-T0_NS = 1_700_000_000_000_000_000
 DT_NS = 100_000_000
 
 
@@ -34,7 +33,8 @@ def site(name: str) -> SiteConfig:
     )
 
 
-def tf(site_id: str, i: int, people: dict[int, float]) -> bytes:
+def tf(site_id: str, i: int, people: dict[int, float], t0_ns: int) -> bytes:
+    """A TrackFrame ``i`` frames after ``t0_ns`` (stamps near the host clock: counting refuses others)."""
     tracks = [
         Track(
             id=tid,
@@ -49,7 +49,7 @@ def tf(site_id: str, i: int, people: dict[int, float]) -> bytes:
         )
         for tid, x in people.items()
     ]
-    return encode(TrackFrame(site=site_id, stamp_ns=T0_NS + i * DT_NS, seq=i, tracks=tracks))
+    return encode(TrackFrame(site=site_id, stamp_ns=t0_ns + i * DT_NS, seq=i, tracks=tracks))
 
 
 def positions(i: int) -> dict[int, float]:
@@ -95,9 +95,10 @@ def test_counting_service_journey(transport_factory: Callable[[], Transport], tm
     pubs = {s: pub_t.publisher(keys.tracks_key(s)) for s in ("hq", "annex")}
     time.sleep(0.5)
     n_frames = 50
+    t0_ns = time.time_ns() - n_frames * DT_NS
     for i in range(25):
-        pubs["hq"].put(tf("hq", i, positions(i)))
-        pubs["annex"].put(tf("annex", i, positions(i)))
+        pubs["hq"].put(tf("hq", i, positions(i), t0_ns))
+        pubs["annex"].put(tf("annex", i, positions(i), t0_ns))
         time.sleep(0.005)
     assert wait_for(lambda: svc.frames == 50)
     # Restart mid-way: the second instance continues from the saved state.
@@ -107,8 +108,8 @@ def test_counting_service_journey(transport_factory: Callable[[], Transport], tm
     svc, stop, th = make_service(cfg, transport_factory())
     time.sleep(0.5)
     for i in range(25, n_frames):
-        pubs["hq"].put(tf("hq", i, positions(i)))
-        pubs["annex"].put(tf("annex", i, positions(i)))
+        pubs["hq"].put(tf("hq", i, positions(i), t0_ns))
+        pubs["annex"].put(tf("annex", i, positions(i), t0_ns))
         time.sleep(0.005)
     assert wait_for(lambda: svc.frames == 50)
     counts = svc.counts()
@@ -189,9 +190,11 @@ def test_bad_payloads_are_counted_not_fatal(tmp_path: Path) -> None:
     )
     svc = CountingService(cfg, [site("hq")], MemoryTransport(MemoryBus()))
     try:
+        t0_ns = time.time_ns()
         assert svc.handle_frame(b"\x00garbage") == []
-        assert svc.handle_frame(tf("other", 0, {1: 0.0})) == []
+        assert svc.handle_frame(tf("other", 0, {1: 0.0}, t0_ns)) == []
         assert svc.decode_errors == 1 and svc.unknown_site == 1
-        assert svc.handle_frame(tf("hq", 0, {1: 1.0})) == []
+        assert svc.handle_frame(tf("hq", 0, {1: 1.0}, t0_ns)) == []
+        assert svc.drops() == {**dict.fromkeys(svc.drops(), 0), "decode": 1, "unknown_site": 1}
     finally:
         svc.close()
