@@ -115,8 +115,14 @@ class CountingServiceConfig(ServiceSettings, env_prefix="SPB_COUNT__"):
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
     counting: CountingOptions = Field(default_factory=CountingOptions, description="Counting rules")
     reset: ResetSchedule = Field(default_factory=ResetSchedule, description="When counters go back to zero")
-    state_path: Path = Field(Path("var/counting-state.json"), description="Counter state file (atomic writes)")
-    state_save_s: float = Field(5.0, gt=0.0, le=3600.0, description="Counter state save period, seconds")
+    state_path: Path = Field(
+        Path("var/counting-state.json"),
+        description="Counter state file (atomic writes) when there is no history; with one, the state lives in the "
+        "history file (committed with its events) and this file is only read once, to migrate",
+    )
+    state_save_s: float = Field(
+        5.0, gt=0.0, le=3600.0, description="Counter state save period (besides every frame with events), seconds"
+    )
     history_path: Path | None = Field(
         Path("var/count-history.sqlite"), description="SQLite history file; unset keeps no history"
     )
@@ -195,6 +201,9 @@ class CountingService:
         self._frame_times: deque[float] = deque(maxlen=100_000)
         self._history_failing = False
         self._load_state()
+        self._seq_seen: dict[str, int] = {
+            site: c.last_seq for site, c in self.counters.items() if c.last_seq is not None
+        }
         self._subs = [transport.subscribe(keys.tracks_key(s.site), "fifo", cfg.input_capacity) for s in sites]
 
     # ------------------------------------------------------------------------------------------ metrics
@@ -403,6 +412,13 @@ class CountingService:
             with self.lock:
                 self._drop("unknown_site")
             return []
+        with self.lock:
+            # Frames the tracker published that never arrived: a gap in its seq (any frame received, good or not,
+            # closes it; a lower seq is a restarted tracker).
+            prev_seen = self._seq_seen.get(frame.site)
+            if prev_seen is not None and frame.seq > prev_seen + 1:
+                self._drop("missed", frame.seq - prev_seen - 1)
+            self._seq_seen[frame.site] = frame.seq
         if not self.guard.check(frame.site, frame.stamp_ns, received):
             with self.lock:
                 self._drop("clock")  # the guard logs it, once per site and minute
@@ -422,8 +438,6 @@ class CountingService:
                     prev_seq,
                     frame.seq,
                 )
-            elif prev_seq is not None and frame.seq > prev_seq + 1:
-                self._drop("missed", frame.seq - prev_seq - 1)  # frames the tracker published that never came
             if events:
                 self._persist(events)  # totals and history in one transaction, before anyone sees the events
             self.frames += 1
