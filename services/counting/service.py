@@ -166,6 +166,22 @@ class CountingService:
         if self.history is None and cfg.history_path is not None:
             self.history = SqliteHistory(cfg.history_path)
         self.lock = threading.Lock()
+        # Everything the health thread reads exists before the context starts that thread.
+        self.guard = StampGuard(cfg.clock.window(), what="TrackFrame")
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(
+                window_s=cfg.degraded.window_s,
+                max_drop_fraction=cfg.degraded.max_drop_fraction,
+                min_drops=cfg.degraded.min_drops,
+                max_lag_s=cfg.degraded.max_lag_s,
+            )
+        )
+        self.frames = 0
+        self._drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self._queue_seen = 0
+        self._lag_s: dict[str, float] = {}
+        self._frame_times: deque[float] = deque(maxlen=100_000)
+        self._history_failing = False
         self.ctx = ServiceContext(
             transport, sites[0].site, "counting", cfg.instance, cfg.metrics, collect_health=self._health
         )
@@ -185,21 +201,6 @@ class CountingService:
         self._last_occ_publish = 0.0
         self._last_save = time.monotonic()
         self._last_prune = 0.0
-        self.guard = StampGuard(cfg.clock.window(), what="TrackFrame")
-        self.monitor = DegradationMonitor(
-            DegradationThresholds(
-                window_s=cfg.degraded.window_s,
-                max_drop_fraction=cfg.degraded.max_drop_fraction,
-                min_drops=cfg.degraded.min_drops,
-                max_lag_s=cfg.degraded.max_lag_s,
-            )
-        )
-        self.frames = 0
-        self._drops: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
-        self._queue_seen = 0
-        self._lag_s: dict[str, float] = {}
-        self._frame_times: deque[float] = deque(maxlen=100_000)
-        self._history_failing = False
         self._load_state()
         self._seq_seen: dict[str, int] = {
             site: c.last_seq for site, c in self.counters.items() if c.last_seq is not None

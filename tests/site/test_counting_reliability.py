@@ -252,3 +252,35 @@ def test_live_outputs_never_block_on_a_slow_subscriber(tmp_path: Path, congestio
         assert chosen == {"drop"}
     finally:
         svc.close()
+
+
+def test_health_is_ok_while_frames_flow_and_degraded_when_the_tracker_clock_jumps(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    try:
+        for seq in range(1, 6):
+            svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=time.time_ns() - 50_000_000, seq=seq)))
+        health = svc.ctx.health.message()
+        assert health.status == HealthStatus.OK, health.detail
+        assert health.drops == dict.fromkeys(health.drops, 0) and "clock" in health.drops
+        # The tracker's stamps jump 1.5 s ahead: still accepted (inside the window), but its clock is suspect.
+        svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=time.time_ns() + 1_500_000_000, seq=6)))
+        health = svc.ctx.health.message()
+        assert health.status == HealthStatus.DEGRADED and "jumped" in health.detail, health.detail
+        assert door_in(svc) == 0 and drops(svc, "clock") == 0
+    finally:
+        svc.close()
+
+
+def test_many_stale_frames_degrade_health_with_the_reason(tmp_path: Path) -> None:
+    svc = make(tmp_path)
+    try:
+        now = time.time_ns()
+        svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=now, seq=100)))
+        svc.ctx.health.message()  # drops are judged over a window: this is its start
+        for seq in range(101, 111):  # seq goes on, stamps go back: a confused tracker, not a restart
+            svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=now - 500_000_000, seq=seq)))
+        health = svc.ctx.health.message()
+        assert health.drops["stale"] == 10 and drops(svc, "stale") == 10
+        assert health.status == HealthStatus.DEGRADED and "stale 10" in health.detail, health.detail
+    finally:
+        svc.close()
