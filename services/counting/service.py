@@ -62,7 +62,13 @@ class ClockConfig(BaseModel):
     ahead_s: float = Field(
         2.0, ge=0.0, le=3600.0, description="A stamp may be this far ahead of the receive time, seconds"
     )
-    behind_s: float = Field(30.0, ge=0.0, le=86_400.0, description="A stamp may be this old when it arrives, seconds")
+    behind_s: float = Field(
+        300.0,
+        ge=0.0,
+        le=86_400.0,
+        description="A stamp may be this old when it arrives, seconds; counting is the last stage, so a frame of a "
+        "slow or lock-step pipeline still counts, while one far from the host clock (a wrong day) does not",
+    )
     jump_s: float = Field(
         1.0, ge=0.0, le=3600.0, description="A tracker's offset moving more than this is a clock jump, seconds"
     )
