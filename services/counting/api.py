@@ -8,6 +8,7 @@ Endpoints (all ``GET``; ``Authorization: Bearer <token>`` required when a token 
 * ``/api/v1/events?site=&since_s=&until_s=&limit=``: raw events (JSON); ``since_s`` defaults to 1 h ago, ``limit``
   to 1000 (1 to 100000).
 * ``/healthz``: ``ok``.
+* ``/openapi.json``: the OpenAPI 3.1 description of these routes (:mod:`services.counting.openapi`).
 
 Every query parameter is validated: times are finite decimal numbers of Unix seconds in ``[0, 2**42]`` with
 ``since_s < until_s``; ``limit`` an integer in range; names (``site``, ``target``) letters, digits, ``_`` or ``-``;
@@ -31,25 +32,18 @@ from typing import Any
 from urllib.parse import parse_qs, urlparse
 
 from services.counting.history import HistoryStore, rows_to_csv, rows_to_json
+from services.counting.openapi import MAX_EVENTS, MAX_TIME_S, PARAMS, openapi_document
 from shared.messages import NAME_PATTERN
 
 log = logging.getLogger(__name__)
 
-#: Largest accepted time, Unix seconds (far beyond any stamp: a client may pass it for "until the end").
-MAX_TIME_S = 2**42
 #: Largest stamp in the history, ns (a signed 64-bit integer).
 _MAX_NS = 2**63 - 1
-#: Largest ``limit`` of ``/api/v1/events``.
-MAX_EVENTS = 100_000
 _NUMBER_RE = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 _INT_RE = re.compile(r"^\+?\d{1,9}$")
 _NAME_RE = re.compile(NAME_PATTERN)
-_PARAMS: dict[str, frozenset[str]] = {
-    "/api/v1/counts": frozenset(),
-    "/api/v1/history": frozenset({"resolution", "since_s", "until_s", "site", "kind", "target", "format"}),
-    "/api/v1/events": frozenset({"site", "since_s", "until_s", "limit"}),
-    "/healthz": frozenset(),
-}
+#: The query parameters of each route: the same table the OpenAPI document is built from.
+_PARAMS = PARAMS
 
 
 class ApiError(Exception):
@@ -212,13 +206,15 @@ class HistoryApi:
             path = url.path
             if path not in _PARAMS:
                 raise ApiError(404, f"no such endpoint {_show(path)}")
-            if path != "/healthz" and self.token is not None:
+            if path.startswith("/api/") and self.token is not None:
                 got = h.headers.get("Authorization", "")
                 if not hmac.compare_digest(got.encode(), f"Bearer {self.token}".encode()):
                     raise ApiError(401, "missing or wrong bearer token")
             q = parse_query(path, url.query)
             if path == "/healthz":
                 self._send(h, 200, b"ok", "text/plain")
+            elif path == "/openapi.json":
+                self._json(h, 200, openapi_document(self.url))
             elif path == "/api/v1/counts":
                 self._json(h, 200, self.counts())
             elif path == "/api/v1/history":
