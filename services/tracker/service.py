@@ -6,11 +6,28 @@ Pipeline per output slot (see :mod:`services.tracker.fusion`): decode DetectionF
 deliver; idle steps at the same rate when no input arrives, so tracks age out). The latest frame answers the
 ``spb/<site>/tracks/snapshot`` queryable. The state (tracker core + output sequence + per-track sensors) is
 checkpointed atomically every ``checkpoint_period_s`` and on stop, and restored at start, so IDs survive a restart.
+
+Reliability rules (see docs/site.md, "Tracker service"):
+
+* **Time sanity.** Every DetectionFrame's stamp is checked against its receive time (:class:`shared.clock.StampGuard`,
+  window ``clock_ahead_s`` / ``clock_behind_s``) before it can touch the slot buffer or the tracker; outside it the
+  frame is dropped with reason ``clock``. A checkpoint whose tracker time is ahead of the host clock is restored
+  without that time (tracks and ids kept, the clock starts afresh). A sensor whose clock jumped is degraded.
+* **Bounded work per turn.** Each loop turn handles at most ``max_batch`` inputs, then releases the slots that are
+  ready, so output keeps its rate under a flood; an input that waited longer than ``max_queue_age_s`` in the queue
+  is shed unread (oldest first, reason ``backlog``), and after the loop itself was suspended (SIGSTOP, a stalled
+  host) everything older than ``max_lag_s`` is shed rather than replayed.
+* **Every drop counted** in ``spb_tracker_dropped_inputs{reason}`` and in health; frames lost before the tracker
+  (DetectionFrame ``seq`` gaps) in ``spb_tracker_upstream_lost_frames{sensor}``.
+* **Crash consistency.** After an unclean stop, ``seq`` and ids skip past anything that can have been published since
+  the checkpoint.
+* Live TrackFrames are published with ``drop`` congestion control: a stopped subscriber never stalls the tracker.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -27,8 +44,10 @@ from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
 from services.tracker.output import track_message
 from services.tracker.presets import TRACKER_PRESETS, preset_options
 from shared import keys
+from shared.clock import StampGuard, StampWindow, clamp_to_host
 from shared.codec import CodecError, decode, encode
 from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
+from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import DetectionFrame, HealthStatus, SensorHealth, TrackFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Sample, Transport
@@ -91,7 +110,62 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         le=10**9,
         description="After an unclean stop, new ids start this far past the checkpoint's (ids are never reused)",
     )
+    restore_seq_margin: int = Field(
+        100,
+        ge=0,
+        le=10**9,
+        description="After an unclean stop, seq skips twice the output rate times the time since the checkpoint "
+        "(plus one checkpoint period) plus this margin, so no seq is ever published twice",
+    )
     input_capacity: int = Field(1024, ge=1, le=1_000_000, description="DetectionFrames queued before drops")
+    max_batch: int = Field(
+        64,
+        ge=1,
+        le=100_000,
+        description="Inputs handled per loop turn before the ready slots are released (bounded work per turn)",
+    )
+    max_queue_age_s: float = Field(
+        0.5,
+        gt=0.0,
+        le=60.0,
+        description="An input that waited longer than this in the queue is shed unread, oldest first "
+        "(reason 'backlog'), s",
+    )
+    max_lag_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=60.0,
+        description="Output lag bound, s: lag above it is degraded; after the loop was suspended this long, "
+        "older inputs are shed (reason 'backlog') instead of replayed",
+    )
+    clock_ahead_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="A stamp further ahead of its receive time is dropped ('clock'), s"
+    )
+    clock_behind_s: float = Field(
+        10.0,
+        ge=0.0,
+        le=86_400.0,
+        description="A stamp older than this at receipt is dropped ('clock'), s; frames older than the released "
+        "slot are 'late' anyway, this bounds what a fresh tracker accepts",
+    )
+    clock_jump_s: float = Field(
+        1.0, gt=0.0, le=3600.0, description="A sensor whose clock offset moves by more than this has jumped, s"
+    )
+    clock_degraded_hold_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="A sensor stays degraded this long after a refused stamp or jump, s"
+    )
+    clock_log_period_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="At most one clock log line per sensor and period, s"
+    )
+    degraded_window_s: float = Field(
+        10.0, gt=0.0, le=3600.0, description="Window of the drop fraction that makes health degraded, s"
+    )
+    degraded_drop_fraction: float = Field(
+        0.02, ge=0.0, le=1.0, description="Drops above this fraction of the window's inputs are degraded, 0-1"
+    )
+    degraded_min_drops: int = Field(
+        3, ge=1, le=10**9, description="Fewer drops than this in the window never make health degraded"
+    )
     max_buffered_slots: int = Field(64, ge=1, le=10_000, description="Cap of slots in the reorder buffer")
     health_period_s: float = Field(1.0, gt=0.0, le=60.0, description="Health publishing period, seconds")
 
@@ -109,7 +183,7 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         return {**data, "tracker": preset_options(preset, given)}
 
 
-def _percentiles_ms(values: deque[float]) -> tuple[float, float]:
+def _percentiles_ms(values: list[float]) -> tuple[float, float]:
     if not values:
         return 0.0, 0.0
     arr = np.fromiter(values, dtype=np.float64)
@@ -140,6 +214,26 @@ class TrackerService:
         else:
             self.ego_xy_m = np.zeros(2)
         self.tracker = Tracker(cfg.tracker)
+        self.guard = StampGuard(
+            StampWindow(
+                ahead_s=cfg.clock_ahead_s,
+                behind_s=cfg.clock_behind_s,
+                jump_s=cfg.clock_jump_s,
+                degraded_hold_s=cfg.clock_degraded_hold_s,
+                log_period_s=cfg.clock_log_period_s,
+            ),
+            what="DetectionFrame",
+        )
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(
+                window_s=cfg.degraded_window_s,
+                max_drop_fraction=cfg.degraded_drop_fraction,
+                min_drops=cfg.degraded_min_drops,
+                max_lag_s=cfg.max_lag_s,
+            )
+        )
+        # The loop mutates the figures below, the health thread reads them: both under this lock.
+        self._lock = threading.Lock()
         self.seq = 0
         self.track_sensors: dict[int, list[str]] = {}
         self.last_seen_ns: dict[str, int] = {}
@@ -151,7 +245,16 @@ class TrackerService:
             "superseded": 0,
             "stale": 0,
             "queue": 0,
+            "clock": 0,
+            "backlog": 0,
         }
+        self.upstream_lost: dict[str, int] = {}
+        self._last_seq: dict[str, int] = {}
+        self._shed_of: dict[str, int] = {}  # inputs of a sensor shed unread since its last decoded frame
+        self._queue_drops_at: dict[str, int] = {}  # queue drops so far when a sensor's last frame was decoded
+        self._queue_dropped = 0
+        self._last_turn_mono: float | None = None
+        self._last_stamp_ns: int | None = None
         self.frames_in = 0
         self.frames_out = 0
         self.births = 0
@@ -170,8 +273,7 @@ class TrackerService:
         self._processing_s: deque[float] = deque(maxlen=1000)
         self._e2e_s: deque[float] = deque(maxlen=1000)
         self._step_s: deque[float] = deque(maxlen=1000)
-        self._in_times: deque[float] = deque(maxlen=10_000)
-        self._out_times: deque[float] = deque(maxlen=10_000)
+        self._rate_history: deque[tuple[float, int, int]] = deque()  # health thread only
         self._snapshot: bytes = encode(TrackFrame(site=self.site_id, stamp_ns=time.time_ns(), tracks=[]))
         self._last_checkpoint = time.monotonic()
         self.restored = self._restore()
@@ -179,7 +281,8 @@ class TrackerService:
             transport, self.site_id, "tracker", cfg.instance, cfg.metrics, cfg.health_period_s, self._health
         )
         self._setup_metrics()
-        self._pub = transport.publisher(keys.tracks_key(self.site_id), congestion="block")
+        # Live output never blocks: a stopped subscriber must not stall the tracker (and everyone else) via the router.
+        self._pub = transport.publisher(keys.tracks_key(self.site_id), congestion="drop")
         self._query = transport.queryable(keys.snapshot_key(self.site_id), self._on_snapshot_query)
         self._sub = transport.subscribe(keys.all_sensors_key(self.site_id, "detections"), "fifo", cfg.input_capacity)
 
@@ -225,6 +328,17 @@ class TrackerService:
         self.m_dropped = Counter(
             "spb_tracker_dropped_inputs", "DetectionFrames dropped, by reason", ["site", "reason"], registry=r
         )
+        for reason in self.drops:
+            self.m_dropped.labels(s, reason)
+        self.m_upstream_lost = Counter(
+            "spb_tracker_upstream_lost_frames",
+            "DetectionFrames that never reached the tracker (gaps in a sensor's frame seq)",
+            ["site", "sensor"],
+            registry=r,
+        )
+        self.m_lag = Gauge(
+            "spb_tracker_lag_seconds", "Real time minus the stamp of the latest TrackFrame", ["site"], registry=r
+        ).labels(s)
         self.m_published = Counter(
             "spb_tracker_frames_published", "TrackFrames published", ["site"], registry=r
         ).labels(s)
@@ -244,47 +358,87 @@ class TrackerService:
             self.m_sensor_up.labels(s, sensor).set(0)
 
     def _drop(self, reason: str, n: int = 1) -> None:
-        self.drops[reason] = self.drops.get(reason, 0) + n
+        with self._lock:
+            self.drops[reason] = self.drops.get(reason, 0) + n
         self.m_dropped.labels(self.site_id, reason).inc(n)
 
-    def _sensor_states(self, now_ns: int) -> dict[str, SensorHealth]:
+    def _sensor_states(
+        self, now_ns: int, last_seen: dict[str, int], lost: dict[str, int], clock: dict[str, str]
+    ) -> dict[str, SensorHealth]:
         out = {}
         timeout_ns = int(self.cfg.sensor_timeout_s * 1e9)
-        for sensor in sorted(self.known_sensors | set(self.last_seen_ns)):
-            seen = self.last_seen_ns.get(sensor)
+        for sensor in sorted(self.known_sensors | set(last_seen) | set(clock)):
+            seen = last_seen.get(sensor)
+            notes = []
+            if sensor in clock:
+                notes.append(f"clock: {clock[sensor]}")
+            if lost.get(sensor):
+                notes.append(f"{lost[sensor]} frames lost upstream")
             if seen is None:
-                out[sensor] = SensorHealth(status=HealthStatus.DOWN, no_packets=True, detail="no detections yet")
+                status, detail = HealthStatus.DOWN, "no usable detections yet"
             elif now_ns - seen > timeout_ns:
-                age = (now_ns - seen) / 1e9
-                out[sensor] = SensorHealth(
-                    status=HealthStatus.DOWN, no_packets=True, detail=f"no detections for {age:.1f} s"
-                )
+                status, detail = HealthStatus.DOWN, f"no usable detections for {(now_ns - seen) / 1e9:.1f} s"
             else:
-                out[sensor] = SensorHealth(status=HealthStatus.OK)
+                status = HealthStatus.DEGRADED if sensor in clock else HealthStatus.OK
+                detail = ""
+            text = "; ".join([d for d in (detail, *notes) if d])[:512]
+            out[sensor] = SensorHealth(status=status, no_packets=status == HealthStatus.DOWN, detail=text)
         return out
 
+    def lag_s(self, now_ns: int | None = None) -> float | None:
+        """Real time minus the stamp of the latest TrackFrame, seconds; None before the first."""
+        stamp = self._last_stamp_ns
+        if stamp is None:
+            return None
+        return ((time.time_ns() if now_ns is None else now_ns) - stamp) / 1e9
+
     def _health(self) -> dict[str, Any]:
+        """The health figures, from a snapshot taken under the loop's lock (runs on the health thread)."""
         now_ns = time.time_ns()
         now = time.monotonic()
-        sensors = self._sensor_states(now_ns)
+        with self._lock:
+            last_seen = dict(self.last_seen_ns)
+            drops = dict(self.drops)
+            lost = dict(self.upstream_lost)
+            processing = list(self._processing_s)
+            e2e = list(self._e2e_s)
+            step = list(self._step_s)
+            frames_in, frames_out = self.frames_in, self.frames_out
+        clock = self.guard.degraded(now_ns)
+        sensors = self._sensor_states(now_ns, last_seen, lost, clock)
         for sensor, st in sensors.items():
-            self.m_sensor_up.labels(self.site_id, sensor).set(1 if st.status == HealthStatus.OK else 0)
-            seen = self.last_seen_ns.get(sensor)
+            self.m_sensor_up.labels(self.site_id, sensor).set(1 if st.status != HealthStatus.DOWN else 0)
+            seen = last_seen.get(sensor)
             if seen is not None:
                 self.m_sensor_age.labels(self.site_id, sensor).set((now_ns - seen) / 1e9)
-        proc50, proc99 = _percentiles_ms(self._processing_s)
-        e2e50, e2e99 = _percentiles_ms(self._e2e_s)
-        step50, step99 = _percentiles_ms(self._step_s)
-        span_s = max(1e-3, min(5.0, (now_ns - self._started_ns) / 1e9))
-        rate_in = sum(1 for t in self._in_times if now - t < span_s) / span_s
-        rate_out = sum(1 for t in self._out_times if now - t < span_s) / span_s
-        down = [k for k, v in sensors.items() if v.status != HealthStatus.OK]
-        status = HealthStatus.OK if not down else HealthStatus.DEGRADED
-        self.drops["queue"] = self._sub.dropped if hasattr(self, "_sub") else 0
+        proc50, proc99 = _percentiles_ms(processing)
+        e2e50, e2e99 = _percentiles_ms(e2e)
+        step50, step99 = _percentiles_ms(step)
+        hist = self._rate_history
+        hist.append((now, frames_in, frames_out))
+        while len(hist) > 1 and hist[1][0] <= now - 5.0:
+            hist.popleft()
+        t0, in0, out0 = hist[0]
+        if len(hist) > 1:
+            span_s = max(1e-3, now - t0)
+            rate_in, rate_out = (frames_in - in0) / span_s, (frames_out - out0) / span_s
+        else:
+            span_s = max(1e-3, min(5.0, (now_ns - self._started_ns) / 1e9))
+            rate_in, rate_out = frames_in / span_s, frames_out / span_s
+        lag = self.lag_s(now_ns)
+        if lag is not None:
+            self.m_lag.set(lag)
+        down = [k for k, v in sensors.items() if v.status == HealthStatus.DOWN]
+        extra = [f"sensors down: {', '.join(down)}"] if down else []
+        extra += [f"sensor {k} clock: {v}" for k, v in sorted(clock.items())]
+        own = {k: v for k, v in drops.items() if k != "upstream_lost"}
+        status, detail = self.monitor.evaluate(now, own, frames_in, lag_s=lag, extra_reasons=extra)
+        if lost:
+            drops["upstream_lost"] = sum(lost.values())
         return {
             "status": status,
             "rates": {"frames_in": rate_in, "frames_out": rate_out},
-            "drops": dict(self.drops),
+            "drops": drops,
             "latency_ms": {
                 "processing_p50": proc50,
                 "processing_p99": proc99,
@@ -294,7 +448,7 @@ class TrackerService:
                 "step_p99": step99,
             },
             "sensors": sensors,
-            "detail": f"sensors down: {', '.join(down)}" if down else "",
+            "detail": detail,
         }
 
     # ---------------------------------------------------------------------------------------- checkpoint
@@ -310,26 +464,32 @@ class TrackerService:
             return False
         if body is None:
             return False
+        now_ns = time.time_ns()
         try:
             # The running config wins over the one stored with the state.
             state = {**body["tracker"], "config": self.cfg.tracker.model_dump(mode="json")}
             svc = body["service"]
+            saved_ns = int(body.get("saved_ns", now_ns))
+            self._clamp_restored_time(state, min(saved_ns, now_ns), now_ns)
+            seq = int(svc.get("seq", 0))
             if not svc.get("clean", False):
                 # The process died after this checkpoint: ids born since then are unknown, so skip past them
-                # (ids are never reused).
+                # (ids are never reused), and so are the seqs published since (never republished).
                 state["next_id"] = int(state["next_id"]) + self.cfg.restore_id_gap
+                seq += self._seq_skip(saved_ns, now_ns)
             tracker = Tracker.from_state_dict(state)
-            seq = int(svc.get("seq", 0))
             sensors = {int(k): [str(x) for x in v] for k, v in svc.get("track_sensors", {}).items()}
             max_id = int(svc.get("max_id_seen", 0))
         except (ValueError, TypeError, KeyError) as exc:
             log.error("checkpoint %s not usable, starting fresh: %s", path, exc)
             self._skip_unknown_ids()
             return False
+        if not svc.get("clean", False):
+            log.warning("unclean stop before this start: track ids and TrackFrame seq skip ahead (seq %d)", seq)
         self.tracker, self.seq, self.track_sensors, self._max_id_seen = tracker, seq, sensors, max_id
         self._prev_ids = set(sensors)
         if tracker.stamp_ns is not None:
-            self.buffer.mark_released(self.buffer.slot_of(tracker.stamp_ns))
+            self._release_through(self.buffer.slot_of(tracker.stamp_ns), "late")
         log.info(
             "checkpoint restored from %s: %d live tracks, stamp %s, seq %d",
             path,
@@ -338,6 +498,36 @@ class TrackerService:
             seq,
         )
         return True
+
+    def _seq_skip(self, saved_ns: int, now_ns: int) -> int:
+        """How far ``seq`` skips after an unclean stop: more than can have been published since the checkpoint.
+
+        At most one TrackFrame per slot goes out, at the output rate (bursts of released slots included, twice
+        the rate is a safe bound), during at most the time since the checkpoint was written; one checkpoint period
+        and ``restore_seq_margin`` cover a host clock that moved in between.
+        """
+        elapsed_s = max(0.0, (now_ns - saved_ns) / 1e9) + self.cfg.checkpoint_period_s
+        return math.ceil(2.0 * elapsed_s * self.cfg.rate_hz) + self.cfg.restore_seq_margin
+
+    def _clamp_restored_time(self, state: dict[str, Any], ref_ns: int, now_ns: int) -> None:
+        """Restore a checkpoint without a tracker time from the future (the tracks and ids are kept).
+
+        A checkpoint saved after a frame stamped ahead of the host clock would hold the site's clock there: every
+        real input after the restart would be late. The stored time is dropped (the clock starts afresh from the
+        next input) and the tracks' times are brought back to the checkpoint's wall time at the latest.
+        """
+        stamp = state.get("stamp_ns")
+        if stamp is None or clamp_to_host(int(stamp), now_ns, self.cfg.clock_ahead_s) is not None:
+            return
+        log.warning(
+            "checkpoint tracker time %.3f s ahead of the host clock: restored without it (tracks and ids kept)",
+            (int(stamp) - now_ns) / 1e9,
+            extra={"reason": "clock"},
+        )
+        state["stamp_ns"] = None
+        for name in ("born_ns", "updated_ns"):
+            if name in state:
+                state[name] = np.minimum(np.asarray(state[name], dtype=np.int64), np.int64(ref_ns))
 
     def _skip_unknown_ids(self) -> None:
         """Start a fresh tracker's ids past any id an earlier instance can have given out.
@@ -349,7 +539,9 @@ class TrackerService:
         state = self.tracker.state_dict()
         state["next_id"] = max(int(state["next_id"]), time.time_ns() // 1_000_000)
         self.tracker = Tracker.from_state_dict(state)
-        log.warning("track ids start at %d (the checkpoint's ids are unknown)", state["next_id"])
+        # The same for the output seq: fewer than one TrackFrame per millisecond was ever published.
+        self.seq = max(self.seq, time.time_ns() // 1_000_000)
+        log.warning("track ids and seq start at %d (the checkpoint's are unknown)", state["next_id"])
 
     def checkpoint(self, clean: bool = False) -> None:
         """Write the checkpoint now (atomically); ``clean`` marks the last one of an orderly stop."""
@@ -375,8 +567,45 @@ class TrackerService:
     def _on_snapshot_query(self, key: str, parameters: str) -> bytes:
         return self._snapshot
 
+    def _release_through(self, slot: int, reason: str) -> None:
+        """Declare every slot up to ``slot`` done; the frames still buffered there are dropped as ``reason``."""
+        before = self.buffer.late
+        self.buffer.mark_released(slot)
+        if self.buffer.late > before:
+            self._drop(reason, self.buffer.late - before)
+
+    def _shed(self, sample: Sample) -> None:
+        """Drop an input unread because it waited too long (reason ``backlog``)."""
+        self._drop("backlog")
+        parts = sample.key.split("/")
+        if len(parts) >= 3:
+            with self._lock:
+                self._shed_of[parts[2]] = self._shed_of.get(parts[2], 0) + 1
+
+    def _track_seq(self, sensor: str, seq: int) -> None:
+        """Count the frames of ``sensor`` that never arrived (gaps in its frame seq), not those lost here.
+
+        A DetectionFrame carries the seq of the PointFrame it was detected in (the ingestor's per-sensor frame
+        counter), so a frame the detector skipped or lost in a failover is a gap. Frames this service shed unread
+        and the queue's drops since the sensor's previous frame are subtracted (queue drops are not attributed to
+        a sensor, so under queue overflow the figure errs low, never high). A seq far below the last one is a
+        restarted source (counting starts again); a repeated or slightly older one is ignored.
+        """
+        with self._lock:
+            last = self._last_seq.get(sensor)
+            own = self._shed_of.pop(sensor, 0)
+            queue = self._queue_dropped - self._queue_drops_at.get(sensor, self._queue_dropped)
+            self._queue_drops_at[sensor] = self._queue_dropped
+            if last is None or seq > last or seq < last - 100:
+                self._last_seq[sensor] = seq
+            lost = seq - last - 1 - own - queue if last is not None and seq > last + 1 else 0
+            if lost > 0:
+                self.upstream_lost[sensor] = self.upstream_lost.get(sensor, 0) + lost
+        if lost > 0:
+            self.m_upstream_lost.labels(self.site_id, sensor).inc(lost)
+
     def handle_sample(self, sample: Sample) -> None:
-        """Decode one DetectionFrame and put it in the slot buffer (or count why not)."""
+        """Decode one DetectionFrame, check its stamp and put it in the slot buffer (or count why not)."""
         t0 = time.perf_counter()
         try:
             msg = decode(sample.payload, DetectionFrame)
@@ -391,11 +620,16 @@ class TrackerService:
             self._drop("unknown_sensor")
             log.warning("detections of sensor %r not in site %r dropped", msg.sensor, self.site_id)
             return
+        self._track_seq(msg.sensor, msg.seq)
+        # Before the stamp can touch the buffer or the tracker (the guard logs, once per sensor per period).
+        if not self.guard.check(msg.sensor, msg.stamp_ns, sample.received_ns):
+            self._drop("clock")
+            return
         self.m_stage.labels(self.site_id, "decode").observe(time.perf_counter() - t0)
-        self.frames_in += 1
-        self._in_times.append(time.monotonic())
+        with self._lock:
+            self.frames_in += 1
+            self.last_seen_ns[msg.sensor] = sample.received_ns
         self.m_inputs.labels(self.site_id, msg.sensor).inc()
-        self.last_seen_ns[msg.sensor] = sample.received_ns
         if self._first_input_ns is None:
             self._first_input_ns = sample.received_ns
         self._last_input_wall_ns = sample.received_ns
@@ -457,7 +691,6 @@ class TrackerService:
             return
         t2 = time.perf_counter()
         self.m_stage.labels(site, "step").observe(t2 - t1)
-        self._step_s.append(t2 - t1)
         self._publish(fused.stamp_ns, outputs, [s for s in fused.sensors])
         t3 = time.perf_counter()
         self.m_stage.labels(site, "publish").observe(t3 - t2)
@@ -466,19 +699,21 @@ class TrackerService:
         oldest = min(f.received_ns for f in frames)
         proc_s = max(0.0, (published_ns - newest) / 1e9)
         self.m_processing.observe(proc_s)
-        self._processing_s.append(proc_s)
         self.m_wait.observe(max(0.0, (newest - oldest) / 1e9))
-        for f in frames:
-            e2e = max(0.0, (published_ns - f.stamp_ns) / 1e9)
+        e2es = [max(0.0, (published_ns - f.stamp_ns) / 1e9) for f in frames]
+        for e2e in e2es:
             self.m_e2e.observe(e2e)
-            self._e2e_s.append(e2e)
+        with self._lock:
+            self._step_s.append(t2 - t1)
+            self._processing_s.append(proc_s)
+            self._e2e_s.extend(e2es)
 
     def idle_step(self, now_ns: int) -> None:
         """An empty step at ``now - idle_step_s`` (no input arrived): tracks coast and age out."""
         stamp = now_ns - int(self.cfg.idle_step_s * 1e9)
         if self.tracker.stamp_ns is not None and stamp <= self.tracker.stamp_ns:
             return
-        self.buffer.mark_released(self.buffer.slot_of(stamp))
+        self._release_through(self.buffer.slot_of(stamp), "late")
         outputs = self.tracker.step(stamp, np.zeros((0, 7)), np.zeros(0), None, [], self.ego_xy_m)
         self._publish(stamp, outputs, [])
 
@@ -508,9 +743,11 @@ class TrackerService:
         self._snapshot = payload
         self._last_published_ns = time.time_ns()  # after the put: latency figures include encoding and sending
         self._last_step_wall_ns = self._last_published_ns
-        self.frames_out += 1
-        self._out_times.append(time.monotonic())
+        self._last_stamp_ns = stamp_ns
+        with self._lock:
+            self.frames_out += 1
         self.m_published.inc()
+        self.m_lag.set((self._last_published_ns - stamp_ns) / 1e9)
         for state, n in counts.items():
             self.m_tracks.labels(self.site_id, state).set(n)
 
@@ -539,13 +776,51 @@ class TrackerService:
         self._prev_ids = ids
 
     # ---------------------------------------------------------------------------------------- loop
+    def _count_queue_drops(self) -> None:
+        """Carry the subscription's own drop count (a full input queue) into the ``queue`` drop counter."""
+        dropped = self._sub.dropped
+        if dropped > self._queue_dropped:
+            self._drop("queue", dropped - self._queue_dropped)
+            with self._lock:
+                self._queue_dropped = dropped
+
+    def _resumed(self, timeout_s: float) -> None:
+        """Called after the loop was away far longer than it waits: shed what is older than ``max_lag_s``.
+
+        The process was suspended (SIGSTOP, a stalled VM) or starved: the inputs that piled up meanwhile are
+        history, and replaying them slot by slot would hold the output behind real time. Every buffered slot
+        older than ``max_lag_s`` is dropped (``backlog``), and later frames of those slots count as ``late``.
+        """
+        now = time.time_ns()
+        slot = self.buffer.slot_of(now - int(self.cfg.max_lag_s * 1e9))
+        log.warning("loop resumed after a stall: inputs older than %.1f s are shed", self.cfg.max_lag_s)
+        self._release_through(slot, "backlog")
+
     def poll(self, timeout_s: float) -> None:
-        """One loop turn: receive what arrived (waiting at most ``timeout_s``), release ready slots, idle steps."""
+        """One loop turn: receive a bounded batch (waiting at most ``timeout_s`` for the first), release the
+        slots that are ready, idle steps, checkpoints.
+
+        At most ``max_batch`` inputs are handled per turn, so slots are released as they complete even while a
+        flood keeps the queue full; inputs that already waited ``max_queue_age_s`` are shed unread.
+        """
+        max_age_ns = int(self.cfg.max_queue_age_s * 1e9)
         try:
             sample = self._sub.recv(timeout_s)
+            mono = time.monotonic()
+            if self._last_turn_mono is not None and mono - self._last_turn_mono > timeout_s + self.cfg.max_lag_s:
+                self._resumed(timeout_s)
+            handled = 0
             while sample is not None:
-                self.handle_sample(sample)
+                self._count_queue_drops()
+                if time.time_ns() - sample.received_ns > max_age_ns:
+                    self._shed(sample)
+                else:
+                    self.handle_sample(sample)
+                    handled += 1
+                if handled >= self.cfg.max_batch:
+                    break
                 sample = self._sub.try_recv()
+            self._count_queue_drops()
         except ChannelClosed:
             self.ctx.stop.set()
             return
@@ -572,8 +847,11 @@ class TrackerService:
         if time.monotonic() - self._last_checkpoint >= self.cfg.checkpoint_period_s:
             self._last_checkpoint = time.monotonic()
             self.checkpoint()
+        self._last_turn_mono = time.monotonic()
 
     def _next_timeout_s(self) -> float:
+        if len(self._sub.channel):
+            return 0.0  # a backlog: no waiting
         now = time.time_ns()
         deadline = self.buffer.next_deadline_ns()
         wait_ns = self.period_ns if deadline is None else max(0, deadline - now)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import sys
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,13 +29,13 @@ SITE = SiteConfig.model_validate(
 PERIOD_NS = 100_000_000
 
 
-def det(sensor: str, stamp_ns: int, xy: list[tuple[float, float]]) -> bytes:
+def det(sensor: str, stamp_ns: int, xy: list[tuple[float, float]], seq: int = 0) -> bytes:
     boxes = np.array([[x, y, 0.85, 0.5, 0.6, 1.7, 0.0] for x, y in xy], dtype=np.float32).reshape(-1, 7)
     return encode(
         DetectionFrame(
             site="hq",
             sensor=sensor,
-            seq=0,
+            seq=seq,
             stamp_ns=stamp_ns,
             detector="test",
             boxes=boxes,
@@ -43,11 +46,17 @@ def det(sensor: str, stamp_ns: int, xy: list[tuple[float, float]]) -> bytes:
     )
 
 
-def make(bus: MemoryBus, tmp_path: Path) -> TrackerService:
+def make(bus: MemoryBus, tmp_path: Path, **options: Any) -> TrackerService:
     cfg = TrackerServiceConfig(
-        checkpoint_path=tmp_path / "ckpt", metrics=MetricsConfig(enabled=False), restore_id_gap=1000
+        checkpoint_path=tmp_path / "ckpt", metrics=MetricsConfig(enabled=False), restore_id_gap=1000, **options
     )
     return TrackerService(cfg, SITE, MemoryTransport(bus))
+
+
+def prom(svc: TrackerService, name: str, **labels: str) -> float:
+    """A sample of the service's own Prometheus registry (0 when absent)."""
+    value = svc.ctx.registry.get_sample_value(name, {"site": "hq", **labels})
+    return 0.0 if value is None else float(value)
 
 
 def run_slots(
@@ -57,7 +66,9 @@ def run_slots(
     for k in range(n):
         stamp = start_ns + k * PERIOD_NS
         for s in ("a", "b"):
-            pubs[s].put(det(s, stamp + (5_000_000 if s == "b" else 0), [(x + 0.1 * k, y) for x, y in people]))
+            pubs[s].put(
+                det(s, stamp + (5_000_000 if s == "b" else 0), [(x + 0.1 * k, y) for x, y in people], seq=k + 1)
+            )
         svc.poll(0.01)
 
 
@@ -154,5 +165,209 @@ def test_a_failing_step_costs_one_slot_not_the_service(tmp_path: Path) -> None:
         run_slots(svc, out, t0, 6, [(0.0, 0.0)])
         assert svc.drops["error"] == 2  # the slot's two frames
         assert len(sub.drain()) == 5
+    finally:
+        svc.close()
+
+
+DAY_NS = 86_400 * 1_000_000_000
+
+
+def test_a_frame_from_the_future_is_dropped_as_clock_and_never_moves_the_site_clock(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 20 * PERIOD_NS
+        run_slots(svc, out, t0, 5, [(0.0, 0.0)])
+        out.publisher(keys.detections_key("hq", "a")).put(det("a", time.time_ns() + DAY_NS, [(0.5, 0.0)], seq=6))
+        svc.poll(0.01)
+        time.sleep(0.3)  # past the bad slot's reorder window: today it is released and tracked
+        svc.poll(0.01)
+        run_slots(svc, out, t0 + 6 * PERIOD_NS, 5, [(0.6, 0.0)])
+        frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
+        assert all(f.stamp_ns < time.time_ns() + 2_000_000_000 for f in frames)
+        assert len(frames) >= 10  # the real inputs after the bad frame keep producing output
+        assert any(t.id == 1 and t.state == "active" for t in frames[-1].tracks)
+        assert svc.drops["clock"] == 1 and svc.drops["late"] == 0
+        assert prom(svc, "spb_tracker_dropped_inputs_total", reason="clock") == 1
+        health = svc._health()
+        assert health["drops"]["clock"] == 1
+        assert health["sensors"]["a"].status == "degraded" and "ahead" in health["sensors"]["a"].detail
+        svc.checkpoint()
+        assert svc.tracker.stamp_ns is not None and svc.tracker.stamp_ns < time.time_ns()
+    finally:
+        svc.close()
+
+
+def test_a_checkpoint_from_the_future_is_restored_without_its_time(tmp_path: Path) -> None:
+    """A checkpoint written by a build that let a +1 day frame through: tracks and ids kept, clock started afresh."""
+    from services.tracker.checkpoint import save_checkpoint
+    from services.tracker.core import Tracker
+
+    cfg = TrackerServiceConfig(checkpoint_path=tmp_path / "ckpt", metrics=MetricsConfig(enabled=False))
+    tracker = Tracker(cfg.tracker)
+    now = time.time_ns()
+    box = np.array([[0.5, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
+    for k in range(5):  # a person tracked normally, then the poisoned step a day ahead
+        tracker.step(now - (6 - k) * PERIOD_NS, box, np.array([0.9]), None, ["a"], np.zeros(2))
+    tracker.step(now + DAY_NS, box, np.array([0.9]), None, ["a"], np.zeros(2))
+    service = {"seq": 6, "track_sensors": {"1": ["a"]}, "max_id_seen": 1, "clean": True}
+    save_checkpoint(tmp_path / "ckpt", "hq", now, tracker.state_dict(), service)
+
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        assert svc.restored
+        assert svc.tracker.stamp_ns is None or svc.tracker.stamp_ns <= time.time_ns()
+        assert svc.buffer.released_slot is None or svc.buffer.released_slot <= svc.buffer.slot_of(time.time_ns())
+        run_slots(svc, out, (time.time_ns() // PERIOD_NS) * PERIOD_NS - 10 * PERIOD_NS, 5, [(0.5, 0.0)])
+        frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
+        assert len(frames) >= 5 and svc.drops["late"] == 0 and svc.drops["stale"] == 0
+        assert all(f.stamp_ns <= time.time_ns() for f in frames)
+        assert [t.id for t in frames[-1].tracks if t.state == "active"] == [1]  # the track and its id kept
+    finally:
+        svc.close()
+
+
+def test_a_sensor_whose_clock_jumps_is_degraded_in_health(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    try:
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 30 * PERIOD_NS
+        run_slots(svc, out, t0, 5, [(0.0, 0.0)])
+        # Sensor b's clock steps 1.5 s ahead (within the accepted window, a jump all the same).
+        pub = out.publisher(keys.detections_key("hq", "b"))
+        pub.put(det("b", t0 + 6 * PERIOD_NS + 1_500_000_000, [(0.6, 0.0)], seq=7))
+        svc.poll(0.01)
+        health = svc._health()
+        assert health["sensors"]["b"].status == "degraded"
+        assert "jump" in health["sensors"]["b"].detail
+        assert health["sensors"]["a"].status == "ok"
+        assert health["status"] == "degraded" and "b" in health["detail"]
+    finally:
+        svc.close()
+
+
+def test_health_is_built_from_a_consistent_snapshot_while_the_loop_runs(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    errors: list[BaseException] = []
+    stop = threading.Event()
+
+    def hammer() -> None:
+        while not stop.is_set():
+            try:
+                svc._health()
+            except BaseException as exc:  # any failure of the health thread is the defect
+                errors.append(exc)
+                return
+
+    thread = threading.Thread(target=hammer, daemon=True)
+    switch_s = sys.getswitchinterval()
+    sys.setswitchinterval(1e-5)  # interleave the two threads as often as the interpreter allows
+    try:
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 80 * PERIOD_NS
+        thread.start()
+        pubs = {s: out.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
+        deadline = time.monotonic() + 3.0
+        k = 0
+        while time.monotonic() < deadline and not errors:
+            time.sleep(0)
+            stamp = t0 + (k // 40) * PERIOD_NS + (k % 40) * 1000  # many frames per slot: inputs and drops churn
+            for s in ("a", "b"):
+                pubs[s].put(det(s, stamp, [(0.0, 0.0), (2.0, 1.0)], seq=k + 1))
+            svc.poll(0.0)
+            k += 1
+    finally:
+        sys.setswitchinterval(switch_s)
+        stop.set()
+        thread.join(5)
+        svc.close()
+    assert errors == [], f"health failed: {errors[0]!r}"
+
+
+def test_queue_drops_are_prometheus_counters(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path, input_capacity=4)
+    out = MemoryTransport(bus)
+    try:
+        pub = out.publisher(keys.detections_key("hq", "a"))
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 30 * PERIOD_NS
+        for k in range(20):
+            pub.put(det("a", t0 + k * PERIOD_NS, [(0.0, 0.0)], seq=k + 1))
+        svc.poll(0.01)
+        assert prom(svc, "spb_tracker_dropped_inputs_total", reason="queue") == 16
+        assert svc._health()["drops"]["queue"] == 16
+    finally:
+        svc.close()
+
+
+def test_inputs_queued_longer_than_the_lag_bound_are_shed_oldest_first(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path, max_lag_s=0.5)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        pub = out.publisher(keys.detections_key("hq", "a"))
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 30 * PERIOD_NS
+        for k in range(10):  # a backlog the loop did not get to in time
+            pub.put(det("a", t0 + k * PERIOD_NS, [(0.0, 0.0)], seq=k + 1))
+        time.sleep(0.7)
+        now_slot = (time.time_ns() // PERIOD_NS) * PERIOD_NS
+        for s in ("a", "b"):
+            out.publisher(keys.detections_key("hq", s)).put(det(s, now_slot, [(0.0, 0.0)], seq=11))
+        svc.poll(0.01)
+        svc.poll(0.2)
+        assert svc.drops["backlog"] == 10
+        assert prom(svc, "spb_tracker_dropped_inputs_total", reason="backlog") == 10
+        frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
+        assert frames and frames[-1].stamp_ns >= now_slot  # the fresh input was tracked, the stale one not
+        assert svc.upstream_lost.get("a", 0) == 0  # frames shed here are not counted as lost upstream
+    finally:
+        svc.close()
+
+
+def test_seq_continues_past_anything_published_after_an_unclean_stop(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 30 * PERIOD_NS
+    run_slots(svc, out, t0, 5, [(0.0, 0.0)])
+    svc.checkpoint()  # a periodic checkpoint ...
+    run_slots(svc, out, t0 + 5 * PERIOD_NS, 5, [(0.1, 0.0)])  # ... more frames published, then the process dies
+    published = max(decode(s.payload, TrackFrame).seq for s in sub.drain())
+    svc.close()
+    again = make(bus, tmp_path)
+    try:
+        assert again.restored
+        run_slots(again, out, t0 + 10 * PERIOD_NS, 2, [(0.2, 0.0)])
+        seqs = [decode(s.payload, TrackFrame).seq for s in sub.drain()]
+        assert seqs and min(seqs) > published, (seqs, published)
+    finally:
+        again.close()
+
+
+def test_detection_seq_gaps_are_counted_as_frames_lost_upstream(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path)
+    out = MemoryTransport(bus)
+    try:
+        pub = out.publisher(keys.detections_key("hq", "a"))
+        t0 = (time.time_ns() // PERIOD_NS) * PERIOD_NS - 30 * PERIOD_NS
+        for k, seq in enumerate([10, 11, 14, 15, 20]):  # 2 + 4 frames never arrived
+            pub.put(det("a", t0 + k * PERIOD_NS, [(0.0, 0.0)], seq=seq))
+        svc.poll(0.01)
+        pub.put(det("a", t0 + 6 * PERIOD_NS, [(0.0, 0.0)], seq=1))  # the source restarted: not a loss
+        svc.poll(0.01)
+        assert prom(svc, "spb_tracker_upstream_lost_frames_total", sensor="a") == 6
+        health = svc._health()
+        assert health["drops"]["upstream_lost"] == 6
+        assert "6 frames lost upstream" in health["sensors"]["a"].detail
     finally:
         svc.close()
