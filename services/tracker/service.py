@@ -251,8 +251,8 @@ class TrackerService:
         self.upstream_lost: dict[str, int] = {}
         self._last_seq: dict[str, int] = {}
         self._shed_of: dict[str, int] = {}  # inputs of a sensor shed unread since its last decoded frame
-        self._queue_drops_at: dict[str, int] = {}  # queue drops so far when a sensor's last frame was decoded
         self._queue_dropped = 0
+        self._queue_credit = 0  # queue drops not yet matched to a seq gap
         self._last_turn_mono: float | None = None
         self._last_stamp_ns: int | None = None
         self.frames_in = 0
@@ -587,18 +587,20 @@ class TrackerService:
 
         A DetectionFrame carries the seq of the PointFrame it was detected in (the ingestor's per-sensor frame
         counter), so a frame the detector skipped or lost in a failover is a gap. Frames this service shed unread
-        and the queue's drops since the sensor's previous frame are subtracted (queue drops are not attributed to
-        a sensor, so under queue overflow the figure errs low, never high). A seq far below the last one is a
-        restarted source (counting starts again); a repeated or slightly older one is ignored.
+        are subtracted from their sensor's next gap; the input queue's own drops (which do not say whose frame
+        they were) are a credit that later gaps of any sensor use up, so the total is never inflated by drops
+        already counted as ``queue``. A seq far below the last one is a restarted source (counting starts
+        again); a repeated or slightly older one is ignored.
         """
         with self._lock:
             last = self._last_seq.get(sensor)
             own = self._shed_of.pop(sensor, 0)
-            queue = self._queue_dropped - self._queue_drops_at.get(sensor, self._queue_dropped)
-            self._queue_drops_at[sensor] = self._queue_dropped
             if last is None or seq > last or seq < last - 100:
                 self._last_seq[sensor] = seq
-            lost = seq - last - 1 - own - queue if last is not None and seq > last + 1 else 0
+            gap = seq - last - 1 - own if last is not None and seq > last + 1 else 0
+            used = min(max(gap, 0), self._queue_credit)
+            self._queue_credit -= used
+            lost = gap - used
             if lost > 0:
                 self.upstream_lost[sensor] = self.upstream_lost.get(sensor, 0) + lost
         if lost > 0:
@@ -782,6 +784,7 @@ class TrackerService:
         if dropped > self._queue_dropped:
             self._drop("queue", dropped - self._queue_dropped)
             with self._lock:
+                self._queue_credit += dropped - self._queue_dropped
                 self._queue_dropped = dropped
 
     def _resumed(self, timeout_s: float) -> None:
