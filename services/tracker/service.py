@@ -250,7 +250,7 @@ class TrackerService:
         }
         self.upstream_lost: dict[str, int] = {}
         self._last_seq: dict[str, int] = {}
-        self._shed_of: dict[str, int] = {}  # inputs of a sensor shed unread since its last decoded frame
+        self._shed_of: dict[str, int] = {}  # inputs of a sensor dropped here since its last tracked frame
         self._queue_dropped = 0
         self._queue_credit = 0  # queue drops not yet matched to a seq gap
         self._last_turn_mono: float | None = None
@@ -587,10 +587,10 @@ class TrackerService:
 
         A DetectionFrame carries the seq of the PointFrame it was detected in (the ingestor's per-sensor frame
         counter), so a frame the detector skipped or lost in a failover is a gap. Frames this service shed unread
-        are subtracted from their sensor's next gap; the input queue's own drops (which do not say whose frame
-        they were) are a credit that later gaps of any sensor use up, so the total is never inflated by drops
-        already counted as ``queue``. A seq far below the last one is a restarted source (counting starts
-        again); a repeated or slightly older one is ignored.
+        or refused for their stamp are subtracted from their sensor's next gap; the input queue's own drops
+        (which do not say whose frame they were) are a credit that later gaps of any sensor use up, so the total
+        is never inflated by drops already counted as ``queue``. A seq far below the last one is a restarted
+        source (counting starts again); a repeated or slightly older one is ignored.
         """
         with self._lock:
             last = self._last_seq.get(sensor)
@@ -622,11 +622,14 @@ class TrackerService:
             self._drop("unknown_sensor")
             log.warning("detections of sensor %r not in site %r dropped", msg.sensor, self.site_id)
             return
-        self._track_seq(msg.sensor, msg.seq)
-        # Before the stamp can touch the buffer or the tracker (the guard logs, once per sensor per period).
+        # Before the stamp can touch the buffer or the tracker (the guard logs, once per sensor per period). A
+        # refused frame moves nothing, not even the sensor's seq: it is counted as 'clock', not as lost upstream.
         if not self.guard.check(msg.sensor, msg.stamp_ns, sample.received_ns):
             self._drop("clock")
+            with self._lock:
+                self._shed_of[msg.sensor] = self._shed_of.get(msg.sensor, 0) + 1
             return
+        self._track_seq(msg.sensor, msg.seq)
         self.m_stage.labels(self.site_id, "decode").observe(time.perf_counter() - t0)
         with self._lock:
             self.frames_in += 1
