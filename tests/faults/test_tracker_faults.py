@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from services.tracker.synthetic import Scene, SimSensor, Walker
+from services.tracker.synthetic import Scene, SimSensor, Walker, crowd
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import TransportConfig
@@ -127,11 +127,11 @@ class LiveScene:
     ``offset_ns[sensor]`` is added to that sensor's stamps (a sensor clock that jumped).
     """
 
-    def __init__(self, t: Transport) -> None:
-        self.scene = Scene("hq", WALKERS, SENSORS, seed=1)
-        self.pubs = {s.id: t.publisher(keys.detections_key("hq", s.id), congestion="drop") for s in SENSORS}
-        self.offset_ns: dict[str, int] = {s.id: 0 for s in SENSORS}
-        self.seq: dict[str, int] = {s.id: 0 for s in SENSORS}
+    def __init__(self, t: Transport, walkers: list[Walker] = WALKERS, sensors: list[SimSensor] = SENSORS) -> None:
+        self.scene = Scene("hq", walkers, sensors, seed=1)
+        self.pubs = {s.id: t.publisher(keys.detections_key("hq", s.id), congestion="drop") for s in sensors}
+        self.offset_ns: dict[str, int] = {s.id: 0 for s in sensors}
+        self.seq: dict[str, int] = {s.id: 0 for s in sensors}
         self.stop = threading.Event()
         self.epoch_ns = (time.time_ns() // PERIOD_NS) * PERIOD_NS
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -427,7 +427,7 @@ def test_a_stopped_subscriber_does_not_stop_the_output_to_another(
         "import sys, time\n"
         "from shared.config import TransportConfig\n"
         "from shared.transport import open_transport\n"
-        f"cfg = TransportConfig(mode='client', connect=['{router_proc.endpoint}'], lease_ms=1000)\n"
+        f"cfg = TransportConfig(mode='client', connect=['{router_proc.endpoint}'], lease_ms=60000)\n"
         "with open_transport(cfg) as t:\n"
         "    sub = t.subscribe('spb/hq/tracks', 'fifo', 100000)\n"
         "    print('subscribed', flush=True)\n"
@@ -448,13 +448,15 @@ def test_a_stopped_subscriber_does_not_stop_the_output_to_another(
         with open_transport(client(router_proc.endpoint)) as t:
             w, th = watch(t, stop)
             try:
-                # A crowd of 150 people per sensor at 10 Hz: TrackFrames of ~150 tracks fill a stopped reader's
-                # buffers within seconds.
-                flooder = threading.Thread(
-                    target=flood, args=(t, stop_flood, 20.0, 150, ["left", "right"], [0]), daemon=True
-                )
-                flooder.start()
-                wait_until(lambda: len(w.since(0)) >= 20, 60.0, "TrackFrames of the crowd")
+                # A crowd of 100 people seen by both sensors at 10 Hz: TrackFrames of ~100 tracks fill a stopped
+                # reader's buffers within seconds.
+                wide = [SimSensor("left", (0.0, 0.0), 100.0, 0.05), SimSensor("right", (10.0, 0.0), 100.0, 0.05)]
+                scene = LiveScene(t, crowd(100, (0.0, -10.0, 10.0, 10.0), seed=3, duration_s=600.0), wide)
+                scene.start()
+                wait_until(lambda: len(w.since(0)) >= 50, 60.0, "TrackFrames of the crowd")
+                t_before = time.time_ns()
+                time.sleep(5.0)
+                baseline = max_gap_s(w.since(t_before))
                 slow.send_signal(signal.SIGSTOP)
                 t_stop = time.time_ns()
                 time.sleep(15.0)
@@ -463,8 +465,10 @@ def test_a_stopped_subscriber_does_not_stop_the_output_to_another(
                 during = [(r, f) for r, f in w.since(t_stop) if r <= t_end]
                 assert during, "no TrackFrame at all while a subscriber was stopped"
                 gap = max_gap_s([(t_stop, during[0][1]), *during, (t_end, during[-1][1])])
-                assert gap < 3.0, f"the other subscriber saw no TrackFrame for {gap:.1f} s"
+                assert gap < 3.0, f"the other subscriber saw no TrackFrame for {gap:.1f} s (before: {baseline:.1f} s)"
             finally:
+                if "scene" in locals():
+                    scene.close()
                 stop_flood.set()
                 stop.set()
                 th.join(5)
