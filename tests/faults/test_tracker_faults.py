@@ -16,7 +16,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import pytest
@@ -127,9 +127,15 @@ class LiveScene:
     ``offset_ns[sensor]`` is added to that sensor's stamps (a sensor clock that jumped).
     """
 
-    def __init__(self, t: Transport, walkers: list[Walker] = WALKERS, sensors: list[SimSensor] = SENSORS) -> None:
+    def __init__(
+        self,
+        t: Transport,
+        walkers: list[Walker] = WALKERS,
+        sensors: list[SimSensor] = SENSORS,
+        congestion: Literal["block", "drop"] = "drop",
+    ) -> None:
         self.scene = Scene("hq", walkers, sensors, seed=1)
-        self.pubs = {s.id: t.publisher(keys.detections_key("hq", s.id), congestion="drop") for s in sensors}
+        self.pubs = {s.id: t.publisher(keys.detections_key("hq", s.id), congestion=congestion) for s in sensors}
         self.offset_ns: dict[str, int] = {s.id: 0 for s in sensors}
         self.seq: dict[str, int] = {s.id: 0 for s in sensors}
         self.stop = threading.Event()
@@ -193,6 +199,28 @@ def max_gap_s(frames: list[tuple[int, TrackFrame]]) -> float:
 def dropped(p: Proc, reason: str) -> float:
     """The tracker's Prometheus drop counter of ``reason``."""
     return p.metric("spb_tracker_dropped_inputs_total", reason=reason)
+
+
+def assert_drops_agree(tracker: Proc, w: Watch, timeout_s: float = 10.0) -> dict[str, int]:
+    """Wait until the tracker's health shows exactly the drops its Prometheus counters show; returns them."""
+    seen: dict[str, Any] = {}
+
+    def agree() -> bool:
+        prom = {
+            dict(lbl)["reason"]: int(v)
+            for (name, lbl), v in tracker.metrics().items()
+            if name == "spb_tracker_dropped_inputs_total" and v > 0
+        }
+        h = w.last_health()
+        health = {k: v for k, v in h.drops.items() if v > 0 and k != "upstream_lost"} if h else None
+        seen.update(prom=prom, health=health)
+        return health == prom
+
+    try:
+        wait_until(agree, timeout_s, "health drops equal to Prometheus'")
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}: {seen}") from None
+    return dict(seen["prom"])
 
 
 def wait_flowing(w: Watch, since_ns: int, timeout_s: float, what: str, n: int = 10) -> None:
@@ -396,23 +424,27 @@ def test_sigkill_and_restart_never_republish_a_seq_nor_reuse_an_id(site_run: Any
 
 
 def test_sigstop_of_the_tracker_sheds_the_backlog_and_resumes_at_real_time(site_run: Any) -> None:
-    tracker, _t, w, _scene = site_run
-    tracker.signal(signal.SIGSTOP)
-    time.sleep(5.0)
-    tracker.signal(signal.SIGCONT)
-    t_cont = time.time_ns()
-    wait_flowing(w, t_cont, 20.0, "output after SIGCONT", n=5)
-    after = w.since(t_cont)
-    # The backlog is shed, not replayed: within a few frames the output is back at real time, and few TrackFrames
-    # of the stopped interval (stamps older than the stop's end) come out.
-    replayed = [f for _, f in after if f.stamp_ns < t_cont - 1_500_000_000]
-    assert len(replayed) <= 5, f"{len(replayed)} TrackFrames of the stopped interval replayed"
-    fresh_at = next(r for r, f in after if abs(r - f.stamp_ns) < 1_500_000_000)
-    assert (fresh_at - t_cont) / 1e9 < 10.0
-    lost = sum(dropped(tracker, r) for r in ("backlog", "late", "queue"))
-    h = wait_until(lambda: w.last_health(), 5.0, "health")
-    assert h is not None
-    assert sum(h.drops.get(r, 0) for r in ("backlog", "late", "queue")) <= lost  # health never claims more
+    tracker, t, w, scene = site_run
+    # Detections sent with blocking congestion control (as the detectors do) pile up while the tracker is stopped.
+    scene.close()
+    scene = LiveScene(t, congestion="block").start()
+    try:
+        time.sleep(1.0)
+        tracker.signal(signal.SIGSTOP)
+        time.sleep(5.0)
+        tracker.signal(signal.SIGCONT)
+        t_cont = time.time_ns()
+        wait_flowing(w, t_cont, 20.0, "output after SIGCONT", n=5)
+        after = w.since(t_cont)
+        # The backlog is shed, not replayed: within a few frames the output is back at real time, and few TrackFrames
+        # of the stopped interval (stamps older than the stop's end) come out.
+        replayed = [f for _, f in after if f.stamp_ns < t_cont - 1_500_000_000]
+        assert len(replayed) <= 5, f"{len(replayed)} TrackFrames of the stopped interval replayed"
+        fresh_at = next(r for r, f in after if abs(r - f.stamp_ns) < 1_500_000_000)
+        assert (fresh_at - t_cont) / 1e9 < 10.0
+        assert_drops_agree(tracker, w)
+    finally:
+        scene.close()
 
 
 def test_a_stopped_subscriber_does_not_stop_the_output_to_another(
@@ -486,3 +518,4 @@ def test_router_restart_output_resumes(site_run: Any, router_proc: RouterProc) -
     t_back = time.time_ns()
     wait_flowing(w, t_back, 60.0, "output through the restarted router")
     assert tracker.alive()
+    assert_drops_agree(tracker, w)
