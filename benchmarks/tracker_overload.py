@@ -18,6 +18,7 @@ lost upstream, the health status seen, and the tracker's CPU use.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import subprocess
 import sys
@@ -180,6 +181,9 @@ def run_mode(folder: Path, mode: str, rate: float, duration_s: float) -> None:
     print(f"   for {flood_s:.1f} s ({n_sent} frames, {boxes_sent} boxes)")
     print(f"   TrackFrames received during the flood: {len(during)} = {len(during) / span_s:.2f} Hz")
     print(f"   longest gap between TrackFrames: {gaps.max():.3f} s")
+    seqs = sorted(f.seq for _, f in frames)
+    missing = sum(b - a - 1 for a, b in itertools.pairwise(seqs) if b > a + 1)
+    print(f"   TrackFrames published but not received here (seq gaps): {missing} of {len(seqs) + missing}")
     p50, p99 = np.percentile(lags, [50, 99])
     print(f"   lag (received - stamp): p50 {p50:.3f} s, p99 {p99:.3f} s, max {lags.max():.3f} s")
     print(f"   tracker inputs accepted {inputs}; drops (Prometheus) {prom}; upstream lost {lost}")
