@@ -273,7 +273,8 @@ class TrackerService:
         self._processing_s: deque[float] = deque(maxlen=1000)
         self._e2e_s: deque[float] = deque(maxlen=1000)
         self._step_s: deque[float] = deque(maxlen=1000)
-        self._rate_history: deque[tuple[float, int, int]] = deque()  # health thread only
+        self._rate_history: deque[tuple[float, int, int]] = deque()  # health side, under its own lock
+        self._rate_lock = threading.Lock()
         self._snapshot: bytes = encode(TrackFrame(site=self.site_id, stamp_ns=time.time_ns(), tracks=[]))
         self._last_checkpoint = time.monotonic()
         self.restored = self._restore()
@@ -414,12 +415,14 @@ class TrackerService:
         proc50, proc99 = _percentiles_ms(processing)
         e2e50, e2e99 = _percentiles_ms(e2e)
         step50, step99 = _percentiles_ms(step)
-        hist = self._rate_history
-        hist.append((now, frames_in, frames_out))
-        while len(hist) > 1 and hist[1][0] <= now - 5.0:
-            hist.popleft()
-        t0, in0, out0 = hist[0]
-        if len(hist) > 1:
+        with self._rate_lock:
+            hist = self._rate_history
+            hist.append((now, frames_in, frames_out))
+            while len(hist) > 1 and hist[1][0] <= now - 5.0:
+                hist.popleft()
+            t0, in0, out0 = hist[0]
+            n_hist = len(hist)
+        if n_hist > 1:
             span_s = max(1e-3, now - t0)
             rate_in, rate_out = (frames_in - in0) / span_s, (frames_out - out0) / span_s
         else:
