@@ -371,3 +371,33 @@ def test_detection_seq_gaps_are_counted_as_frames_lost_upstream(tmp_path: Path) 
         assert "6 frames lost upstream" in health["sensors"]["a"].detail
     finally:
         svc.close()
+
+
+def test_after_the_loop_was_suspended_the_backlog_is_shed_not_replayed(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    svc = make(bus, tmp_path, max_lag_s=0.3)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        now_slot = (time.time_ns() // PERIOD_NS) * PERIOD_NS
+        run_slots(svc, out, now_slot - 3 * PERIOD_NS, 3, [(0.0, 0.0)])
+        sub.drain()
+        time.sleep(1.5)  # the loop is away (SIGSTOP, a stalled host): nothing is handled meanwhile
+        # What arrives on resuming: the frames sent during the stop (old stamps), then live ones.
+        pubs = {s: out.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
+        base = now_slot + 1 * PERIOD_NS
+        for k in range(12):
+            for s in ("a", "b"):
+                pubs[s].put(det(s, base + k * PERIOD_NS, [(0.1 * k, 0.0)], seq=10 + k))
+        live = (time.time_ns() // PERIOD_NS) * PERIOD_NS
+        for s in ("a", "b"):
+            pubs[s].put(det(s, live, [(1.5, 0.0)], seq=30))
+        for _ in range(5):
+            svc.poll(0.05)
+        frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
+        replayed = [f for f in frames if f.stamp_ns < live - 500_000_000]
+        assert len(replayed) <= 2, f"{len(replayed)} slots of the stopped interval replayed"
+        assert any(f.stamp_ns >= live for f in frames)
+        assert svc.drops.get("backlog", 0) + svc.drops.get("late", 0) >= 18
+    finally:
+        svc.close()
