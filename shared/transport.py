@@ -215,6 +215,14 @@ class Transport(ABC):
         """Query ``key`` and return the reply payloads."""
 
     @abstractmethod
+    def liveliness_get(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
+        """Keys of the tokens the router (or bus) reports alive now under ``key_expr`` (a one-off query).
+
+        A session whose link was dropped gets no reply (an empty set) until it has reconnected and redeclared
+        its tokens, which is how a resumed process tells that the rest of the site sees it again.
+        """
+
+    @abstractmethod
     def close(self) -> None:
         """Close the transport and everything declared on it."""
 
@@ -378,7 +386,6 @@ class ZenohTransport(Transport):
         return out
 
     def liveliness_get(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
-        """Keys of the tokens alive now under ``key_expr`` (a one-off query)."""
         keys = set()
         for reply in self._session.liveliness().get(key_expr, timeout=timeout_s):
             if reply.ok is not None:

@@ -207,6 +207,11 @@ class MemoryTransport(Transport):
                 out.append(bytes(reply))
         return out
 
+    def liveliness_get(self, key_expr: str, timeout_s: float = 2.0) -> set[str]:
+        self._check_open()
+        with self.bus.lock:
+            return {k for k in self.bus.tokens.values() if key_matches(key_expr, k)}
+
     def close(self) -> None:
         if self._closed:
             return

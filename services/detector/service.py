@@ -6,6 +6,15 @@ N workers share the sensors with no coordinator, and a dead worker's sensors mov
 disappears. Per owned sensor the worker subscribes with a ring channel of ``input_capacity`` (latest frame wins:
 a slow worker skips frames, counted, instead of building a backlog) and keeps its own detector (the background
 model is per sensor, persisted under ``background_dir``).
+
+Back-pressure never crosses workers: DetectionFrames are published with drop congestion (a stopped consumer loses
+its own samples, it never blocks this worker). A worker that was itself stopped (SIGSTOP, a frozen VM) for longer
+than ``stall_s`` has been declared gone by the router and its sensors have moved; on resuming it drops the frames it
+queued meanwhile (``stale``) and publishes nothing until the router reports its liveliness token again and the
+others have had ``resume_settle_s`` to hand the sensors back, so it never republishes a frame another worker
+already detected. Every PointFrame's stamp is checked against its receive time (:class:`~shared.clock.StampGuard`,
+drop reason ``clock``); every drop is a Prometheus counter by reason and is in health, which turns ``degraded``
+(:class:`~shared.degrade.DegradationMonitor`) when drops pass a threshold or a sensor's clock jumped.
 """
 
 from __future__ import annotations
@@ -24,9 +33,11 @@ from services.detector.ownership import owned_by
 from services.detector.presets import backend_options
 from services.detector.registry import default_registry
 from shared import keys
+from shared.clock import StampGuard, StampWindow
 from shared.codec import CodecError, decode, encode
 from shared.config import LogConfig, MetricsConfig, SensorConfig, ServiceSettings, SiteConfig, TransportConfig
-from shared.messages import DetectionFrame, HealthStatus, PointFrame
+from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.messages import DetectionFrame, PointFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Publisher, Subscription, Transport
 
@@ -58,6 +69,32 @@ class DetectorServiceConfig(ServiceSettings, env_prefix="SPB_DETECT__"):
     idle_sleep_s: float = Field(
         0.002, gt=0.0, le=0.1, description="Sleep when no owned sensor has a frame waiting, seconds"
     )
+    stall_s: float | None = Field(
+        None,
+        gt=0.0,
+        le=600.0,
+        description="Time the worker may spend not running (SIGSTOP, a frozen VM) before its queued frames count "
+        "as stale and its ownership is re-established before it publishes again, seconds; None = the lease",
+    )
+    resume_settle_s: float = Field(
+        1.0,
+        ge=0.0,
+        le=60.0,
+        description="After a stall, how long the worker waits once the router sees its token again (the others "
+        "release its sensors meanwhile) before it publishes, seconds",
+    )
+    clock_ahead_s: float = Field(2.0, ge=0.0, le=3600.0, description="A PointFrame stamp may be this far ahead, s")
+    clock_behind_s: float = Field(30.0, ge=0.0, le=86_400.0, description="A PointFrame stamp may be this old, s")
+    clock_jump_s: float = Field(1.0, ge=0.0, le=3600.0, description="A sensor offset change this large is a jump, s")
+    degraded_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window of the degraded verdict, s")
+    degraded_drop_fraction: float = Field(
+        0.1, ge=0.0, le=1.0, description="Dropped fraction of the window's frames that makes the worker degraded"
+    )
+
+
+def transport_lease_s(transport: TransportConfig) -> float:
+    """The link lease of a transport config, seconds."""
+    return transport.lease_ms / 1000.0
 
 
 def background_path(background_dir: Path, site: str, sensor: str) -> Path:
@@ -112,6 +149,21 @@ class DetectorService:
         self._pubs: dict[str, Publisher] = {}
         self._detectors: dict[str, Detector] = {}
         self._dropped_base: dict[str, int] = {}
+        self.drops: dict[str, int] = {}
+        """Frames dropped so far, by reason (decode, wrong_key, detect, clock, stale, superseded)."""
+        self.stall_s = cfg.stall_s if cfg.stall_s is not None else transport_lease_s(cfg.transport)
+        self.stalls = 0
+        self._resumed_at: float | None = None
+        self._token_seen_at: float | None = None
+        self._token_check_at = 0.0
+        self._mark = (time.monotonic(), time.thread_time())
+        self.guard = StampGuard(
+            StampWindow(ahead_s=cfg.clock_ahead_s, behind_s=cfg.clock_behind_s, jump_s=cfg.clock_jump_s),
+            what="PointFrame",
+        )
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(window_s=cfg.degraded_window_s, max_drop_fraction=cfg.degraded_drop_fraction)
+        )
         self.frames_in = 0
         self.detections = 0
         self.skipped = 0
@@ -126,7 +178,15 @@ class DetectorService:
         self.m_frames = Counter("spb_detector_frames", "Point frames detected", ["sensor"], registry=r)
         self.m_dets = Counter("spb_detector_detections", "Boxes published", ["sensor"], registry=r)
         self.m_skipped = Counter("spb_detector_skipped_frames", "Frames replaced by newer ones", ["sensor"], registry=r)
-        self.m_drops = Counter("spb_detector_dropped_frames", "Frames dropped, by reason", ["reason"], registry=r)
+        self.m_drops = Counter(
+            "spb_detector_dropped_frames",
+            "Frames dropped, by reason (decode, wrong_key, detect, clock, stale, superseded)",
+            ["reason"],
+            registry=r,
+        )
+        self.m_stalls = Counter(
+            "spb_detector_stalls", "Times the worker found it had not run for longer than stall_s", registry=r
+        )
         self.m_owned = Gauge("spb_detector_owned_sensors", "Sensors this worker owns", registry=r)
         self.m_infer = Histogram(
             "spb_detector_inference_ms",
@@ -168,7 +228,7 @@ class DetectorService:
             )
             self._dropped_base[sensor] = 0
             if sensor not in self._pubs:
-                self._pubs[sensor] = self.transport.publisher(keys.detections_key(self.site.site, sensor), "block")
+                self._pubs[sensor] = self.transport.publisher(keys.detections_key(self.site.site, sensor), "drop")
             log.info("took sensor %s", sensor)
         self.m_owned.set(len(self._subs))
         self.rebalances += 1
@@ -192,17 +252,24 @@ class DetectorService:
             self._detectors[sensor] = det
         return det
 
+    def _drop(self, reason: str, n: int = 1) -> None:
+        self.drops[reason] = self.drops.get(reason, 0) + n
+        self.m_drops.labels(reason).inc(n)
+
     def process(self, sensor: str, payload: bytes, received_ns: int) -> DetectionFrame | None:
         """Detect one encoded PointFrame and publish its DetectionFrame; bad input is counted and dropped."""
         try:
             frame = decode(payload, PointFrame)
         except CodecError as exc:
             self.decode_errors += 1
-            self.m_drops.labels("decode").inc()
+            self._drop("decode")
             log.warning("dropped an undecodable frame of %s: %s", sensor, exc)
             return None
         if frame.site != self.site.site or frame.sensor != sensor:
-            self.m_drops.labels("wrong_key").inc()
+            self._drop("wrong_key")
+            return None
+        if not self.guard.check(sensor, frame.stamp_ns, received_ns):
+            self._drop("clock")
             return None
         pose = self.sensors[sensor].pose.to_pose()
         t0 = time.perf_counter()
@@ -210,7 +277,7 @@ class DetectorService:
             det = self._detector(sensor).detect(frame.points, pose, frame.stamp_ns)
         except ValueError as exc:
             self.detect_errors += 1
-            self.m_drops.labels("detect").inc()
+            self._drop("detect")
             log.warning("detector rejected frame %d of %s: %s", frame.seq, sensor, exc)
             return None
         offsets = None
@@ -231,6 +298,10 @@ class DetectorService:
             received_ns=received_ns,
             inference_ms=ms,
         )
+        if self._stalled() or sensor not in self._subs:
+            # stopped while detecting: the frame is stale and the sensor may have moved meanwhile
+            self._drop("stale")
+            return None
         self._pubs[sensor].put(encode(out))
         self.frames_in += 1
         self.detections += len(det)
@@ -247,13 +318,82 @@ class DetectorService:
             if new > 0:
                 self.skipped += new
                 self.m_skipped.labels(sensor).inc(new)
+                self._drop("superseded", new)
                 self._dropped_base[sensor] = dropped
+
+    # -- stalls ------------------------------------------------------------------------------------------------
+    def _stalled(self) -> bool:
+        """True (once per stall) when this thread was kept from running for longer than ``stall_s`` since the
+        last check: wall time minus this thread's CPU time, so a slow detection is not a stall, a SIGSTOP is."""
+        mono, cpu = time.monotonic(), time.thread_time()
+        last_mono, last_cpu = self._mark
+        self._mark = (mono, cpu)
+        off_cpu_s = (mono - last_mono) - (cpu - last_cpu)
+        if off_cpu_s <= self.stall_s:
+            return False
+        self.stalls += 1
+        self.m_stalls.inc()
+        self._resumed_at = mono
+        self._token_seen_at = None
+        self._token_check_at = 0.0
+        log.warning(
+            "worker %s did not run for %.1f s (stopped?); dropping its queued frames and re-establishing ownership",
+            self.instance,
+            off_cpu_s,
+        )
+        return True
+
+    def _drain_stale(self) -> None:
+        for sub in self._subs.values():
+            try:
+                n = len(sub.drain())
+            except ChannelClosed:
+                continue
+            if n:
+                self._drop("stale", n)
+
+    def _resuming(self) -> bool:
+        """After a stall: True while the worker must not publish (its frames are dropped as ``stale``).
+
+        It waits until the router reports its own liveliness token again (the link was dropped while it was
+        stopped: the session reconnects and redeclares it), then ``resume_settle_s`` more for the other workers to
+        see it and hand its sensors back; the frames queued until then are dropped.
+        """
+        if self._resumed_at is None:
+            return False
+        now = time.monotonic()
+        if self._token_seen_at is None:
+            if now < self._token_check_at:
+                return True
+            self._token_check_at = now + 0.25
+            own = keys.liveliness_key(self.site.site, SERVICE, self.instance)
+            try:
+                seen = own in self.transport.liveliness_get(own, 0.25)
+            except Exception as exc:  # the session is reconnecting
+                log.debug("liveliness query failed: %s", exc)
+                seen = False
+            if not seen:
+                return True
+            self._token_seen_at = time.monotonic()
+        if time.monotonic() - self._token_seen_at < self.cfg.resume_settle_s:
+            return True
+        self._drain_stale()
+        self._resumed_at = None
+        self._token_seen_at = None
+        log.info("worker %s resumed: owns %s", self.instance, ",".join(sorted(self._subs)) or "-")
+        return False
 
     def step(self) -> int:
         """Rebalance if the live workers changed, then detect at most one waiting frame per owned sensor."""
+        if self._stalled():
+            self._drain_stale()
         if self._watch.version != self._watch_version:
             self._watch_version = self._watch.version
             self.rebalance()
+        if self._resuming():
+            self._drain_stale()
+            self._count_skips()
+            return 0
         done = 0
         for sensor, sub in list(self._subs.items()):
             try:
@@ -289,6 +429,7 @@ class DetectorService:
     def run(self) -> None:
         """Serve until ``ctx.stop`` is set."""
         log.info("detector worker %s serving site %s (%d sensors)", self.instance, self.site.site, len(self.sensors))
+        self._mark = (time.monotonic(), time.thread_time())
         while not self.ctx.stop.is_set():
             if self.step() == 0:
                 self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
@@ -303,12 +444,18 @@ class DetectorService:
             "owned_sensors": float(len(self._subs)),
         }
         self._health_mark = (now, self.frames_in, self.detections)
+        drops = dict(self.drops)  # a copy: the worker thread adds to it
+        extra = [f"sensor {s} clock: {why}" for s, why in sorted(self.guard.degraded(time.time_ns()).items())]
+        if self._resumed_at is not None:
+            extra.append("resuming after a stall")
+        status, reason = self.monitor.evaluate(now, drops, self.frames_in, extra_reasons=extra)
+        owns = f"owns {','.join(sorted(self._subs)) or '-'}; {len(self.live_workers())} live workers"
         return {
-            "status": HealthStatus.OK,
+            "status": status,
             "rates": rates,
-            "drops": {"skipped": self.skipped, "decode": self.decode_errors, "detect": self.detect_errors},
+            "drops": {**drops, "skipped": self.skipped, "stalls": self.stalls},
             "latency_ms": {"inference_last": self.last_inference_ms},
-            "detail": f"owns {','.join(sorted(self._subs)) or '-'}; {len(self.live_workers())} live workers",
+            "detail": f"{reason}; {owns}" if reason else owns,
         }
 
     def close(self) -> None:

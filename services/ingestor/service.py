@@ -77,7 +77,11 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
     pipeline: PipelineOptions = Field(default_factory=PipelineOptions, description="Decoding options")
     congestion: Literal["block", "drop"] = Field(
-        "block", description="Zenoh congestion control of the frame publishers (block: never lose a frame)"
+        "drop",
+        description="Zenoh congestion control of the frame publishers without flow control. drop: a slow or "
+        "stopped consumer loses its own frames and never holds back the others (block stalls every subscriber "
+        "of the router behind the slowest one). Flow-controlled replays always block: their window bounds what "
+        "is queued",
     )
     no_packets_s: float = Field(2.0, gt=0.0, le=600.0, description="Silence after which a sensor is reported, s")
     loss_degraded: float = Field(
@@ -171,11 +175,16 @@ class IngestService:
         self.states: dict[str, _SensorState] = {}
         for sensor in chosen:
             st = _SensorState(sensor)
-            st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
         self._flow_lock = threading.Lock()
         self._setup_flow_control()
+        for st in self.states.values():
+            congestion = "block" if st.gate is not None else cfg.congestion
+            if congestion == "block" and st.gate is None:
+                log.warning("sensor %s: points published with blocking congestion: a stopped consumer stalls "
+                            "every subscriber", st.sensor.id)  # fmt: skip
+            st.publisher = transport.publisher(keys.points_key(site.site, st.sensor.id), congestion)
         self._setup_metrics()
         self._threads: list[threading.Thread] = []
         self._health_at = time.monotonic()

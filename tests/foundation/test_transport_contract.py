@@ -138,3 +138,14 @@ def test_bad_congestion_is_rejected(transport_factory: Callable[[], Transport]) 
     t = transport_factory()
     with pytest.raises(ValueError, match="congestion"):
         t.publisher("spb/hq/tracks", congestion="fast")  # type: ignore[arg-type]
+
+
+def test_liveliness_get_reports_the_tokens_alive_now(transport_factory: Callable[[], Transport]) -> None:
+    asker, w1 = transport_factory(), transport_factory()
+    token = w1.liveliness_token("spb/@live/hq/detector/w1")
+    settle(_is_zenoh(asker))
+    assert asker.liveliness_get("spb/@live/hq/detector/*", 2.0) == {"spb/@live/hq/detector/w1"}
+    assert w1.liveliness_get("spb/@live/hq/detector/w1", 2.0) == {"spb/@live/hq/detector/w1"}  # its own token
+    token.close()
+    settle(_is_zenoh(asker))
+    assert asker.liveliness_get("spb/@live/hq/detector/*", 2.0) == set()
