@@ -233,6 +233,12 @@ class Transport(ABC):
         self.close()
 
 
+DATA_QUEUE_BATCHES = 16
+"""Batches (64 KiB each) a link's data queue holds before drop congestion drops: 1 MiB (Zenoh allows 1-16)."""
+CLIENT_DROP_WAIT_US = 50_000
+"""How long a client or peer waits for room in a full queue before dropping a drop-congestion message, µs."""
+
+
 def zenoh_config(cfg: TransportConfig) -> Any:
     """Build a ``zenoh.Config`` from our config: explicit endpoints, multicast scouting off."""
     import zenoh
@@ -253,6 +259,16 @@ def zenoh_config(cfg: TransportConfig) -> Any:
     put("transport/link/tx/lease", cfg.lease_ms)
     put("transport/link/rx/max_message_size", cfg.max_message_size_bytes)
     put("transport/shared_memory/enabled", cfg.shared_memory)
+    # Drop congestion without losing frames to a scheduling hiccup: each link's data queue holds most of a large
+    # frame (16 batches of 64 KiB), and a client waits up to CLIENT_DROP_WAIT_US for room before dropping (only a
+    # stalled router makes it wait). The router keeps Zenoh's 1 ms: it must never hold up every link behind one
+    # stopped consumer; it allocates its queues up front (a lazily allocated queue made the first large frame on a
+    # new link miss that 1 ms and be dropped).
+    put("transport/link/tx/queue/size/data", DATA_QUEUE_BATCHES)
+    if cfg.mode != "router":
+        put("transport/link/tx/queue/congestion_control/drop/wait_before_drop", CLIENT_DROP_WAIT_US)
+    else:
+        put("transport/link/tx/queue/allocation/mode", "init")
     if cfg.mode == "router":
         put("adminspace/enabled", True)
         put("adminspace/permissions/read", True)

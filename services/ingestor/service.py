@@ -46,7 +46,7 @@ from shared.config import (
 )
 from shared.messages import HealthStatus, PointFrame, SensorHealth
 from shared.service import ServiceContext
-from shared.transport import Publisher, Transport
+from shared.transport import Congestion, Publisher, Transport
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +86,9 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     no_packets_s: float = Field(2.0, gt=0.0, le=600.0, description="Silence after which a sensor is reported, s")
     loss_degraded: float = Field(
         0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
+    )
+    redeclare_unmatched_s: float = Field(
+        5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
     flow_control: FlowControlOptions = Field(
@@ -136,6 +139,9 @@ class _SensorState:
     last_ns: int | None = None
     in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
     flow_timeouts: int = 0
+    unmatched: int = 0
+    unmatched_since: float | None = None
+    redeclared: int = 0
     synced: dict[str, int] = field(default_factory=dict)
     last_health: dict[str, int] = field(default_factory=dict)
 
@@ -180,7 +186,7 @@ class IngestService:
         self._flow_lock = threading.Lock()
         self._setup_flow_control()
         for st in self.states.values():
-            congestion = "block" if st.gate is not None else cfg.congestion
+            congestion = self._congestion(st)
             if congestion == "block" and st.gate is None:
                 log.warning("sensor %s: points published with blocking congestion: a stopped consumer stalls "
                             "every subscriber", st.sensor.id)  # fmt: skip
@@ -190,6 +196,10 @@ class IngestService:
         self._health_at = time.monotonic()
         self._closing = False
         self.udp_unknown_source = 0
+
+    def _congestion(self, st: _SensorState) -> Congestion:
+        """Flow-controlled replays block (their window bounds the queue); the others use the configured one."""
+        return "block" if st.gate is not None else self.cfg.congestion
 
     def _setup_flow_control(self) -> None:
         fc = self.cfg.flow_control
@@ -218,7 +228,22 @@ class IngestService:
         self.m_packets = Counter("spb_ingest_packets", "Datagrams received", labels, registry=r)
         self.m_decoded = Counter("spb_ingest_decoded_packets", "Packets decoded", labels, registry=r)
         self.m_drops = Counter("spb_ingest_drops", "Datagrams dropped, by reason", [*labels, "reason"], registry=r)
-        self.m_frames = Counter("spb_ingest_frames", "PointFrames published", labels, registry=r)
+        self.m_frames = Counter(
+            "spb_ingest_frames", "PointFrames handed to the transport with a subscriber matching", labels, registry=r
+        )
+        self.m_unmatched = Counter(
+            "spb_ingest_unmatched_frames",
+            "PointFrames produced while no subscriber matched (link to the router down, nobody subscribed): "
+            "put but received by no one",
+            labels,
+            registry=r,
+        )
+        self.m_redeclared = Counter(
+            "spb_ingest_publisher_redeclarations",
+            "Publishers declared afresh after no subscriber matched for redeclare_unmatched_s",
+            labels,
+            registry=r,
+        )
         self.m_incomplete = Counter("spb_ingest_incomplete_frames", "Frames closed early", labels, registry=r)
         self.m_lost = Counter("spb_ingest_lost_packets", "Packets missing from the UDP sequence", labels, registry=r)
         self.m_points = Histogram(
@@ -364,14 +389,43 @@ class IngestService:
             ring=frame.ring,
             return_id=frame.return_index,
         )
+        if self._put(st, encode(msg)):
+            sid = (self.site.site, st.sensor.id)
+            self.m_points.labels(*sid).observe(frame.points.shape[0])
+            self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+
+    def _put(self, st: _SensorState, payload: bytes) -> bool:
+        """Hand one frame to the transport; True when counted as published.
+
+        A put returns without error even when the session has no link to the router (the message goes nowhere),
+        so a frame counts as published only while a subscriber matches; otherwise it is counted ``unmatched``.
+        A publisher with no match for ``redeclare_unmatched_s`` is declared afresh (a publisher whose routes were
+        lost across a reconnection gets them again).
+        """
         assert st.publisher is not None
-        st.publisher.put(encode(msg))
+        matched = st.publisher.has_subscribers()
+        st.publisher.put(payload)
         st.seq += 1
-        st.frames += 1
         sid = (self.site.site, st.sensor.id)
-        self.m_frames.labels(*sid).inc()
-        self.m_points.labels(*sid).observe(frame.points.shape[0])
-        self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+        if matched:
+            st.frames += 1
+            st.unmatched_since = None
+            self.m_frames.labels(*sid).inc()
+            return True
+        st.unmatched += 1
+        self.m_unmatched.labels(*sid).inc()
+        now = time.monotonic()
+        if st.unmatched_since is None:
+            st.unmatched_since = now
+        elif now - st.unmatched_since >= self.cfg.redeclare_unmatched_s:
+            silent_s, st.unmatched_since = now - st.unmatched_since, now
+            old = st.publisher
+            st.publisher = self.transport.publisher(old.key, self._congestion(st))
+            old.close()
+            st.redeclared += 1
+            self.m_redeclared.labels(*sid).inc()
+            log.info("sensor %s: no subscriber for %.0f s; publisher declared afresh", sid[1], silent_s)
+        return False
 
     def _publish_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
         seq = st.seq
@@ -395,17 +449,13 @@ class IngestService:
                 model="kitti",
                 points=np.ascontiguousarray(kf.points, np.float32),
             )
-            assert st.publisher is not None
-            st.publisher.put(encode(msg))
+            payload = encode(msg)
         except Exception as exc:  # e.g. non-finite points in a file: skip the frame, keep going
             self.ctx.errors.labels("publish").inc()
             log.error("sensor %s: frame %s not published: %s", st.sensor.id, kf.path.name, exc)
             return
-        st.seq += 1
-        st.frames += 1
-        sid = (self.site.site, st.sensor.id)
-        self.m_frames.labels(*sid).inc()
-        self.m_points.labels(*sid).observe(kf.points.shape[0])
+        if self._put(st, payload):
+            self.m_points.labels(self.site.site, st.sensor.id).observe(kf.points.shape[0])
 
     def _emit(self, st: _SensorState, frames: list[IngestFrame]) -> None:
         for f in frames:
@@ -568,6 +618,7 @@ class IngestService:
                 decode_ms[f"{sid}.decode_batch"] = st.ingestor.counters.decode_ms_last_batch
             if st.gate is not None:
                 drops[f"{sid}.flow_timeouts"] = st.flow_timeouts
+            drops[f"{sid}.unmatched"] = st.unmatched
         worst = HealthStatus.OK
         if self._closing:  # the last message at shutdown says down
             return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}

@@ -42,7 +42,8 @@ from shared.messages import DetectionFrame
 from shared.transport import open_transport
 
 site, endpoint, out = sys.argv[1], sys.argv[2], sys.argv[3]
-cfg = TransportConfig(mode="client", connect=[endpoint], connect_timeout_ms=10000, lease_ms=1000)
+lease_ms = int(sys.argv[4]) if len(sys.argv) > 4 else 1000
+cfg = TransportConfig(mode="client", connect=[endpoint], connect_timeout_ms=10000, lease_ms=lease_ms)
 with open_transport(cfg) as t, open(out, "w", buffering=1) as fh:
     points = t.subscribe(f"spb/{site}/*/points", "fifo", 4096)
     dets = t.subscribe(f"spb/{site}/*/detections", "fifo", 4096)

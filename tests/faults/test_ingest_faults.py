@@ -1,0 +1,158 @@
+"""Faults around the ingest service, as real processes on a real router.
+
+Router restarts, a stopped subscriber, SIGKILL and SIGSTOP/SIGCONT of the ingest process itself: its points keep
+flowing (or flow again within a few seconds), and its ``published`` counter counts only frames that really went
+out.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.faults.harness import REPO_ROOT, Proc, RouterProc, transport_doc, wait_until, write_yaml
+from tests.faults.test_detector_faults import SENSORS, SUBSCRIBER, max_gap_s, scene_folder, site_doc
+
+RESUME_S = 8.0
+"""Points must flow again this soon after the router is back, seconds."""
+
+
+class Recorder:
+    """A plain subscriber process that records every PointFrame and DetectionFrame arrival."""
+
+    def __init__(self, tmp: Path, name: str, endpoint: str, lease_ms: int = 1000) -> None:
+        self.path = tmp / f"{name}.jsonl"
+        self.log = open(tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed in close())
+        env = {"PYTHONPATH": str(REPO_ROOT)}
+        import os
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-c", SUBSCRIBER, "faultsite", endpoint, str(self.path), str(lease_ms)],
+            cwd=tmp,
+            env={**os.environ, **env},
+            stdout=self.log,
+            stderr=subprocess.STDOUT,
+        )
+
+    def times(self, sensor: str) -> list[int]:
+        """Arrival times of the points of ``sensor``, ns."""
+        import json
+
+        out = []
+        if not self.path.exists():
+            return out
+        for line in self.path.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except ValueError:
+                continue
+            if r["k"] == "points" and r["sensor"] == sensor:
+                out.append(int(r["t"]))
+        return out
+
+    def got_since(self, t_ns: int) -> bool:
+        """True when every sensor's points arrived after ``t_ns``."""
+        return all(any(t > t_ns for t in self.times(s)) for s in SENSORS)
+
+    def close(self) -> None:
+        """Kill the process."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGCONT)
+            self.proc.kill()
+        self.proc.wait(timeout=10)
+        self.log.close()
+
+
+def start_ingest(tmp: Path, router: RouterProc, procs: list[Proc], **extra: Any) -> Proc:
+    """The ingest process replaying the two simulated sensors in a loop."""
+    site = write_yaml(tmp / "site.yaml", site_doc(scene_folder(tmp / "scene")))
+    doc = {
+        "site": str(site),
+        "transport": transport_doc(router.endpoint),
+        "log": {"level": "INFO", "format": "json"},
+        **extra,
+    }
+    p = Proc("ingest", ["ingest", "--config", str(write_yaml(tmp / "ingest.yaml", doc))], tmp)
+    procs.append(p.start())
+    return p
+
+
+@pytest.fixture
+def recorders() -> Any:
+    made: list[Recorder] = []
+    yield made
+    for r in made:
+        r.close()
+
+
+def published(ingest: Proc) -> float:
+    """The ingest's published-frames counter, summed over sensors."""
+    return ingest.metric("spb_ingest_frames_total")
+
+
+@pytest.mark.parametrize("congestion", ["drop", "block"])
+def test_points_flow_again_after_router_restarts(
+    tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder], congestion: str
+) -> None:
+    ingest = start_ingest(tmp_path, router_proc, procs, congestion=congestion)
+    rec = Recorder(tmp_path, "rec", router_proc.endpoint)
+    recorders.append(rec)
+    wait_until(lambda: rec.got_since(0), 60.0, "first points")
+    for trial in range(3):
+        router_proc.kill()
+        time.sleep(0.5)  # the ingest sees its link closed
+        down_from = published(ingest)
+        time.sleep(2.0)
+        # nothing reaches anyone while the router is down: the published counter must not say otherwise
+        counted_while_down = published(ingest) - down_from
+        assert counted_while_down <= 2, f"trial {trial}: {counted_while_down:.0f} frames counted as published"
+        assert ingest.metric("spb_ingest_unmatched_frames_total") > 0, "frames put with no subscriber not counted"
+        router_proc.start()
+        t_back = time.time_ns()
+        # the recorder reconnects too; give it the same time
+        flowing = False
+        deadline = time.monotonic() + RESUME_S + 20.0
+        while time.monotonic() < deadline and not flowing:
+            flowing = rec.got_since(t_back)
+            time.sleep(0.2)
+        assert flowing, f"trial {trial}: no points within {RESUME_S + 20:.0f} s of the router's restart"
+        took_s = (min(t for s in SENSORS for t in rec.times(s) if t > t_back) - t_back) / 1e9
+        print(f"\ntrial {trial}: points again {took_s:.2f} s after the router restart")
+        assert took_s <= RESUME_S
+        # it keeps flowing: no silent state a few seconds later
+        time.sleep(3.0)
+        t_check = time.time_ns()
+        wait_until(lambda t=t_check: rec.got_since(t), 5.0, f"points still flowing in trial {trial}")
+    assert ingest.alive()
+
+
+@pytest.mark.parametrize("congestion", ["drop", "block"])
+def test_points_flow_again_after_a_subscriber_is_stopped(
+    tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder], congestion: str
+) -> None:
+    ingest = start_ingest(tmp_path, router_proc, procs, congestion=congestion)
+    watcher = Recorder(tmp_path, "watcher", router_proc.endpoint)
+    stopped = Recorder(tmp_path, "stopped", router_proc.endpoint, lease_ms=3000)
+    recorders += [watcher, stopped]
+    wait_until(lambda: watcher.got_since(0) and stopped.got_since(0), 60.0, "first points")
+    for trial in range(3):
+        t0 = time.time_ns()
+        before = published(ingest)
+        stopped.proc.send_signal(signal.SIGSTOP)
+        time.sleep(8.0)
+        stopped.proc.send_signal(signal.SIGCONT)
+        time.sleep(4.0)
+        t1 = time.time_ns()
+        gaps = {s: max_gap_s(watcher.times(s), t0, t1) for s in SENSORS}
+        print(f"\ntrial {trial}: watcher's longest gap {gaps}, published {published(ingest) - before:.0f}")
+        if congestion == "drop":
+            assert max(gaps.values()) <= 2.0, f"trial {trial}: the stopped subscriber stalled the others: {gaps}"
+        # after the resume both subscribers get points again, and the ingest is not publishing into the void
+        t2 = time.time_ns()
+        wait_until(lambda t=t2: watcher.got_since(t) and stopped.got_since(t), 10.0, f"points after trial {trial}")
