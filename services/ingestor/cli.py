@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.ingestor.decode_tool import DecodeToolError, decode_capture, write_frames
+from services.ingestor.decode_tool import DecodeToolError, decode_capture_report, write_frames
 from services.ingestor.hesai.calibration import CalibrationError
 from services.ingestor.pcap import PcapError
 from services.ingestor.profiles import PROFILES
@@ -74,24 +74,33 @@ def _decode_main(args: argparse.Namespace) -> int:
     if args.zero_slots:
         overrides["emit_zero_slots"] = True
     try:
-        frames, ingestor = decode_capture(args.pcap, args.profile, args.model, args.port, args.source, **overrides)
+        frames, ingestor, skipped = decode_capture_report(
+            args.pcap, args.profile, args.model, args.port, args.source, **overrides
+        )
         if args.complete_only:
             frames = [f for f in frames if f.complete]
         written = write_frames(args.out, frames)
-    except (DecodeToolError, PcapError, CalibrationError, ValueError, OSError) as exc:
-        print(f"spbtrack decode: {exc}", file=sys.stderr)
+    except (DecodeToolError, PcapError, CalibrationError, ValueError) as exc:
+        text = str(exc)
+        print(f"spbtrack decode: {text if args.pcap in text else f'{args.pcap}: {text}'}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"spbtrack decode: {exc.filename or args.pcap}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     c = ingestor.counters
-    drops = ", ".join(f"{k}={v}" for k, v in sorted(c.drops.items())) or "none"
+    all_drops = {**skipped, **dict(c.drops)}
+    drops = ", ".join(f"{k}={v}" for k, v in sorted(all_drops.items()) if v) or "none"
     print(
         f"{len(frames)} frames ({sum(f.complete for f in frames)} complete), {c.packets} packets decoded, "
         f"drops: {drops}; lost packets {c.lost_packets}; wrote {len(written)} file(s) to {args.out}"
     )
+    if skipped.get("truncated"):
+        print(f"spbtrack decode: warning: {args.pcap} is truncated (it ends inside a record)", file=sys.stderr)
     return 0
 
 
 def _ingest_main(args: argparse.Namespace) -> int:
-    from services.ingestor.service import IngestService, IngestServiceConfig
+    from services.ingestor.service import IngestService, IngestServiceConfig, chosen_sensors
     from shared.config import ConfigError
     from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
     from shared.transport import Transport
@@ -106,6 +115,11 @@ def _ingest_main(args: argparse.Namespace) -> int:
         (site,) = load_sites(cfg.site)
     except ConfigError as exc:
         return config_error(exc)
+    try:  # an unusable recording is refused here, before any connection attempt
+        chosen_sensors(cfg, site)
+    except (ValueError, KeyError) as exc:
+        print(f"spbtrack ingest: {exc}", file=sys.stderr)
+        return 2
 
     def build(transport: Transport) -> IngestService:
         service = IngestService(cfg, site, transport)

@@ -54,17 +54,32 @@ def decode_capture(
         The frames in order (the last one is the partial frame at the end of input) and the pipeline, whose
         ``counters`` hold the drops.
     """
+    frames, ingestor, _ = decode_capture_report(path, profile, model, udp_port, src_addr, **overrides)
+    return frames, ingestor
+
+
+def decode_capture_report(
+    path: str | Path,
+    profile: str = "default",
+    model: str | None = None,
+    udp_port: int | None = None,
+    src_addr: str | None = None,
+    **overrides: Any,
+) -> tuple[list[IngestFrame], Ingestor, dict[str, int]]:
+    """:func:`decode_capture` plus the capture records the pcap reader skipped, by reason (``truncated``: the
+    file ends inside a record; ``short_link``, ``not_udp``, ...)."""
     model = model or detect_capture_model(path, udp_port, src_addr)
     dec_cfg, asm_cfg = profile_configs(profile, model, **overrides)
     ingestor = Ingestor(IngestorConfig(decoder=dec_cfg, assembler=asm_cfg, clock="sensor", batch_packets=512))
     payloads: list[bytes] = []
     stamps: list[int] = []
-    for rec in PcapReader(path, udp_port, src_addr):
+    reader = PcapReader(path, udp_port, src_addr)
+    for rec in reader:
         payloads.append(rec.payload)
         stamps.append(rec.ts_ns)
     frames = ingestor.feed_many(payloads, stamps)
     frames.extend(ingestor.flush())
-    return frames, ingestor
+    return frames, ingestor, dict(reader.skipped)
 
 
 def write_pcd(path: str | Path, points: npt.NDArray[np.float32]) -> None:

@@ -78,7 +78,10 @@ class PcapReader:
         self.records = 0
         with self.path.open("rb") as fh:
             header = fh.read(24)
-        self._endian, self._ts_scale, self.linktype = self._parse_header(header)
+        try:
+            self._endian, self._ts_scale, self.linktype = self._parse_header(header)
+        except PcapError as exc:
+            raise PcapError(f"{self.path}: {exc}") from exc
 
     @staticmethod
     def _parse_header(header: bytes) -> tuple[str, int, int]:

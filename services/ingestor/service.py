@@ -30,7 +30,14 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.hesai.decoder import DecoderConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.sources import KittiFrame, UdpReceiver, first_record_ns, replay_kitti, replay_pcap
+from services.ingestor.sources import (
+    KittiFrame,
+    UdpReceiver,
+    check_recording,
+    first_record_ns,
+    replay_kitti,
+    replay_pcap,
+)
 from shared import keys
 from shared.codec import encode
 from shared.config import (
@@ -156,15 +163,11 @@ class IngestService:
 
     Raises:
         ValueError: no sensor to run, or a sensor id not in the site.
+        RecordingError: a replayed recording is missing, unreadable or not usable (a ``ValueError``).
     """
 
     def __init__(self, cfg: IngestServiceConfig, site: SiteConfig, transport: Transport) -> None:
-        chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
-        if not chosen:
-            raise ValueError(f"site {site.site!r} has no sensors to ingest")
-        for sensor in chosen:
-            if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
-                raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
+        chosen = chosen_sensors(cfg, site)
         self._udp_groups = udp_groups(chosen)
         self.replay_clocks = replay_clocks(chosen)
         pipelines = {
@@ -662,6 +665,23 @@ class IngestService:
         for st in self.states.values():
             if st.gate is not None:
                 st.gate.close()
+
+
+def chosen_sensors(cfg: IngestServiceConfig, site: SiteConfig) -> list[SensorConfig]:
+    """The sensors this process runs, checked before anything starts (no transport needed).
+
+    Raises:
+        ValueError: no sensor, an unknown sensor id, a model that does not go with its source.
+        RecordingError: a replayed recording is missing, unreadable or not usable; the message names the file.
+    """
+    chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
+    if not chosen:
+        raise ValueError(f"site {site.site!r} has no sensors to ingest")
+    for sensor in chosen:
+        if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
+            raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
+        check_recording(sensor.source)
+    return chosen
 
 
 def replay_clocks(sensors: list[SensorConfig]) -> dict[str, ReplayClock]:

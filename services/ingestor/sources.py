@@ -24,8 +24,46 @@ from types import TracebackType
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.pcap import PcapReader
+from services.ingestor.pcap import PcapError, PcapReader
 from services.ingestor.replay_clock import ReplayClock
+from shared.config import KittiSource, PcapSource, SourceConfig
+
+
+class RecordingError(ValueError):
+    """A recording (a pcap file, a KITTI folder) cannot be replayed: missing, unreadable, not a capture, or holding
+    nothing usable. The message names the file. (A ``ValueError``: ``spbtrack`` reports it as bad input.)"""
+
+
+def check_recording(source: SourceConfig) -> None:
+    """Check that a replayed source can be used before anything starts (live UDP sources pass).
+
+    Raises:
+        RecordingError: naming the file or folder and what is wrong with it.
+    """
+    if isinstance(source, PcapSource):
+        path = Path(source.path)
+        try:
+            first = first_record_ns(path, source.udp_port, source.source_ip)
+        except PcapError as exc:
+            text = str(exc)
+            raise RecordingError(text if str(path) in text else f"{path}: {text}") from exc
+        except OSError as exc:
+            raise RecordingError(f"{path}: cannot read the recording: {exc.strerror or exc}") from exc
+        if first is None:
+            to = f" to UDP port {source.udp_port}" if source.udp_port is not None else ""
+            frm = f" from {source.source_ip}" if source.source_ip else ""
+            raise RecordingError(f"{path}: no UDP datagrams{to}{frm} in the recording")
+    elif isinstance(source, KittiSource):
+        folder = Path(source.path)
+        if not folder.is_dir():
+            raise RecordingError(f"{folder}: no such folder of KITTI frames")
+        try:
+            files = kitti_bin_files(folder)
+            read_kitti_bin(files[0])
+        except FileNotFoundError as exc:
+            raise RecordingError(f"{folder}: no .bin frames in the folder") from exc
+        except (OSError, ValueError) as exc:
+            raise RecordingError(f"{folder}: unreadable KITTI frame: {exc}") from exc
 
 
 @dataclass(frozen=True)
