@@ -187,6 +187,13 @@ class DetectorService:
         self.m_stalls = Counter(
             "spb_detector_stalls", "Times the worker found it had not run for longer than stall_s", registry=r
         )
+        self.m_age = Histogram(
+            "spb_detector_input_age_seconds",
+            "Receive time minus the PointFrame's stamp, s; negative = arrived before its stamp (never clipped)",
+            ["sensor"],
+            buckets=(-1.0, -0.1, -0.02, -0.005, 0.0, 0.005, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
+            registry=r,
+        )
         self.m_owned = Gauge("spb_detector_owned_sensors", "Sensors this worker owns", registry=r)
         self.m_infer = Histogram(
             "spb_detector_inference_ms",
@@ -268,6 +275,7 @@ class DetectorService:
         if frame.site != self.site.site or frame.sensor != sensor:
             self._drop("wrong_key")
             return None
+        self.m_age.labels(sensor).observe((received_ns - frame.stamp_ns) / 1e9)
         if not self.guard.check(sensor, frame.stamp_ns, received_ns):
             self._drop("clock")
             return None

@@ -6,7 +6,10 @@ gives that in two parts:
 
 * **Pacing** (:meth:`ReplayClock.due_monotonic_ns`): every replayed file is released against one start time
   and one recorded origin (the earliest first record of the files registered with :meth:`add_recording`), so
-  the sensors play side by side. ``speed`` 1 = recorded rate, k = k times faster, 0 = no pacing.
+  the sensors play side by side. ``speed`` 1 = recorded rate, k = k times faster, 0 = no pacing. A looped pass
+  starts one recording span plus ``reanchor_gap_s`` after the previous pass started (or at once if the replay
+  is already late): the gap a new pass's stamps keep after the previous pass is real time too, so the stamps
+  never run ahead of the host clock, loop after loop.
 * **Stamp offset** (:meth:`ReplayClock.offset_ns`): replayed sensor stamps are shifted by one constant per
   *epoch* (pass of a looped replay, recorded-time discontinuity within a pass). The first frame stamped in an
   epoch, by whichever sensor, fixes that epoch's offset (its first packet's host time minus its recorded
@@ -55,6 +58,7 @@ class ReplayClock:
         self._pass_start_ns: dict[int, int] = {}
         self._offsets: dict[Epoch, int] = {}
         self._max_stamp_ns: int | None = None
+        self._max_recorded_ns: int | None = None
         self.anchors = 0
         """Epochs anchored so far (one per pass of a looped replay, plus recorded-time discontinuities)."""
 
@@ -76,8 +80,17 @@ class ReplayClock:
         with self._lock:
             if self._origin_ns is None:
                 self._origin_ns = int(recorded_ns)
-            start = self._pass_start_ns.setdefault(pass_index, self._mono())
             origin = self._origin_ns
+            start = self._pass_start_ns.get(pass_index)
+            if start is None:
+                start = self._mono()
+                before = self._pass_start_ns.get(pass_index - 1)
+                if before is not None and self._max_recorded_ns is not None:
+                    span_ns = self._max_recorded_ns - origin + self._gap_ns
+                    start = max(start, before + int(span_ns / self.speed))
+                self._pass_start_ns[pass_index] = start
+            if self._max_recorded_ns is None or recorded_ns > self._max_recorded_ns:
+                self._max_recorded_ns = int(recorded_ns)
         return start + int(max(0, recorded_ns - origin) / self.speed)
 
     # ------------------------------------------------------------------ stamps

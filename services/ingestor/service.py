@@ -261,6 +261,16 @@ class IngestService:
             "spb_ingest_publish_seconds", "Encode + put time per frame", labels, registry=r,
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1),
         )  # fmt: skip
+        self.m_age = Histogram(
+            "spb_ingest_stamp_age_seconds",
+            "Host time at publish minus the frame's stamp, s; negative = out before its stamp (never clipped)",
+            labels,
+            registry=r,
+            buckets=(-1.0, -0.1, -0.02, -0.005, 0.0, 0.005, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
+        )
+        self.m_early = Counter(
+            "spb_ingest_early_frames", "Frames published more than 5 ms before their stamp", labels, registry=r
+        )
         self.m_fault = Gauge("spb_ingest_fault_codes", "Distinct sensor fault codes seen", labels, registry=r)
         self.m_flow_timeouts = Counter(
             "spb_ingest_flow_timeouts", "Frames published after a flow-control timeout, by what was awaited",
@@ -392,10 +402,18 @@ class IngestService:
             ring=frame.ring,
             return_id=frame.return_index,
         )
+        self._observe_age(st, frame.stamp_ns)
         if self._put(st, encode(msg)):
             sid = (self.site.site, st.sensor.id)
             self.m_points.labels(*sid).observe(frame.points.shape[0])
             self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+
+    def _observe_age(self, st: _SensorState, stamp_ns: int) -> None:
+        age_s = (time.time_ns() - stamp_ns) / 1e9
+        sid = (self.site.site, st.sensor.id)
+        self.m_age.labels(*sid).observe(age_s)
+        if age_s < -0.005:
+            self.m_early.labels(*sid).inc()
 
     def _put(self, st: _SensorState, payload: bytes) -> bool:
         """Hand one frame to the transport; True when counted as published.

@@ -118,7 +118,10 @@ def test_shared_pacing_releases_files_against_one_origin() -> None:
     assert clock.due_monotonic_ns(0, 4_000_000_000) == 1_000_000_000
     now[0] += 123
     assert clock.due_monotonic_ns(0, 5_000_000_000) == 1_000_000_000 + 500_000_000  # same pass start, speed 2
-    assert clock.due_monotonic_ns(1, 4_000_000_000) == 1_000_000_123  # a new pass starts at its first record
+    # a new pass starts one span (1 s recorded) plus the 0.1 s gap after the previous pass, at speed 2
+    assert clock.due_monotonic_ns(1, 4_000_000_000) == 1_000_000_000 + 550_000_000
+    now[0] += 10_000_000_000
+    assert clock.due_monotonic_ns(2, 4_000_000_000) == now[0]  # a late replay starts its next pass at once
     assert ReplayClock(speed=0.0).due_monotonic_ns(0, 1) is None
     with pytest.raises(ValueError):
         ReplayClock(speed=-1.0)
@@ -128,3 +131,26 @@ def test_replay_with_a_shared_clock_yields_every_record() -> None:
     clock = ReplayClock(speed=0.0)
     got = list(replay_pcap(QT128, clock=clock))
     assert len(got) == 1800 and all(isinstance(d, Datagram) and d.loop == 0 for d in got)
+
+
+def test_looped_replay_never_stamps_a_frame_after_it_is_out() -> None:
+    """Paced loops: a frame is handed out no earlier than its stamp, in the last loop as in the first (no drift)."""
+    clock = ReplayClock(speed=1.0)
+    first = first_record_ns(QT128)
+    assert first is not None
+    clock.add_recording(first)
+    ing = Ingestor(SENSITIVE, replay_clock=clock)
+    early_ms: list[tuple[int, float]] = []  # (loop, how far the stamp is ahead of the moment the frame is out)
+    current = 0
+    loops = 6
+    for d in replay_pcap(QT128, loop=True, max_loops=loops, clock=clock):
+        out = []
+        if d.loop != current:
+            out += ing.restart()
+            current = d.loop
+        out += ing.feed(d.payload, d.recv_ns)
+        now = time.time_ns()
+        early_ms += [(current, (f.stamp_ns - now) / 1e6) for f in out]
+    assert clock.anchors == loops
+    worst = {k: max(ms for loop, ms in early_ms if loop == k) for k in range(loops) if any(x[0] == k for x in early_ms)}
+    assert all(ms <= 5.0 for ms in worst.values()), f"frames out before their stamp, ms ahead by loop: {worst}"
