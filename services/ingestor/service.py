@@ -39,6 +39,7 @@ from services.ingestor.sources import (
     replay_pcap,
 )
 from shared import keys
+from shared.clock import StampGuard, StampWindow
 from shared.codec import encode
 from shared.config import (
     KittiSource,
@@ -51,6 +52,7 @@ from shared.config import (
     TransportConfig,
     UdpSource,
 )
+from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import HealthStatus, PointFrame, SensorHealth
 from shared.service import ServiceContext
 from shared.transport import Congestion, Publisher, Transport
@@ -93,6 +95,19 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     no_packets_s: float = Field(2.0, gt=0.0, le=600.0, description="Silence after which a sensor is reported, s")
     loss_degraded: float = Field(
         0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
+    )
+    clock_ahead_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="A sensor-clock stamp may be this far ahead of the host clock, s"
+    )
+    clock_behind_s: float = Field(
+        30.0, ge=0.0, le=86_400.0, description="A sensor-clock stamp may be this far behind the host clock, s"
+    )
+    clock_jump_s: float = Field(
+        1.0, ge=0.0, le=3600.0, description="A sensor clock offset change this large is a jump, s"
+    )
+    degraded_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window of the degraded verdict, s")
+    degraded_drop_fraction: float = Field(
+        0.02, ge=0.0, le=1.0, description="Dropped fraction of the window's datagrams that degrades the service"
     )
     redeclare_unmatched_s: float = Field(
         5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
@@ -147,6 +162,7 @@ class _SensorState:
     in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
     flow_timeouts: int = 0
     unmatched: int = 0
+    clock_fallbacks: int = 0
     unmatched_since: float | None = None
     redeclared: int = 0
     synced: dict[str, int] = field(default_factory=dict)
@@ -187,6 +203,13 @@ class IngestService:
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
         self._flow_lock = threading.Lock()
+        self.clock_guard = StampGuard(
+            StampWindow(ahead_s=cfg.clock_ahead_s, behind_s=cfg.clock_behind_s, jump_s=cfg.clock_jump_s),
+            what="sensor clock",
+        )
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(window_s=cfg.degraded_window_s, max_drop_fraction=cfg.degraded_drop_fraction)
+        )
         self._setup_flow_control()
         for st in self.states.values():
             congestion = self._congestion(st)
@@ -267,6 +290,13 @@ class IngestService:
             labels,
             registry=r,
             buckets=(-1.0, -0.1, -0.02, -0.005, 0.0, 0.005, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
+        )
+        self.m_clock_fallback = Counter(
+            "spb_ingest_clock_fallbacks",
+            "Frames of a clock: sensor sensor stamped on the host clock instead, by reason (out_of_window: the "
+            "sensor time was outside the accepted window around the host clock, e.g. PTP lost)",
+            [*labels, "reason"],
+            registry=r,
         )
         self.m_early = Counter(
             "spb_ingest_early_frames", "Frames published more than 5 ms before their stamp", labels, registry=r
@@ -386,23 +416,41 @@ class IngestService:
             st.last_ns = stamp_ns
             st.in_flight.append((seq, stamp_ns))
 
+    def _sane_stamp(self, st: _SensorState, frame: IngestFrame) -> tuple[int, str]:
+        """The frame's stamp and clock, checked against the host clock that received it.
+
+        A ``clock: sensor`` stamp outside the window (PTP lost, a clock reset to 1970, a recording's time on a
+        live port) is replaced by the host time of the scan start (the last packet's arrival minus the scan's
+        span), counted as a fallback; the sensor shows degraded in health. A jump inside the window is accepted
+        and shows degraded too.
+        """
+        if frame.clock != "sensor" or frame.replay:
+            return frame.stamp_ns, str(frame.clock)
+        if self.clock_guard.check(st.sensor.id, frame.stamp_ns, frame.received_ns):
+            return frame.stamp_ns, "sensor"
+        span_ns = int(frame.time_offset_ns.max()) if frame.time_offset_ns.size else 0
+        st.clock_fallbacks += 1
+        self.m_clock_fallback.labels(self.site.site, st.sensor.id, "out_of_window").inc()
+        return frame.received_ns - span_ns, "host"
+
     def _put_frame(self, st: _SensorState, frame: IngestFrame) -> None:
         t0 = time.perf_counter()
+        stamp_ns, clock = self._sane_stamp(st, frame)
         msg = PointFrame(
             site=self.site.site,
             sensor=st.sensor.id,
             seq=st.seq,
-            stamp_ns=frame.stamp_ns,
+            stamp_ns=stamp_ns,
             received_ns=frame.received_ns,
             replay=frame.replay,
-            clock=frame.clock,
+            clock=clock,
             model=st.sensor.model,
             points=frame.points,
             time_offset_ns=frame.time_offset_ns,
             ring=frame.ring,
             return_id=frame.return_index,
         )
-        self._observe_age(st, frame.stamp_ns)
+        self._observe_age(st, stamp_ns)
         if self._put(st, encode(msg)):
             sid = (self.site.site, st.sensor.id)
             self.m_points.labels(*sid).observe(frame.points.shape[0])
@@ -609,6 +657,11 @@ class IngestService:
             status = HealthStatus.DEGRADED if status == HealthStatus.OK else status
         if fault_state:
             details.append(f"lidar state {lidar_state}")
+        clock_bad = self.clock_guard.degraded(now_ns).get(st.sensor.id)
+        if clock_bad:
+            status = HealthStatus.DEGRADED if status == HealthStatus.OK else status
+            fallback = f"; {st.clock_fallbacks} frames stamped on the host clock" if st.clock_fallbacks else ""
+            details.append(f"sensor clock: {clock_bad}{fallback}")
         return SensorHealth(
             status=status,
             no_packets=silent and not st.ended,
@@ -640,13 +693,21 @@ class IngestService:
             if st.gate is not None:
                 drops[f"{sid}.flow_timeouts"] = st.flow_timeouts
             drops[f"{sid}.unmatched"] = st.unmatched
-        worst = HealthStatus.OK
+            drops[f"{sid}.clock_fallback"] = st.clock_fallbacks
         if self._closing:  # the last message at shutdown says down
             return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}
-        for h in sensors.values():
-            if h.status == HealthStatus.DOWN or (h.status == HealthStatus.DEGRADED and worst == HealthStatus.OK):
-                worst = h.status if h.status != HealthStatus.DOWN else HealthStatus.DEGRADED
-        return {"status": worst, "rates": rates, "drops": drops, "latency_ms": decode_ms, "sensors": sensors}
+        extra = [f"sensor {sid}: {h.detail or h.status.value}" for sid, h in sensors.items() if h.status != "ok"]
+        losses = {k: v for k, v in drops.items() if not k.endswith((".unmatched", ".clock_fallback"))}
+        handled = sum(st.datagrams for st in self.states.values())
+        status, reason = self.monitor.evaluate(mono, losses, handled, extra_reasons=extra)
+        return {
+            "status": status,
+            "rates": rates,
+            "drops": drops,
+            "latency_ms": decode_ms,
+            "sensors": sensors,
+            "detail": reason,
+        }
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
