@@ -523,6 +523,7 @@ class IngestService:
             self.ctx.errors.labels("publish").inc()
             log.error("sensor %s: frame %s not published: %s", st.sensor.id, kf.path.name, exc)
             return
+        self._observe_age(st, kf.stamp_ns)
         if self._put(st, payload):
             self.m_points.labels(self.site.site, st.sensor.id).observe(kf.points.shape[0])
 

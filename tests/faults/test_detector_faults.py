@@ -254,3 +254,31 @@ def test_a_stopped_worker_never_stalls_the_points_of_the_site(site: Site) -> Non
     victim = site.workers[m["victim"]]
     assert victim.metric("spb_detector_stalls_total") >= 1
     print(f"victim drops: {victim.metric('spb_detector_dropped_frames_total', reason='stale'):.0f} stale")
+
+
+def test_a_killed_worker_is_taken_over_and_a_restarted_one_rejoins_without_duplicates(site: Site) -> None:
+    victim_sensor = SENSORS[0]
+    victim = site.owner_of(victim_sensor)
+    site.wait_flowing()
+    time.sleep(1.0)
+    t_kill = time.time_ns()
+    site.workers[victim].kill()
+
+    def taken_over() -> bool:
+        return any(r["k"] == "det" and r["sensor"] == victim_sensor and r["t"] > t_kill for r in site.arrivals())
+
+    wait_until(taken_over, LEASE_MS / 1000 + 15.0, "the killed worker's sensor taken over")
+    took_s = (min(r["t"] for r in site.arrivals() if r["k"] == "det" and r["sensor"] == victim_sensor
+                  and r["t"] > t_kill) - t_kill) / 1e9  # fmt: skip
+    print(f"\nsensor {victim_sensor} detected again {took_s:.2f} s after SIGKILL of its worker")
+    assert took_s <= LEASE_MS / 1000 + 5.0
+    site.workers[victim].start()
+    site.workers[victim].metrics_port()
+    time.sleep(6.0)  # the restarted worker takes its sensor back
+    assert site.workers[victim].metric("spb_detector_frames_total", sensor=victim_sensor) > 0
+    seen: dict[tuple[str, int], int] = defaultdict(int)
+    for r in site.arrivals():
+        if r["k"] == "det":
+            seen[(r["sensor"], r["seq"])] += 1
+    dupes = sorted(k for k, n in seen.items() if n > 1)
+    assert not dupes, f"DetectionFrames published twice: {dupes[:10]}"

@@ -156,3 +156,36 @@ def test_points_flow_again_after_a_subscriber_is_stopped(
         # after the resume both subscribers get points again, and the ingest is not publishing into the void
         t2 = time.time_ns()
         wait_until(lambda t=t2: watcher.got_since(t) and stopped.got_since(t), 10.0, f"points after trial {trial}")
+
+
+def test_ingest_sigkill_and_restart_and_sigstop_sigcont(
+    tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder]
+) -> None:
+    ingest = start_ingest(tmp_path, router_proc, procs)
+    rec = Recorder(tmp_path, "rec", router_proc.endpoint)
+    recorders.append(rec)
+    wait_until(lambda: rec.got_since(0), 60.0, "first points")
+    # SIGKILL: a restarted ingest publishes again within seconds
+    ingest.kill()
+    t_restart = time.time_ns()
+    ingest.start()
+    wait_until(lambda: rec.got_since(t_restart), 60.0, "points after the ingest's restart")
+    ingest.metrics_port()
+    # SIGSTOP for longer than its lease: the router drops its link; after SIGCONT it reconnects and publishes
+    time.sleep(1.0)
+    ingest.signal(signal.SIGSTOP)
+    time.sleep(5.0)
+    t_cont = time.time_ns()
+    ingest.signal(signal.SIGCONT)
+    wait_until(lambda: rec.got_since(t_cont + int(1e9)), RESUME_S + 10.0, "points after SIGCONT")
+    took_s = (min(t for s in SENSORS for t in rec.times(s) if t > t_cont + int(1e9)) - t_cont) / 1e9
+    print(f"\npoints again {took_s:.2f} s after SIGCONT")
+    # still flowing a few seconds later, and counted as published only with a subscriber matching
+    time.sleep(3.0)
+    t_check = time.time_ns()
+    before = published(ingest)
+    wait_until(lambda: rec.got_since(t_check), 5.0, "points still flowing")
+    time.sleep(1.0)
+    assert published(ingest) > before
+    # the signed stamp age is exported (never clipped at 0)
+    assert ingest.metric("spb_ingest_stamp_age_seconds_count") > 0
