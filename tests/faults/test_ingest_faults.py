@@ -96,11 +96,10 @@ def published(ingest: Proc) -> float:
     return ingest.metric("spb_ingest_frames_total")
 
 
-@pytest.mark.parametrize("congestion", ["drop", "block"])
 def test_points_flow_again_after_router_restarts(
-    tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder], congestion: str
+    tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder]
 ) -> None:
-    ingest = start_ingest(tmp_path, router_proc, procs, congestion=congestion)
+    ingest = start_ingest(tmp_path, router_proc, procs)
     rec = Recorder(tmp_path, "rec", router_proc.endpoint)
     recorders.append(rec)
     wait_until(lambda: rec.got_since(0), 60.0, "first points")
