@@ -194,3 +194,67 @@ def test_bad_detector_options_fail_at_start(tmp_path: Path) -> None:
             _site(tmp_path),
             t,
         )
+
+
+def _stamped(sensor: str, seq: int, points: np.ndarray, stamp_ns: int) -> bytes:
+    return encode(
+        PointFrame(site=SITE, sensor=sensor, seq=seq, stamp_ns=stamp_ns, received_ns=stamp_ns, model="qt128",
+                   points=points)
+    )  # fmt: skip
+
+
+def test_a_frame_from_the_future_is_dropped_as_clock_and_degrades_health(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    cfg = DetectorServiceConfig(instance="solo", metrics={"enabled": False}, background_dir=None)
+    with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
+        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        try:
+            service.step()
+            out = io.subscribe(keys.all_sensors_key(SITE, "detections"), "fifo", 100)
+            pub_a = io.publisher(keys.points_key(SITE, "a"))
+            points = Room(az_step_deg=2.0, el_step_deg=2.0).scan([Person(2.0, 1.0)])
+            pub_a.put(_stamped("a", 1, points, time.time_ns() + 86_400 * 10**9))  # one day ahead
+            service.step()
+            pub_a.put(_stamped("a", 2, points, time.time_ns() - 3_600 * 10**9))  # an hour old
+            service.step()
+            assert out.try_recv() is None  # neither is detected
+            pub_a.put(_stamped("a", 3, points, time.time_ns()))
+            service.step()
+            assert decode(out.recv(1.0).payload, DetectionFrame).seq == 3  # type: ignore[union-attr]
+            assert service.drops["clock"] == 2
+            health = service._health()
+            assert health["drops"]["clock"] == 2
+            assert health["status"] == "degraded" and "sensor a clock" in health["detail"]
+        finally:
+            service.close()
+
+
+def test_a_worker_that_did_not_run_drops_its_backlog_and_waits_for_its_token(tmp_path: Path) -> None:
+    bus = MemoryBus()
+    cfg = DetectorServiceConfig(
+        instance="solo", metrics={"enabled": False}, background_dir=None, stall_s=0.2, resume_settle_s=0.3
+    )
+    with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
+        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        try:
+            service.step()
+            out = io.subscribe(keys.all_sensors_key(SITE, "detections"), "fifo", 100)
+            pub_a = io.publisher(keys.points_key(SITE, "a"))
+            points = Room(az_step_deg=2.0, el_step_deg=2.0).scan([Person(2.0, 1.0)])
+            service.step()
+            time.sleep(0.5)  # off the CPU (as when stopped) for longer than stall_s
+            pub_a.put(_stamped("a", 1, points, time.time_ns()))
+            assert service.step() == 0  # the queued frame is stale
+            assert service.stalls == 1 and service.drops["stale"] == 1
+            assert "resuming" in service._health()["detail"]
+            deadline = time.monotonic() + 5.0
+            while time.monotonic() < deadline and service._resumed_at is not None:
+                service.step()
+                time.sleep(0.01)
+            assert service._resumed_at is None  # its token is seen again (memory bus: at once), settle passed
+            assert out.try_recv() is None
+            pub_a.put(_stamped("a", 2, points, time.time_ns()))
+            assert service.step() == 1
+            assert decode(out.recv(1.0).payload, DetectionFrame).seq == 2  # type: ignore[union-attr]
+        finally:
+            service.close()
