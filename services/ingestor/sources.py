@@ -149,17 +149,31 @@ class UdpReceiver:
         self.close()
 
 
-def _pace(speed: float, stop: threading.Event | None, sleep: Callable[[float], None]) -> Callable[[int, int], bool]:
-    """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn."""
+def _pace(
+    speed: float,
+    stop: threading.Event | None,
+    sleep: Callable[[float], None],
+    max_late_ns: int | None = None,
+) -> Callable[[int, int], bool]:
+    """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn.
+
+    With ``max_late_ns``, a record due more than that long ago moves the schedule instead of bursting out the
+    backlog (a held-up consumer gets the next records at the recorded rate again).
+    """
     start = time.monotonic_ns()
 
     def wait(first_ts_ns: int, ts_ns: int) -> bool:
+        nonlocal start
         if stop is not None and stop.is_set():
             return False
         if speed <= 0:
             return True
+        now = time.monotonic_ns()
         target = start + max(0, ts_ns - first_ts_ns) / speed
-        delay = (target - time.monotonic_ns()) / 1e9
+        if max_late_ns is not None and now - target > max_late_ns:
+            start += int(now - target)
+            target = now
+        delay = (target - now) / 1e9
         if delay > 0:
             if stop is not None:
                 return not stop.wait(delay)
@@ -261,6 +275,9 @@ def replay_kitti(
 ) -> Iterator[KittiFrame]:
     """Frames of a KITTI folder at ``rate_hz`` (times ``speed``; 0 = as fast as possible), stamped now.
 
+    A consumer held up for more than a frame period (a stopped process) gets the next frames at the frame rate
+    again, not the backlog in one burst.
+
     Files that cannot be read are skipped (the error is raised only if no file is readable in a pass).
     """
     files = kitti_bin_files(folder)
@@ -268,7 +285,8 @@ def replay_kitti(
     passes = 0
     index = 0
     while True:
-        wait = _pace(speed, stop, sleep)
+        # frames are stamped when handed out: a burst of a held-up backlog would stamp them all at once
+        wait = _pace(speed, stop, sleep, max_late_ns=int(period_ns / speed) if speed > 0 else None)
         good = 0
         last_error: Exception | None = None
         for k, path in enumerate(files):

@@ -296,3 +296,17 @@ def test_packet_cut_start_angle(capture: tuple[list[bytes], list[int]]) -> None:
     complete = [f for f in frames if f.complete]
     assert len(complete) == 1
     assert complete[0].n_packets == 900
+
+
+def test_a_paced_kitti_replay_held_up_does_not_burst_its_backlog(tmp_path: Path) -> None:
+    """A consumer that stalls (a stopped process) gets the next frames at the frame rate, not all at once."""
+    for k in range(40):
+        np.zeros((10, 4), np.float32).tofile(tmp_path / f"{k:06d}.bin")
+    stamps = []
+    for f in replay_kitti(tmp_path, rate_hz=20.0, speed=1.0):
+        stamps.append(f.stamp_ns)
+        if f.index == 2:
+            time.sleep(1.0)  # 20 frame periods
+    after = np.diff(np.asarray(stamps[3:], dtype=np.int64)) / 1e9
+    assert len(stamps) == 40  # every frame still comes out
+    assert (after < 0.025).sum() <= 1, f"{(after < 0.025).sum()} frames burst out after the stall"
