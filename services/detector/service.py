@@ -276,7 +276,8 @@ class DetectorService:
             self._drop("wrong_key")
             return None
         self.m_age.labels(sensor).observe((received_ns - frame.stamp_ns) / 1e9)
-        if not self.guard.check(sensor, frame.stamp_ns, received_ns):
+        # a replayed frame in no-skip or speed-0 mode follows the recording's time, not the host clock: not checked
+        if not frame.replay and not self.guard.check(sensor, frame.stamp_ns, received_ns):
             self._drop("clock")
             return None
         pose = self.sensors[sensor].pose.to_pose()
