@@ -282,3 +282,32 @@ def test_a_killed_worker_is_taken_over_and_a_restarted_one_rejoins_without_dupli
             seen[(r["sensor"], r["seq"])] += 1
     dupes = sorted(k for k, n in seen.items() if n > 1)
     assert not dupes, f"DetectionFrames published twice: {dupes[:10]}"
+
+
+def test_detections_flow_again_after_a_router_restart(site: Site) -> None:
+    site.wait_flowing()
+    time.sleep(1.0)
+    site.router.kill()
+    time.sleep(2.0)
+    site.router.start()
+    t_back = time.time_ns()
+
+    def both_detected() -> bool:
+        recs = site.arrivals()
+        return all(any(r["k"] == "det" and r["sensor"] == s and r["t"] > t_back for r in recs) for s in SENSORS)
+
+    wait_until(both_detected, 30.0, "detections of both sensors after the router restart", interval_s=0.2)
+    took_s = max(
+        min(r["t"] for r in site.arrivals() if r["k"] == "det" and r["sensor"] == s and r["t"] > t_back)
+        for s in SENSORS
+    )
+    print(f"\ndetections of both sensors again {(took_s - t_back) / 1e9:.2f} s after the router restart")
+    assert (took_s - t_back) / 1e9 <= 15.0
+    time.sleep(4.0)
+    seen: dict[tuple[str, int], int] = defaultdict(int)
+    for r in site.arrivals():
+        if r["k"] == "det":
+            seen[(r["sensor"], r["seq"])] += 1
+    dupes = sorted(k for k, n in seen.items() if n > 1)
+    print(f"published twice around the reconnection: {len(dupes)}")
+    assert not dupes, f"DetectionFrames published twice after the router restart: {dupes[:10]}"
