@@ -30,8 +30,16 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.hesai.decoder import DecoderConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.sources import KittiFrame, UdpReceiver, first_record_ns, replay_kitti, replay_pcap
+from services.ingestor.sources import (
+    KittiFrame,
+    UdpReceiver,
+    check_recording,
+    first_record_ns,
+    replay_kitti,
+    replay_pcap,
+)
 from shared import keys
+from shared.clock import StampGuard, StampWindow
 from shared.codec import encode
 from shared.config import (
     KittiSource,
@@ -44,9 +52,10 @@ from shared.config import (
     TransportConfig,
     UdpSource,
 )
+from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import HealthStatus, PointFrame, SensorHealth
 from shared.service import ServiceContext
-from shared.transport import Publisher, Transport
+from shared.transport import Congestion, Publisher, Transport
 
 log = logging.getLogger(__name__)
 
@@ -77,11 +86,31 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     log: LogConfig = Field(default_factory=LogConfig, description="Logging")
     pipeline: PipelineOptions = Field(default_factory=PipelineOptions, description="Decoding options")
     congestion: Literal["block", "drop"] = Field(
-        "block", description="Zenoh congestion control of the frame publishers (block: never lose a frame)"
+        "drop",
+        description="Zenoh congestion control of the frame publishers without flow control. drop: a slow or "
+        "stopped consumer loses its own frames and never holds back the others (block stalls every subscriber "
+        "of the router behind the slowest one). Flow-controlled replays always block: their window bounds what "
+        "is queued",
     )
     no_packets_s: float = Field(2.0, gt=0.0, le=600.0, description="Silence after which a sensor is reported, s")
     loss_degraded: float = Field(
         0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
+    )
+    clock_ahead_s: float = Field(
+        2.0, ge=0.0, le=3600.0, description="A sensor-clock stamp may be this far ahead of the host clock, s"
+    )
+    clock_behind_s: float = Field(
+        30.0, ge=0.0, le=86_400.0, description="A sensor-clock stamp may be this far behind the host clock, s"
+    )
+    clock_jump_s: float = Field(
+        1.0, ge=0.0, le=3600.0, description="A sensor clock offset change this large is a jump, s"
+    )
+    degraded_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window of the degraded verdict, s")
+    degraded_drop_fraction: float = Field(
+        0.02, ge=0.0, le=1.0, description="Dropped fraction of the window's datagrams that degrades the service"
+    )
+    redeclare_unmatched_s: float = Field(
+        5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
     flow_control: FlowControlOptions = Field(
@@ -132,6 +161,10 @@ class _SensorState:
     last_ns: int | None = None
     in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
     flow_timeouts: int = 0
+    unmatched: int = 0
+    clock_fallbacks: int = 0
+    unmatched_since: float | None = None
+    redeclared: int = 0
     synced: dict[str, int] = field(default_factory=dict)
     last_health: dict[str, int] = field(default_factory=dict)
 
@@ -146,15 +179,11 @@ class IngestService:
 
     Raises:
         ValueError: no sensor to run, or a sensor id not in the site.
+        RecordingError: a replayed recording is missing, unreadable or not usable (a ``ValueError``).
     """
 
     def __init__(self, cfg: IngestServiceConfig, site: SiteConfig, transport: Transport) -> None:
-        chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
-        if not chosen:
-            raise ValueError(f"site {site.site!r} has no sensors to ingest")
-        for sensor in chosen:
-            if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
-                raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
+        chosen = chosen_sensors(cfg, site)
         self._udp_groups = udp_groups(chosen)
         self.replay_clocks = replay_clocks(chosen)
         pipelines = {
@@ -171,16 +200,32 @@ class IngestService:
         self.states: dict[str, _SensorState] = {}
         for sensor in chosen:
             st = _SensorState(sensor)
-            st.publisher = transport.publisher(keys.points_key(site.site, sensor.id), cfg.congestion)
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
         self._flow_lock = threading.Lock()
+        self.clock_guard = StampGuard(
+            StampWindow(ahead_s=cfg.clock_ahead_s, behind_s=cfg.clock_behind_s, jump_s=cfg.clock_jump_s),
+            what="sensor clock",
+        )
+        self.monitor = DegradationMonitor(
+            DegradationThresholds(window_s=cfg.degraded_window_s, max_drop_fraction=cfg.degraded_drop_fraction)
+        )
         self._setup_flow_control()
+        for st in self.states.values():
+            congestion = self._congestion(st)
+            if congestion == "block" and st.gate is None:
+                log.warning("sensor %s: points published with blocking congestion: a stopped consumer stalls "
+                            "every subscriber", st.sensor.id)  # fmt: skip
+            st.publisher = transport.publisher(keys.points_key(site.site, st.sensor.id), congestion)
         self._setup_metrics()
         self._threads: list[threading.Thread] = []
         self._health_at = time.monotonic()
         self._closing = False
         self.udp_unknown_source = 0
+
+    def _congestion(self, st: _SensorState) -> Congestion:
+        """Flow-controlled replays block (their window bounds the queue); the others use the configured one."""
+        return "block" if st.gate is not None else self.cfg.congestion
 
     def _setup_flow_control(self) -> None:
         fc = self.cfg.flow_control
@@ -209,7 +254,22 @@ class IngestService:
         self.m_packets = Counter("spb_ingest_packets", "Datagrams received", labels, registry=r)
         self.m_decoded = Counter("spb_ingest_decoded_packets", "Packets decoded", labels, registry=r)
         self.m_drops = Counter("spb_ingest_drops", "Datagrams dropped, by reason", [*labels, "reason"], registry=r)
-        self.m_frames = Counter("spb_ingest_frames", "PointFrames published", labels, registry=r)
+        self.m_frames = Counter(
+            "spb_ingest_frames", "PointFrames handed to the transport with a subscriber matching", labels, registry=r
+        )
+        self.m_unmatched = Counter(
+            "spb_ingest_unmatched_frames",
+            "PointFrames produced while no subscriber matched (link to the router down, nobody subscribed): "
+            "put but received by no one",
+            labels,
+            registry=r,
+        )
+        self.m_redeclared = Counter(
+            "spb_ingest_publisher_redeclarations",
+            "Publishers declared afresh after no subscriber matched for redeclare_unmatched_s",
+            labels,
+            registry=r,
+        )
         self.m_incomplete = Counter("spb_ingest_incomplete_frames", "Frames closed early", labels, registry=r)
         self.m_lost = Counter("spb_ingest_lost_packets", "Packets missing from the UDP sequence", labels, registry=r)
         self.m_points = Histogram(
@@ -224,6 +284,23 @@ class IngestService:
             "spb_ingest_publish_seconds", "Encode + put time per frame", labels, registry=r,
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1),
         )  # fmt: skip
+        self.m_age = Histogram(
+            "spb_ingest_stamp_age_seconds",
+            "Host time at publish minus the frame's stamp, s; negative = out before its stamp (never clipped)",
+            labels,
+            registry=r,
+            buckets=(-1.0, -0.1, -0.02, -0.005, 0.0, 0.005, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
+        )
+        self.m_clock_fallback = Counter(
+            "spb_ingest_clock_fallbacks",
+            "Frames of a clock: sensor sensor stamped on the host clock instead, by reason (out_of_window: the "
+            "sensor time was outside the accepted window around the host clock, e.g. PTP lost)",
+            [*labels, "reason"],
+            registry=r,
+        )
+        self.m_early = Counter(
+            "spb_ingest_early_frames", "Frames published more than 5 ms before their stamp", labels, registry=r
+        )
         self.m_fault = Gauge("spb_ingest_fault_codes", "Distinct sensor fault codes seen", labels, registry=r)
         self.m_flow_timeouts = Counter(
             "spb_ingest_flow_timeouts", "Frames published after a flow-control timeout, by what was awaited",
@@ -339,30 +416,85 @@ class IngestService:
             st.last_ns = stamp_ns
             st.in_flight.append((seq, stamp_ns))
 
+    def _sane_stamp(self, st: _SensorState, frame: IngestFrame) -> tuple[int, str]:
+        """The frame's stamp and clock, checked against the host clock that received it.
+
+        A ``clock: sensor`` stamp outside the window (PTP lost, a clock reset to 1970, a recording's time on a
+        live port) is replaced by the host time of the scan start (the last packet's arrival minus the scan's
+        span), counted as a fallback; the sensor shows degraded in health. A jump inside the window is accepted
+        and shows degraded too.
+        """
+        if frame.clock != "sensor" or frame.replay:
+            return frame.stamp_ns, str(frame.clock)
+        if self.clock_guard.check(st.sensor.id, frame.stamp_ns, frame.received_ns):
+            return frame.stamp_ns, "sensor"
+        span_ns = int(frame.time_offset_ns.max()) if frame.time_offset_ns.size else 0
+        st.clock_fallbacks += 1
+        self.m_clock_fallback.labels(self.site.site, st.sensor.id, "out_of_window").inc()
+        return frame.received_ns - span_ns, "host"
+
     def _put_frame(self, st: _SensorState, frame: IngestFrame) -> None:
         t0 = time.perf_counter()
+        stamp_ns, clock = self._sane_stamp(st, frame)
         msg = PointFrame(
             site=self.site.site,
             sensor=st.sensor.id,
             seq=st.seq,
-            stamp_ns=frame.stamp_ns,
+            stamp_ns=stamp_ns,
             received_ns=frame.received_ns,
             replay=frame.replay,
-            clock=frame.clock,
+            clock=clock,
             model=st.sensor.model,
             points=frame.points,
             time_offset_ns=frame.time_offset_ns,
             ring=frame.ring,
             return_id=frame.return_index,
         )
-        assert st.publisher is not None
-        st.publisher.put(encode(msg))
-        st.seq += 1
-        st.frames += 1
+        self._observe_age(st, stamp_ns)
+        if self._put(st, encode(msg)):
+            sid = (self.site.site, st.sensor.id)
+            self.m_points.labels(*sid).observe(frame.points.shape[0])
+            self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+
+    def _observe_age(self, st: _SensorState, stamp_ns: int) -> None:
+        age_s = (time.time_ns() - stamp_ns) / 1e9
         sid = (self.site.site, st.sensor.id)
-        self.m_frames.labels(*sid).inc()
-        self.m_points.labels(*sid).observe(frame.points.shape[0])
-        self.m_publish.labels(*sid).observe(time.perf_counter() - t0)
+        self.m_age.labels(*sid).observe(age_s)
+        if age_s < -0.005:
+            self.m_early.labels(*sid).inc()
+
+    def _put(self, st: _SensorState, payload: bytes) -> bool:
+        """Hand one frame to the transport; True when counted as published.
+
+        A put returns without error even when the session has no link to the router (the message goes nowhere),
+        so a frame counts as published only while a subscriber matches; otherwise it is counted ``unmatched``.
+        A publisher with no match for ``redeclare_unmatched_s`` is declared afresh (a publisher whose routes were
+        lost across a reconnection gets them again).
+        """
+        assert st.publisher is not None
+        matched = st.publisher.has_subscribers()
+        st.publisher.put(payload)
+        st.seq += 1
+        sid = (self.site.site, st.sensor.id)
+        if matched:
+            st.frames += 1
+            st.unmatched_since = None
+            self.m_frames.labels(*sid).inc()
+            return True
+        st.unmatched += 1
+        self.m_unmatched.labels(*sid).inc()
+        now = time.monotonic()
+        if st.unmatched_since is None:
+            st.unmatched_since = now
+        elif now - st.unmatched_since >= self.cfg.redeclare_unmatched_s:
+            silent_s, st.unmatched_since = now - st.unmatched_since, now
+            old = st.publisher
+            st.publisher = self.transport.publisher(old.key, self._congestion(st))
+            old.close()
+            st.redeclared += 1
+            self.m_redeclared.labels(*sid).inc()
+            log.info("sensor %s: no subscriber for %.0f s; publisher declared afresh", sid[1], silent_s)
+        return False
 
     def _publish_kitti(self, st: _SensorState, kf: KittiFrame) -> None:
         seq = st.seq
@@ -386,17 +518,14 @@ class IngestService:
                 model="kitti",
                 points=np.ascontiguousarray(kf.points, np.float32),
             )
-            assert st.publisher is not None
-            st.publisher.put(encode(msg))
+            payload = encode(msg)
         except Exception as exc:  # e.g. non-finite points in a file: skip the frame, keep going
             self.ctx.errors.labels("publish").inc()
             log.error("sensor %s: frame %s not published: %s", st.sensor.id, kf.path.name, exc)
             return
-        st.seq += 1
-        st.frames += 1
-        sid = (self.site.site, st.sensor.id)
-        self.m_frames.labels(*sid).inc()
-        self.m_points.labels(*sid).observe(kf.points.shape[0])
+        self._observe_age(st, kf.stamp_ns)
+        if self._put(st, payload):
+            self.m_points.labels(self.site.site, st.sensor.id).observe(kf.points.shape[0])
 
     def _emit(self, st: _SensorState, frames: list[IngestFrame]) -> None:
         for f in frames:
@@ -529,6 +658,11 @@ class IngestService:
             status = HealthStatus.DEGRADED if status == HealthStatus.OK else status
         if fault_state:
             details.append(f"lidar state {lidar_state}")
+        clock_bad = self.clock_guard.degraded(now_ns).get(st.sensor.id)
+        if clock_bad:
+            status = HealthStatus.DEGRADED if status == HealthStatus.OK else status
+            fallback = f"; {st.clock_fallbacks} frames stamped on the host clock" if st.clock_fallbacks else ""
+            details.append(f"sensor clock: {clock_bad}{fallback}")
         return SensorHealth(
             status=status,
             no_packets=silent and not st.ended,
@@ -559,13 +693,22 @@ class IngestService:
                 decode_ms[f"{sid}.decode_batch"] = st.ingestor.counters.decode_ms_last_batch
             if st.gate is not None:
                 drops[f"{sid}.flow_timeouts"] = st.flow_timeouts
-        worst = HealthStatus.OK
+            drops[f"{sid}.unmatched"] = st.unmatched
+            drops[f"{sid}.clock_fallback"] = st.clock_fallbacks
         if self._closing:  # the last message at shutdown says down
             return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}
-        for h in sensors.values():
-            if h.status == HealthStatus.DOWN or (h.status == HealthStatus.DEGRADED and worst == HealthStatus.OK):
-                worst = h.status if h.status != HealthStatus.DOWN else HealthStatus.DEGRADED
-        return {"status": worst, "rates": rates, "drops": drops, "latency_ms": decode_ms, "sensors": sensors}
+        extra = [f"sensor {sid}: {h.detail or h.status.value}" for sid, h in sensors.items() if h.status != "ok"]
+        losses = {k: v for k, v in drops.items() if not k.endswith((".unmatched", ".clock_fallback"))}
+        handled = sum(st.datagrams for st in self.states.values())
+        status, reason = self.monitor.evaluate(mono, losses, handled, extra_reasons=extra)
+        return {
+            "status": status,
+            "rates": rates,
+            "drops": drops,
+            "latency_ms": decode_ms,
+            "sensors": sensors,
+            "detail": reason,
+        }
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
@@ -602,6 +745,23 @@ class IngestService:
         for st in self.states.values():
             if st.gate is not None:
                 st.gate.close()
+
+
+def chosen_sensors(cfg: IngestServiceConfig, site: SiteConfig) -> list[SensorConfig]:
+    """The sensors this process runs, checked before anything starts (no transport needed).
+
+    Raises:
+        ValueError: no sensor, an unknown sensor id, a model that does not go with its source.
+        RecordingError: a replayed recording is missing, unreadable or not usable; the message names the file.
+    """
+    chosen = [site.sensor(s) for s in cfg.sensors] if cfg.sensors else list(site.sensors)
+    if not chosen:
+        raise ValueError(f"site {site.site!r} has no sensors to ingest")
+    for sensor in chosen:
+        if (sensor.model == "kitti") != isinstance(sensor.source, KittiSource):
+            raise ValueError(f"sensor {sensor.id!r}: model 'kitti' goes with a 'kitti' source and only with it")
+        check_recording(sensor.source)
+    return chosen
 
 
 def replay_clocks(sensors: list[SensorConfig]) -> dict[str, ReplayClock]:

@@ -24,8 +24,46 @@ from types import TracebackType
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.pcap import PcapReader
+from services.ingestor.pcap import PcapError, PcapReader
 from services.ingestor.replay_clock import ReplayClock
+from shared.config import KittiSource, PcapSource, SourceConfig
+
+
+class RecordingError(ValueError):
+    """A recording (a pcap file, a KITTI folder) cannot be replayed: missing, unreadable, not a capture, or holding
+    nothing usable. The message names the file. (A ``ValueError``: ``spbtrack`` reports it as bad input.)"""
+
+
+def check_recording(source: SourceConfig) -> None:
+    """Check that a replayed source can be used before anything starts (live UDP sources pass).
+
+    Raises:
+        RecordingError: naming the file or folder and what is wrong with it.
+    """
+    if isinstance(source, PcapSource):
+        path = Path(source.path)
+        try:
+            first = first_record_ns(path, source.udp_port, source.source_ip)
+        except PcapError as exc:
+            text = str(exc)
+            raise RecordingError(text if str(path) in text else f"{path}: {text}") from exc
+        except OSError as exc:
+            raise RecordingError(f"{path}: cannot read the recording: {exc.strerror or exc}") from exc
+        if first is None:
+            to = f" to UDP port {source.udp_port}" if source.udp_port is not None else ""
+            frm = f" from {source.source_ip}" if source.source_ip else ""
+            raise RecordingError(f"{path}: no UDP datagrams{to}{frm} in the recording")
+    elif isinstance(source, KittiSource):
+        folder = Path(source.path)
+        if not folder.is_dir():
+            raise RecordingError(f"{folder}: no such folder of KITTI frames")
+        try:
+            files = kitti_bin_files(folder)
+            read_kitti_bin(files[0])
+        except FileNotFoundError as exc:
+            raise RecordingError(f"{folder}: no .bin frames in the folder") from exc
+        except (OSError, ValueError) as exc:
+            raise RecordingError(f"{folder}: unreadable KITTI frame: {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -111,17 +149,31 @@ class UdpReceiver:
         self.close()
 
 
-def _pace(speed: float, stop: threading.Event | None, sleep: Callable[[float], None]) -> Callable[[int, int], bool]:
-    """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn."""
+def _pace(
+    speed: float,
+    stop: threading.Event | None,
+    sleep: Callable[[float], None],
+    max_late_ns: int | None = None,
+) -> Callable[[int, int], bool]:
+    """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn.
+
+    With ``max_late_ns``, a record due more than that long ago moves the schedule instead of bursting out the
+    backlog (a held-up consumer gets the next records at the recorded rate again).
+    """
     start = time.monotonic_ns()
 
     def wait(first_ts_ns: int, ts_ns: int) -> bool:
+        nonlocal start
         if stop is not None and stop.is_set():
             return False
         if speed <= 0:
             return True
+        now = time.monotonic_ns()
         target = start + max(0, ts_ns - first_ts_ns) / speed
-        delay = (target - time.monotonic_ns()) / 1e9
+        if max_late_ns is not None and now - target > max_late_ns:
+            start += int(now - target)
+            target = now
+        delay = (target - now) / 1e9
         if delay > 0:
             if stop is not None:
                 return not stop.wait(delay)
@@ -223,6 +275,9 @@ def replay_kitti(
 ) -> Iterator[KittiFrame]:
     """Frames of a KITTI folder at ``rate_hz`` (times ``speed``; 0 = as fast as possible), stamped now.
 
+    A consumer held up for more than a frame period (a stopped process) gets the next frames at the frame rate
+    again, not the backlog in one burst.
+
     Files that cannot be read are skipped (the error is raised only if no file is readable in a pass).
     """
     files = kitti_bin_files(folder)
@@ -230,7 +285,8 @@ def replay_kitti(
     passes = 0
     index = 0
     while True:
-        wait = _pace(speed, stop, sleep)
+        # frames are stamped when handed out: a burst of a held-up backlog would stamp them all at once
+        wait = _pace(speed, stop, sleep, max_late_ns=int(period_ns / speed) if speed > 0 else None)
         good = 0
         last_error: Exception | None = None
         for k, path in enumerate(files):
