@@ -3,7 +3,7 @@
 # them as SPB_INGEST__<FIELD>__<SUBFIELD>.
 site: /etc/spbtrack/site-hq.yaml
 sensors: []               # sensor ids to run in this process; empty = every sensor of the site
-congestion: block         # frame publishers never drop; consumers keep a ring of 1-2 frames
+congestion: drop          # live points never block: a stopped consumer must not stall the others
 no_packets_s: 2.0         # a sensor silent this long is reported in health
 loss_degraded: 0.01       # packet-loss fraction (per health period) that degrades a sensor
 pipeline:
