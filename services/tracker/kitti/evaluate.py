@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -99,6 +100,50 @@ def _track_average_scores(seq: SequenceData) -> dict[int, float]:
     return {k: sums[k] / counts[k] for k in sums}
 
 
+def _rule_box_scores(seqs: list[SequenceData]) -> list[list[FloatArray]]:
+    """Per sequence and frame, each tracker box's track average of its raw scores (the stated rule)."""
+    out: list[list[FloatArray]] = []
+    for seq in seqs:
+        avg = _track_average_scores(seq)
+        out.append([np.array([avg[t] for t in fr.trk_ids.tolist()], dtype=np.float64) for fr in seq.frames])
+    return out
+
+
+class PublishedScriptState:
+    """What AB3DMOT's ``scripts/KITTI/evaluate.py`` carries from one threshold pass to the next.
+
+    That script keeps its tracker boxes as mutable objects across passes. Each pass averages every track's
+    current box scores with ``sum(list) / float(len(list))`` (left to right, in frame order) and writes the average
+    back into all of the track's boxes, so from the second pass on it averages averages: ``sum([x] * n) / n`` is
+    not ``x`` in floating point and drifts by a few ulps per pass, and a track whose average defined a threshold can
+    fall just below it. A box matched in any earlier pass also stays marked as matched (``valid``), so later
+    passes never ignore it by the 25 px or DontCare rules. This class holds both, per sequence and frame.
+    """
+
+    def __init__(self, seqs: list[SequenceData]) -> None:
+        """Start from the scores as read (the raw per-box scores) and no box marked as matched."""
+        self.scores: list[list[FloatArray]] = [[fr.trk_scores.astype(np.float64) for fr in s.frames] for s in seqs]
+        self.valid: list[list[BoolArray]] = [[np.zeros(fr.trk_ids.shape[0], bool) for fr in s.frames] for s in seqs]
+        self.passes = 0
+
+    def next_pass(self, seqs: list[SequenceData]) -> list[list[FloatArray]]:
+        """Average each track's current box scores as the script does, write them back, return them."""
+        for k, seq in enumerate(seqs):
+            lists: dict[int, list[float]] = {}
+            for fr, sc in zip(seq.frames, self.scores[k], strict=True):
+                for tid, v in zip(fr.trk_ids.tolist(), sc.tolist(), strict=True):
+                    lists.setdefault(tid, []).append(v)
+            avg: dict[int, float] = {}
+            for tid, values in lists.items():
+                acc = 0.0
+                for v in values:  # sequential double additions, as CPython's sum() of floats before 3.12
+                    acc += v
+                avg[tid] = acc / float(len(values))
+            self.scores[k] = [np.array([avg[t] for t in fr.trk_ids.tolist()], dtype=np.float64) for fr in seq.frames]
+        self.passes += 1
+        return self.scores
+
+
 @dataclass
 class _Match:
     rows: IntArray
@@ -107,7 +152,8 @@ class _Match:
     ignored_trk: BoolArray  # (T,) unmatched tracker boxes ignored by the 25 px / DontCare rules
 
 
-def _match_frame(fr: FrameData, keep: BoolArray, min_iou: float) -> _Match:
+def _match_frame(fr: FrameData, keep: BoolArray, min_iou: float, valid: BoolArray | None = None) -> _Match:
+    """Match the kept tracker boxes to ground truth; ``valid`` (all boxes of the frame) carries earlier matches."""
     iou = fr.iou[:, keep]
     g, t = iou.shape
     rows = np.zeros(0, dtype=np.int64)
@@ -120,6 +166,10 @@ def _match_frame(fr: FrameData, keep: BoolArray, min_iou: float) -> _Match:
         rows, cols = r[ok].astype(np.int64), c[ok].astype(np.int64)
     matched_trk = np.zeros(t, dtype=bool)
     matched_trk[cols] = True
+    if valid is not None:
+        kept_idx = np.flatnonzero(keep)
+        valid[kept_idx[cols]] = True
+        matched_trk = valid[kept_idx]
     box2d = fr.trk_box2d[keep]
     height = np.abs(box2d[:, 3] - box2d[:, 1])
     in_dc = np.any(_dontcare_overlap(box2d, fr.dc_boxes) > DONTCARE_OVERLAP, axis=1) if t else np.zeros(0, bool)
@@ -176,9 +226,19 @@ class ClearResult:
         return min(1.0, max(0.0, v))
 
 
-def clear_metrics(seqs: list[SequenceData], threshold: float | None, min_iou: float = 0.25) -> ClearResult:
-    """All counts with tracks of average score below ``threshold`` removed (None: keep everything)."""
+def clear_metrics(
+    seqs: list[SequenceData],
+    threshold: float | None,
+    min_iou: float = 0.25,
+    script_state: PublishedScriptState | None = None,
+) -> ClearResult:
+    """All counts with tracks of average score below ``threshold`` removed (None: keep everything).
+
+    Without ``script_state`` a track's score is the average of its raw box scores (the stated rule); with it, this
+    is one threshold pass of the published script (see :class:`PublishedScriptState`), which updates the state.
+    """
     _prepare(seqs)
+    box_scores = _rule_box_scores(seqs) if script_state is None else script_state.next_pass(seqs)
     tp = fp = fn = 0
     n_gt = 0
     total_iou = 0.0
@@ -187,14 +247,14 @@ def clear_metrics(seqs: list[SequenceData], threshold: float | None, min_iou: fl
     n_traj = 0
     n_ignored_traj = 0
     scores: list[float] = []
-    for seq in seqs:
-        avg = _track_average_scores(seq)
+    for k_seq, seq in enumerate(seqs):
         traj: dict[int, list[int]] = defaultdict(list)
         ign: dict[int, list[bool]] = defaultdict(list)
-        for fr in seq.frames:
-            trk_avg = np.array([avg[t] for t in fr.trk_ids.tolist()], dtype=np.float64)
+        for k_fr, fr in enumerate(seq.frames):
+            trk_avg = box_scores[k_seq][k_fr]
             keep = np.ones(fr.trk_ids.shape[0], dtype=bool) if threshold is None else trk_avg >= threshold
-            m = _match_frame(fr, keep, min_iou)
+            valid = None if script_state is None else script_state.valid[k_seq][k_fr]
+            m = _match_frame(fr, keep, min_iou, valid)
             kept_ids = fr.trk_ids[keep]
             kept_avg = trk_avg[keep]
             g = fr.gt_ids.shape[0]
@@ -276,19 +336,49 @@ def recall_thresholds(scores: list[float], num_gt: int) -> tuple[list[float], li
     return thresholds[1:], recalls[1:]
 
 
-def hota_metrics(seqs: list[SequenceData], min_iou: float = 0.25) -> dict[str, float]:
-    """HOTA, DetA, AssA, LocA (TrackEval's definition, 3D IoU similarity), in [0, 1]."""
+@dataclass
+class HotaSequence:
+    """One sequence in TrackEval's HOTA input form: ids renumbered 0..n-1, one similarity matrix per frame."""
+
+    gt_ids: list[IntArray]
+    tracker_ids: list[IntArray]
+    similarity_scores: list[FloatArray]  # (G_t, T_t) 3D IoU per frame
+    num_gt_ids: int
+    num_tracker_ids: int
+
+    @property
+    def num_gt_dets(self) -> int:
+        """Ground-truth boxes over all frames."""
+        return sum(int(g.size) for g in self.gt_ids)
+
+    @property
+    def num_tracker_dets(self) -> int:
+        """Tracker boxes over all frames."""
+        return sum(int(t.size) for t in self.tracker_ids)
+
+    def as_trackeval(self) -> dict[str, object]:
+        """The ``data`` dict TrackEval's ``HOTA.eval_sequence`` takes."""
+        return {
+            "num_timesteps": len(self.gt_ids),
+            "num_gt_ids": self.num_gt_ids,
+            "num_tracker_ids": self.num_tracker_ids,
+            "num_gt_dets": self.num_gt_dets,
+            "num_tracker_dets": self.num_tracker_dets,
+            "gt_ids": self.gt_ids,
+            "tracker_ids": self.tracker_ids,
+            "similarity_scores": self.similarity_scores,
+        }
+
+
+def hota_inputs(seqs: list[SequenceData], min_iou: float = 0.25) -> list[HotaSequence]:
+    """The HOTA input of each sequence, on the unthresholded output after the ignore rules.
+
+    Ignored ground truth is removed, and so are the tracker boxes the reference rules ignore (25 px, DontCare) or
+    that are matched to ignored ground truth; the similarity is the 3D IoU.
+    """
     _prepare(seqs)
-    alphas = np.arange(0.05, 0.99, 0.05)
-    na = alphas.size
-    tp = np.zeros(na)
-    fn = np.zeros(na)
-    fp = np.zeros(na)
-    loc = np.zeros(na)
-    ass_sum = np.zeros(na)
-    eps = np.finfo(float).eps
+    out: list[HotaSequence] = []
     for seq in seqs:
-        # Remove ignored ground truth and the tracker boxes the reference rules ignore (or that match ignored GT).
         frames: list[tuple[IntArray, IntArray, FloatArray]] = []
         for fr in seq.frames:
             keep = np.ones(fr.trk_ids.shape[0], dtype=bool)
@@ -300,60 +390,126 @@ def hota_metrics(seqs: list[SequenceData], min_iou: float = 0.25) -> dict[str, f
             frames.append((fr.gt_ids[gsel], fr.trk_ids[tsel], fr.iou[np.ix_(gsel, tsel)]))
         gt_u = np.unique(np.concatenate([f[0] for f in frames])) if frames else np.zeros(0, np.int64)
         tr_u = np.unique(np.concatenate([f[1] for f in frames])) if frames else np.zeros(0, np.int64)
-        ng, nt = gt_u.size, tr_u.size
-        pot = np.zeros((ng, nt))
-        gcount = np.zeros((ng, 1))
-        tcount = np.zeros((1, nt))
-        idx_frames = []
-        for gids, tids, sim in frames:
-            gi = np.searchsorted(gt_u, gids)
-            ti = np.searchsorted(tr_u, tids)
-            idx_frames.append((gi, ti, sim))
-            if gi.size and ti.size:
-                denom = sim.sum(0)[None, :] + sim.sum(1)[:, None] - sim
-                siou = np.where(denom > eps, sim / np.maximum(denom, eps), 0.0)
-                pot[np.ix_(gi, ti)] += siou
-            gcount[gi] += 1
-            tcount[0, ti] += 1
-        gas = pot / np.maximum(gcount + tcount - pot, eps)
-        matches = np.zeros((na, ng, nt))
-        for gi, ti, sim in idx_frames:
-            if gi.size == 0:
-                fp += ti.size
-                continue
-            if ti.size == 0:
-                fn += gi.size
-                continue
-            score = gas[np.ix_(gi, ti)] * sim
-            r, c = linear_sum_assignment(-score)
-            for a, alpha in enumerate(alphas):
-                ok = sim[r, c] >= alpha - eps
-                k = int(ok.sum())
-                tp[a] += k
-                fn[a] += gi.size - k
-                fp[a] += ti.size - k
-                if k:
-                    loc[a] += float(sim[r[ok], c[ok]].sum())
-                    matches[a, gi[r[ok]], ti[c[ok]]] += 1
-        for a in range(na):
-            mc = matches[a]
-            ass = mc / np.maximum(1, gcount + tcount - mc)
-            ass_sum[a] += float((mc * ass).sum())
-    ass_a = ass_sum / np.maximum(1, tp)
-    det_a = tp / np.maximum(1, tp + fn + fp)
-    hota = np.sqrt(det_a * ass_a)
-    loc_a = np.maximum(1e-10, loc) / np.maximum(1e-10, tp)
-    return {
-        "hota": float(hota.mean()),
-        "deta": float(det_a.mean()),
-        "assa": float(ass_a.mean()),
-        "loca": float(loc_a.mean()),
-    }
+        out.append(
+            HotaSequence(
+                gt_ids=[np.searchsorted(gt_u, f[0]).astype(np.int64) for f in frames],
+                tracker_ids=[np.searchsorted(tr_u, f[1]).astype(np.int64) for f in frames],
+                similarity_scores=[np.asarray(f[2], dtype=np.float64) for f in frames],
+                num_gt_ids=int(gt_u.size),
+                num_tracker_ids=int(tr_u.size),
+            )
+        )
+    return out
 
 
-def evaluate(seqs: list[SequenceData], min_iou: float = 0.25, with_hota: bool = True) -> dict[str, float]:
-    """The full protocol. Rates in percent, counts as integers, lowercase keys."""
-    base = clear_metrics(seqs, None, min_iou)
+ALPHAS = np.arange(0.05, 0.99, 0.05)
+
+
+@dataclass
+class HotaCounts:
+    """Per-alpha HOTA accumulators of one or more sequences (TrackEval's HOTA_TP / FN / FP, LocA and AssA sums)."""
+
+    tp: FloatArray
+    fn: FloatArray
+    fp: FloatArray
+    loc_sum: FloatArray  # sum of similarities of the matches
+    ass_sum: FloatArray  # sum over matches of their id pair's association score
+
+    @classmethod
+    def zeros(cls) -> HotaCounts:
+        """Empty accumulators."""
+        return cls(*(np.zeros(ALPHAS.size) for _ in range(5)))
+
+    def __add__(self, other: HotaCounts) -> HotaCounts:
+        return HotaCounts(
+            self.tp + other.tp,
+            self.fn + other.fn,
+            self.fp + other.fp,
+            self.loc_sum + other.loc_sum,
+            self.ass_sum + other.ass_sum,
+        )
+
+    def figures(self) -> dict[str, float]:
+        """HOTA, DetA, AssA, LocA (means over the alphas), in [0, 1]; LocA is 1 without any match."""
+        ass_a = self.ass_sum / np.maximum(1, self.tp)
+        det_a = self.tp / np.maximum(1, self.tp + self.fn + self.fp)
+        hota = np.sqrt(det_a * ass_a)
+        loc_a = np.where(self.tp > 0, np.maximum(1e-10, self.loc_sum) / np.maximum(1e-10, self.tp), 1.0)
+        return {
+            "hota": float(hota.mean()),
+            "deta": float(det_a.mean()),
+            "assa": float(ass_a.mean()),
+            "loca": float(loc_a.mean()),
+        }
+
+
+def hota_counts(h: HotaSequence) -> HotaCounts:
+    """TrackEval's HOTA accumulation for one sequence (alphas 0.05 .. 0.95, global alignment score)."""
+    res = HotaCounts.zeros()
+    eps = np.finfo(float).eps
+    if h.num_tracker_dets == 0:
+        res.fn += h.num_gt_dets
+        return res
+    if h.num_gt_dets == 0:
+        res.fp += h.num_tracker_dets
+        return res
+    ng, nt = h.num_gt_ids, h.num_tracker_ids
+    pot = np.zeros((ng, nt))
+    gcount = np.zeros((ng, 1))
+    tcount = np.zeros((1, nt))
+    for gi, ti, sim in zip(h.gt_ids, h.tracker_ids, h.similarity_scores, strict=True):
+        if gi.size and ti.size:
+            denom = sim.sum(0)[None, :] + sim.sum(1)[:, None] - sim
+            siou = np.zeros_like(sim)
+            mask = denom > eps
+            siou[mask] = sim[mask] / denom[mask]
+            pot[gi[:, None], ti[None, :]] += siou
+        gcount[gi] += 1
+        tcount[0, ti] += 1
+    gas = pot / (gcount + tcount - pot)
+    matches = np.zeros((ALPHAS.size, ng, nt))
+    for gi, ti, sim in zip(h.gt_ids, h.tracker_ids, h.similarity_scores, strict=True):
+        if gi.size == 0:
+            res.fp += ti.size
+            continue
+        if ti.size == 0:
+            res.fn += gi.size
+            continue
+        score = gas[gi[:, None], ti[None, :]] * sim
+        r, c = linear_sum_assignment(-score)
+        for a, alpha in enumerate(ALPHAS):
+            ok = sim[r, c] >= alpha - eps
+            k = int(ok.sum())
+            res.tp[a] += k
+            res.fn[a] += gi.size - k
+            res.fp[a] += ti.size - k
+            if k:
+                res.loc_sum[a] += float(sim[r[ok], c[ok]].sum())
+                matches[a, gi[r[ok]], ti[c[ok]]] += 1
+    for a in range(ALPHAS.size):
+        mc = matches[a]
+        ass = mc / np.maximum(1, gcount + tcount - mc)
+        res.ass_sum[a] = float((mc * ass).sum())
+    return res
+
+
+def hota_metrics(seqs: list[SequenceData], min_iou: float = 0.25) -> dict[str, float]:
+    """HOTA, DetA, AssA, LocA (TrackEval's definition, 3D IoU similarity) over all sequences, in [0, 1]."""
+    total = HotaCounts.zeros()
+    for h in hota_inputs(seqs, min_iou):
+        total = total + hota_counts(h)
+    return total.figures()
+
+
+#: The two score-averaging behaviours of :func:`evaluate`.
+EVALUATORS = ("rule", "published-script")
+
+
+def _threshold_sweep(seqs: list[SequenceData], min_iou: float, evaluator: str) -> dict[str, float]:
+    if evaluator not in EVALUATORS:
+        raise ValueError(f"evaluator must be one of {EVALUATORS}, got {evaluator!r}")
+    state = PublishedScriptState(seqs) if evaluator == "published-script" else None
+    base = clear_metrics(seqs, None, min_iou, state)
     num_gt = base.tp + base.fn
     thresholds, recalls = recall_thresholds(base.matched_scores, num_gt) if num_gt else ([], [])
     smota_sum = mota_sum = motp_sum = 0.0
@@ -361,16 +517,20 @@ def evaluate(seqs: list[SequenceData], min_iou: float = 0.25, with_hota: bool = 
     best_mota = 0.0
     best_thr = float("nan")
     for thr, rec in zip(thresholds, recalls, strict=True):
-        res = clear_metrics(seqs, thr, min_iou)
+        res = clear_metrics(seqs, thr, min_iou, state)
         smota_sum += res.smota(rec)
         mota_sum += res.mota
         motp_sum += res.motp
         if res.mota > best_mota:
             best, best_mota, best_thr = res, res.mota, thr
-    if best is None:
+    if state is not None:
+        # The script reports the single-threshold figures from one more pass at the best threshold (or with every
+        # track kept when no threshold gives a positive MOTA), with the scores re-averaged once more.
+        best = clear_metrics(seqs, best_thr if best is not None else None, min_iou, state)
+    elif best is None:
         best = base
     n = NUM_SAMPLE_POINTS - 1
-    out: dict[str, float] = {
+    return {
         "samota": 100 * smota_sum / n,
         "amota": 100 * mota_sum / n,
         "amotp": 100 * motp_sum / n,
@@ -389,6 +549,36 @@ def evaluate(seqs: list[SequenceData], min_iou: float = 0.25, with_hota: bool = 
         "best_threshold": best_thr,
         "num_gt": base.n_gt,
     }
+
+
+def evaluate(
+    seqs: list[SequenceData],
+    min_iou: float = 0.25,
+    with_hota: bool = True,
+    evaluator: str = "rule",
+    per_sequence: bool = False,
+) -> dict[str, Any]:
+    """The full protocol. Rates in percent, counts as integers, lowercase keys.
+
+    ``evaluator`` "rule" scores each track by the average of its raw box scores; "published-script" reproduces
+    AB3DMOT's script (see :class:`PublishedScriptState`), for figures set beside published tables. HOTA does not
+    depend on scores, so it is the same under both. With ``per_sequence``, ``out["sequences"]`` maps each sequence
+    name to its own figures (each sequence evaluated alone; rates are NaN where a sequence has no ground truth).
+    """
+    out: dict[str, Any] = dict(_threshold_sweep(seqs, min_iou, evaluator))
+    hota_per_seq: list[HotaCounts] = []
     if with_hota:
-        out.update({k: 100 * v for k, v in hota_metrics(seqs, min_iou).items()})
+        hota_per_seq = [hota_counts(h) for h in hota_inputs(seqs, min_iou)]
+        total = HotaCounts.zeros()
+        for c in hota_per_seq:
+            total = total + c
+        out.update({k: 100 * v for k, v in total.figures().items()})
+    if per_sequence:
+        per: dict[str, dict[str, float]] = {}
+        for i, seq in enumerate(seqs):
+            one: dict[str, float] = dict(_threshold_sweep([seq], min_iou, evaluator))
+            if with_hota:
+                one.update({k: 100 * v for k, v in hota_per_seq[i].figures().items()})
+            per[seq.name] = {k: (v if np.isfinite(v) else float("nan")) for k, v in one.items()}
+        out["sequences"] = per
     return out

@@ -208,13 +208,18 @@ class Labels:
 
 def read_labels(path: Path) -> Labels:
     """Read a space-separated KITTI tracking label (or result) file."""
+    return parse_label_lines(path.read_text().splitlines(), str(path))
+
+
+def parse_label_lines(lines: list[str], where: str) -> Labels:
+    """Parse KITTI tracking label (or result) lines; ``where`` names the source in error messages."""
     frame, tid, typ, trunc, occ, b2, cam, score = [], [], [], [], [], [], [], []
-    for i, line in enumerate(path.read_text().splitlines()):
+    for i, line in enumerate(lines):
         parts = line.split()
         if not parts:
             continue
         if len(parts) < 17:
-            raise ValueError(f"{path}:{i + 1}: expected 17 or 18 columns, got {len(parts)}")
+            raise ValueError(f"{where}:{i + 1}: expected 17 or 18 columns, got {len(parts)}")
         try:
             frame.append(int(float(parts[0])))
             tid.append(int(float(parts[1])))
@@ -225,7 +230,7 @@ def read_labels(path: Path) -> Labels:
             cam.append([float(v) for v in parts[10:17]])
             score.append(float(parts[17]) if len(parts) > 17 else 0.0)
         except ValueError as exc:
-            raise ValueError(f"{path}:{i + 1}: {exc}") from exc
+            raise ValueError(f"{where}:{i + 1}: {exc}") from exc
     return Labels(
         frame=np.array(frame, dtype=np.int64),
         track_id=np.array(tid, dtype=np.int64),

@@ -14,11 +14,14 @@ from services.tracker.core import Tracker, TrackerConfig
 from services.tracker.kitti.evaluate import FrameData, SequenceData, evaluate
 from services.tracker.kitti.io import (
     Calibration,
+    Detections,
+    Labels,
     boxes_to_camera,
     camera_boxes_to_zup,
     camera_to_boxes,
     format_result_line,
     halve_rate,
+    parse_label_lines,
     pointrcnn_score_to_probability,
     project_boxes_2d,
     read_calibration,
@@ -63,13 +66,19 @@ class SequenceInput:
     gt_box2d: FloatArray
 
 
-def load_sequence(data_dir: Path, name: str, hz: int) -> SequenceInput:
-    """Read one sequence; ``hz`` 5 keeps even frames renumbered f -> f // 2."""
+def load_sequence(data_dir: Path, name: str, hz: int, with_detections: bool = True) -> SequenceInput:
+    """Read one sequence; ``hz`` 5 keeps even frames renumbered f -> f // 2.
+
+    Without ``with_detections`` (scoring result files) the detection file is not read and may be absent.
+    """
     if hz not in (10, 5):
         raise ValueError(f"hz must be 10 or 5, got {hz}")
     calib = read_calibration(data_dir / "calib" / f"{name}.txt")
     det_path = data_dir / "detections_pointrcnn_pedestrian" / f"{name}.txt"
-    dets = read_detections(det_path)
+    if with_detections:
+        dets = read_detections(det_path)
+    else:
+        dets = Detections(frame=np.zeros(0, np.int64), cam=np.zeros((0, 7)), raw_score=np.zeros(0))
     labels = read_labels(data_dir / "labels" / f"{name}.txt")
     det_frame, det_cam, det_raw = dets.frame, dets.cam, dets.raw_score
     gt_frame = labels.frame
@@ -111,6 +120,72 @@ def load_sequence(data_dir: Path, name: str, hz: int) -> SequenceInput:
     )
 
 
+def parse_results(lines: list[str], where: str) -> Labels:
+    """KITTI result lines (18 columns) -> the Pedestrian rows, as the published script loads them.
+
+    Rows whose type does not contain "pedestrian" (case-insensitive) and rows with track id -1 are skipped; a
+    track id twice in one frame is an error (the script refuses such files).
+    """
+    res = parse_label_lines(lines, where)
+    ok = np.array(["pedestrian" in t.lower() for t in res.obj_type], dtype=bool).reshape(-1) & (res.track_id != -1)
+    res = Labels(
+        frame=res.frame[ok],
+        track_id=res.track_id[ok],
+        obj_type=[t for t, k in zip(res.obj_type, ok.tolist(), strict=True) if k],
+        truncated=res.truncated[ok],
+        occluded=res.occluded[ok],
+        box2d=res.box2d[ok],
+        cam=res.cam[ok],
+        score=res.score[ok],
+    )
+    pairs = res.frame * (int(res.track_id.max(initial=0)) + 1) + res.track_id
+    uniq, counts = np.unique(pairs, return_counts=True)
+    if np.any(counts > 1):
+        dup = int(uniq[counts > 1][0])
+        n = int(res.track_id.max(initial=0)) + 1
+        raise ValueError(f"{where}: track id {dup % n} occurs twice in frame {dup // n}")
+    return res
+
+
+def read_results(path: Path) -> Labels:
+    """Read one sequence's KITTI result file (see :func:`parse_results`)."""
+    return parse_results(path.read_text().splitlines(), str(path))
+
+
+def sequence_data(seq: SequenceInput, results: Labels) -> SequenceData:
+    """Ground truth of ``seq`` and tracker rows ``results`` (camera boxes, 2D boxes, scores) per frame."""
+    if results.frame.size and (results.frame.min() < 0 or results.frame.max() >= seq.n_frames):
+        bad = int(results.frame.max() if results.frame.max() >= seq.n_frames else results.frame.min())
+        raise ValueError(f"sequence {seq.name}: result frame {bad} outside 0..{seq.n_frames - 1}")
+    t_order = np.argsort(results.frame, kind="stable")
+    t_bounds = np.searchsorted(results.frame[t_order], np.arange(seq.n_frames + 1))
+    gt_order = np.argsort(seq.gt_frame, kind="stable")
+    g_bounds = np.searchsorted(seq.gt_frame[gt_order], np.arange(seq.n_frames + 1))
+    frames: list[FrameData] = []
+    for f in range(seq.n_frames):
+        ti = t_order[t_bounds[f] : t_bounds[f + 1]]
+        gi = gt_order[g_bounds[f] : g_bounds[f + 1]]
+        types = [seq.gt_types[i] for i in gi.tolist()]
+        ped = np.array(
+            [t == "Pedestrian" and seq.gt_ids[i] != -1 for t, i in zip(types, gi.tolist(), strict=True)], dtype=bool
+        )
+        dc = np.array([t == "DontCare" for t in types], dtype=bool)
+        gp = gi[ped] if gi.size else gi
+        frames.append(
+            FrameData(
+                gt_ids=seq.gt_ids[gp],
+                gt_ignored=seq.gt_ignored[gp],
+                gt_boxes=camera_boxes_to_zup(seq.gt_cam[gp]),
+                dc_boxes=seq.gt_box2d[gi[dc]] if gi.size else np.zeros((0, 4)),
+                trk_ids=results.track_id[ti],
+                trk_boxes=camera_boxes_to_zup(results.cam[ti]),
+                trk_box2d=results.box2d[ti],
+                trk_scores=results.score[ti],
+            )
+        )
+    return SequenceData(seq.name, frames)
+
+
 @dataclass
 class SequenceOutput:
     """Tracker results of one sequence."""
@@ -145,10 +220,7 @@ def track_sequence(
         )
     loop_s = time.perf_counter() - t0
 
-    gt_order = np.argsort(seq.gt_frame, kind="stable")
-    g_bounds = np.searchsorted(seq.gt_frame[gt_order], np.arange(seq.n_frames + 1))
     lines: list[str] = []
-    frames: list[FrameData] = []
     for f in range(seq.n_frames):
         ids, bx, sc = per_frame_tracks[f]
         cam = boxes_to_camera(bx, seq.calib)
@@ -158,26 +230,10 @@ def track_sequence(
         sc_a = np.array(sc, dtype=np.float64)[valid]
         for i in range(ids_a.shape[0]):
             lines.append(format_result_line(f, int(ids_a[i]), box2d_v[i], cam_v[i], float(sc_a[i])))
-        gi = gt_order[g_bounds[f] : g_bounds[f + 1]]
-        types = [seq.gt_types[i] for i in gi.tolist()]
-        ped = np.array(
-            [t == "Pedestrian" and seq.gt_ids[i] != -1 for t, i in zip(types, gi.tolist(), strict=True)], dtype=bool
-        )
-        dc = np.array([t == "DontCare" for t in types], dtype=bool)
-        gp = gi[ped] if gi.size else gi
-        frames.append(
-            FrameData(
-                gt_ids=seq.gt_ids[gp],
-                gt_ignored=seq.gt_ignored[gp],
-                gt_boxes=camera_boxes_to_zup(seq.gt_cam[gp]),
-                dc_boxes=seq.gt_box2d[gi[dc]] if gi.size else np.zeros((0, 4)),
-                trk_ids=ids_a,
-                trk_boxes=camera_boxes_to_zup(cam_v),
-                trk_box2d=box2d_v,
-                trk_scores=sc_a,
-            )
-        )
-    return SequenceOutput(lines=lines, data=SequenceData(seq.name, frames), loop_s=loop_s, frames=seq.n_frames)
+    # Score exactly what is written (boxes to 4 decimals, scores to 6), so that scoring the written files with
+    # ``--results-in`` gives the same figures bit for bit, under either evaluator.
+    data = sequence_data(seq, parse_results(lines, f"tracker output of {seq.name}"))
+    return SequenceOutput(lines=lines, data=data, loop_s=loop_s, frames=seq.n_frames)
 
 
 @dataclass
@@ -197,14 +253,43 @@ def run_kitti(
     config: TrackerConfig | None = None,
     image_wh: tuple[int, int] = DEFAULT_IMAGE_WH,
     with_hota: bool = True,
+    evaluator: str = "rule",
+    per_sequence: bool = False,
 ) -> KittiRun:
-    """Track and evaluate the given sequences."""
+    """Track and evaluate the given sequences (``evaluator``: "rule" or "published-script")."""
     cfg = config or TrackerConfig()
     outs = [track_sequence(load_sequence(data_dir, s, hz), cfg, image_wh) for s in seqs]
-    metrics = evaluate([o.data for o in outs], with_hota=with_hota)
+    metrics = evaluate([o.data for o in outs], with_hota=with_hota, evaluator=evaluator, per_sequence=per_sequence)
     return KittiRun(
         metrics=metrics,
         loop_s=sum(o.loop_s for o in outs),
         frames=sum(o.frames for o in outs),
         results={s: o.lines for s, o in zip(seqs, outs, strict=True)},
     )
+
+
+def score_results(
+    data_dir: Path,
+    seqs: list[str],
+    hz: int,
+    results_dir: Path,
+    with_hota: bool = True,
+    evaluator: str = "rule",
+    per_sequence: bool = False,
+) -> KittiRun:
+    """Score a folder of KITTI result files (``NNNN.txt`` per sequence, any tracker) against the labels.
+
+    At ``hz`` 5 the labels are halved (even frames renumbered f -> f // 2) and the result files are expected in
+    that numbering already, as a tracker run on the halved detections writes them.
+    """
+    data: list[SequenceData] = []
+    frames = 0
+    for s in seqs:
+        path = results_dir / f"{s}.txt"
+        if not path.is_file():
+            raise ValueError(f"no result file for sequence {s} in {results_dir}")
+        seq = load_sequence(data_dir, s, hz, with_detections=False)
+        data.append(sequence_data(seq, read_results(path)))
+        frames += seq.n_frames
+    metrics = evaluate(data, with_hota=with_hota, evaluator=evaluator, per_sequence=per_sequence)
+    return KittiRun(metrics=metrics, loop_s=0.0, frames=frames, results={})
