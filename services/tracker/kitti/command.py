@@ -1,35 +1,61 @@
-"""``spbtrack eval kitti``: track KITTI detections with the tracker core and score them."""
+"""``spbtrack eval kitti``: track KITTI detections with the tracker core (or read result files) and score them."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
+from typing import Any
 
 from services.tracker.core import TrackerConfig
-from services.tracker.kitti.run import DEFAULT_IMAGE_WH, default_data_dir, list_sequences, run_kitti
+from services.tracker.kitti.evaluate import EVALUATORS
+from services.tracker.kitti.run import (
+    DEFAULT_IMAGE_WH,
+    KittiRun,
+    default_data_dir,
+    list_sequences,
+    run_kitti,
+    score_results,
+)
 
 TABLE_KEYS = (
     "samota", "amota", "amotp", "mota", "motp", "ids", "frag", "recall", "precision", "f1", "mt", "ml",
-    "hota", "deta", "assa",
+    "hota", "deta", "assa", "loca", "tp", "fp", "fn",
 )  # fmt: skip
+COUNT_KEYS = ("ids", "frag", "tp", "fp", "fn")
+EVALUATOR_TEXT = {
+    "rule": "the stated rule (each track's average of its raw scores)",
+    "published-script": "AB3DMOT's published script (its score re-averaging on every threshold pass)",
+}
 
 
 def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
     """Add ``kitti`` to the ``spbtrack eval`` group."""
     p = eval_subparsers.add_parser(
         "kitti",
-        help="KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker on KITTI-format detections",
-        description="Track KITTI-format detections with the SpbTrack core and evaluate per the AB3DMOT protocol "
-        "(sAMOTA, AMOTA, AMOTP, MOTA, MOTP, IDS, FRAG, recall, precision, F1, MT, ML) plus HOTA, DetA, AssA.",
+        help="KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker, or of any tracker's result files",
+        description="Track KITTI-format detections with the SpbTrack core (or read a folder of KITTI result files "
+        "with --results-in) and evaluate per the AB3DMOT protocol (sAMOTA, AMOTA, AMOTP, MOTA, MOTP, IDS, FRAG, "
+        "recall, precision, F1, MT, ML) plus HOTA, DetA, AssA, LocA, in total and per sequence.",
     )
     p.add_argument("--data", type=Path, default=None, help="KITTI folder (default: ../shared/data/kitti)")
     p.add_argument("--seqs", nargs="+", default=None, help="sequences, e.g. 0001 0013 (default: all labelled)")
     p.add_argument("--hz", type=int, choices=(10, 5), default=10, help="frame rate: 10, or 5 (even frames only)")
-    p.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file")
+    p.add_argument("--json", type=Path, default=None, help="write the metrics (total and per sequence) to this file")
     p.add_argument("--config", type=Path, default=None, help="tracker config (YAML or JSON) overriding defaults")
     p.add_argument("--results", type=Path, default=None, help="write KITTI-format results (one file per seq) here")
+    p.add_argument(
+        "--results-in", type=Path, default=None, metavar="DIR",
+        help="score the KITTI result files NNNN.txt in DIR (any tracker's output) instead of running the tracker; "
+        "at --hz 5 the files must use the halved frame numbers f // 2",
+    )  # fmt: skip
+    p.add_argument(
+        "--compat", choices=EVALUATORS, default="rule",
+        help="score averaging: 'rule' (default; each track's average of its raw scores) or 'published-script' "
+        "(bit for bit AB3DMOT's scripts/KITTI/evaluate.py, which produced the published KITTI tables)",
+    )  # fmt: skip
     p.add_argument(
         "--image-size", type=int, nargs=2, default=list(DEFAULT_IMAGE_WH), metavar=("W", "H"),
         help="image size for clipping projected 2D boxes, pixels",
@@ -50,31 +76,75 @@ def _load_config(path: Path | None) -> TrackerConfig:
     return TrackerConfig.model_validate(data)
 
 
+def _cell(key: str, value: float) -> str:
+    if not math.isfinite(value):
+        return f"{'-':>9}"
+    return f"{int(value):>9d}" if key in COUNT_KEYS else f"{value:>9.2f}"
+
+
+def format_table(metrics: dict[str, Any]) -> list[str]:
+    """The printed table: one row for all sequences, then one per sequence ("-" where undefined: no GT)."""
+    rows = [f"{'seq':>5} " + " ".join(f"{k:>9}" for k in TABLE_KEYS)]
+    rows.append(f"{'all':>5} " + " ".join(_cell(k, float(metrics[k])) for k in TABLE_KEYS))
+    for name, m in metrics.get("sequences", {}).items():
+        rows.append(f"{name:>5} " + " ".join(_cell(k, float(m.get(k, math.nan))) for k in TABLE_KEYS))
+    return rows
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN / infinities -> None (JSON has no such numbers)."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def run_command(args: argparse.Namespace) -> int:
     """Run the evaluation; prints the table; returns the exit code."""
     data_dir = args.data or default_data_dir()
     if not (data_dir / "labels").is_dir():
         print(f"error: no KITTI labels folder under {data_dir}", file=sys.stderr)
         return 2
+    if args.results_in is not None and not args.results_in.is_dir():
+        print(f"error: --results-in {args.results_in} is not a folder", file=sys.stderr)
+        return 2
+    if args.results_in is not None and (args.results is not None or args.config is not None):
+        print("error: --results-in scores existing files; --results and --config need a tracker run", file=sys.stderr)
+        return 2
     seqs = args.seqs or list_sequences(data_dir)
+    run: KittiRun
     try:
-        cfg = _load_config(args.config)
-        run = run_kitti(data_dir, seqs, args.hz, cfg, tuple(args.image_size))
+        if args.results_in is not None:
+            run = score_results(data_dir, seqs, args.hz, args.results_in, evaluator=args.compat, per_sequence=True)
+        else:
+            cfg = _load_config(args.config)
+            run = run_kitti(
+                data_dir, seqs, args.hz, cfg, tuple(args.image_size), evaluator=args.compat, per_sequence=True
+            )
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     m = run.metrics
-    print(f"KITTI 3D MOT, Pedestrian, 3D IoU 0.25, {args.hz} Hz, sequences: {' '.join(seqs)}")
-    print(" ".join(f"{k:>9}" for k in TABLE_KEYS))
-    print(" ".join(f"{m[k]:>9d}" if k in ("ids", "frag") else f"{m[k]:>9.2f}" for k in TABLE_KEYS))
+    source = f"result files in {args.results_in}" if args.results_in is not None else "SpbTrack"
+    print(f"KITTI 3D MOT, Pedestrian, 3D IoU 0.25, {args.hz} Hz, {source}, sequences: {' '.join(seqs)}")
+    print(f"scores averaged by {EVALUATOR_TEXT[args.compat]}; HOTA does not depend on scores")
+    for row in format_table(m):
+        print(row)
     fps = run.frames / run.loop_s if run.loop_s > 0 else float("inf")
-    print(f"tracking loop: {run.frames} frames in {run.loop_s:.2f} s ({fps:.0f} frames/s)")
+    if args.results_in is None:
+        print(f"tracking loop: {run.frames} frames in {run.loop_s:.2f} s ({fps:.0f} frames/s)")
     if args.results is not None:
         args.results.mkdir(parents=True, exist_ok=True)
         for s, lines in run.results.items():
             (args.results / f"{s}.txt").write_text("\n".join(lines) + ("\n" if lines else ""))
     if args.json is not None:
-        out: dict[str, object] = {k: m[k] for k in TABLE_KEYS}
-        out.update({"hz": args.hz, "sequences": seqs, "frames": run.frames, "loop_fps": fps})
-        args.json.write_text(json.dumps(out, indent=2) + "\n")
+        out: dict[str, Any] = {k: m[k] for k in TABLE_KEYS}
+        out.update({k: m[k] for k in ("num_gt", "best_threshold")})
+        out.update({"evaluator": args.compat, "hz": args.hz, "sequences": seqs, "frames": run.frames})
+        out["source"] = str(args.results_in) if args.results_in is not None else "spbtrack"
+        if args.results_in is None:
+            out["loop_fps"] = fps
+        out["per_sequence"] = m.get("sequences", {})
+        args.json.write_text(json.dumps(_json_safe(out), indent=2) + "\n")
     return 0

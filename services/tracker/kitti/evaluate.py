@@ -501,6 +501,8 @@ def hota_metrics(seqs: list[SequenceData], min_iou: float = 0.25) -> dict[str, f
     return total.figures()
 
 
+_RATES = ("samota", "amota", "amotp", "mota", "motp", "recall", "precision", "f1", "mt", "ml", "best_threshold")
+
 #: The two score-averaging behaviours of :func:`evaluate`.
 EVALUATORS = ("rule", "published-script")
 
@@ -563,7 +565,8 @@ def evaluate(
     ``evaluator`` "rule" scores each track by the average of its raw box scores; "published-script" reproduces
     AB3DMOT's script (see :class:`PublishedScriptState`), for figures set beside published tables. HOTA does not
     depend on scores, so it is the same under both. With ``per_sequence``, ``out["sequences"]`` maps each sequence
-    name to its own figures (each sequence evaluated alone; rates are NaN where a sequence has no ground truth).
+    name to its own figures (each sequence evaluated alone; the CLEAR rates are NaN where a sequence has no ground
+    truth, and HOTA follows TrackEval there: 0, with LocA 100).
     """
     out: dict[str, Any] = dict(_threshold_sweep(seqs, min_iou, evaluator))
     hota_per_seq: list[HotaCounts] = []
@@ -577,6 +580,9 @@ def evaluate(
         per: dict[str, dict[str, float]] = {}
         for i, seq in enumerate(seqs):
             one: dict[str, float] = dict(_threshold_sweep([seq], min_iou, evaluator))
+            if not one["num_gt"]:
+                # No ground truth (only false positives possible): the rates are undefined, the counts stay.
+                one.update({k: float("nan") for k in _RATES})
             if with_hota:
                 one.update({k: 100 * v for k, v in hota_per_seq[i].figures().items()})
             per[seq.name] = {k: (v if np.isfinite(v) else float("nan")) for k, v in one.items()}
