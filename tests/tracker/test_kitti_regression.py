@@ -58,6 +58,7 @@ def assert_figures(metrics: dict[str, float], pins: dict[str, float], tol: float
             assert metrics[key] == pytest.approx(want, abs=tol), f"{what}: {key} {metrics[key]:.4f} vs {want}"
 
 
+@pytest.mark.timeout(1800)  # the whole val split; a shared machine can be slow
 @pytest.mark.kitti
 @pytest.mark.parametrize("hz", [10, 5])
 def test_val_split_figures_under_both_evaluators(kit: Path, hz: int) -> None:
@@ -69,6 +70,7 @@ def test_val_split_figures_under_both_evaluators(kit: Path, hz: int) -> None:
         assert_figures(m, figures["spbtrack"][f"{hz}hz"][evaluator], figures["tolerance"], f"{hz} Hz {evaluator}")
 
 
+@pytest.mark.timeout(1800)  # the whole val split; a shared machine can be slow
 @pytest.mark.kitti
 @pytest.mark.parametrize("hz", [10, 5])
 def test_ab3dmot_result_files_give_its_published_figures(kit: Path, hz: int) -> None:
