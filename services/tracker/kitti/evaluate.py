@@ -13,7 +13,11 @@ tracks below it are removed and everything is recomputed; sMOTA_r = clip(1 - (FP
 (r numGT), 0, 1); the averages always divide by 40. MOTA, MOTP, IDS, FRAG, recall, precision, F1, MT, ML are those
 at the threshold with the best MOTA.
 
-HOTA / DetA / AssA follow TrackEval's definition (alphas 0.05 .. 0.95, global alignment score weighting the
+Two evaluators: "rule" averages each track's raw box scores once, as stated above; "published-script" reproduces
+AB3DMOT's ``scripts/KITTI/evaluate.py`` bit for bit, including its re-averaging of written-back averages on every
+threshold pass (:class:`PublishedScriptState`), so figures can be set beside published tables.
+
+HOTA / DetA / AssA / LocA follow TrackEval's definition (alphas 0.05 .. 0.95, global alignment score weighting the
 per-frame Hungarian matching) with 3D IoU as the similarity, on the unthresholded output after the same ignore
 rules (tracker boxes ignored by the rules above, or matched to ignored ground truth, are removed).
 """
