@@ -168,3 +168,29 @@ def test_tracker_run_and_its_written_files_score_identically(tmp_path: Path) -> 
             assert ma[key] == mb[key], (compat, key)
         assert ma["per_sequence"] == mb["per_sequence"]
     assert np.isfinite(ma["samota"])
+
+
+def test_table_and_json_carry_loca_and_per_sequence_rows(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    res = write_kitti_fixture(tmp_path)
+    # A second sequence without ground truth: one false positive track; its rates are undefined, its FP count is not.
+    (tmp_path / "calib" / "0001.txt").write_text(CALIB_TEXT + "\n")
+    (tmp_path / "labels" / "0001.txt").write_text(
+        "\n".join(f"{f} -1 DontCare -1 -1 -10 0 0 20 20 -1000 -1000 -1000 -10 -1 -1 -1" for f in range(N_FRAMES)) + "\n"
+    )
+    fp_rows = [f"{f} 77 Pedestrian 0 0 -10 600 150 640 250 1.75 0.6 0.8 1.0 1.65 12.0 0.0 0.9" for f in range(3)]
+    (res / "0001.txt").write_text("\n".join(fp_rows) + "\n")
+    out = tmp_path / "m.json"
+    assert cli_main(["eval", "kitti", "--data", str(tmp_path), "--results-in", str(res), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out.splitlines()
+    header = next(ln for ln in printed if ln.split()[:1] == ["seq"])
+    assert "loca" in header.split() and "fp" in header.split()
+    rows = {ln.split()[0]: ln.split() for ln in printed if ln.split()[:1] in (["all"], ["0000"], ["0001"])}
+    assert set(rows) == {"all", "0000", "0001"}
+    cols = header.split()
+    assert rows["0001"][cols.index("mota")] == "-" and rows["0001"][cols.index("fp")] == "3"
+    m = json.loads(out.read_text())
+    assert m["per_sequence"]["0001"]["mota"] is None and m["per_sequence"]["0001"]["samota"] is None
+    assert m["per_sequence"]["0001"]["fp"] == 3 and m["per_sequence"]["0001"]["hota"] == 0.0
+    assert m["per_sequence"]["0000"]["loca"] == pytest.approx(100.0)
+    # The false positives count in the total: every threshold keeps the FP track (0.9, above every true track).
+    assert m["fp"] == 3 and m["mota"] == pytest.approx(100 * (1 - 3 / 40))
