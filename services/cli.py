@@ -68,7 +68,7 @@ EVAL_COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "kitti": (
         "services.tracker.kitti.command",
-        "KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker on KITTI-format detections",
+        "KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker, or of any tracker's result files",
     ),
     "detector": ("services.detector.eval_cli", "detection figures on a labelled KITTI sequence with points"),
 }
