@@ -18,6 +18,8 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
+import logging
+import math
 import time
 import urllib.error
 import urllib.parse
@@ -38,7 +40,45 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from services.dashboard.hub import DashboardHub
 from shared.config import LogConfig, MetricsConfig, ServiceSettings, TransportConfig
 
+log = logging.getLogger(__name__)
+
 HISTORY_MAX_HOURS = 72.0
+HISTORY_MIN_HOURS = 0.1
+MAX_SITE_CHARS = 128
+
+
+class QueryError(ValueError):
+    """A query parameter out of its range or not of its type (answered with 400 and a JSON error)."""
+
+
+def query_float(request: Request, name: str, default: float, low: float, high: float) -> float:
+    """The query parameter ``name`` as a finite float in ``[low, high]`` (``default`` when absent).
+
+    Raises:
+        QueryError: not a decimal number, not finite, or outside the range.
+    """
+    raw = request.query_params.get(name)
+    if raw is None:
+        return default
+    text = raw.strip()
+    try:
+        # float() alone would take "nan", "inf", "1_0" and hex-looking text in some forms: only plain decimals pass.
+        if not text or any(c not in "0123456789+-.eE" for c in text):
+            raise ValueError(text)
+        value = float(text)
+    except ValueError:
+        raise QueryError(f"{name} must be a number, got {raw[:40]!r}") from None
+    if not math.isfinite(value) or not low <= value <= high:
+        raise QueryError(f"{name} must be a finite number from {low:g} to {high:g}, got {raw[:40]!r}")
+    return value
+
+
+def history_base_url(url: str) -> str:
+    """The counting service's base URL from a configured one, with or without a trailing ``/api/v1``."""
+    base = url.rstrip("/")
+    if base.endswith("/api/v1"):
+        base = base[: -len("/api/v1")]
+    return base
 
 
 class DashboardConfig(ServiceSettings, env_prefix="SPB_DASH__"):
@@ -55,7 +95,9 @@ class DashboardConfig(ServiceSettings, env_prefix="SPB_DASH__"):
     trail_s: float = Field(10.0, gt=0.0, le=600.0, description="Length of the track trails drawn, seconds")
     push_rate_hz: float = Field(10.0, gt=0.0, le=60.0, description="State pushes per second to each browser")
     history_url: str | None = Field(
-        "http://127.0.0.1:8091", description="Base URL of the counting service's history API; unset hides the chart"
+        "http://127.0.0.1:8091",
+        description="Base URL of the counting service (its API is under /api/v1; a trailing /api/v1 is accepted); "
+        "unset hides the chart",
     )
     history_token: str | None = Field(None, description="Bearer token of the counting service's API")
     history_hours: float = Field(6.0, gt=0.0, le=HISTORY_MAX_HOURS, description="Hours of history charted")
@@ -93,12 +135,14 @@ def _fetch_history(cfg: DashboardConfig, site: str, hours: float) -> dict[str, A
     query = urllib.parse.urlencode(
         {"site": site, "resolution": "minute", "since_s": now_s - int(hours * 3600), "until_s": now_s + 60}
     )
-    req = urllib.request.Request(f"{cfg.history_url.rstrip('/')}/api/v1/history?{query}")
+    req = urllib.request.Request(f"{history_base_url(cfg.history_url)}/api/v1/history?{query}")
     if cfg.history_token:
         req.add_header("Authorization", f"Bearer {cfg.history_token}")
     try:
         with urllib.request.urlopen(req, timeout=3.0) as resp:
             body = json.loads(resp.read())
+    except urllib.error.HTTPError as exc:
+        return {"available": False, "reason": f"counting history answered HTTP {exc.code}"}
     except (urllib.error.URLError, OSError, ValueError) as exc:
         return {"available": False, "reason": f"counting history unreachable: {exc}"}
     buckets: dict[int, dict[str, int]] = {}
@@ -131,6 +175,8 @@ def create_app(hub: DashboardHub, cfg: DashboardConfig) -> Starlette:
         known = hub.sites()
         if site is None and known:
             return known[0]
+        if site is not None and len(site) > MAX_SITE_CHARS:
+            raise QueryError(f"site must be at most {MAX_SITE_CHARS} characters")
         return site if site in known else None
 
     async def state(request: Request) -> Response:
@@ -147,11 +193,7 @@ def create_app(hub: DashboardHub, cfg: DashboardConfig) -> Starlette:
         site = _site(request)
         if site is None:
             return JSONResponse({"error": "unknown site"}, status_code=404)
-        try:
-            hours = float(request.query_params.get("hours", cfg.history_hours))
-        except ValueError:
-            return JSONResponse({"error": "hours must be a number"}, status_code=400)
-        hours = min(max(hours, 0.1), HISTORY_MAX_HOURS)
+        hours = query_float(request, "hours", cfg.history_hours, HISTORY_MIN_HOURS, HISTORY_MAX_HOURS)
         data = await asyncio.to_thread(_fetch_history, cfg, site, hours)
         return JSONResponse(data)
 
@@ -188,7 +230,20 @@ def create_app(hub: DashboardHub, cfg: DashboardConfig) -> Starlette:
         Route("/api/history", history),
         Route("/events", events),
     ]
-    return Starlette(routes=routes, middleware=[Middleware(_TokenGate, token=cfg.token)])
+
+    async def bad_query(request: Request, exc: Exception) -> Response:
+        return JSONResponse({"error": str(exc)}, status_code=400)
+
+    async def failed(request: Request, exc: Exception) -> Response:
+        # The exception goes to the log, never to the client.
+        log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        return JSONResponse({"error": "internal error; see the dashboard's log"}, status_code=500)
+
+    return Starlette(
+        routes=routes,
+        middleware=[Middleware(_TokenGate, token=cfg.token)],
+        exception_handlers={QueryError: bad_query, Exception: failed},
+    )
 
 
 class BackgroundServer:

@@ -41,8 +41,21 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
     setup_logging(cfg.log, "dashboard")
     try:
         with open_transport(cfg.transport) as transport:
-            ctx = ServiceContext(transport, sites[0].site if sites else "all", "dashboard", cfg.instance, cfg.metrics)
-            hub = DashboardHub(transport, sites, cfg.trail_s)
+            hubs: list[DashboardHub] = []
+
+            def collect() -> dict[str, Any]:
+                return {"drops": hubs[0].bad_messages()} if hubs else {}
+
+            ctx = ServiceContext(
+                transport,
+                sites[0].site if sites else "all",
+                "dashboard",
+                cfg.instance,
+                cfg.metrics,
+                collect_health=collect,
+            )
+            hub = DashboardHub(transport, sites, cfg.trail_s, registry=ctx.registry)
+            hubs.append(hub)
             try:
                 app = create_app(hub, cfg)
                 print(f"dashboard on http://{cfg.host}:{cfg.port}/", flush=True)

@@ -15,6 +15,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
+from prometheus_client import CollectorRegistry, Counter
+
 from shared import keys
 from shared.codec import CodecError, decode
 from shared.config import SiteConfig
@@ -49,10 +51,16 @@ class DashboardHub:
             configured are shown too, without geometry.
         trail_s: length of the track trails, seconds.
         max_sites: cap of distinct sites kept.
+        registry: Prometheus registry for ``spb_dashboard_bad_messages_total{reason}`` (a private one when None).
     """
 
     def __init__(
-        self, transport: Transport, sites: list[SiteConfig], trail_s: float = 10.0, max_sites: int = 256
+        self,
+        transport: Transport,
+        sites: list[SiteConfig],
+        trail_s: float = 10.0,
+        max_sites: int = 256,
+        registry: CollectorRegistry | None = None,
     ) -> None:
         if trail_s <= 0:
             raise ValueError(f"trail_s must be > 0, got {trail_s}")
@@ -63,6 +71,13 @@ class DashboardHub:
         self._sites: dict[str, _SiteView] = {s.site: _SiteView(s) for s in sites}
         self._health: dict[tuple[str, str, str], tuple[Health, int]] = {}
         self.decode_errors = 0
+        self._bad: dict[str, int] = {}
+        self._bad_counter = Counter(
+            "spb_dashboard_bad_messages",
+            "Messages the dashboard dropped, by reason (decode: not a valid message; apply: could not be shown)",
+            ["reason"],
+            registry=registry if registry is not None else CollectorRegistry(),
+        )
         self._subs = [
             transport.subscribe(keys.all_sites_key("tracks"), "ring", 64),
             transport.subscribe(keys.all_sites_key("occupancy"), "fifo", 1024),
@@ -144,17 +159,28 @@ class DashboardHub:
                         try:
                             handle(sample)
                         except CodecError as exc:
-                            self.decode_errors += 1
+                            self._count_bad("decode")
                             log.warning("message on %s dropped: %s", sample.key, exc)
                         except Exception:
-                            self.decode_errors += 1
+                            self._count_bad("apply")
                             log.exception("message on %s could not be applied", sample.key)
                 except ChannelClosed:
                     return
             if not got:
                 self._stop.wait(0.02)
 
+    def _count_bad(self, reason: str) -> None:
+        with self._lock:
+            self.decode_errors += 1
+            self._bad[reason] = self._bad.get(reason, 0) + 1
+        self._bad_counter.labels(reason).inc()
+
     # ------------------------------------------------------------------------------------------ views
+    def bad_messages(self) -> dict[str, int]:
+        """Messages dropped so far, by reason (``decode``, ``apply``)."""
+        with self._lock:
+            return dict(self._bad)
+
     def sites(self) -> list[str]:
         """Every site known (configured or seen), sorted."""
         with self._lock:

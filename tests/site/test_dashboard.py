@@ -9,12 +9,16 @@ import shutil
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from prometheus_client import CollectorRegistry
 
 from services.counting.api import HistoryApi
 from services.counting.service import CountingService, CountingServiceConfig
@@ -250,3 +254,78 @@ def test_dashboard_in_headless_chromium(pipeline: Pipeline, tmp_path: Path) -> N
         finally:
             ctx.close()
     assert (out_dir / "dashboard.png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ query validation (real server, real socket)
+
+BAD_HOURS = ["nan", "NaN", "inf", "-inf", "1e309", "-1", "0", "73", "1e30", "abc", "", "0x10", "1_0"]
+
+
+@pytest.mark.parametrize("hours", BAD_HOURS)
+def test_history_rejects_bad_hours_with_a_json_400(pipeline: Pipeline, hours: str) -> None:
+    status, body = _get(f"{pipeline.url}/api/history?site=hq&hours={urllib.parse.quote(hours)}")
+    assert status == 400, (status, body)
+    doc = json.loads(body)
+    assert "hours" in doc["error"] and "Traceback" not in doc["error"]
+
+
+def test_history_accepts_hours_in_range(pipeline: Pipeline) -> None:
+    for hours in ("0.1", "6", "72"):
+        status, body = _get(f"{pipeline.url}/api/history?site=hq&hours={hours}")
+        assert status == 200, (hours, body)
+        assert json.loads(body)["hours"] == float(hours)
+
+
+ENDPOINTS = ["/", "/healthz", "/api/sites", "/api/state", "/api/services", "/api/history", "/events"]
+_QUERY_VALUES = st.one_of(
+    st.sampled_from(["hq", "annex", "nowhere", "", "nan", "inf", "-inf", "1e309", "-0", "1e-320", "%", "\x00"]),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(min_value=-(10**30), max_value=10**30).map(str),
+    st.text(max_size=40),
+)
+_QUERY = st.dictionaries(
+    st.one_of(st.sampled_from(["site", "hours", "token", "since_s", "limit"]), st.text(min_size=1, max_size=8)),
+    _QUERY_VALUES,
+    max_size=4,
+)
+
+
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(path=st.sampled_from(ENDPOINTS), query=_QUERY)
+def test_no_query_makes_the_dashboard_fail(pipeline: Pipeline, path: str, query: dict[str, str]) -> None:
+    query = {k: v for k, v in query.items() if k != "token"}
+    url = f"{pipeline.url}{path}?{urllib.parse.urlencode(query)}"
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            status = r.status
+            body = b"" if path == "/events" else r.read()
+    except urllib.error.HTTPError as exc:
+        status, body = exc.code, exc.read()
+    assert status < 500, (url, status, body[:300])
+    if status >= 400:
+        doc = json.loads(body)
+        assert isinstance(doc["error"], str) and "Traceback" not in doc["error"] and "Error(" not in doc["error"]
+
+
+def test_bad_messages_are_exported_to_prometheus_by_reason(router: str) -> None:
+    registry = CollectorRegistry()
+    with open_transport(client_config(router)) as t_dash, open_transport(client_config(router)) as t_pub:
+        hub = DashboardHub(t_dash, [SITE], registry=registry)
+        try:
+            time.sleep(0.5)
+            pub = t_pub.publisher(keys.tracks_key("hq"))
+            for _ in range(3):
+                pub.put(b"\x93not msgpack of a frame")
+
+            def counted() -> float:
+                return registry.get_sample_value("spb_dashboard_bad_messages_total", {"reason": "decode"}) or 0.0
+
+            assert _wait(lambda: counted() >= 3)
+            assert hub.bad_messages() == {"decode": 3}
+        finally:
+            hub.close()
