@@ -95,9 +95,7 @@ class DashboardConfig(ServiceSettings, env_prefix="SPB_DASH__"):
     trail_s: float = Field(10.0, gt=0.0, le=600.0, description="Length of the track trails drawn, seconds")
     push_rate_hz: float = Field(10.0, gt=0.0, le=60.0, description="State pushes per second to each browser")
     history_url: str | None = Field(
-        "http://127.0.0.1:8091",
-        description="Base URL of the counting service (its API is under /api/v1; a trailing /api/v1 is accepted); "
-        "unset hides the chart",
+        "http://127.0.0.1:8091", description="Base URL of the counting service's history API; unset hides the chart"
     )
     history_token: str | None = Field(None, description="Bearer token of the counting service's API")
     history_hours: float = Field(6.0, gt=0.0, le=HISTORY_MAX_HOURS, description="Hours of history charted")

@@ -20,6 +20,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from services.demo.inputs import RecordingError, log_tail
 from services.demo.pipeline import Pipeline, PipelineOptions
 from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
@@ -91,6 +92,20 @@ def _status_line(p: Pipeline, t0: float) -> str:
     return " | ".join(parts)
 
 
+class ServiceFailure(RuntimeError):
+    """A service of the run stopped unexpectedly (the message has its exit code and log tail)."""
+
+
+def _raise_if_failed(p: Pipeline) -> None:
+    failed = p.failed()
+    if not failed:
+        return
+    parts = []
+    for name, rc in failed:
+        parts.append(f"{name} exited with code {rc}; last lines of {p.log_path(name)}:\n{log_tail(p.log_path(name))}")
+    raise ServiceFailure("a service stopped during the run: " + "\n".join(parts))
+
+
 def run_pipeline(
     options: PipelineOptions,
     gt: GroundTruth | None,
@@ -98,37 +113,50 @@ def run_pipeline(
     live: bool = True,
     drain_s: float = 2.0,
     max_wall_s: float | None = None,
+    announce: bool = True,
 ) -> tuple[Pipeline, dict[str, Any] | None]:
-    """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures."""
+    """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures.
+
+    Raises:
+        RecordingError: a recording cannot be replayed (checked before any service starts).
+        ServiceFailure: a service stopped during the run, or the replay produced nothing.
+    """
     pipeline = Pipeline(
         options,
         gt_first_stamp_ns=None if gt is None else int(gt.meta["first_stamp_ns"]),
         gt_period_ns=0 if gt is None else gt.period_ns,
     )
+    if announce:
+        print(f"starting router, {', '.join(pipeline.service_names())} as separate processes ...", file=out, flush=True)
     with pipeline:
         if pipeline.dashboard_url:
-            print(f"dashboard: {pipeline.dashboard_url}  (count history API: {pipeline.history_url})", file=out)
+            print(f"dashboard: {pipeline.dashboard_url}  (count history API: {pipeline.history_url}/api/v1)", file=out)
         print(f"router: {pipeline.endpoint}; logs and configs in {pipeline.run_dir}", file=out, flush=True)
         t0 = time.monotonic()
         last_print = 0.0
         while pipeline.ingest_running():
             time.sleep(0.1)
             pipeline.poll()
-            failed = pipeline.failed()
-            if failed:
-                raise RuntimeError(f"services stopped unexpectedly: {', '.join(failed)} (logs in {pipeline.run_dir})")
+            _raise_if_failed(pipeline)
             now = time.monotonic()
             if live and now - last_print >= 1.0:
                 print(_status_line(pipeline, t0), file=out, flush=True)
                 last_print = now
             if max_wall_s is not None and now - t0 > max_wall_s:
                 raise RuntimeError(f"the replay did not finish within {max_wall_s:.0f} s")
+        _raise_if_failed(pipeline)
         end = time.monotonic() + drain_s
         while time.monotonic() < end:
             time.sleep(0.1)
             pipeline.poll()
+            _raise_if_failed(pipeline)
         if live:
             print(_status_line(pipeline, t0), file=out, flush=True)
+        if pipeline.record.detection_frames == 0:
+            raise ServiceFailure(
+                "the replay ended without a single detection frame: nothing was decoded from the recordings; "
+                f"ingestor log ({pipeline.log_path('ingestor')}):\n{log_tail(pipeline.log_path('ingestor'))}"
+            )
     figures = None
     if gt is not None:
         shift = best_alignment(pipeline, gt)
@@ -234,9 +262,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
         )
-        print("starting router, detector, tracker, counting and dashboard as separate processes ...", flush=True)
         _, figures = run_pipeline(options, gt)
-    except ConfigError as exc:
+    except (ConfigError, RecordingError) as exc:
         print(f"spbtrack demo: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -275,7 +302,7 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
     )
     try:
         _, figures = run_pipeline(options, gt, live=not args.quiet)
-    except (RuntimeError, ConfigError) as exc:
+    except (RuntimeError, ConfigError, RecordingError) as exc:
         print(f"spbtrack eval scene: {exc}", file=sys.stderr)
         return 1
     assert figures is not None

@@ -25,6 +25,7 @@ from typing import IO, Any
 
 import yaml
 
+from services.demo.inputs import check_recordings
 from shared import keys
 from shared.codec import CodecError, decode
 from shared.config import KittiSource, PcapSource, SiteConfig, load_site
@@ -95,7 +96,9 @@ class Pipeline:
         self.run_dir = Path(options.run_dir)
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
-        self.site = self._prepare_site(load_site(options.site_path))
+        site = load_site(options.site_path)
+        check_recordings(site)
+        self.site = self._prepare_site(site)
         self.site_id = self.site.site
         self.gt_first_stamp_ns = gt_first_stamp_ns
         self.gt_period_ns = gt_period_ns
@@ -109,6 +112,7 @@ class Pipeline:
         self._router: ZenohTransport | None = None
         self._subs: dict[str, Subscription] = {}
         self._lock = threading.Lock()
+        self._stopping = False
 
     def _prepare_site(self, site: SiteConfig) -> SiteConfig:
         sensors = []
@@ -193,7 +197,8 @@ class Pipeline:
             ),
         )
         api_port = free_port()
-        self.history_url = f"http://127.0.0.1:{api_port}/api/v1"
+        # The counting service's base URL: the dashboard and users add the API path (/api/v1/...) to it.
+        self.history_url = f"http://127.0.0.1:{api_port}"
         self._spawn(
             "counting",
             "count",
@@ -253,17 +258,31 @@ class Pipeline:
         p = self._procs.get("ingestor")
         return p is not None and p.poll() is None
 
-    def failed(self) -> list[str]:
-        """Services (other than a finished ingestor) that exited unexpectedly."""
+    def failed(self) -> list[tuple[str, int]]:
+        """Services (other than a finished ingestor) that exited unexpectedly, with their exit codes."""
         out = []
         for name, proc in self._procs.items():
             rc = proc.poll()
-            if rc is not None and not (name == "ingestor" and rc == 0):
-                out.append(f"{name} (exit {rc})")
+            if rc is not None and not (name == "ingestor" and rc == 0) and not self._stopping:
+                out.append((name, rc))
         return out
+
+    def log_path(self, name: str) -> Path:
+        """The log file of service ``name`` (``detector-0``, ``tracker``, ...)."""
+        return self.run_dir / "logs" / f"{name}.log"
+
+    def service_names(self) -> list[str]:
+        """The services this run starts, in start order (for the banner)."""
+        names = ["detector" if self.options.detector_workers == 1 else f"{self.options.detector_workers} detectors"]
+        names += ["tracker", "counting"]
+        if self.options.dashboard:
+            names.append("dashboard")
+        names.append("ingestor")
+        return names
 
     def stop(self) -> None:
         """SIGTERM every child (waiting up to 10 s each, then SIGKILL), then close the router."""
+        self._stopping = True
         for proc in self._procs.values():
             if proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):

@@ -32,6 +32,8 @@ def test_demo_runs_the_whole_pipeline_and_meets_accuracy_floors(tmp_path: Path) 
     proc = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "people in view" in proc.stdout
+    banner = next(line for line in proc.stdout.splitlines() if line.startswith("starting router"))
+    assert "dashboard" not in banner and not any(ln.startswith("dashboard:") for ln in proc.stdout.splitlines())
     assert "accuracy against the ground truth" in proc.stdout
     assert "every service was shut down" in proc.stdout
     fig = json.loads(out_json.read_text())
