@@ -89,7 +89,43 @@ def _status_line(p: Pipeline, t0: float) -> str:
         parts.append(f"zones: {zones}")
     if lines:
         parts.append(f"lines: {lines}")
+    parts.append("lost: " + ", ".join(f"{stage} {sum(r.values())}" for stage, r in p.losses().items()))
+    degraded = p.degraded()
+    if degraded:
+        parts.append("degraded: " + "; ".join(f"{k} ({v})" for k, v in degraded.items()))
     return " | ".join(parts)
+
+
+#: Frames with published tracks below this fraction of the scene's frames make the summary warn.
+MIN_TRACKED_FRACTION = 0.98
+
+
+def format_losses(
+    losses: dict[str, dict[str, int]], fig: dict[str, Any] | None = None, degraded: dict[str, str] | None = None
+) -> str:
+    """The summary's part on losses: what each stage dropped (by reason), and a warning when the accuracy
+    figures are affected (any detect, track or count loss, or tracks missing from frames of the scene)."""
+    lines = ["inputs dropped per stage (from each service's health):"]
+    for stage, reasons in losses.items():
+        total = sum(reasons.values())
+        detail = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+        lines.append(f"  {stage:<7} {total:>6}" + (f"  ({detail})" if detail else ""))
+    causes = []
+    lost = {st: sum(r.values()) for st, r in losses.items() if st != "ingest" and sum(r.values()) > 0}
+    if lost:
+        causes.append("frames were dropped at " + ", ".join(f"{st} ({n})" for st, n in lost.items()))
+    if sum(losses.get("ingest", {}).values()) > 0:
+        causes.append(f"the ingest dropped {sum(losses['ingest'].values())} inputs")
+    if fig is not None and fig.get("frames_total"):
+        missing = fig["frames_total"] - fig["frames_evaluated"]
+        if fig["frames_evaluated"] < MIN_TRACKED_FRACTION * fig["frames_total"]:
+            causes.append(f"{missing} of {fig['frames_total']} frames of the scene have no published tracks")
+    if degraded:
+        causes.append("degraded: " + "; ".join(f"{k} ({v})" for k, v in degraded.items()))
+    if causes:
+        what = "the accuracy figures above are affected" if fig is not None else "the outputs are incomplete"
+        lines.append(f"WARNING: {what}: " + "; ".join(causes))
+    return "\n".join(lines)
 
 
 class ServiceFailure(RuntimeError):
@@ -262,7 +298,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
         )
-        _, figures = run_pipeline(options, gt)
+        pipeline, figures = run_pipeline(options, gt)
     except (ConfigError, RecordingError) as exc:
         print(f"spbtrack demo: {exc}", file=sys.stderr)
         return 2
@@ -274,8 +310,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 1
     if figures is not None:
         print(format_summary(figures))
-        if args.json:
-            Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    print(format_losses(pipeline.losses(), figures, pipeline.degraded_during_replay), flush=True)
+    if args.json:
+        doc = dict(figures or {}, losses=pipeline.losses(), degraded=pipeline.degraded_during_replay)
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     print("demo finished: every service was shut down")
     return 0
 
@@ -301,14 +339,16 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
         lockstep=not args.realtime,
     )
     try:
-        _, figures = run_pipeline(options, gt, live=not args.quiet)
+        pipeline, figures = run_pipeline(options, gt, live=not args.quiet)
     except (RuntimeError, ConfigError, RecordingError) as exc:
         print(f"spbtrack eval scene: {exc}", file=sys.stderr)
         return 1
     assert figures is not None
     print(format_summary(figures))
+    print(format_losses(pipeline.losses(), figures, pipeline.degraded_during_replay))
     if args.json:
-        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+        doc = dict(figures, losses=pipeline.losses(), degraded=pipeline.degraded_during_replay)
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return 0
 
 

@@ -29,7 +29,7 @@ from services.demo.inputs import check_recordings
 from shared import keys
 from shared.codec import CodecError, decode
 from shared.config import KittiSource, PcapSource, SiteConfig, load_site
-from shared.messages import DetectionFrame, Event, EventKind, Occupancy, TrackFrame, TrackState
+from shared.messages import DetectionFrame, Event, EventKind, Health, HealthStatus, Occupancy, TrackFrame, TrackState
 from shared.transport import Subscription, ZenohTransport, open_router, router_locators
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,48 @@ class Recording:
     bad_messages: int = 0
     in_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     out_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    health: dict[tuple[str, str], Health] = field(default_factory=dict)
+
+
+#: The pipeline's stages in order, by the service name in their Health messages.
+STAGES: dict[str, str] = {"ingest": "ingestor", "detect": "detector", "track": "tracker", "count": "counting"}
+
+
+def stage_losses(healths: list[Health]) -> dict[str, dict[str, int]]:
+    """Inputs each stage dropped, by reason, summed over the stage's instances (each instance's latest totals).
+
+    The ingest stage reports per-sensor reasons (``<sensor>.<reason>``, datagrams or flow-control timeouts); the
+    other stages count frames. Reasons with no drop are left out; every stage is present.
+    """
+    latest: dict[tuple[str, str], Health] = {}
+    for h in healths:
+        key = (h.service, h.instance)
+        if key not in latest or h.stamp_ns >= latest[key].stamp_ns:
+            latest[key] = h
+    out: dict[str, dict[str, int]] = {stage: {} for stage in STAGES}
+    by_service = {service: stage for stage, service in STAGES.items()}
+    for (service, _), h in sorted(latest.items()):
+        stage = by_service.get(service)
+        if stage is None:
+            continue
+        for reason, n in h.drops.items():
+            if n > 0:
+                out[stage][reason] = out[stage].get(reason, 0) + int(n)
+    return out
+
+
+def degraded_services(healths: list[Health]) -> dict[str, str]:
+    """``service/instance`` -> reason for each instance whose latest Health is not ok."""
+    latest: dict[tuple[str, str], Health] = {}
+    for h in healths:
+        key = (h.service, h.instance)
+        if key not in latest or h.stamp_ns >= latest[key].stamp_ns:
+            latest[key] = h
+    return {
+        f"{svc}/{inst}": (h.detail or h.status.value)
+        for (svc, inst), h in sorted(latest.items())
+        if h.status != HealthStatus.OK
+    }
 
 
 class Pipeline:
@@ -113,6 +155,7 @@ class Pipeline:
         self._subs: dict[str, Subscription] = {}
         self._lock = threading.Lock()
         self._stopping = False
+        self.degraded_during_replay: dict[str, str] = {}
 
     def _prepare_site(self, site: SiteConfig) -> SiteConfig:
         sensors = []
@@ -173,6 +216,7 @@ class Pipeline:
             "events": t.subscribe(keys.event_key(self.site_id, EventKind.LINE_CROSS), capacity=100_000),
             "occupancy": t.subscribe(f"spb/{self.site_id}/zones/*/occupancy", capacity=100_000),
             "detections": t.subscribe(keys.all_sensors_key(self.site_id, "detections"), capacity=100_000),
+            "health": t.subscribe(f"{keys.ROOT}/{self.site_id}/health/**", capacity=10_000),
         }
         watch = t.liveliness_watch(keys.liveliness_pattern(self.site_id))
         common = self._common()
@@ -333,6 +377,19 @@ class Pipeline:
                     continue
                 rec.occupancy[occ.zone] = occ
                 rec.occupancy_history.append(occ)
+            for s in self._subs.get("health", _EMPTY).drain():
+                try:
+                    h = decode(s.payload, Health)
+                except CodecError:
+                    rec.bad_messages += 1
+                    continue
+                if h.status == HealthStatus.DOWN and (h.service, h.instance) in rec.health:
+                    # The last message at shutdown: keep its totals, not its status.
+                    h = h.model_copy(update={"status": rec.health[(h.service, h.instance)].status})
+                rec.health[(h.service, h.instance)] = h
+        if self.ingest_running():
+            for name, reason in self.degraded().items():
+                self.degraded_during_replay.setdefault(name, reason)
             for s in self._subs.get("detections", _EMPTY).drain():
                 try:
                     det = decode(s.payload, DetectionFrame)
@@ -358,6 +415,15 @@ class Pipeline:
         """
         offs = self.record.detection_offsets_ns
         return min(offs) if offs else None
+
+    def losses(self) -> dict[str, dict[str, int]]:
+        """Inputs each stage dropped so far, by reason (from the services' Health messages)."""
+        return stage_losses(list(self.record.health.values()))
+
+    def degraded(self) -> dict[str, str]:
+        """Service instances reporting degraded (or down) health now, with their reasons (see also
+        :attr:`degraded_during_replay`: the first reason of each instance degraded while the replay ran)."""
+        return degraded_services(list(self.record.health.values()))
 
     def active_count(self) -> int:
         """Active tracks in the newest TrackFrame."""
