@@ -32,6 +32,15 @@ DEFAULT_PEOPLE = 12
 DEFAULT_DURATION_S = 60.0
 DEFAULT_SEED = 1
 
+# The live demo shares its machine with whatever else runs there: a detector queue of a few frames per sensor rides
+# out a stall instead of skipping frames, and the tracker waits longer for a lagging sensor's frame (released at
+# once when every sensor is in, so an idle machine sees no extra latency) and steps empty slots only after a longer
+# silence, so a stalled detector's frames are still tracked when they arrive.
+DEMO_DETECTOR_QUEUE = 4
+DEMO_DETECTOR_WORKERS = 1
+DEMO_REORDER_WINDOW_MS = 300.0
+DEMO_IDLE_STEP_S = 1.5
+
 
 def cache_dir() -> Path:
     """The user's cache folder for generated scenes: ``$SPBTRACK_CACHE_DIR`` or ``$XDG_CACHE_HOME/spbtrack``."""
@@ -375,6 +384,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the accuracy figures to this JSON file")
+    p.add_argument(
+        "--detector-workers", type=int, default=DEMO_DETECTOR_WORKERS, help="detector worker processes (default 1)"
+    )
+    p.add_argument(
+        "--detector-queue",
+        type=int,
+        default=DEMO_DETECTOR_QUEUE,
+        help=f"frames queued per sensor in each detector worker (default {DEMO_DETECTOR_QUEUE}; 1 = latest wins)",
+    )
+    p.add_argument(
+        "--reorder-window-ms",
+        type=float,
+        default=DEMO_REORDER_WINDOW_MS,
+        help=f"tracker's wait for a lagging sensor, ms (default {DEMO_REORDER_WINDOW_MS:g})",
+    )
+    p.add_argument(
+        "--idle-step-s",
+        type=float,
+        default=DEMO_IDLE_STEP_S,
+        help=f"tracker's silence before empty steps, s (default {DEMO_IDLE_STEP_S:g})",
+    )
     p.set_defaults(func=_cmd_demo)
 
 

@@ -36,6 +36,15 @@ log = logging.getLogger(__name__)
 
 SERVICES_BEFORE_INGEST = ("detector", "tracker", "counting")
 
+#: Thread-pool sizes of the math libraries (OpenMP, OpenBLAS, MKL, numexpr, Accelerate) for each service process.
+SINGLE_THREAD_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+}
+
 
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that is free now on ``host``."""
@@ -57,9 +66,20 @@ class PipelineOptions:
         dashboard_port: its HTTP port (0 = any free port).
         detector_backend: detector backend name.
         detector_workers: detector worker processes in the pool.
-        detector_queue: frames queued per sensor in each worker (1 = latest frame wins).
+        detector_queue: frames queued per sensor in each worker (1 = latest frame wins); a few frames absorb the
+            stalls of a busy machine instead of skipping frames.
+        tracker_reorder_window_ms: how long the tracker waits for a sensor's frame of a slot once another
+            sensor's later frame is in; on a machine shared with other work the sensors' detections arrive further
+            apart than on an idle one, and a frame after its slot was released is lost (``late``).
+        tracker_idle_step_s: silence after which the tracker steps empty slots; above the stalls of a busy
+            machine, or the frames of the stalled stage arrive after their slots were stepped over.
+        thread_env: environment that caps each service's math-library thread pools at one thread (every
+            service is its own process; pools sized to the machine oversubscribe its cores).
         lockstep: the ingest waits for each frame's detections before sending the next (flow control), so a
             fast replay never makes the detector skip frames.
+        loop: replay the recordings in a loop (a soak); the run then ends only when stopped.
+        keep_history: keep every TrackFrame and occupancy received (for the accuracy summary); off keeps only the
+            newest (a long run).
     """
 
     site_path: Path
@@ -70,7 +90,12 @@ class PipelineOptions:
     detector_backend: str = "geometric"
     detector_workers: int = 1
     detector_queue: int = 1
+    tracker_reorder_window_ms: float | None = None
+    tracker_idle_step_s: float | None = None
+    thread_env: dict[str, str] = field(default_factory=lambda: dict(SINGLE_THREAD_ENV))
     lockstep: bool = False
+    loop: bool = False
+    keep_history: bool = True
 
 
 @dataclass
@@ -87,6 +112,7 @@ class Recording:
     in_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     out_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     health: dict[tuple[str, str], Health] = field(default_factory=dict)
+    track_latency_ms: list[float] = field(default_factory=list)
 
 
 #: The pipeline's stages in order, by the service name in their Health messages.
@@ -162,7 +188,7 @@ class Pipeline:
         for s in site.sensors:
             src = s.source
             if self.options.speed is not None and isinstance(src, PcapSource | KittiSource):
-                src = src.model_copy(update={"speed": self.options.speed, "loop": False})
+                src = src.model_copy(update={"speed": self.options.speed, "loop": self.options.loop})
             sensors.append(s.model_copy(update={"source": src}))
         site = site.model_copy(update={"sensors": sensors})
         path = self.run_dir / "config" / "site.yaml"
@@ -195,12 +221,25 @@ class Pipeline:
             "metrics": {"enabled": True, "host": "127.0.0.1", "port": 0},
         }
 
+    def _tracker_config(self, common: dict[str, Any], site: str) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            **common,
+            "site": site,
+            "checkpoint_path": str(self.run_dir / "tracker-checkpoint.msgpack"),
+        }
+        if self.options.tracker_reorder_window_ms is not None:
+            body["reorder_window_ms"] = self.options.tracker_reorder_window_ms
+        if self.options.tracker_idle_step_s is not None:
+            body["idle_step_s"] = self.options.tracker_idle_step_s
+        return body
+
     def _spawn(self, name: str, command: str, config: Path, extra: list[str] | None = None) -> None:
         logf = (self.run_dir / "logs" / f"{name}.log").open("wb")
         self._logs.append(logf)
         argv = [sys.executable, "-m", "services", command, "--config", str(config), *(extra or [])]
         env = dict(os.environ)
-        env.setdefault("OMP_NUM_THREADS", "1")
+        for key, value in self.options.thread_env.items():
+            env.setdefault(key, value)  # a user's own setting wins
         self._procs[name] = subprocess.Popen(
             argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=self.run_dir
         )
@@ -236,9 +275,7 @@ class Pipeline:
         self._spawn(
             "tracker",
             "track",
-            self._write_config(
-                "track", {**common, "site": site, "checkpoint_path": str(self.run_dir / "tracker-checkpoint.msgpack")}
-            ),
+            self._write_config("track", self._tracker_config(common, site)),
         )
         api_port = free_port()
         # The counting service's base URL: the dashboard and users add the API path (/api/v1/...) to it.
@@ -311,6 +348,10 @@ class Pipeline:
                 out.append((name, rc))
         return out
 
+    def pids(self) -> dict[str, int]:
+        """Process id of each service still running."""
+        return {name: p.pid for name, p in self._procs.items() if p.poll() is None}
+
     def log_path(self, name: str) -> Path:
         """The log file of service ``name`` (``detector-0``, ``tracker``, ...)."""
         return self.run_dir / "logs" / f"{name}.log"
@@ -355,9 +396,16 @@ class Pipeline:
         with self._lock:
             for s in self._subs.get("tracks", _EMPTY).drain():
                 try:
-                    rec.track_frames.append(decode(s.payload, TrackFrame))
+                    tf = decode(s.payload, TrackFrame)
                 except CodecError:
                     rec.bad_messages += 1
+                    continue
+                rec.track_frames.append(tf)
+                # Sensor stamp to the tracker's publication: the pipeline's latency (negative = stamp ahead).
+                if tf.published_ns:
+                    rec.track_latency_ms.append((tf.published_ns - tf.stamp_ns) / 1e6)
+            if not self.options.keep_history:
+                del rec.track_frames[:-1]
             for s in self._subs.get("events", _EMPTY).drain():
                 try:
                     ev = decode(s.payload, Event)
@@ -376,7 +424,8 @@ class Pipeline:
                     rec.bad_messages += 1
                     continue
                 rec.occupancy[occ.zone] = occ
-                rec.occupancy_history.append(occ)
+                if self.options.keep_history:
+                    rec.occupancy_history.append(occ)
             for s in self._subs.get("health", _EMPTY).drain():
                 try:
                     h = decode(s.payload, Health)
@@ -397,7 +446,11 @@ class Pipeline:
                     rec.bad_messages += 1
                     continue
                 rec.detection_frames += 1
-                if self.gt_first_stamp_ns is not None and self.gt_period_ns:
+                if (
+                    self.gt_first_stamp_ns is not None
+                    and self.gt_period_ns
+                    and (self.options.keep_history or len(rec.detection_offsets_ns) < 1000)
+                ):
                     rec.detection_offsets_ns.append(
                         det.stamp_ns - (self.gt_first_stamp_ns + det.seq * self.gt_period_ns)
                     )
