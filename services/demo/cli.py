@@ -39,7 +39,7 @@ DEFAULT_SEED = 1
 DEMO_DETECTOR_QUEUE = 4
 DEMO_DETECTOR_WORKERS = 1
 DEMO_REORDER_WINDOW_MS = 300.0
-DEMO_IDLE_STEP_S = 1.5
+DEMO_IDLE_STEP_S = 5.0
 
 
 def cache_dir() -> Path:
@@ -306,6 +306,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             dashboard=not args.no_dashboard,
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
+            detector_workers=args.detector_workers,
+            detector_queue=args.detector_queue,
+            tracker_reorder_window_ms=args.reorder_window_ms,
+            tracker_idle_step_s=args.idle_step_s,
         )
         pipeline, figures = run_pipeline(options, gt)
     except (ConfigError, RecordingError) as exc:

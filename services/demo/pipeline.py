@@ -73,6 +73,7 @@ class PipelineOptions:
             apart than on an idle one, and a frame after its slot was released is lost (``late``).
         tracker_idle_step_s: silence after which the tracker steps empty slots; above the stalls of a busy
             machine, or the frames of the stalled stage arrive after their slots were stepped over.
+        start_timeout_s: how long the services may take to come up (their liveliness tokens) before the run fails.
         thread_env: environment that caps each service's math-library thread pools at one thread (every
             service is its own process; pools sized to the machine oversubscribe its cores).
         lockstep: the ingest waits for each frame's detections before sending the next (flow control), so a
@@ -93,6 +94,7 @@ class PipelineOptions:
     tracker_reorder_window_ms: float | None = None
     tracker_idle_step_s: float | None = None
     thread_env: dict[str, str] = field(default_factory=lambda: dict(SINGLE_THREAD_ENV))
+    start_timeout_s: float = 180.0
     lockstep: bool = False
     loop: bool = False
     keep_history: bool = True
@@ -307,7 +309,7 @@ class Pipeline:
                 ),
             )
             expected.add("dashboard")
-        self._wait_live(watch, expected, timeout_s=60.0)
+        self._wait_live(watch, expected, timeout_s=self.options.start_timeout_s)
         watch.close()
         ingest: dict[str, Any] = {**common, "site": site, "exit_at_end": True}
         if self.options.lockstep:
