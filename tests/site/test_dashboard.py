@@ -29,6 +29,8 @@ from services.tracker.synthetic import Scene, SimSensor, crowd
 from shared import keys
 from shared.codec import encode
 from shared.config import MetricsConfig, SiteConfig
+from shared.messages import HealthStatus
+from shared.service import HealthPublisher
 from shared.transport import open_transport
 from tests.conftest import REPO_ROOT, client_config
 
@@ -328,4 +330,52 @@ def test_bad_messages_are_exported_to_prometheus_by_reason(router: str) -> None:
             assert _wait(lambda: counted() >= 3)
             assert hub.bad_messages() == {"decode": 3}
         finally:
+            hub.close()
+
+
+@pytest.mark.browser
+def test_health_panel_shows_a_degraded_reason_in_chromium(router: str, tmp_path: Path) -> None:
+    chromium = _chromium()
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
+    reason = "late drops 9.1 % in the last 10 s"
+    with open_transport(client_config(router)) as t_dash, open_transport(client_config(router)) as t_svc:
+        hub = DashboardHub(t_dash, [SITE])
+        server = BackgroundServer(create_app(hub, DashboardConfig(history_url=None)))
+        # What a degraded tracker publishes: its liveliness token and its health, by the services' own publisher.
+        token = t_svc.liveliness_token(keys.liveliness_key("hq", "tracker", "trk-1"))
+        health = HealthPublisher(t_svc, "hq", "tracker", "trk-1", period_s=0.2).start()
+        health.update(status=HealthStatus.DEGRADED, detail=reason, drops={"late": 12, "queue": 0})
+        try:
+            with sync_api.sync_playwright() as p:
+                ctx = p.chromium.launch_persistent_context(
+                    str(tmp_path / "chromium-profile"),
+                    executable_path=chromium,
+                    headless=True,
+                    args=[
+                        "--headless",
+                        "--no-sandbox",
+                        "--disable-gpu",
+                        "--disable-background-networking",
+                        "--disable-component-update",
+                        "--disable-sync",
+                    ],
+                )
+                try:
+                    page = ctx.new_page()
+                    page.goto(f"{server.url}/?site=hq")
+                    page.wait_for_function(
+                        "document.querySelector('#health tr.svc[data-service=\"tracker\"]')?.dataset.status"
+                        " === 'degraded'",
+                        timeout=20000,
+                    )
+                    text = page.inner_text("#health")
+                    assert reason in text and "late 12" in text, text
+                    assert "queue 0" not in text  # reasons without a drop are not listed
+                finally:
+                    ctx.close()
+        finally:
+            health.close()
+            token.close()
+            server.close()
             hub.close()
