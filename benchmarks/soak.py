@@ -30,7 +30,12 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.demo.cli import cached_scene  # noqa: E402
+from services.demo.cli import (  # noqa: E402
+    DEMO_DETECTOR_QUEUE,
+    DEMO_IDLE_STEP_S,
+    DEMO_REORDER_WINDOW_MS,
+    cached_scene,
+)
 from services.demo.inputs import log_tail  # noqa: E402
 from services.demo.pipeline import Pipeline, PipelineOptions  # noqa: E402
 from services.simulator.groundtruth import load_ground_truth  # noqa: E402
@@ -81,6 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scene-s", type=float, default=60.0, help="length of one loop of the scene, seconds")
     ap.add_argument("--seed", type=int, default=1, help="seed of the scene")
     ap.add_argument("--workers", type=int, default=1, help="detector worker processes")
+    ap.add_argument(
+        "--detector-queue", type=int, default=DEMO_DETECTOR_QUEUE, help="frames queued per sensor in each worker"
+    )
     ap.add_argument("--report-s", type=float, default=60.0, help="seconds between report lines")
     ap.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     args = ap.parse_args(argv)
@@ -101,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
         loop=True,
         keep_history=False,
         detector_workers=args.workers,
+        detector_queue=args.detector_queue,
+        tracker_reorder_window_ms=DEMO_REORDER_WINDOW_MS,
+        tracker_idle_step_s=DEMO_IDLE_STEP_S,
     )
     print(
         f"soak: {args.minutes:g} min, {args.sensors} sensors, scene {scene_dir.name} ({loop_s:.1f} s a loop), "
