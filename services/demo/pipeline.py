@@ -311,6 +311,9 @@ class Pipeline:
             expected.add("dashboard")
         self._wait_live(watch, expected, timeout_s=self.options.start_timeout_s)
         watch.close()
+        if self.dashboard_url:
+            # Its liveliness token comes before its web server listens: the banner's address must answer.
+            self._wait_http(f"{self.dashboard_url.rstrip('/')}/healthz", "dashboard", self.options.start_timeout_s)
         ingest: dict[str, Any] = {**common, "site": site, "exit_at_end": True}
         if self.options.lockstep:
             ingest["flow_control"] = {
@@ -335,6 +338,26 @@ class Pipeline:
             if time.monotonic() > deadline:
                 raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(services - up)}")
             watch.wait_change(watch.version, 0.2)
+
+    def _wait_http(self, url: str, name: str, timeout_s: float) -> None:
+        import urllib.error
+        import urllib.request
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                with urllib.request.urlopen(url, timeout=2.0):
+                    return
+            except (urllib.error.URLError, OSError):
+                pass
+            proc = self._procs.get(name)
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(
+                    f"service {name} exited with code {proc.returncode} at start; see {self.log_path(name)}"
+                )
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name} not answering on {url} after {timeout_s:.0f} s")
+            time.sleep(0.2)
 
     def ingest_running(self) -> bool:
         """True while the replay is still going."""

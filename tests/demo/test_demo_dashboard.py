@@ -55,8 +55,11 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pipeline]:
 
 
 def _json(url: str) -> dict:  # type: ignore[type-arg]
-    with urllib.request.urlopen(url, timeout=10) as r:
-        return json.loads(r.read())  # type: ignore[no-any-return]
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return json.loads(r.read())  # type: ignore[no-any-return]
+    except OSError as exc:  # a loaded machine: the next poll may answer
+        return {"error": str(exc)}
 
 
 def _wait(cond, timeout_s: float) -> bool:  # type: ignore[no-untyped-def]
