@@ -184,6 +184,7 @@ class Pipeline:
         self._lock = threading.Lock()
         self._stopping = False
         self.degraded_during_replay: dict[str, str] = {}
+        self._last_detection_mono = -1e9
 
     def _prepare_site(self, site: SiteConfig) -> SiteConfig:
         sensors = []
@@ -461,7 +462,9 @@ class Pipeline:
                     # The last message at shutdown: keep its totals, not its status.
                     h = h.model_copy(update={"status": rec.health[(h.service, h.instance)].status})
                 rec.health[(h.service, h.instance)] = h
-        if self.ingest_running():
+        # Only while frames flow: once a replay has sent its last frame the services rightly report its sensors
+        # down and the tracks stopped, which says nothing about the run.
+        if self.ingest_running() and time.monotonic() - self._last_detection_mono < 1.0:
             for name, reason in self.degraded().items():
                 self.degraded_during_replay.setdefault(name, reason)
             for s in self._subs.get("detections", _EMPTY).drain():
@@ -471,6 +474,7 @@ class Pipeline:
                     rec.bad_messages += 1
                     continue
                 rec.detection_frames += 1
+                self._last_detection_mono = time.monotonic()
                 if (
                     self.gt_first_stamp_ns is not None
                     and self.gt_period_ns
