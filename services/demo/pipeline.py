@@ -462,11 +462,6 @@ class Pipeline:
                     # The last message at shutdown: keep its totals, not its status.
                     h = h.model_copy(update={"status": rec.health[(h.service, h.instance)].status})
                 rec.health[(h.service, h.instance)] = h
-        # Only while frames flow: once a replay has sent its last frame the services rightly report its sensors
-        # down and the tracks stopped, which says nothing about the run.
-        if self.ingest_running() and time.monotonic() - self._last_detection_mono < 1.0:
-            for name, reason in self.degraded().items():
-                self.degraded_during_replay.setdefault(name, reason)
             for s in self._subs.get("detections", _EMPTY).drain():
                 try:
                     det = decode(s.payload, DetectionFrame)
@@ -483,6 +478,11 @@ class Pipeline:
                     rec.detection_offsets_ns.append(
                         det.stamp_ns - (self.gt_first_stamp_ns + det.seq * self.gt_period_ns)
                     )
+        # Only while frames flow: once a replay has sent its last frame the services rightly report its sensors
+        # down and the tracks stopped, which says nothing about the run.
+        if self.ingest_running() and time.monotonic() - self._last_detection_mono < 1.0:
+            for name, reason in self.degraded().items():
+                self.degraded_during_replay.setdefault(name, reason)
 
     def latest_tracks(self) -> TrackFrame | None:
         """The newest TrackFrame received."""
