@@ -32,14 +32,15 @@ DEFAULT_PEOPLE = 12
 DEFAULT_DURATION_S = 60.0
 DEFAULT_SEED = 1
 
-# The live demo shares its machine with whatever else runs there: a detector queue of a few frames per sensor rides
-# out a stall instead of skipping frames, and the tracker waits longer for a lagging sensor's frame (released at
-# once when every sensor is in, so an idle machine sees no extra latency) and steps empty slots only after a longer
-# silence, so a stalled detector's frames are still tracked when they arrive.
-DEMO_DETECTOR_QUEUE = 4
+# The live demo shares its machine with whatever else runs there. The tracker waits longer for a lagging sensor's
+# frame (a slot is released at once when every sensor is in, so an idle machine sees no extra latency) and steps
+# empty slots only after a longer silence, so a stalled stage's frames are still tracked when they arrive. The
+# detector keeps latest-frame-wins: measured with one core busy, a queue of 4 frames per sensor skipped as many
+# frames and tracked staler ones (548-557 of 600 frames with tracks, against 580-594 with 1).
+DEMO_DETECTOR_QUEUE = 1
 DEMO_DETECTOR_WORKERS = 1
 DEMO_REORDER_WINDOW_MS = 300.0
-DEMO_IDLE_STEP_S = 5.0
+DEMO_IDLE_STEP_S = 1.5
 
 
 def cache_dir() -> Path:
