@@ -66,8 +66,8 @@ class PipelineOptions:
         dashboard_port: its HTTP port (0 = any free port).
         detector_backend: detector backend name.
         detector_workers: detector worker processes in the pool.
-        detector_queue: frames queued per sensor in each worker (1 = latest frame wins); a few frames absorb the
-            stalls of a busy machine instead of skipping frames.
+        detector_queue: frames queued per sensor in each worker (1 = latest frame wins: a worker that falls
+            behind skips to the newest frame, counted as ``skipped``).
         tracker_reorder_window_ms: how long the tracker waits for a sensor's frame of a slot once another
             sensor's later frame is in; on a machine shared with other work the sensors' detections arrive further
             apart than on an idle one, and a frame after its slot was released is lost (``late``).
