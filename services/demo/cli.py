@@ -20,6 +20,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from services.demo.inputs import RecordingError, log_tail
 from services.demo.pipeline import Pipeline, PipelineOptions
 from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
@@ -30,6 +31,16 @@ DEFAULT_SCENE = "office"
 DEFAULT_PEOPLE = 12
 DEFAULT_DURATION_S = 60.0
 DEFAULT_SEED = 1
+
+# The live demo shares its machine with whatever else runs there. The tracker waits longer for a lagging sensor's
+# frame (a slot is released at once when every sensor is in, so an idle machine sees no extra latency) and steps
+# empty slots only after a longer silence, so a stalled stage's frames are still tracked when they arrive. The
+# detector keeps latest-frame-wins: measured with one core busy, a queue of 4 frames per sensor skipped as many
+# frames and tracked staler ones (548-557 of 600 frames with tracks, against 580-594 with 1).
+DEMO_DETECTOR_QUEUE = 1
+DEMO_DETECTOR_WORKERS = 1
+DEMO_REORDER_WINDOW_MS = 300.0
+DEMO_IDLE_STEP_S = 1.5
 
 
 def cache_dir() -> Path:
@@ -88,7 +99,57 @@ def _status_line(p: Pipeline, t0: float) -> str:
         parts.append(f"zones: {zones}")
     if lines:
         parts.append(f"lines: {lines}")
+    parts.append("lost: " + ", ".join(f"{stage} {sum(r.values())}" for stage, r in p.losses().items()))
+    degraded = p.degraded()
+    if degraded:
+        parts.append("degraded: " + "; ".join(f"{k} ({v})" for k, v in degraded.items()))
     return " | ".join(parts)
+
+
+#: Frames with published tracks below this fraction of the scene's frames make the summary warn.
+MIN_TRACKED_FRACTION = 0.98
+
+
+def format_losses(
+    losses: dict[str, dict[str, int]], fig: dict[str, Any] | None = None, degraded: dict[str, str] | None = None
+) -> str:
+    """The summary's part on losses: what each stage dropped (by reason), and a warning when the accuracy
+    figures are affected (any detect, track or count loss, or tracks missing from frames of the scene)."""
+    lines = ["inputs dropped per stage (from each service's health):"]
+    for stage, reasons in losses.items():
+        total = sum(reasons.values())
+        detail = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items()))
+        lines.append(f"  {stage:<7} {total:>6}" + (f"  ({detail})" if detail else ""))
+    causes = []
+    lost = {st: sum(r.values()) for st, r in losses.items() if st != "ingest" and sum(r.values()) > 0}
+    if lost:
+        causes.append("frames were dropped at " + ", ".join(f"{st} ({n})" for st, n in lost.items()))
+    if sum(losses.get("ingest", {}).values()) > 0:
+        causes.append(f"the ingest dropped {sum(losses['ingest'].values())} inputs")
+    if fig is not None and fig.get("frames_total"):
+        missing = fig["frames_total"] - fig["frames_evaluated"]
+        if fig["frames_evaluated"] < MIN_TRACKED_FRACTION * fig["frames_total"]:
+            causes.append(f"{missing} of {fig['frames_total']} frames of the scene have no published tracks")
+    if degraded:
+        causes.append("degraded: " + "; ".join(f"{k} ({v})" for k, v in degraded.items()))
+    if causes:
+        what = "the accuracy figures above are affected" if fig is not None else "the outputs are incomplete"
+        lines.append(f"WARNING: {what}: " + "; ".join(causes))
+    return "\n".join(lines)
+
+
+class ServiceFailure(RuntimeError):
+    """A service of the run stopped unexpectedly (the message has its exit code and log tail)."""
+
+
+def _raise_if_failed(p: Pipeline) -> None:
+    failed = p.failed()
+    if not failed:
+        return
+    parts = []
+    for name, rc in failed:
+        parts.append(f"{name} exited with code {rc}; last lines of {p.log_path(name)}:\n{log_tail(p.log_path(name))}")
+    raise ServiceFailure("a service stopped during the run: " + "\n".join(parts))
 
 
 def run_pipeline(
@@ -98,37 +159,50 @@ def run_pipeline(
     live: bool = True,
     drain_s: float = 2.0,
     max_wall_s: float | None = None,
+    announce: bool = True,
 ) -> tuple[Pipeline, dict[str, Any] | None]:
-    """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures."""
+    """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures.
+
+    Raises:
+        RecordingError: a recording cannot be replayed (checked before any service starts).
+        ServiceFailure: a service stopped during the run, or the replay produced nothing.
+    """
     pipeline = Pipeline(
         options,
         gt_first_stamp_ns=None if gt is None else int(gt.meta["first_stamp_ns"]),
         gt_period_ns=0 if gt is None else gt.period_ns,
     )
+    if announce:
+        print(f"starting router, {', '.join(pipeline.service_names())} as separate processes ...", file=out, flush=True)
     with pipeline:
         if pipeline.dashboard_url:
-            print(f"dashboard: {pipeline.dashboard_url}  (count history API: {pipeline.history_url})", file=out)
+            print(f"dashboard: {pipeline.dashboard_url}  (count history API: {pipeline.history_url}/api/v1)", file=out)
         print(f"router: {pipeline.endpoint}; logs and configs in {pipeline.run_dir}", file=out, flush=True)
         t0 = time.monotonic()
         last_print = 0.0
         while pipeline.ingest_running():
             time.sleep(0.1)
             pipeline.poll()
-            failed = pipeline.failed()
-            if failed:
-                raise RuntimeError(f"services stopped unexpectedly: {', '.join(failed)} (logs in {pipeline.run_dir})")
+            _raise_if_failed(pipeline)
             now = time.monotonic()
             if live and now - last_print >= 1.0:
                 print(_status_line(pipeline, t0), file=out, flush=True)
                 last_print = now
             if max_wall_s is not None and now - t0 > max_wall_s:
                 raise RuntimeError(f"the replay did not finish within {max_wall_s:.0f} s")
+        _raise_if_failed(pipeline)
         end = time.monotonic() + drain_s
         while time.monotonic() < end:
             time.sleep(0.1)
             pipeline.poll()
+            _raise_if_failed(pipeline)
         if live:
             print(_status_line(pipeline, t0), file=out, flush=True)
+        if pipeline.record.detection_frames == 0:
+            raise ServiceFailure(
+                "the replay ended without a single detection frame: nothing was decoded from the recordings; "
+                f"ingestor log ({pipeline.log_path('ingestor')}):\n{log_tail(pipeline.log_path('ingestor'))}"
+            )
     figures = None
     if gt is not None:
         shift = best_alignment(pipeline, gt)
@@ -233,10 +307,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             dashboard=not args.no_dashboard,
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
+            detector_workers=args.detector_workers,
+            detector_queue=args.detector_queue,
+            tracker_reorder_window_ms=args.reorder_window_ms,
+            tracker_idle_step_s=args.idle_step_s,
         )
-        print("starting router, detector, tracker, counting and dashboard as separate processes ...", flush=True)
-        _, figures = run_pipeline(options, gt)
-    except ConfigError as exc:
+        pipeline, figures = run_pipeline(options, gt)
+    except (ConfigError, RecordingError) as exc:
         print(f"spbtrack demo: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -247,8 +324,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 1
     if figures is not None:
         print(format_summary(figures))
-        if args.json:
-            Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+    print(format_losses(pipeline.losses(), figures, pipeline.degraded_during_replay), flush=True)
+    if args.json:
+        doc = dict(figures or {}, losses=pipeline.losses(), degraded=pipeline.degraded_during_replay)
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     print("demo finished: every service was shut down")
     return 0
 
@@ -274,14 +353,16 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
         lockstep=not args.realtime,
     )
     try:
-        _, figures = run_pipeline(options, gt, live=not args.quiet)
-    except (RuntimeError, ConfigError) as exc:
+        pipeline, figures = run_pipeline(options, gt, live=not args.quiet)
+    except (RuntimeError, ConfigError, RecordingError) as exc:
         print(f"spbtrack eval scene: {exc}", file=sys.stderr)
         return 1
     assert figures is not None
     print(format_summary(figures))
+    print(format_losses(pipeline.losses(), figures, pipeline.degraded_during_replay))
     if args.json:
-        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
+        doc = dict(figures, losses=pipeline.losses(), degraded=pipeline.degraded_during_replay)
+        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return 0
 
 
@@ -308,6 +389,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the accuracy figures to this JSON file")
+    p.add_argument(
+        "--detector-workers", type=int, default=DEMO_DETECTOR_WORKERS, help="detector worker processes (default 1)"
+    )
+    p.add_argument(
+        "--detector-queue",
+        type=int,
+        default=DEMO_DETECTOR_QUEUE,
+        help=f"frames queued per sensor in each detector worker (default {DEMO_DETECTOR_QUEUE}; 1 = latest wins)",
+    )
+    p.add_argument(
+        "--reorder-window-ms",
+        type=float,
+        default=DEMO_REORDER_WINDOW_MS,
+        help=f"tracker's wait for a lagging sensor, ms (default {DEMO_REORDER_WINDOW_MS:g})",
+    )
+    p.add_argument(
+        "--idle-step-s",
+        type=float,
+        default=DEMO_IDLE_STEP_S,
+        help=f"tracker's silence before empty steps, s (default {DEMO_IDLE_STEP_S:g})",
+    )
     p.set_defaults(func=_cmd_demo)
 
 

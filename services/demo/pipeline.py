@@ -25,15 +25,25 @@ from typing import IO, Any
 
 import yaml
 
+from services.demo.inputs import check_recordings
 from shared import keys
 from shared.codec import CodecError, decode
 from shared.config import KittiSource, PcapSource, SiteConfig, load_site
-from shared.messages import DetectionFrame, Event, EventKind, Occupancy, TrackFrame, TrackState
+from shared.messages import DetectionFrame, Event, EventKind, Health, HealthStatus, Occupancy, TrackFrame, TrackState
 from shared.transport import Subscription, ZenohTransport, open_router, router_locators
 
 log = logging.getLogger(__name__)
 
 SERVICES_BEFORE_INGEST = ("detector", "tracker", "counting")
+
+#: Thread-pool sizes of the math libraries (OpenMP, OpenBLAS, MKL, numexpr, Accelerate) for each service process.
+SINGLE_THREAD_ENV: dict[str, str] = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "NUMEXPR_NUM_THREADS": "1",
+    "VECLIB_MAXIMUM_THREADS": "1",
+}
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -56,9 +66,21 @@ class PipelineOptions:
         dashboard_port: its HTTP port (0 = any free port).
         detector_backend: detector backend name.
         detector_workers: detector worker processes in the pool.
-        detector_queue: frames queued per sensor in each worker (1 = latest frame wins).
+        detector_queue: frames queued per sensor in each worker (1 = latest frame wins: a worker that falls
+            behind skips to the newest frame, counted as ``skipped``).
+        tracker_reorder_window_ms: how long the tracker waits for a sensor's frame of a slot once another
+            sensor's later frame is in; on a machine shared with other work the sensors' detections arrive further
+            apart than on an idle one, and a frame after its slot was released is lost (``late``).
+        tracker_idle_step_s: silence after which the tracker steps empty slots; above the stalls of a busy
+            machine, or the frames of the stalled stage arrive after their slots were stepped over.
+        start_timeout_s: how long the services may take to come up (their liveliness tokens) before the run fails.
+        thread_env: environment that caps each service's math-library thread pools at one thread (every
+            service is its own process; pools sized to the machine oversubscribe its cores).
         lockstep: the ingest waits for each frame's detections before sending the next (flow control), so a
             fast replay never makes the detector skip frames.
+        loop: replay the recordings in a loop (a soak); the run then ends only when stopped.
+        keep_history: keep every TrackFrame and occupancy received (for the accuracy summary); off keeps only the
+            newest (a long run).
     """
 
     site_path: Path
@@ -69,7 +91,13 @@ class PipelineOptions:
     detector_backend: str = "geometric"
     detector_workers: int = 1
     detector_queue: int = 1
+    tracker_reorder_window_ms: float | None = None
+    tracker_idle_step_s: float | None = None
+    thread_env: dict[str, str] = field(default_factory=lambda: dict(SINGLE_THREAD_ENV))
+    start_timeout_s: float = 180.0
     lockstep: bool = False
+    loop: bool = False
+    keep_history: bool = True
 
 
 @dataclass
@@ -85,6 +113,49 @@ class Recording:
     bad_messages: int = 0
     in_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     out_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    health: dict[tuple[str, str], Health] = field(default_factory=dict)
+    track_latency_ms: list[float] = field(default_factory=list)
+
+
+#: The pipeline's stages in order, by the service name in their Health messages.
+STAGES: dict[str, str] = {"ingest": "ingestor", "detect": "detector", "track": "tracker", "count": "counting"}
+
+
+def stage_losses(healths: list[Health]) -> dict[str, dict[str, int]]:
+    """Inputs each stage dropped, by reason, summed over the stage's instances (each instance's latest totals).
+
+    The ingest stage reports per-sensor reasons (``<sensor>.<reason>``, datagrams or flow-control timeouts); the
+    other stages count frames. Reasons with no drop are left out; every stage is present.
+    """
+    latest: dict[tuple[str, str], Health] = {}
+    for h in healths:
+        key = (h.service, h.instance)
+        if key not in latest or h.stamp_ns >= latest[key].stamp_ns:
+            latest[key] = h
+    out: dict[str, dict[str, int]] = {stage: {} for stage in STAGES}
+    by_service = {service: stage for stage, service in STAGES.items()}
+    for (service, _), h in sorted(latest.items()):
+        stage = by_service.get(service)
+        if stage is None:
+            continue
+        for reason, n in h.drops.items():
+            if n > 0:
+                out[stage][reason] = out[stage].get(reason, 0) + int(n)
+    return out
+
+
+def degraded_services(healths: list[Health]) -> dict[str, str]:
+    """``service/instance`` -> reason for each instance whose latest Health is not ok."""
+    latest: dict[tuple[str, str], Health] = {}
+    for h in healths:
+        key = (h.service, h.instance)
+        if key not in latest or h.stamp_ns >= latest[key].stamp_ns:
+            latest[key] = h
+    return {
+        f"{svc}/{inst}": (h.detail or h.status.value)
+        for (svc, inst), h in sorted(latest.items())
+        if h.status != HealthStatus.OK
+    }
 
 
 class Pipeline:
@@ -95,7 +166,9 @@ class Pipeline:
         self.run_dir = Path(options.run_dir)
         (self.run_dir / "logs").mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config").mkdir(parents=True, exist_ok=True)
-        self.site = self._prepare_site(load_site(options.site_path))
+        site = load_site(options.site_path)
+        check_recordings(site)
+        self.site = self._prepare_site(site)
         self.site_id = self.site.site
         self.gt_first_stamp_ns = gt_first_stamp_ns
         self.gt_period_ns = gt_period_ns
@@ -109,13 +182,16 @@ class Pipeline:
         self._router: ZenohTransport | None = None
         self._subs: dict[str, Subscription] = {}
         self._lock = threading.Lock()
+        self._stopping = False
+        self.degraded_during_replay: dict[str, str] = {}
+        self._last_detection_mono = -1e9
 
     def _prepare_site(self, site: SiteConfig) -> SiteConfig:
         sensors = []
         for s in site.sensors:
             src = s.source
             if self.options.speed is not None and isinstance(src, PcapSource | KittiSource):
-                src = src.model_copy(update={"speed": self.options.speed, "loop": False})
+                src = src.model_copy(update={"speed": self.options.speed, "loop": self.options.loop})
             sensors.append(s.model_copy(update={"source": src}))
         site = site.model_copy(update={"sensors": sensors})
         path = self.run_dir / "config" / "site.yaml"
@@ -148,12 +224,25 @@ class Pipeline:
             "metrics": {"enabled": True, "host": "127.0.0.1", "port": 0},
         }
 
+    def _tracker_config(self, common: dict[str, Any], site: str) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            **common,
+            "site": site,
+            "checkpoint_path": str(self.run_dir / "tracker-checkpoint.msgpack"),
+        }
+        if self.options.tracker_reorder_window_ms is not None:
+            body["reorder_window_ms"] = self.options.tracker_reorder_window_ms
+        if self.options.tracker_idle_step_s is not None:
+            body["idle_step_s"] = self.options.tracker_idle_step_s
+        return body
+
     def _spawn(self, name: str, command: str, config: Path, extra: list[str] | None = None) -> None:
         logf = (self.run_dir / "logs" / f"{name}.log").open("wb")
         self._logs.append(logf)
         argv = [sys.executable, "-m", "services", command, "--config", str(config), *(extra or [])]
         env = dict(os.environ)
-        env.setdefault("OMP_NUM_THREADS", "1")
+        for key, value in self.options.thread_env.items():
+            env.setdefault(key, value)  # a user's own setting wins
         self._procs[name] = subprocess.Popen(
             argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env, cwd=self.run_dir
         )
@@ -169,6 +258,7 @@ class Pipeline:
             "events": t.subscribe(keys.event_key(self.site_id, EventKind.LINE_CROSS), capacity=100_000),
             "occupancy": t.subscribe(f"spb/{self.site_id}/zones/*/occupancy", capacity=100_000),
             "detections": t.subscribe(keys.all_sensors_key(self.site_id, "detections"), capacity=100_000),
+            "health": t.subscribe(f"{keys.ROOT}/{self.site_id}/health/**", capacity=10_000),
         }
         watch = t.liveliness_watch(keys.liveliness_pattern(self.site_id))
         common = self._common()
@@ -188,12 +278,11 @@ class Pipeline:
         self._spawn(
             "tracker",
             "track",
-            self._write_config(
-                "track", {**common, "site": site, "checkpoint_path": str(self.run_dir / "tracker-checkpoint.msgpack")}
-            ),
+            self._write_config("track", self._tracker_config(common, site)),
         )
         api_port = free_port()
-        self.history_url = f"http://127.0.0.1:{api_port}/api/v1"
+        # The counting service's base URL: the dashboard and users add the API path (/api/v1/...) to it.
+        self.history_url = f"http://127.0.0.1:{api_port}"
         self._spawn(
             "counting",
             "count",
@@ -221,8 +310,11 @@ class Pipeline:
                 ),
             )
             expected.add("dashboard")
-        self._wait_live(watch, expected, timeout_s=60.0)
+        self._wait_live(watch, expected, timeout_s=self.options.start_timeout_s)
         watch.close()
+        if self.dashboard_url:
+            # Its liveliness token comes before its web server listens: the banner's address must answer.
+            self._wait_http(f"{self.dashboard_url.rstrip('/')}/healthz", "dashboard", self.options.start_timeout_s)
         ingest: dict[str, Any] = {**common, "site": site, "exit_at_end": True}
         if self.options.lockstep:
             ingest["flow_control"] = {
@@ -248,22 +340,60 @@ class Pipeline:
                 raise RuntimeError(f"services not up after {timeout_s:.0f} s: {sorted(services - up)}")
             watch.wait_change(watch.version, 0.2)
 
+    def _wait_http(self, url: str, name: str, timeout_s: float) -> None:
+        import urllib.error
+        import urllib.request
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                with urllib.request.urlopen(url, timeout=2.0):
+                    return
+            except (urllib.error.URLError, OSError):
+                pass
+            proc = self._procs.get(name)
+            if proc is not None and proc.poll() is not None:
+                raise RuntimeError(
+                    f"service {name} exited with code {proc.returncode} at start; see {self.log_path(name)}"
+                )
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name} not answering on {url} after {timeout_s:.0f} s")
+            time.sleep(0.2)
+
     def ingest_running(self) -> bool:
         """True while the replay is still going."""
         p = self._procs.get("ingestor")
         return p is not None and p.poll() is None
 
-    def failed(self) -> list[str]:
-        """Services (other than a finished ingestor) that exited unexpectedly."""
+    def failed(self) -> list[tuple[str, int]]:
+        """Services (other than a finished ingestor) that exited unexpectedly, with their exit codes."""
         out = []
         for name, proc in self._procs.items():
             rc = proc.poll()
-            if rc is not None and not (name == "ingestor" and rc == 0):
-                out.append(f"{name} (exit {rc})")
+            if rc is not None and not (name == "ingestor" and rc == 0) and not self._stopping:
+                out.append((name, rc))
         return out
+
+    def pids(self) -> dict[str, int]:
+        """Process id of each service still running."""
+        return {name: p.pid for name, p in self._procs.items() if p.poll() is None}
+
+    def log_path(self, name: str) -> Path:
+        """The log file of service ``name`` (``detector-0``, ``tracker``, ...)."""
+        return self.run_dir / "logs" / f"{name}.log"
+
+    def service_names(self) -> list[str]:
+        """The services this run starts, in start order (for the banner)."""
+        names = ["detector" if self.options.detector_workers == 1 else f"{self.options.detector_workers} detectors"]
+        names += ["tracker", "counting"]
+        if self.options.dashboard:
+            names.append("dashboard")
+        names.append("ingestor")
+        return names
 
     def stop(self) -> None:
         """SIGTERM every child (waiting up to 10 s each, then SIGKILL), then close the router."""
+        self._stopping = True
         for proc in self._procs.values():
             if proc.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
@@ -292,9 +422,16 @@ class Pipeline:
         with self._lock:
             for s in self._subs.get("tracks", _EMPTY).drain():
                 try:
-                    rec.track_frames.append(decode(s.payload, TrackFrame))
+                    tf = decode(s.payload, TrackFrame)
                 except CodecError:
                     rec.bad_messages += 1
+                    continue
+                rec.track_frames.append(tf)
+                # Sensor stamp to the tracker's publication: the pipeline's latency (negative = stamp ahead).
+                if tf.published_ns:
+                    rec.track_latency_ms.append((tf.published_ns - tf.stamp_ns) / 1e6)
+            if not self.options.keep_history:
+                del rec.track_frames[:-1]
             for s in self._subs.get("events", _EMPTY).drain():
                 try:
                     ev = decode(s.payload, Event)
@@ -313,7 +450,18 @@ class Pipeline:
                     rec.bad_messages += 1
                     continue
                 rec.occupancy[occ.zone] = occ
-                rec.occupancy_history.append(occ)
+                if self.options.keep_history:
+                    rec.occupancy_history.append(occ)
+            for s in self._subs.get("health", _EMPTY).drain():
+                try:
+                    h = decode(s.payload, Health)
+                except CodecError:
+                    rec.bad_messages += 1
+                    continue
+                if h.status == HealthStatus.DOWN and (h.service, h.instance) in rec.health:
+                    # The last message at shutdown: keep its totals, not its status.
+                    h = h.model_copy(update={"status": rec.health[(h.service, h.instance)].status})
+                rec.health[(h.service, h.instance)] = h
             for s in self._subs.get("detections", _EMPTY).drain():
                 try:
                     det = decode(s.payload, DetectionFrame)
@@ -321,10 +469,20 @@ class Pipeline:
                     rec.bad_messages += 1
                     continue
                 rec.detection_frames += 1
-                if self.gt_first_stamp_ns is not None and self.gt_period_ns:
+                self._last_detection_mono = time.monotonic()
+                if (
+                    self.gt_first_stamp_ns is not None
+                    and self.gt_period_ns
+                    and (self.options.keep_history or len(rec.detection_offsets_ns) < 1000)
+                ):
                     rec.detection_offsets_ns.append(
                         det.stamp_ns - (self.gt_first_stamp_ns + det.seq * self.gt_period_ns)
                     )
+        # Only while frames flow: once a replay has sent its last frame the services rightly report its sensors
+        # down and the tracks stopped, which says nothing about the run.
+        if self.ingest_running() and time.monotonic() - self._last_detection_mono < 1.0:
+            for name, reason in self.degraded().items():
+                self.degraded_during_replay.setdefault(name, reason)
 
     def latest_tracks(self) -> TrackFrame | None:
         """The newest TrackFrame received."""
@@ -339,6 +497,15 @@ class Pipeline:
         """
         offs = self.record.detection_offsets_ns
         return min(offs) if offs else None
+
+    def losses(self) -> dict[str, dict[str, int]]:
+        """Inputs each stage dropped so far, by reason (from the services' Health messages)."""
+        return stage_losses(list(self.record.health.values()))
+
+    def degraded(self) -> dict[str, str]:
+        """Service instances reporting degraded (or down) health now, with their reasons (see also
+        :attr:`degraded_during_replay`: the first reason of each instance degraded while the replay ran)."""
+        return degraded_services(list(self.record.health.values()))
 
     def active_count(self) -> int:
         """Active tracks in the newest TrackFrame."""

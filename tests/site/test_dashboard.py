@@ -9,12 +9,16 @@ import shutil
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from prometheus_client import CollectorRegistry
 
 from services.counting.api import HistoryApi
 from services.counting.service import CountingService, CountingServiceConfig
@@ -25,6 +29,8 @@ from services.tracker.synthetic import Scene, SimSensor, crowd
 from shared import keys
 from shared.codec import encode
 from shared.config import MetricsConfig, SiteConfig
+from shared.messages import HealthStatus
+from shared.service import HealthPublisher
 from shared.transport import open_transport
 from tests.conftest import REPO_ROOT, client_config
 
@@ -250,3 +256,126 @@ def test_dashboard_in_headless_chromium(pipeline: Pipeline, tmp_path: Path) -> N
         finally:
             ctx.close()
     assert (out_dir / "dashboard.png").stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ query validation (real server, real socket)
+
+BAD_HOURS = ["nan", "NaN", "inf", "-inf", "1e309", "-1", "0", "73", "1e30", "abc", "", "0x10", "1_0"]
+
+
+@pytest.mark.parametrize("hours", BAD_HOURS)
+def test_history_rejects_bad_hours_with_a_json_400(pipeline: Pipeline, hours: str) -> None:
+    status, body = _get(f"{pipeline.url}/api/history?site=hq&hours={urllib.parse.quote(hours)}")
+    assert status == 400, (status, body)
+    doc = json.loads(body)
+    assert "hours" in doc["error"] and "Traceback" not in doc["error"]
+
+
+def test_history_accepts_hours_in_range(pipeline: Pipeline) -> None:
+    for hours in ("0.1", "6", "72"):
+        status, body = _get(f"{pipeline.url}/api/history?site=hq&hours={hours}")
+        assert status == 200, (hours, body)
+        assert json.loads(body)["hours"] == float(hours)
+
+
+ENDPOINTS = ["/", "/healthz", "/api/sites", "/api/state", "/api/services", "/api/history", "/events"]
+_QUERY_VALUES = st.one_of(
+    st.sampled_from(["hq", "annex", "nowhere", "", "nan", "inf", "-inf", "1e309", "-0", "1e-320", "%", "\x00"]),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.integers(min_value=-(10**30), max_value=10**30).map(str),
+    st.text(max_size=40),
+)
+_QUERY = st.dictionaries(
+    st.one_of(st.sampled_from(["site", "hours", "token", "since_s", "limit"]), st.text(min_size=1, max_size=8)),
+    _QUERY_VALUES,
+    max_size=4,
+)
+
+
+@settings(
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(path=st.sampled_from(ENDPOINTS), query=_QUERY)
+def test_no_query_makes_the_dashboard_fail(pipeline: Pipeline, path: str, query: dict[str, str]) -> None:
+    query = {k: v for k, v in query.items() if k != "token"}
+    url = f"{pipeline.url}{path}?{urllib.parse.urlencode(query)}"
+    req = urllib.request.Request(url, headers={"Authorization": f"Bearer {TOKEN}"})
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            status = r.status
+            body = b"" if path == "/events" else r.read()
+    except urllib.error.HTTPError as exc:
+        status, body = exc.code, exc.read()
+    assert status < 500, (url, status, body[:300])
+    if status >= 400:
+        doc = json.loads(body)
+        assert isinstance(doc["error"], str) and "Traceback" not in doc["error"] and "Error(" not in doc["error"]
+
+
+def test_bad_messages_are_exported_to_prometheus_by_reason(router: str) -> None:
+    registry = CollectorRegistry()
+    with open_transport(client_config(router)) as t_dash, open_transport(client_config(router)) as t_pub:
+        hub = DashboardHub(t_dash, [SITE], registry=registry)
+        try:
+            time.sleep(0.5)
+            pub = t_pub.publisher(keys.tracks_key("hq"))
+            for _ in range(3):
+                pub.put(b"\x93not msgpack of a frame")
+
+            def counted() -> float:
+                return registry.get_sample_value("spb_dashboard_bad_messages_total", {"reason": "decode"}) or 0.0
+
+            assert _wait(lambda: counted() >= 3)
+            assert hub.bad_messages() == {"decode": 3}
+        finally:
+            hub.close()
+
+
+@pytest.mark.browser
+def test_health_panel_shows_a_degraded_reason_in_chromium(router: str, tmp_path: Path) -> None:
+    chromium = _chromium()
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
+    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
+    reason = "late drops 9.1 % in the last 10 s"
+    with open_transport(client_config(router)) as t_dash, open_transport(client_config(router)) as t_svc:
+        hub = DashboardHub(t_dash, [SITE])
+        server = BackgroundServer(create_app(hub, DashboardConfig(history_url=None)))
+        # What a degraded tracker publishes: its liveliness token and its health, by the services' own publisher.
+        token = t_svc.liveliness_token(keys.liveliness_key("hq", "tracker", "trk-1"))
+        health = HealthPublisher(t_svc, "hq", "tracker", "trk-1", period_s=0.2).start()
+        health.update(status=HealthStatus.DEGRADED, detail=reason, drops={"late": 12, "queue": 0})
+        try:
+            with sync_api.sync_playwright() as p:
+                ctx = p.chromium.launch_persistent_context(
+                    str(tmp_path / "chromium-profile"),
+                    executable_path=chromium,
+                    headless=True,
+                    args=[
+                        "--headless",
+                        "--no-sandbox",
+                        "--disable-gpu",
+                        "--disable-background-networking",
+                        "--disable-component-update",
+                        "--disable-sync",
+                    ],
+                )
+                try:
+                    page = ctx.new_page()
+                    page.goto(f"{server.url}/?site=hq")
+                    page.wait_for_function(
+                        "document.querySelector('#health tr.svc[data-service=\"tracker\"]')?.dataset.status"
+                        " === 'degraded'",
+                        timeout=20000,
+                    )
+                    text = page.inner_text("#health")
+                    assert reason in text and "late 12" in text, text
+                    assert "queue 0" not in text  # reasons without a drop are not listed
+                finally:
+                    ctx.close()
+        finally:
+            health.close()
+            token.close()
+            server.close()
+            hub.close()
