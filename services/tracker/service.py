@@ -270,6 +270,7 @@ class TrackerService:
         # After a start, idle steps wait a sensor timeout longer: a restored state must not be aged by empty
         # steps before the subscriptions deliver again.
         self._last_input_wall_ns = time.time_ns() + int(cfg.sensor_timeout_s * 1e9)
+        self._input_delay_ns = 0
         self._processing_s: deque[float] = deque(maxlen=1000)
         self._e2e_s: deque[float] = deque(maxlen=1000)
         self._step_s: deque[float] = deque(maxlen=1000)
@@ -641,6 +642,8 @@ class TrackerService:
         if self._first_input_ns is None:
             self._first_input_ns = sample.received_ns
         self._last_input_wall_ns = sample.received_ns
+        # How far the inputs' timeline is behind the host clock: idle steps follow it (see idle_step).
+        self._input_delay_ns = sample.received_ns - msg.stamp_ns
         frame = SensorFrame(
             msg.sensor,
             msg.seq,
@@ -717,8 +720,14 @@ class TrackerService:
             self._e2e_s.extend(e2es)
 
     def idle_step(self, now_ns: int) -> None:
-        """An empty step at ``now - idle_step_s`` (no input arrived): tracks coast and age out."""
-        stamp = now_ns - int(self.cfg.idle_step_s * 1e9)
+        """An empty step at ``now - idle_step_s`` on the inputs' timeline (no input arrived): tracks coast and age out.
+
+        The inputs' timeline is the host clock less the delay of the latest accepted input (receive time minus
+        stamp, at least 0): when the stamps lag the host clock (a replay fallen behind real time, a sensor clock a
+        few seconds slow, within the clock window), an empty step at host time would release slots ahead of the
+        next inputs' stamps and every later input would be late.
+        """
+        stamp = now_ns - int(self.cfg.idle_step_s * 1e9) - max(0, self._input_delay_ns)
         if self.tracker.stamp_ns is not None and stamp <= self.tracker.stamp_ns:
             return
         self._release_through(self.buffer.slot_of(stamp), "late")

@@ -401,3 +401,42 @@ def test_after_the_loop_was_suspended_the_backlog_is_shed_not_replayed(tmp_path:
         assert svc.drops.get("backlog", 0) + svc.drops.get("late", 0) >= 18
     finally:
         svc.close()
+
+
+def test_idle_steps_follow_the_inputs_timeline_when_stamps_lag_the_host_clock(tmp_path: Path) -> None:
+    """Sensors whose stamps lag the host clock (a replay fallen behind, a slow sensor clock) by more than the idle
+    step: a quiet spell must not release slots ahead of their stamps, or every later input would be late."""
+    bus = MemoryBus()
+    svc = make(bus, tmp_path, idle_step_s=0.2, sensor_timeout_s=0.5)
+    pub_t = MemoryTransport(bus)
+    pubs = {s: pub_t.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
+    lag_ns = 3_000_000_000
+    seq = 0
+
+    def burst(n: int) -> None:
+        nonlocal seq
+        for _ in range(n):
+            seq += 1
+            stamp = time.time_ns() - lag_ns
+            for s in ("a", "b"):
+                pubs[s].put(det(s, stamp, [(1.0, 2.0)], seq=seq))
+            svc.poll(0.01)
+            time.sleep(0.1)
+
+    try:
+        burst(5)
+        # A quiet spell longer than the idle step: empty steps run.
+        quiet_until = time.monotonic() + 1.0
+        while time.monotonic() < quiet_until:
+            svc.poll(0.05)
+        out_before = svc.frames_out
+        late_before = svc.drops["late"]
+        burst(8)
+        deadline = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            svc.poll(0.05)
+        assert svc.drops["late"] == late_before, svc.drops
+        assert svc.frames_out > out_before
+        assert svc.tracker.stamp_ns is not None and svc.tracker.stamp_ns >= time.time_ns() - lag_ns - 5_000_000_000
+    finally:
+        svc.close()
