@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import subprocess
+import sys
 import threading
 import time
 import urllib.error
@@ -379,3 +381,32 @@ def test_health_panel_shows_a_degraded_reason_in_chromium(router: str, tmp_path:
             token.close()
             server.close()
             hub.close()
+
+
+def test_the_documented_stream_client_follows_the_tracks(pipeline: Pipeline) -> None:
+    """docs/examples/sse_client.py, the example of docs/integration.md, run as a user would against the dashboard."""
+    url = pipeline.url
+
+    def tracked() -> bool:
+        return bool(json.loads(_get(f"{url}/api/state?site=hq")[1])["totals"]["active"] >= 2)
+
+    assert _wait(tracked)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(REPO_ROOT / "docs" / "examples" / "sse_client.py"),
+            f"{url}/events?site=hq",
+            "--token",
+            TOKEN,
+            "--events",
+            "3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 3
+    site, count, rest = lines[-1].split(" ", 2)
+    assert site == "hq" and int(count) >= 2 and rest.startswith("[(")
