@@ -18,6 +18,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, SettingsConfigDict
 
+from shared.clock import StampWindow
 from shared.geometry import Pose
 from shared.messages import NAME_PATTERN
 
@@ -32,6 +33,30 @@ class Fragment(BaseModel):
     """Base of every config fragment: frozen, unknown fields rejected."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class ClockWindowConfig(Fragment):
+    """Accepted input stamps around the host receive time, for a service's :class:`shared.clock.StampGuard`.
+
+    Every service checks its inputs' stamps at its own seam with one of these (the ``clock`` block of its config);
+    the defaults differ per stage where its inputs may legitimately be older (see each service's default).
+    """
+
+    ahead_s: float = Field(2.0, ge=0.0, le=3600.0, description="A stamp may be this far ahead of its receipt, seconds")
+    behind_s: float = Field(30.0, ge=0.0, le=86_400.0, description="A stamp may be this old at its receipt, seconds")
+    jump_s: float = Field(
+        1.0, gt=0.0, le=3600.0, description="A source whose offset (receipt minus stamp) moves more has jumped, s"
+    )
+    degraded_hold_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="A source stays degraded this long after a refused stamp or a jump, s"
+    )
+    log_period_s: float = Field(
+        60.0, ge=0.0, le=86_400.0, description="At most one log line about bad stamps per source and period, s"
+    )
+
+    def window(self) -> StampWindow:
+        """The :class:`~shared.clock.StampWindow` of these settings."""
+        return StampWindow(self.ahead_s, self.behind_s, self.jump_s, self.degraded_hold_s, self.log_period_s)
 
 
 class TransportConfig(Fragment):

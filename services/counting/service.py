@@ -38,9 +38,17 @@ from services.counting.core import CountingOptions, ResetSchedule, SiteCounter, 
 from services.counting.history import HistoryStore, SqliteHistory
 from shared import keys
 from shared.atomic import atomic_write_bytes
-from shared.clock import StampGuard, StampWindow
+from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
-from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig, load_site
+from shared.config import (
+    ClockWindowConfig,
+    LogConfig,
+    MetricsConfig,
+    ServiceSettings,
+    SiteConfig,
+    TransportConfig,
+    load_site,
+)
 from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import Event, EventKind, Occupancy, TrackFrame
 from shared.service import ServiceContext
@@ -52,36 +60,6 @@ STATE_FILE_VERSION = 1
 
 #: Drop reasons of ``spb_counting_drops_total`` and of the health ``drops``.
 DROP_REASONS = ("clock", "decode", "unknown_site", "stale", "queue", "missed")
-
-
-class ClockConfig(BaseModel):
-    """Accepted TrackFrame stamps around the host receive time (see :class:`shared.clock.StampGuard`)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    ahead_s: float = Field(
-        2.0, ge=0.0, le=3600.0, description="A stamp may be this far ahead of the receive time, seconds"
-    )
-    behind_s: float = Field(
-        300.0,
-        ge=0.0,
-        le=86_400.0,
-        description="A stamp may be this old when it arrives, seconds; counting is the last stage, so a frame of a "
-        "slow or lock-step pipeline still counts, while one far from the host clock (a wrong day) does not",
-    )
-    jump_s: float = Field(
-        1.0, ge=0.0, le=3600.0, description="A tracker's offset moving more than this is a clock jump, seconds"
-    )
-    degraded_hold_s: float = Field(
-        60.0, ge=0.0, le=86_400.0, description="Health stays degraded this long after a refused stamp or a jump, s"
-    )
-    log_period_s: float = Field(
-        60.0, ge=0.0, le=86_400.0, description="At most one log line per site about bad stamps per period, seconds"
-    )
-
-    def window(self) -> StampWindow:
-        """The :class:`~shared.clock.StampWindow` of these settings."""
-        return StampWindow(self.ahead_s, self.behind_s, self.jump_s, self.degraded_hold_s, self.log_period_s)
 
 
 class DegradedConfig(BaseModel):
@@ -139,7 +117,11 @@ class CountingServiceConfig(ServiceSettings, env_prefix="SPB_COUNT__"):
         1.0, gt=0.0, le=60.0, description="Occupancy is republished at least this often, seconds"
     )
     input_capacity: int = Field(256, ge=1, le=100_000, description="TrackFrames queued before drops, frames")
-    clock: ClockConfig = Field(default_factory=ClockConfig, description="Accepted TrackFrame stamps")
+    clock: ClockWindowConfig = Field(
+        default_factory=lambda: ClockWindowConfig(behind_s=300.0),
+        description="Accepted TrackFrame stamps (behind_s 300 s: counting is the last stage, so a frame of a slow or "
+        "lock-step pipeline still counts, while one far from the host clock, a wrong day, does not)",
+    )
     degraded: DegradedConfig = Field(default_factory=DegradedConfig, description="Degraded-health thresholds")
     api: ApiConfig = Field(default_factory=ApiConfig, description="History HTTP API")
 

@@ -33,9 +33,17 @@ from services.detector.ownership import owned_by
 from services.detector.presets import backend_options
 from services.detector.registry import default_registry
 from shared import keys
-from shared.clock import StampGuard, StampWindow
+from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
-from shared.config import LogConfig, MetricsConfig, SensorConfig, ServiceSettings, SiteConfig, TransportConfig
+from shared.config import (
+    ClockWindowConfig,
+    LogConfig,
+    MetricsConfig,
+    SensorConfig,
+    ServiceSettings,
+    SiteConfig,
+    TransportConfig,
+)
 from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import DetectionFrame, PointFrame
 from shared.service import ServiceContext
@@ -83,9 +91,7 @@ class DetectorServiceConfig(ServiceSettings, env_prefix="SPB_DETECT__"):
         description="After a stall, how long the worker waits once the router sees its token again (the others "
         "release its sensors meanwhile) before it publishes, seconds",
     )
-    clock_ahead_s: float = Field(2.0, ge=0.0, le=3600.0, description="A PointFrame stamp may be this far ahead, s")
-    clock_behind_s: float = Field(30.0, ge=0.0, le=86_400.0, description="A PointFrame stamp may be this old, s")
-    clock_jump_s: float = Field(1.0, ge=0.0, le=3600.0, description="A sensor offset change this large is a jump, s")
+    clock: ClockWindowConfig = Field(default_factory=ClockWindowConfig, description="Accepted PointFrame stamps")
     degraded_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window of the degraded verdict, s")
     degraded_drop_fraction: float = Field(
         0.1, ge=0.0, le=1.0, description="Dropped fraction of the window's frames that makes the worker degraded"
@@ -158,7 +164,7 @@ class DetectorService:
         self._token_check_at = 0.0
         self._mark = (time.monotonic(), time.thread_time())
         self.guard = StampGuard(
-            StampWindow(ahead_s=cfg.clock_ahead_s, behind_s=cfg.clock_behind_s, jump_s=cfg.clock_jump_s),
+            cfg.clock.window(),
             what="PointFrame",
         )
         self.monitor = DegradationMonitor(

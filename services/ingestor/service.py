@@ -39,9 +39,10 @@ from services.ingestor.sources import (
     replay_pcap,
 )
 from shared import keys
-from shared.clock import StampGuard, StampWindow
+from shared.clock import StampGuard
 from shared.codec import encode
 from shared.config import (
+    ClockWindowConfig,
     KittiSource,
     LogConfig,
     MetricsConfig,
@@ -96,14 +97,9 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     loss_degraded: float = Field(
         0.01, ge=0.0, le=1.0, description="Packet-loss fraction (per health period) that degrades a sensor"
     )
-    clock_ahead_s: float = Field(
-        2.0, ge=0.0, le=3600.0, description="A sensor-clock stamp may be this far ahead of the host clock, s"
-    )
-    clock_behind_s: float = Field(
-        30.0, ge=0.0, le=86_400.0, description="A sensor-clock stamp may be this far behind the host clock, s"
-    )
-    clock_jump_s: float = Field(
-        1.0, ge=0.0, le=3600.0, description="A sensor clock offset change this large is a jump, s"
+    clock: ClockWindowConfig = Field(
+        default_factory=ClockWindowConfig,
+        description="Accepted sensor-clock stamps around the host clock (outside: the host time is used, counted)",
     )
     degraded_window_s: float = Field(10.0, gt=0.0, le=3600.0, description="Window of the degraded verdict, s")
     degraded_drop_fraction: float = Field(
@@ -212,7 +208,7 @@ class IngestService:
             self.states[sensor.id] = st
         self._flow_lock = threading.Lock()
         self.clock_guard = StampGuard(
-            StampWindow(ahead_s=cfg.clock_ahead_s, behind_s=cfg.clock_behind_s, jump_s=cfg.clock_jump_s),
+            cfg.clock.window(),
             what="sensor clock",
         )
         self.monitor = DegradationMonitor(

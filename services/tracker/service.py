@@ -10,7 +10,7 @@ checkpointed atomically every ``checkpoint_period_s`` and on stop, and restored 
 Reliability rules (see docs/site.md, "Tracker service"):
 
 * **Time sanity.** Every DetectionFrame's stamp is checked against its receive time (:class:`shared.clock.StampGuard`,
-  window ``clock_ahead_s`` / ``clock_behind_s``) before it can touch the slot buffer or the tracker; outside it the
+  window ``clock.ahead_s`` / ``clock.behind_s``) before it can touch the slot buffer or the tracker; outside it the
   frame is dropped with reason ``clock``. A checkpoint whose tracker time is ahead of the host clock is restored
   without that time (tracks and ids kept, the clock starts afresh). A sensor whose clock jumped is degraded.
 * **Bounded work per turn.** Each loop turn handles at most ``max_batch`` inputs, then releases the slots that are
@@ -44,9 +44,9 @@ from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
 from services.tracker.output import track_message
 from services.tracker.presets import TRACKER_PRESETS, preset_options
 from shared import keys
-from shared.clock import StampGuard, StampWindow, clamp_to_host
+from shared.clock import StampGuard, clamp_to_host
 from shared.codec import CodecError, decode, encode
-from shared.config import LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
+from shared.config import ClockWindowConfig, LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
 from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import DetectionFrame, HealthStatus, SensorHealth, TrackFrame
 from shared.service import ServiceContext
@@ -138,24 +138,10 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         description="Output lag bound, s: lag above it is degraded; after the loop was suspended this long, "
         "older inputs are shed (reason 'backlog') instead of replayed",
     )
-    clock_ahead_s: float = Field(
-        2.0, ge=0.0, le=3600.0, description="A stamp further ahead of its receive time is dropped ('clock'), s"
-    )
-    clock_behind_s: float = Field(
-        10.0,
-        ge=0.0,
-        le=86_400.0,
-        description="A stamp older than this at receipt is dropped ('clock'), s; frames older than the released "
-        "slot are 'late' anyway, this bounds what a fresh tracker accepts",
-    )
-    clock_jump_s: float = Field(
-        1.0, gt=0.0, le=3600.0, description="A sensor whose clock offset moves by more than this has jumped, s"
-    )
-    clock_degraded_hold_s: float = Field(
-        60.0, ge=0.0, le=86_400.0, description="A sensor stays degraded this long after a refused stamp or jump, s"
-    )
-    clock_log_period_s: float = Field(
-        60.0, ge=0.0, le=86_400.0, description="At most one clock log line per sensor and period, s"
+    clock: ClockWindowConfig = Field(
+        default_factory=lambda: ClockWindowConfig(behind_s=10.0),
+        description="Accepted DetectionFrame stamps (behind_s 10 s: frames older than the released slot are 'late' "
+        "anyway, this bounds what a fresh tracker accepts)",
     )
     degraded_window_s: float = Field(
         10.0, gt=0.0, le=3600.0, description="Window of the drop fraction that makes health degraded, s"
@@ -214,16 +200,7 @@ class TrackerService:
         else:
             self.ego_xy_m = np.zeros(2)
         self.tracker = Tracker(cfg.tracker)
-        self.guard = StampGuard(
-            StampWindow(
-                ahead_s=cfg.clock_ahead_s,
-                behind_s=cfg.clock_behind_s,
-                jump_s=cfg.clock_jump_s,
-                degraded_hold_s=cfg.clock_degraded_hold_s,
-                log_period_s=cfg.clock_log_period_s,
-            ),
-            what="DetectionFrame",
-        )
+        self.guard = StampGuard(cfg.clock.window(), what="DetectionFrame")
         self.monitor = DegradationMonitor(
             DegradationThresholds(
                 window_s=cfg.degraded_window_s,
@@ -521,7 +498,7 @@ class TrackerService:
         next input) and the tracks' times are brought back to the checkpoint's wall time at the latest.
         """
         stamp = state.get("stamp_ns")
-        if stamp is None or clamp_to_host(int(stamp), now_ns, self.cfg.clock_ahead_s) is not None:
+        if stamp is None or clamp_to_host(int(stamp), now_ns, self.cfg.clock.ahead_s) is not None:
             return
         log.warning(
             "checkpoint tracker time %.3f s ahead of the host clock: restored without it (tracks and ids kept)",
