@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import threading
 import time
 import urllib.request
@@ -16,6 +15,7 @@ import pytest
 
 from services.demo.cli import cached_scene
 from services.demo.pipeline import Pipeline, PipelineOptions
+from tests.browser import browser
 
 pytestmark = pytest.mark.integration
 
@@ -84,56 +84,29 @@ def test_demo_dashboard_history_has_data(demo: Pipeline) -> None:
     assert _wait(has_data, 40.0), last
 
 
-def _chromium() -> str:
-    path = os.environ.get("SPBTRACK_CHROMIUM", "/usr/bin/chromium")
-    if not Path(path).exists() and shutil.which("chromium") is None:
-        pytest.skip(f"chromium not found at {path}: install it with 'apt-get install -y chromium'")
-    return path if Path(path).exists() else str(shutil.which("chromium"))
-
-
 @pytest.mark.browser
 def test_demo_dashboard_in_headless_chromium(demo: Pipeline, tmp_path: Path) -> None:
-    chromium = _chromium()
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
-    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
     assert demo.dashboard_url
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=chromium,
-            headless=True,
-            args=[
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-            ],
-            viewport={"width": 1400, "height": 900},
+    with browser(tmp_path / "chromium-profile") as ctx:
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{demo.dashboard_url}?site={demo.site_id}")
+        page.wait_for_function("document.getElementById('status').textContent === 'connected'", timeout=20000)
+        # The history panel shows minutes with data (it refreshes while the page is open).
+        page.wait_for_function(
+            "/^[1-9][0-9]* minutes? with data/.test(document.getElementById('history-note').textContent)",
+            timeout=45000,
         )
-        try:
-            page = ctx.new_page()
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(f"{demo.dashboard_url}?site={demo.site_id}")
-            page.wait_for_function("document.getElementById('status').textContent === 'connected'", timeout=20000)
-            # The history panel shows minutes with data (it refreshes while the page is open).
-            page.wait_for_function(
-                "/^[1-9][0-9]* minutes? with data/.test(document.getElementById('history-note').textContent)",
-                timeout=45000,
-            )
-            # Each service of the demo is listed with its health status.
-            page.wait_for_function(
-                """() => { const rows = [...document.querySelectorAll('#health tr.svc')];
-                   const names = new Set(rows.map(r => r.dataset.service));
-                   return ['detector', 'tracker', 'counting', 'ingestor'].every(n => names.has(n))
-                     && rows.every(r => ['ok', 'degraded', 'down'].includes(r.dataset.status)); }""",
-                timeout=20000,
-            )
-            out_dir = REPO_ROOT / "test-output"
-            out_dir.mkdir(exist_ok=True)
-            page.screenshot(path=str(out_dir / "demo-dashboard.png"))
-            assert not errors, errors
-        finally:
-            ctx.close()
+        # Each service of the demo is listed with its health status.
+        page.wait_for_function(
+            """() => { const rows = [...document.querySelectorAll('#health tr.svc')];
+               const names = new Set(rows.map(r => r.dataset.service));
+               return ['detector', 'tracker', 'counting', 'ingestor'].every(n => names.has(n))
+                 && rows.every(r => ['ok', 'degraded', 'down'].includes(r.dataset.status)); }""",
+            timeout=20000,
+        )
+        out_dir = REPO_ROOT / "test-output"
+        out_dir.mkdir(exist_ok=True)
+        page.screenshot(path=str(out_dir / "demo-dashboard.png"))
+        assert not errors, errors

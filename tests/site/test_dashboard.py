@@ -4,8 +4,6 @@ in a real headless Chromium."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -34,6 +32,7 @@ from shared.config import MetricsConfig, SiteConfig
 from shared.messages import HealthStatus
 from shared.service import HealthPublisher
 from shared.transport import open_transport
+from tests.browser import browser
 from tests.conftest import REPO_ROOT, client_config
 
 pytestmark = pytest.mark.integration
@@ -196,67 +195,37 @@ def test_dashboard_api_and_stream(pipeline: Pipeline) -> None:
     assert hist["available"] is True and isinstance(hist["series"], list)
 
 
-def _chromium() -> str:
-    path = os.environ.get("SPBTRACK_CHROMIUM", "/usr/bin/chromium")
-    if not Path(path).exists() and shutil.which("chromium") is None:
-        pytest.skip(
-            f"chromium not found at {path}: install it with 'apt-get install -y chromium chromium-driver' "
-            "(or set SPBTRACK_CHROMIUM); the browser test runs in CI"
-        )
-    return path if Path(path).exists() else str(shutil.which("chromium"))
-
-
 @pytest.mark.browser
 def test_dashboard_in_headless_chromium(pipeline: Pipeline, tmp_path: Path) -> None:
-    chromium = _chromium()
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
     out_dir = REPO_ROOT / "test-output"
     out_dir.mkdir(exist_ok=True)
-    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
-    with sync_api.sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"),
-            executable_path=chromium,
-            headless=True,
-            args=[
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-            ],
-            viewport={"width": 1400, "height": 900},
+    with browser(tmp_path / "chromium-profile") as ctx:
+        page = ctx.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{pipeline.url}/?token={TOKEN}&site=hq")
+        page.wait_for_function("document.getElementById('status').textContent === 'connected'", timeout=15000)
+        page.wait_for_function("Number(document.getElementById('track-count').textContent) >= 4", timeout=20000)
+        first = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
+        page.wait_for_function(
+            f"Number(document.getElementById('view').dataset.frames) > {first[0] + 5}", timeout=10000
         )
-        try:
-            page = ctx.new_page()
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(f"{pipeline.url}/?token={TOKEN}&site=hq")
-            page.wait_for_function("document.getElementById('status').textContent === 'connected'", timeout=15000)
-            page.wait_for_function("Number(document.getElementById('track-count').textContent) >= 4", timeout=20000)
-            first = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
-            page.wait_for_function(
-                f"Number(document.getElementById('view').dataset.frames) > {first[0] + 5}", timeout=10000
-            )
-            later = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
-            assert later[1] != first[1], "the view did not move on to newer track frames"
-            # Pixels were drawn: some of the canvas is track-coloured.
-            coloured = page.evaluate(
-                """() => { const c = document.getElementById('view'); const g = c.getContext('2d');
-                   const d = g.getImageData(0, 0, c.width, c.height).data; let n = 0;
-                   for (let i = 0; i < d.length; i += 4) if (d[i] === 0x4f && d[i+1] === 0xc3 && d[i+2] === 0xf7) n++;
-                   return n; }"""
-            )
-            assert coloured > 20
-            page.wait_for_function("document.getElementById('health').textContent.includes('tracker')", timeout=10000)
-            options = page.eval_on_selector_all("#site option", "os => os.map(o => o.value)")
-            assert options == ["annex", "hq"]
-            page.wait_for_timeout(500)
-            page.screenshot(path=str(out_dir / "dashboard.png"))
-            assert not errors, errors
-        finally:
-            ctx.close()
+        later = page.eval_on_selector("#view", "c => [Number(c.dataset.frames), c.dataset.stamp]")
+        assert later[1] != first[1], "the view did not move on to newer track frames"
+        # Pixels were drawn: some of the canvas is track-coloured.
+        coloured = page.evaluate(
+            """() => { const c = document.getElementById('view'); const g = c.getContext('2d');
+               const d = g.getImageData(0, 0, c.width, c.height).data; let n = 0;
+               for (let i = 0; i < d.length; i += 4) if (d[i] === 0x4f && d[i+1] === 0xc3 && d[i+2] === 0xf7) n++;
+               return n; }"""
+        )
+        assert coloured > 20
+        page.wait_for_function("document.getElementById('health').textContent.includes('tracker')", timeout=10000)
+        options = page.eval_on_selector_all("#site option", "os => os.map(o => o.value)")
+        assert options == ["annex", "hq"]
+        page.wait_for_timeout(500)
+        page.screenshot(path=str(out_dir / "dashboard.png"))
+        assert not errors, errors
     assert (out_dir / "dashboard.png").stat().st_size > 10_000
 
 
@@ -337,9 +306,6 @@ def test_bad_messages_are_exported_to_prometheus_by_reason(router: str) -> None:
 
 @pytest.mark.browser
 def test_health_panel_shows_a_degraded_reason_in_chromium(router: str, tmp_path: Path) -> None:
-    chromium = _chromium()
-    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e .[dev])")
-    os.environ.setdefault("PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD", "1")
     reason = "late drops 9.1 % in the last 10 s"
     with open_transport(client_config(router)) as t_dash, open_transport(client_config(router)) as t_svc:
         hub = DashboardHub(t_dash, [SITE])
@@ -349,33 +315,16 @@ def test_health_panel_shows_a_degraded_reason_in_chromium(router: str, tmp_path:
         health = HealthPublisher(t_svc, "hq", "tracker", "trk-1", period_s=0.2).start()
         health.update(status=HealthStatus.DEGRADED, detail=reason, drops={"late": 12, "queue": 0})
         try:
-            with sync_api.sync_playwright() as p:
-                ctx = p.chromium.launch_persistent_context(
-                    str(tmp_path / "chromium-profile"),
-                    executable_path=chromium,
-                    headless=True,
-                    args=[
-                        "--headless",
-                        "--no-sandbox",
-                        "--disable-gpu",
-                        "--disable-background-networking",
-                        "--disable-component-update",
-                        "--disable-sync",
-                    ],
+            with browser(tmp_path / "chromium-profile") as ctx:
+                page = ctx.new_page()
+                page.goto(f"{server.url}/?site=hq")
+                page.wait_for_function(
+                    "document.querySelector('#health tr.svc[data-service=\"tracker\"]')?.dataset.status === 'degraded'",
+                    timeout=20000,
                 )
-                try:
-                    page = ctx.new_page()
-                    page.goto(f"{server.url}/?site=hq")
-                    page.wait_for_function(
-                        "document.querySelector('#health tr.svc[data-service=\"tracker\"]')?.dataset.status"
-                        " === 'degraded'",
-                        timeout=20000,
-                    )
-                    text = page.inner_text("#health")
-                    assert reason in text and "late 12" in text, text
-                    assert "queue 0" not in text  # reasons without a drop are not listed
-                finally:
-                    ctx.close()
+                text = page.inner_text("#health")
+                assert reason in text and "late 12" in text, text
+                assert "queue 0" not in text  # reasons without a drop are not listed
         finally:
             health.close()
             token.close()
