@@ -109,14 +109,6 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
-    replay_max_behind_s: float = Field(
-        1.0,
-        gt=0.0,
-        le=3600.0,
-        description="A paced pcap replay this far behind real time skips records to catch up (counted as "
-        "'replay_behind'), so its frames stay near real time like a live sensor's; flow-controlled replays never "
-        "skip, s",
-    )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
         description="Hold replayed frames until the detector has caught up (off by default; see docs/ingestor.md)",
@@ -589,24 +581,7 @@ class IngestService:
         current = 0
         last_poll = next_sync = time.monotonic()
         clock = self.replay_clocks.get(st.sensor.id)
-        counters = st.ingestor.counters
-
-        def skipped() -> None:
-            counters.drops["replay_behind"] += 1
-
-        # A flow-controlled replay waits for its consumers by design: it never skips.
-        behind = None if st.gate is not None else self.cfg.replay_max_behind_s
-        for d in replay_pcap(
-            src.path,
-            src.udp_port,
-            src.source_ip,
-            src.speed,
-            src.loop,
-            stop=stop,
-            clock=clock,
-            max_behind_s=behind,
-            on_skip=skipped,
-        ):
+        for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock):
             frames: list[IngestFrame] = []
             if d.loop != current:
                 frames += st.ingestor.restart()

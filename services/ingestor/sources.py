@@ -193,14 +193,8 @@ def replay_pcap(
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
     clock: ReplayClock | None = None,
-    max_behind_s: float | None = None,
-    on_skip: Callable[[], None] | None = None,
 ) -> Iterator[Datagram]:
     """Replay a capture's UDP payloads with pacing (see the module docstring).
-
-    A paced replay that cannot keep up (a loaded host) falls behind real time; with ``max_behind_s`` it skips the
-    records due more than that long ago (``on_skip`` is called for each) instead of publishing them late, so its
-    frames stay within that bound of real time, as a live sensor's would. Without it the backlog is sent at once.
 
     Args:
         path: classic pcap file.
@@ -212,11 +206,8 @@ def replay_pcap(
         stop: set to end the replay early.
         sleep: the sleep function (tests may pass a fake).
         clock: the pacing shared with other files replayed alongside; a private one of ``speed`` when None.
-        max_behind_s: skip records due more than this long ago, seconds; None never skips.
-        on_skip: called once per skipped record.
     """
     pacer = clock or ReplayClock(speed)
-    behind_ns = None if max_behind_s is None else int(max_behind_s * 1e9)
     passes = 0
     while True:
         seen = False
@@ -227,10 +218,6 @@ def replay_pcap(
             due = pacer.due_monotonic_ns(passes, rec.ts_ns)
             if due is not None:
                 delay = (due - time.monotonic_ns()) / 1e9
-                if behind_ns is not None and -delay * 1e9 > behind_ns:
-                    if on_skip is not None:
-                        on_skip()
-                    continue
                 if delay > 0:
                     if stop is not None:
                         if stop.wait(delay):
