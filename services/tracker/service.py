@@ -139,9 +139,10 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         "older inputs are shed (reason 'backlog') instead of replayed",
     )
     clock: ClockWindowConfig = Field(
-        default_factory=lambda: ClockWindowConfig(behind_s=10.0),
-        description="Accepted DetectionFrame stamps (behind_s 10 s: frames older than the released slot are 'late' "
-        "anyway, this bounds what a fresh tracker accepts)",
+        default_factory=ClockWindowConfig,
+        description="Accepted DetectionFrame stamps (frames older than the released slot are 'late' anyway; "
+        "behind_s bounds what a fresh tracker accepts, and lets a pipeline that fell a few seconds behind on a "
+        "loaded host keep its output)",
     )
     degraded_window_s: float = Field(
         10.0, gt=0.0, le=3600.0, description="Window of the drop fraction that makes health degraded, s"
