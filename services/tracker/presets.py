@@ -23,6 +23,11 @@ noisier and whose static false positives (furniture that looks like a standing p
   the view (a person walking past a sensor), so a track's appearance follows its recent detections, and it weighs
   a tenth of the stage-1 affinity (identity switches in groups halve; HOTA +2 on the tuning seeds).
 
+* ``life.birth_min_score = 0.3``: detections from 0.3 up start a track, the value the scene figures were measured
+  with. The core's 0.5 is tuned on KITTI, where PointRCNN's unmatched sub-0.5 detections are mostly clutter (the cut
+  raises sAMOTA and MOTA on the tuning and the held-out sequences); indoors, clutter is handled by
+  ``min_hits_active`` and ``f1_threshold`` above, and 0.5 has not been measured on the scenes.
+
 ``core`` is the core defaults unchanged (use it for KITTI-like outdoor data).
 """
 
@@ -42,7 +47,7 @@ TRACKER_PRESETS: dict[str, dict[str, Any]] = {
             "stage1_min_affinity": -0.2,
             "stage1_min_affinity_relax_per_s": 1.0,
         },
-        "life": {"min_hits_active": 3, "f1_threshold": 0.45, "death_on_match": "all"},
+        "life": {"min_hits_active": 3, "f1_threshold": 0.45, "death_on_match": "all", "birth_min_score": 0.3},
     },
 }
 

@@ -57,7 +57,8 @@ def test_ids_unique_and_never_reused() -> None:
 
 
 def test_candidate_below_f1_threshold_and_death() -> None:
-    cfg = TrackerConfig()
+    # Births below the F1 threshold need a birth score under it (the core's 0.5 is above the F1 threshold).
+    cfg = TrackerConfig.model_validate({"life": {"birth_min_score": 0.3}})
     tr = Tracker(cfg)
     out = tr.step(0, people(0.0, 1), np.array([cfg.life.f1_threshold - 0.01]))
     assert out[0].state == "candidate"
@@ -74,8 +75,8 @@ def test_candidate_below_f1_threshold_and_death() -> None:
 @pytest.mark.parametrize("mode", ["off", "candidates", "all"])
 def test_death_on_match(mode: str) -> None:
     """Tracks fed only near-zero scores: matched or not, they die unless the option is off."""
-    cfg = TrackerConfig.model_validate({"life": {"death_on_match": mode, "min_hits_active": 1}})
-    # A candidate born at the birth score, then matched by clutter-like 0.01 detections.
+    cfg = TrackerConfig.model_validate({"life": {"death_on_match": mode, "min_hits_active": 1, "birth_min_score": 0.3}})
+    # A candidate born at a birth score below the F1 threshold, then matched by clutter-like 0.01 detections.
     tr = Tracker(cfg)
     tr.step(0, people(0.0, 1), np.array([cfg.life.birth_min_score]))
     for k in range(1, 6):
@@ -253,3 +254,15 @@ def test_stage1_threshold_relaxes_for_tracks_without_updates() -> None:
         ids[relax] = {o.id for o in out if o.since_update_s == 0.0}
     assert ids[1.0] == {1}
     assert ids[0.0] != {1}
+
+
+def test_birth_min_score_gates_births_but_not_updates() -> None:
+    """Under the core defaults a detection below birth_min_score starts no track, yet still updates one."""
+    cfg = TrackerConfig()
+    low = cfg.life.birth_min_score - 0.05
+    assert Tracker(cfg).step(0, people(0.0, 1), np.array([low])) == []
+    tr = Tracker(cfg)
+    first = tr.step(0, people(0.0, 1), np.array([cfg.life.birth_min_score]))
+    assert len(first) == 1
+    out = tr.step(int(0.1 * NS), people(0.1, 1), np.array([low]))
+    assert [(o.id, o.since_update_s, o.hits) for o in out] == [(first[0].id, 0.0, 2)]

@@ -169,7 +169,11 @@ class LifeCycleConfig(BaseModel):
         0.35, ge=0, le=1, description="Smoothed score at or above which a track is active (else candidate)."
     )
     birth_min_score: float = Field(
-        0.3, ge=0, le=1, description="Unmatched detections below this score start no track at all."
+        0.5,
+        ge=0,
+        le=1,
+        description="Unmatched detections below this score start no track at all (they can still update a track "
+        "and re-attach one from memory).",
     )
     death_threshold: float = Field(
         0.2, ge=0, le=1, description="A track whose score falls below this leaves the live pool."
