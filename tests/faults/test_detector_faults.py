@@ -274,8 +274,12 @@ def test_a_killed_worker_is_taken_over_and_a_restarted_one_rejoins_without_dupli
     assert took_s <= LEASE_MS / 1000 + 5.0
     site.workers[victim].start()
     site.workers[victim].metrics_port()
-    time.sleep(6.0)  # the restarted worker takes its sensor back
-    assert site.workers[victim].metric("spb_detector_frames_total", sensor=victim_sensor) > 0
+    # The restarted worker takes its sensor back (however long its start takes on a loaded host).
+    wait_until(
+        lambda: site.workers[victim].metric("spb_detector_frames_total", sensor=victim_sensor) > 0,
+        60.0,
+        "the restarted worker detecting its sensor again",
+    )
     seen: dict[tuple[str, int], int] = defaultdict(int)
     for r in site.arrivals():
         if r["k"] == "det":

@@ -154,7 +154,8 @@ def test_points_flow_again_after_a_subscriber_is_stopped(
             assert max(gaps.values()) <= 2.0, f"trial {trial}: the stopped subscriber stalled the others: {gaps}"
         # after the resume both subscribers get points again, and the ingest is not publishing into the void
         t2 = time.time_ns()
-        wait_until(lambda t=t2: watcher.got_since(t) and stopped.got_since(t), 10.0, f"points after trial {trial}")
+        # (generous: with blocking congestion the router may have closed the ingestor's link, which reconnects)
+        wait_until(lambda t=t2: watcher.got_since(t) and stopped.got_since(t), 30.0, f"points after trial {trial}")
 
 
 def test_ingest_sigkill_and_restart_and_sigstop_sigcont(
