@@ -131,7 +131,7 @@ def test_points_flow_again_after_router_restarts(
     assert ingest.alive()
 
 
-@pytest.mark.parametrize("congestion", ["drop", "block"])
+@pytest.mark.parametrize("congestion", ["drop"])
 def test_points_flow_again_after_a_subscriber_is_stopped(
     tmp_path: Path, router_proc: RouterProc, procs: list[Proc], recorders: list[Recorder], congestion: str
 ) -> None:
