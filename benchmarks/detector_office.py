@@ -16,7 +16,6 @@ import time
 
 import numpy as np
 
-from services.detector.evaluate import CENTRE_05, Accumulator, fit_platt, match_frame, reliability, summarise
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.presets import with_preset
 from services.simulator.beams import Qt128Calibration, rotation_schedule
@@ -24,6 +23,7 @@ from services.simulator.people import BodyArrays, WalkerSimulation, pose_bodies,
 from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
 from services.simulator.scenes import build_scene
 from shared.geometry import Pose
+from shared.kitti.detect_eval import CENTRE_05, Accumulator, fit_platt, match_frame, reliability, summarise
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from services.detector.geometric import GeometricConfig, GeometricDetector
-from services.detector.kitti_data import KittiSequence, read_bin
 from services.detector.presets import with_preset
 from shared.geometry import Pose
+from shared.kitti.sequence import KittiSequence, read_bin
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -21,9 +21,9 @@ sys.path.insert(0, str(REPO / "tests" / "detector"))
 from detector_scene import Person, Room  # noqa: E402
 
 from services.detector.geometric import GeometricConfig, GeometricDetector  # noqa: E402
-from services.detector.kitti_data import read_bin  # noqa: E402
 from services.detector.presets import with_preset  # noqa: E402
 from shared.geometry import Pose  # noqa: E402
+from shared.kitti.sequence import read_bin  # noqa: E402
 
 
 def _time(det: GeometricDetector, frames: list[np.ndarray], pose: Pose, repeat: int) -> tuple[float, float, float]:

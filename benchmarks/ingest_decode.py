@@ -19,9 +19,9 @@ from pathlib import Path
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder  # noqa: E402
-from services.ingestor.pcap import read_udp_payloads  # noqa: E402
 from services.ingestor.pipeline import Ingestor, IngestorConfig  # noqa: E402
+from shared.hesai.decoder import DecoderConfig, HesaiDecoder  # noqa: E402
+from shared.hesai.pcap import read_udp_payloads  # noqa: E402
 
 FIX = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "hesai"
 CAPTURES = {"qt128": "qt128/qt128_dual_2scans.pcap", "xt32": "xt32/xt32.pcap", "qt64": "qt64/qt64.pcap"}

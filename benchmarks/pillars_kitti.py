@@ -16,9 +16,9 @@ import sys
 from pathlib import Path
 
 from services.detector.eval_cli import detector_callable, evaluate_sequence, file_callable, resolve_data_dir
-from services.detector.kitti_data import KittiSequence
 from services.detector.presets import with_preset
 from services.detector.registry import create_detector
+from shared.kitti.sequence import KittiSequence
 
 KITTI_NETWORK_GRID = {"grid_min_m": (0.0, -20.0), "grid_max_m": (40.0, 20.0)}
 

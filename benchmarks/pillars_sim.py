@@ -21,11 +21,11 @@ import numpy as np
 import numpy.typing as npt
 
 from services.detector.base import Detector
-from services.detector.evaluate import CENTRE_05, Accumulator, match_frame, summarise
 from services.detector.pillars.data import FrameSample, default_sources, load_or_render
 from services.detector.presets import with_preset
 from services.detector.registry import create_detector
 from shared.geometry import Pose
+from shared.kitti.detect_eval import CENTRE_05, Accumulator, match_frame, summarise
 
 F64 = npt.NDArray[np.float64]
 

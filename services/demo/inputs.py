@@ -34,7 +34,7 @@ def check_pcap(source: PcapSource) -> None:
     Raises:
         RecordingError: naming the file and what is wrong with it.
     """
-    from services.ingestor.pcap import PcapError, PcapReader
+    from shared.hesai.pcap import PcapError, PcapReader
 
     path = Path(source.path)
     _check_readable_file(path, "pcap file")

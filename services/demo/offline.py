@@ -36,7 +36,6 @@ from services.demo.scene_eval import RunRecord, evaluate_run
 from services.detector.box_time import box_time_offsets_ns
 from services.detector.presets import backend_options
 from services.detector.registry import create_detector
-from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import IngestFrame, Ingestor
 from services.ingestor.service import PipelineOptions as IngestOptions
 from services.ingestor.service import ingestor_config
@@ -46,6 +45,7 @@ from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
 from services.tracker.output import track_message
 from services.tracker.service import TrackerServiceConfig
 from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, load_config, load_site
+from shared.hesai.pcap import PcapReader
 from shared.messages import Event, Track, TrackFrame, TrackState
 
 #: Bump when the cached detections of the same inputs would differ (a change of this module's detection step).

@@ -22,8 +22,8 @@ import numpy as np
 import numpy.typing as npt
 
 from services.simulator.groundtruth import GroundTruth, GroundTruthFrame
-from services.tracker.kitti.evaluate import FrameData, SequenceData, clear_metrics, hota_metrics
 from shared.boxes import iou3d_matrix
+from shared.kitti.track_eval import FrameData, SequenceData, clear_metrics, hota_metrics
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -22,7 +22,10 @@ import numpy as np
 import numpy.typing as npt
 
 from services.detector.base import Detector
-from services.detector.evaluate import (
+from services.detector.presets import backend_options
+from services.detector.registry import default_registry
+from shared.geometry import Pose
+from shared.kitti.detect_eval import (
     CENTRE_05,
     IOU3D_025,
     Accumulator,
@@ -32,11 +35,8 @@ from services.detector.evaluate import (
     reliability,
     summarise,
 )
-from services.detector.evaluate import in_camera_fov as _in_fov
-from services.detector.kitti_data import KittiSequence, read_bin, read_kitti_detections
-from services.detector.presets import backend_options
-from services.detector.registry import default_registry
-from shared.geometry import Pose
+from shared.kitti.detect_eval import in_camera_fov as _in_fov
+from shared.kitti.sequence import KittiSequence, read_bin, read_kitti_detections
 
 F64 = npt.NDArray[np.float64]
 

@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Any
 
 from services.ingestor.decode_tool import DecodeToolError, decode_capture_report, write_frames
-from services.ingestor.hesai.calibration import CalibrationError
-from services.ingestor.pcap import PcapError
 from services.ingestor.profiles import PROFILES
+from shared.hesai.calibration import CalibrationError
+from shared.hesai.pcap import PcapError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -13,10 +13,10 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.hesai.models import detect_model
-from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.profiles import profile_configs
+from shared.hesai.models import detect_model
+from shared.hesai.pcap import PcapReader
 
 
 class DecodeToolError(ValueError):

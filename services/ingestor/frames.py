@@ -23,7 +23,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.ingestor.hesai.decoder import DecodedBatch
+from shared.hesai.decoder import DecodedBatch
 
 
 class AssemblerConfig(BaseModel):

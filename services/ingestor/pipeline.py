@@ -23,8 +23,8 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.ingestor.frames import AssembledFrame, AssemblerConfig, FrameAssembler
-from services.ingestor.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
 from services.ingestor.replay_clock import ReplayClock
+from shared.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
 
 _U32 = 1 << 32
 _MAX_FAULT_CODES = 64

@@ -15,7 +15,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from services.ingestor.frames import AssemblerConfig
-from services.ingestor.hesai.decoder import DecoderConfig
+from shared.hesai.decoder import DecoderConfig
 
 Profile = Literal["default", "nebula", "sdk"]
 PROFILES: tuple[str, ...] = ("default", "nebula", "sdk")

@@ -27,7 +27,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.ingestor.flow import FlowControlOptions, FlowGate
 from services.ingestor.frames import AssemblerConfig
-from services.ingestor.hesai.decoder import DecoderConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.sources import (
@@ -54,6 +53,7 @@ from shared.config import (
     UdpSource,
 )
 from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.hesai.decoder import DecoderConfig
 from shared.messages import HealthStatus, PointFrame, SensorHealth
 from shared.service import ServiceContext
 from shared.transport import Congestion, Publisher, Transport

@@ -24,9 +24,9 @@ from types import TracebackType
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.pcap import PcapError, PcapReader
 from services.ingestor.replay_clock import ReplayClock
 from shared.config import KittiSource, PcapSource, SourceConfig
+from shared.hesai.pcap import PcapError, PcapReader
 
 
 class RecordingError(ValueError):

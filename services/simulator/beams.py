@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.hesai.calibration import load_angle_calibration, load_firetime_table
+from shared.hesai.calibration import load_angle_calibration, load_firetime_table
 
 N_CHANNELS = 128
 ROUNDS_PER_S = 9000

@@ -2,7 +2,7 @@
 
 The simulator writes about 4,500 QT128 datagrams per second of recording and sensor; building each record in
 Python would cost more than the rendering. This writer produces exactly the records of
-:class:`services.ingestor.pcap.PcapWriter` (classic pcap, nanosecond timestamps, Ethernet + IPv4 + UDP, IP ids
+:class:`shared.hesai.pcap.PcapWriter` (classic pcap, nanosecond timestamps, Ethernet + IPv4 + UDP, IP ids
 counting from 1, UDP checksums filled in), a whole batch per call; a test holds the two byte-identical.
 """
 

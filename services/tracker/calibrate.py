@@ -191,9 +191,9 @@ def load_frames(path: Path, model: str | None = None, frames: int = 10) -> list[
     if suffix not in (".pcap", ".cap"):
         raise ValueError(f"unsupported recording {path}: use .pcap, .bin (KITTI) or .npy")
     from services.ingestor.decode_tool import detect_capture_model
-    from services.ingestor.pcap import PcapReader
     from services.ingestor.pipeline import Ingestor, IngestorConfig
     from services.ingestor.profiles import profile_configs
+    from shared.hesai.pcap import PcapReader
 
     out: list[FloatArray] = []
     try:

@@ -10,8 +10,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.ingestor.frames import AssemblerConfig, FrameAssembler
-from services.ingestor.hesai.decoder import HesaiDecoder
-from services.ingestor.pcap import read_udp_payloads
+from shared.hesai.decoder import HesaiDecoder
+from shared.hesai.pcap import read_udp_payloads
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
 PAYLOADS, STAMPS = read_udp_payloads(FIX / "qt128" / "qt128_dual_2scans.pcap")

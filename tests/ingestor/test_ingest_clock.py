@@ -6,11 +6,11 @@ import socket
 import time
 from pathlib import Path
 
-from services.ingestor.pcap import read_udp_payloads
 from services.ingestor.service import IngestService, IngestServiceConfig
 from shared import keys
 from shared.codec import decode
 from shared.config import MetricsConfig, SiteConfig
+from shared.hesai.pcap import read_udp_payloads
 from shared.messages import HealthStatus, PointFrame
 from shared.transport import open_transport
 from tests.conftest import client_config

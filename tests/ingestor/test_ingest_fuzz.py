@@ -9,9 +9,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.ingestor.hesai.decoder import DROP_REASONS, DecoderConfig, HesaiDecoder
-from services.ingestor.pcap import PcapError, PcapReader, read_udp_payloads
 from services.ingestor.pipeline import Ingestor, IngestorConfig
+from shared.hesai.decoder import DROP_REASONS, DecoderConfig, HesaiDecoder
+from shared.hesai.pcap import PcapError, PcapReader, read_udp_payloads
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
 PAYLOADS, STAMPS = read_udp_payloads(FIX / "qt128" / "qt128_dual_2scans.pcap")

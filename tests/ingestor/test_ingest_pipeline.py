@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from services.ingestor.frames import AssemblerConfig
-from services.ingestor.hesai.crc import crc32_mpeg2, crc32_mpeg2_rows
-from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
-from services.ingestor.pcap import read_udp_payloads
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.sources import UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
+from shared.hesai.crc import crc32_mpeg2, crc32_mpeg2_rows
+from shared.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
+from shared.hesai.pcap import read_udp_payloads
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
 QT128 = FIX / "qt128" / "qt128_dual_2scans.pcap"

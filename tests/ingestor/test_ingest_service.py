@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import yaml
 
-from services.ingestor.pcap import read_udp_payloads
 from services.ingestor.pipeline import Ingestor
 from services.ingestor.service import (
     IngestService,
@@ -27,6 +26,7 @@ from services.ingestor.service import (
 from shared import keys
 from shared.codec import decode
 from shared.config import MetricsConfig, SensorConfig, SiteConfig, load_site
+from shared.hesai.pcap import read_udp_payloads
 from shared.messages import Health, HealthStatus, PointFrame
 from shared.transport import open_transport
 from tests.conftest import client_config

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from services.ingestor.frames import AssemblerConfig
-from services.ingestor.pcap import read_udp_payloads
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.sources import Datagram, first_record_ns, replay_pcap
+from shared.hesai.pcap import read_udp_payloads
 
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
 # a small forward-gap tolerance, so that a pipeline re-anchoring on pacing lag would show it within a short test

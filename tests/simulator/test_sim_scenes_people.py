@@ -7,7 +7,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.ingestor.pcap import PcapReader, PcapWriter
 from services.simulator.generate import crossing_direction
 from services.simulator.pcap_batch import BatchPcapWriter
 from services.simulator.people import (
@@ -20,6 +19,7 @@ from services.simulator.people import (
 )
 from services.simulator.scenes import SCENES, build_scene, check_scene, segment_blocked
 from shared.config import LineConfig, ZoneConfig
+from shared.hesai.pcap import PcapReader, PcapWriter
 
 
 def test_batch_writer_is_byte_identical_to_the_ingestor_writer(tmp_path: Path) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 from services.cli import main as cli_main
 from services.tracker.kitti.command import TABLE_KEYS
 from services.tracker.kitti.run import run_kitti
-from tests.tracker.test_kitti_eval import CALIB_TEXT
+from tests.kitti.test_track_eval import CALIB_TEXT
 
 
 def write_folder(root: Path, n_frames: int = 30) -> None:

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from services.tracker.core import TrackerConfig
-from services.tracker.kitti.evaluate import EVALUATORS, SequenceData, evaluate
 from services.tracker.kitti.run import list_sequences, load_sequence, run_kitti, score_results, track_sequence
+from shared.kitti.track_eval import EVALUATORS, SequenceData, evaluate
 
 BASELINE = Path(__file__).parent / "data" / "kitti_baseline.json"
 VAL_FIGURES = Path(__file__).parent / "data" / "kitti_val_figures.json"

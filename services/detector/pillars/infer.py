@@ -14,10 +14,10 @@ import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
-from services.detector.evaluate import CENTRE_05, Accumulator, ClassResult, match_frame, summarise
 from services.detector.pillars.config import PillarsConfig
 from services.detector.pillars.data import FrameSample
 from services.detector.pillars.model import Batch, PillarNet, decode, roi_embeddings_local, roi_features
+from shared.kitti.detect_eval import CENTRE_05, Accumulator, ClassResult, match_frame, summarise
 
 F32 = npt.NDArray[np.float32]
 

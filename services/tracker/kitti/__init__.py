@@ -1,1 +1,4 @@
-"""KITTI tracking I/O, the KITTI 3D MOT evaluator and the ``spbtrack eval kitti`` command."""
+"""The KITTI runner: the tracker on KITTI detections and the ``spbtrack eval kitti`` command.
+
+KITTI I/O and the evaluation are the library :mod:`shared.kitti`.
+"""

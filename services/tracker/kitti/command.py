@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any
 
 from services.tracker.core import TrackerConfig
-from services.tracker.kitti.evaluate import EVALUATORS
 from services.tracker.kitti.run import (
     DEFAULT_IMAGE_WH,
     KittiRun,
@@ -19,6 +18,7 @@ from services.tracker.kitti.run import (
     run_kitti,
     score_results,
 )
+from shared.kitti.track_eval import EVALUATORS
 
 TABLE_KEYS = (
     "samota", "amota", "amotp", "mota", "motp", "ids", "frag", "recall", "precision", "f1", "mt", "ml",

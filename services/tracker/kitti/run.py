@@ -11,8 +11,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.tracker.core import Tracker, TrackerConfig
-from services.tracker.kitti.evaluate import FrameData, SequenceData, evaluate
-from services.tracker.kitti.io import (
+from shared.kitti.io import (
     Calibration,
     Detections,
     Labels,
@@ -29,6 +28,7 @@ from services.tracker.kitti.io import (
     read_labels,
     read_sequence_lengths,
 )
+from shared.kitti.track_eval import FrameData, SequenceData, evaluate
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.detector.evaluate import CENTRE_05, IOU3D_025, Accumulator, match_frame, summarise
-from services.detector.kitti_data import KittiSequence, camera_box_to_lidar, read_calibration
+from shared.kitti.detect_eval import CENTRE_05, IOU3D_025, Accumulator, match_frame, summarise
+from shared.kitti.sequence import KittiSequence, camera_box_to_lidar, read_calibration
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -48,7 +48,7 @@ def test_ap_recall_and_fp_per_frame() -> None:
 
 
 def test_platt_fit_recovers_a_known_calibration() -> None:
-    from services.detector.evaluate import fit_platt, reliability
+    from shared.kitti.detect_eval import fit_platt, reliability
 
     rng = np.random.default_rng(0)
     raw = rng.uniform(0.01, 0.99, 20_000)

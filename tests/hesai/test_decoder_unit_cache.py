@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.ingestor.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
-from services.ingestor.pcap import read_udp_payloads
+from shared.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
+from shared.hesai.pcap import read_udp_payloads
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
 CAPTURES = {"qt128": "qt128/qt128_dual_2scans.pcap", "xt32": "xt32/xt32.pcap", "qt64": "qt64/qt64.pcap"}

@@ -7,14 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from services.tracker.kitti.evaluate import FrameData, SequenceData, clear_metrics, evaluate, hota_metrics
-from services.tracker.kitti.io import (
+from shared.kitti.io import (
     Calibration,
     boxes_to_camera,
     camera_to_boxes,
     project_boxes_2d,
     read_calibration,
 )
+from shared.kitti.track_eval import FrameData, SequenceData, clear_metrics, evaluate, hota_metrics
 
 
 def box(x: float) -> list[float]:

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from services.tracker.kitti.io import Calibration, camera_to_boxes, read_calibration
 from shared.geometry import wrap_angle_rad
+from shared.kitti.io import Calibration, camera_to_boxes, read_calibration
 
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]

@@ -15,17 +15,10 @@ import numpy as np
 import pytest
 
 from services.tracker.core import TrackerConfig
-from services.tracker.kitti.evaluate import (
-    FrameData,
-    HotaCounts,
-    SequenceData,
-    evaluate,
-    hota_counts,
-    hota_inputs,
-    hota_metrics,
-)
 from services.tracker.kitti.run import list_sequences, load_sequence, read_results, sequence_data, track_sequence
-from tests.tracker.test_kitti_eval import box
+from shared.kitti.track_eval import FrameData, SequenceData, evaluate, hota_inputs, hota_metrics
+from shared.mot.hota import HotaCounts, hota_counts
+from tests.kitti.test_track_eval import box
 
 trackeval = pytest.importorskip("trackeval", reason="TrackEval is a dev dependency (pip install -e '.[dev]')")
 

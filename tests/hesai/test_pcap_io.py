@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.ingestor.pcap import (
+from shared.hesai.pcap import (
     LINKTYPE_ETHERNET,
     LINKTYPE_RAW,
     PcapError,

@@ -24,14 +24,14 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.ingestor.hesai.calibration import (
+from shared.hesai.calibration import (
     AngleCalibration,
     CalibrationError,
     load_angle_calibration,
     load_firetime_table,
 )
-from services.ingestor.hesai.crc import crc32_mpeg2_rows
-from services.ingestor.hesai.models import Layout, ModelSpec, get_model
+from shared.hesai.crc import crc32_mpeg2_rows
+from shared.hesai.models import Layout, ModelSpec, get_model
 
 
 class ReturnKind(IntEnum):

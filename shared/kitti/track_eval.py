@@ -20,6 +20,9 @@ threshold pass (:class:`PublishedScriptState`), so figures can be set beside pub
 HOTA / DetA / AssA / LocA follow TrackEval's definition (alphas 0.05 .. 0.95, global alignment score weighting the
 per-frame Hungarian matching) with 3D IoU as the similarity, on the unthresholded output after the same ignore
 rules (tracker boxes ignored by the rules above, or matched to ignored ground truth, are removed).
+
+This module is the protocol (which boxes count, matching, the threshold sweep); the metric arithmetic is
+:mod:`shared.mot` (CLEAR-MOT counts and rates, HOTA), shared with every other evaluation.
 """
 
 from __future__ import annotations
@@ -33,12 +36,13 @@ import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
 from shared.boxes import iou3d_matrix
+from shared.mot.clear import NUM_SAMPLE_POINTS, ClearResult, recall_thresholds
+from shared.mot.hota import HotaCounts, HotaSequence, hota_counts
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-NUM_SAMPLE_POINTS = 41
 MIN_HEIGHT_PX = 25.0
 MAX_TRUNCATION = 0.0
 MAX_OCCLUSION = 2
@@ -181,55 +185,6 @@ def _match_frame(fr: FrameData, keep: BoolArray, min_iou: float, valid: BoolArra
     return _Match(rows, cols, iou[rows, cols] if rows.size else np.zeros(0), ignored_trk)
 
 
-@dataclass
-class ClearResult:
-    """CLEAR-MOT style counts and rates at one score threshold."""
-
-    tp: int
-    fp: int
-    fn: int
-    ids: int
-    frag: int
-    n_gt: int
-    total_iou: float
-    mt: float
-    ml: float
-    matched_scores: list[float]
-
-    @property
-    def recall(self) -> float:
-        """TP / (TP + FN) as in the reference script (TP includes matches on ignored ground truth)."""
-        return self.tp / (self.tp + self.fn) if (self.tp + self.fn) and (self.tp + self.fp) else 0.0
-
-    @property
-    def precision(self) -> float:
-        """TP / (TP + FP)."""
-        return self.tp / (self.tp + self.fp) if (self.tp + self.fn) and (self.tp + self.fp) else 0.0
-
-    @property
-    def f1(self) -> float:
-        """Harmonic mean of recall and precision."""
-        r, p = self.recall, self.precision
-        return 2 * r * p / (r + p) if r + p else 0.0
-
-    @property
-    def mota(self) -> float:
-        """1 - (FN + FP + IDS) / numGT."""
-        return 1.0 - (self.fn + self.fp + self.ids) / self.n_gt if self.n_gt else float("-inf")
-
-    @property
-    def motp(self) -> float:
-        """Mean 3D IoU of the matched pairs."""
-        return self.total_iou / self.tp if self.tp else 0.0
-
-    def smota(self, recall_r: float) -> float:
-        """Scaled MOTA at recall ``recall_r``."""
-        if not self.n_gt:
-            return float("-inf")
-        v = 1 - (self.fn + self.fp + self.ids - (1 - recall_r) * self.n_gt) / (recall_r * self.n_gt)
-        return min(1.0, max(0.0, v))
-
-
 def clear_metrics(
     seqs: list[SequenceData],
     threshold: float | None,
@@ -322,58 +277,6 @@ def clear_metrics(
     )
 
 
-def recall_thresholds(scores: list[float], num_gt: int) -> tuple[list[float], list[float]]:
-    """Score thresholds at each 1/40 recall step (the 0 point dropped), as the reference script."""
-    s = np.sort(np.asarray(scores, dtype=np.float64))[::-1]
-    current = 0.0
-    thresholds: list[float] = []
-    recalls: list[float] = []
-    n = len(s)
-    for i, score in enumerate(s.tolist()):
-        l_recall = (i + 1) / float(num_gt)
-        r_recall = (i + 2) / float(num_gt) if i < n - 1 else l_recall
-        if (r_recall - current) < (current - l_recall) and i < n - 1:
-            continue
-        thresholds.append(score)
-        recalls.append(current)
-        current += 1.0 / (NUM_SAMPLE_POINTS - 1.0)
-    return thresholds[1:], recalls[1:]
-
-
-@dataclass
-class HotaSequence:
-    """One sequence in TrackEval's HOTA input form: ids renumbered 0..n-1, one similarity matrix per frame."""
-
-    gt_ids: list[IntArray]
-    tracker_ids: list[IntArray]
-    similarity_scores: list[FloatArray]  # (G_t, T_t) 3D IoU per frame
-    num_gt_ids: int
-    num_tracker_ids: int
-
-    @property
-    def num_gt_dets(self) -> int:
-        """Ground-truth boxes over all frames."""
-        return sum(int(g.size) for g in self.gt_ids)
-
-    @property
-    def num_tracker_dets(self) -> int:
-        """Tracker boxes over all frames."""
-        return sum(int(t.size) for t in self.tracker_ids)
-
-    def as_trackeval(self) -> dict[str, object]:
-        """The ``data`` dict TrackEval's ``HOTA.eval_sequence`` takes."""
-        return {
-            "num_timesteps": len(self.gt_ids),
-            "num_gt_ids": self.num_gt_ids,
-            "num_tracker_ids": self.num_tracker_ids,
-            "num_gt_dets": self.num_gt_dets,
-            "num_tracker_dets": self.num_tracker_dets,
-            "gt_ids": self.gt_ids,
-            "tracker_ids": self.tracker_ids,
-            "similarity_scores": self.similarity_scores,
-        }
-
-
 def hota_inputs(seqs: list[SequenceData], min_iou: float = 0.25) -> list[HotaSequence]:
     """The HOTA input of each sequence, on the unthresholded output after the ignore rules.
 
@@ -404,97 +307,6 @@ def hota_inputs(seqs: list[SequenceData], min_iou: float = 0.25) -> list[HotaSeq
             )
         )
     return out
-
-
-ALPHAS = np.arange(0.05, 0.99, 0.05)
-
-
-@dataclass
-class HotaCounts:
-    """Per-alpha HOTA accumulators of one or more sequences (TrackEval's HOTA_TP / FN / FP, LocA and AssA sums)."""
-
-    tp: FloatArray
-    fn: FloatArray
-    fp: FloatArray
-    loc_sum: FloatArray  # sum of similarities of the matches
-    ass_sum: FloatArray  # sum over matches of their id pair's association score
-
-    @classmethod
-    def zeros(cls) -> HotaCounts:
-        """Empty accumulators."""
-        return cls(*(np.zeros(ALPHAS.size) for _ in range(5)))
-
-    def __add__(self, other: HotaCounts) -> HotaCounts:
-        return HotaCounts(
-            self.tp + other.tp,
-            self.fn + other.fn,
-            self.fp + other.fp,
-            self.loc_sum + other.loc_sum,
-            self.ass_sum + other.ass_sum,
-        )
-
-    def figures(self) -> dict[str, float]:
-        """HOTA, DetA, AssA, LocA (means over the alphas), in [0, 1]; LocA is 1 without any match."""
-        ass_a = self.ass_sum / np.maximum(1, self.tp)
-        det_a = self.tp / np.maximum(1, self.tp + self.fn + self.fp)
-        hota = np.sqrt(det_a * ass_a)
-        loc_a = np.where(self.tp > 0, np.maximum(1e-10, self.loc_sum) / np.maximum(1e-10, self.tp), 1.0)
-        return {
-            "hota": float(hota.mean()),
-            "deta": float(det_a.mean()),
-            "assa": float(ass_a.mean()),
-            "loca": float(loc_a.mean()),
-        }
-
-
-def hota_counts(h: HotaSequence) -> HotaCounts:
-    """TrackEval's HOTA accumulation for one sequence (alphas 0.05 .. 0.95, global alignment score)."""
-    res = HotaCounts.zeros()
-    eps = np.finfo(float).eps
-    if h.num_tracker_dets == 0:
-        res.fn += h.num_gt_dets
-        return res
-    if h.num_gt_dets == 0:
-        res.fp += h.num_tracker_dets
-        return res
-    ng, nt = h.num_gt_ids, h.num_tracker_ids
-    pot = np.zeros((ng, nt))
-    gcount = np.zeros((ng, 1))
-    tcount = np.zeros((1, nt))
-    for gi, ti, sim in zip(h.gt_ids, h.tracker_ids, h.similarity_scores, strict=True):
-        if gi.size and ti.size:
-            denom = sim.sum(0)[None, :] + sim.sum(1)[:, None] - sim
-            siou = np.zeros_like(sim)
-            mask = denom > eps
-            siou[mask] = sim[mask] / denom[mask]
-            pot[gi[:, None], ti[None, :]] += siou
-        gcount[gi] += 1
-        tcount[0, ti] += 1
-    gas = pot / (gcount + tcount - pot)
-    matches = np.zeros((ALPHAS.size, ng, nt))
-    for gi, ti, sim in zip(h.gt_ids, h.tracker_ids, h.similarity_scores, strict=True):
-        if gi.size == 0:
-            res.fp += ti.size
-            continue
-        if ti.size == 0:
-            res.fn += gi.size
-            continue
-        score = gas[gi[:, None], ti[None, :]] * sim
-        r, c = linear_sum_assignment(-score)
-        for a, alpha in enumerate(ALPHAS):
-            ok = sim[r, c] >= alpha - eps
-            k = int(ok.sum())
-            res.tp[a] += k
-            res.fn[a] += gi.size - k
-            res.fp[a] += ti.size - k
-            if k:
-                res.loc_sum[a] += float(sim[r[ok], c[ok]].sum())
-                matches[a, gi[r[ok]], ti[c[ok]]] += 1
-    for a in range(ALPHAS.size):
-        mc = matches[a]
-        ass = mc / np.maximum(1, gcount + tcount - mc)
-        res.ass_sum[a] = float((mc * ass).sum())
-    return res
 
 
 def hota_metrics(seqs: list[SequenceData], min_iou: float = 0.25) -> dict[str, float]:

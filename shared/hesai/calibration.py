@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-_CALIB_PACKAGE = "services.ingestor.hesai.calib"
+_CALIB_PACKAGE = "shared.hesai.calib"
 
 #: Nominal calibration file names inside the package, per model.
 NOMINAL_ANGLE_FILES: dict[str, str] = {

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from services.cli import main as cli_main
-from services.tracker.kitti.evaluate import PublishedScriptState, SequenceData, evaluate
-from tests.tracker.test_kitti_eval import CALIB_TEXT, frame
+from shared.kitti.track_eval import PublishedScriptState, SequenceData, evaluate
+from tests.kitti.test_track_eval import CALIB_TEXT, frame
 
 N_FRAMES = 10
 SCORES = (0.875, 0.75, 0.625, 0.6)
