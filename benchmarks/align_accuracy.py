@@ -23,7 +23,7 @@ import numpy.typing as npt
 from services.simulator.beams import Qt128Calibration, rotation_schedule
 from services.simulator.render import NoiseOptions, SensorRenderer
 from services.simulator.scenes import build_scene
-from services.tracker.align import AlignOptions, SensorAlignment, align_site, pose_errors
+from shared.calibration.align import AlignOptions, SensorAlignment, align_site, pose_errors
 from shared.geometry import Pose
 
 FloatArray = npt.NDArray[np.float64]

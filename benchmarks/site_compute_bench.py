@@ -21,9 +21,9 @@ sys.path.insert(0, str(REPO))
 
 from services.tracker.fusion import SensorFrame  # noqa: E402
 from services.tracker.service import TrackerService, TrackerServiceConfig  # noqa: E402
-from services.tracker.synthetic import Scene, SimSensor, crowd  # noqa: E402
 from shared.config import MetricsConfig, SiteConfig  # noqa: E402
 from shared.transport_memory import MemoryBus, MemoryTransport  # noqa: E402
+from tests.synthetic import Scene, SimSensor, crowd  # noqa: E402
 
 SENSOR_XY = [(0.0, 0.0), (20.0, 0.0), (0.0, 20.0), (20.0, 20.0)]
 

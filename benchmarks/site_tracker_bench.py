@@ -27,12 +27,12 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.tracker.synthetic import Scene, SimSensor, crowd  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.codec import decode, encode  # noqa: E402
 from shared.config import TransportConfig  # noqa: E402
 from shared.messages import DetectionFrame, Health, TrackFrame  # noqa: E402
 from shared.transport import open_router, open_transport, router_locators  # noqa: E402
+from tests.synthetic import Scene, SimSensor, crowd  # noqa: E402
 
 SENSOR_XY = [(0.0, 0.0), (20.0, 0.0), (0.0, 20.0), (20.0, 20.0)]
 

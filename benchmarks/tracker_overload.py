@@ -33,13 +33,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.tracker.synthetic import Scene, SimSensor, Walker, crowd  # noqa: E402
 from shared import keys  # noqa: E402
 from shared.codec import decode, encode  # noqa: E402
 from shared.config import TransportConfig  # noqa: E402
 from shared.messages import Health, TrackFrame  # noqa: E402
 from shared.transport import open_transport  # noqa: E402
 from tests.faults.harness import Proc, RouterProc, transport_doc, wait_until, write_yaml  # noqa: E402
+from tests.synthetic import Scene, SimSensor, Walker, crowd  # noqa: E402
 
 SITE_DOC: dict[str, Any] = {
     "site": "hq",

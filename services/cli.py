@@ -44,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "track": ("services.tracker.cli", "track the people of one site from every sensor's detections"),
     "calibrate": (
-        "services.tracker.calibrate",
+        "services.ingestor.calibrate_tool",
         "estimate a static sensor's height, roll and pitch from the floor, or with --align every sensor's full pose "
         "against a reference sensor; prints the pose blocks",
     ),

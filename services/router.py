@@ -165,9 +165,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _cmd_schemas(args: argparse.Namespace) -> int:
+    from services.cli import SERVICE_CONFIGS
     from shared.schemas import write_schemas
 
-    for path in write_schemas(args.out):
+    for path in write_schemas(args.out, SERVICE_CONFIGS):
         print(path)
     return 0
 

@@ -20,6 +20,7 @@ from pydantic_settings import BaseSettings, PydanticBaseSettingsSource, Settings
 
 from shared.clock import StampWindow
 from shared.geometry import Pose
+from shared.hesai import MODELS
 from shared.messages import NAME_PATTERN
 
 Point2 = tuple[float, float]
@@ -184,13 +185,24 @@ class SensorConfig(Fragment):
     """One sensor of a site."""
 
     id: str = Field(pattern=NAME_PATTERN, description="Sensor id, unique in the site")
-    model: Literal["qt128", "xt32", "qt64", "kitti"] = Field(description="Sensor model (decoder to use)")
+    model: str = Field(
+        description="Sensor model (decoder to use): a Hesai model of shared.hesai.MODELS, or kitti (KITTI frames)",
+        json_schema_extra={"enum": [*MODELS.names(), "kitti"]},
+    )
     source: SourceConfig = Field(discriminator="kind", description="Where the packets or frames come from")
     pose: PoseConfig = Field(default_factory=PoseConfig, description="Pose in the site frame (identity if moving)")
     clock: Literal["sensor", "host"] = Field("host", description="Stamp frames with sensor time or host time")
     calibration: Path | None = Field(None, description="Unit's angle-correction CSV; the nominal file if unset")
     max_range_m: float | None = Field(None, gt=0.0, description="Drop returns beyond this range, metres")
     min_range_m: float | None = Field(None, ge=0.0, description="Drop returns closer than this, metres")
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, v: str) -> str:
+        valid = [*MODELS.names(), "kitti"]
+        if v not in valid:
+            raise ValueError(f"unknown sensor model {v!r}; valid: {', '.join(valid)}")
+        return v
 
 
 def _polygon_area(poly: Sequence[Point2]) -> float:

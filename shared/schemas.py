@@ -1,7 +1,8 @@
 """JSON Schema files for integrators: one per message type and one per service config.
 
 ``spbtrack schemas`` (or :func:`write_schemas`) regenerates ``docs/schemas/``; a test fails when the committed
-files differ from what the models produce.
+files differ from what the models produce. The service configs are named by the caller (the command line's
+``SERVICE_CONFIGS`` table, ``{"command": "module:Class"}``): this module knows no service.
 """
 
 from __future__ import annotations
@@ -41,18 +42,16 @@ def render(schema: dict[str, Any]) -> str:
     return json.dumps(schema, indent=2, sort_keys=True) + "\n"
 
 
-def all_schemas() -> dict[str, str]:
-    """Every schema file's relative path and text."""
-    from services.cli import SERVICE_CONFIGS
-
-    files = {**message_schemas(), **config_schemas(SERVICE_CONFIGS)}
+def all_schemas(service_configs: dict[str, str]) -> dict[str, str]:
+    """Every schema file's relative path and text (messages, the site config and ``service_configs``)."""
+    files = {**message_schemas(), **config_schemas(service_configs)}
     return {path: render(schema) for path, schema in files.items()}
 
 
-def write_schemas(out_dir: Path) -> list[Path]:
+def write_schemas(out_dir: Path, service_configs: dict[str, str]) -> list[Path]:
     """Write every schema under ``out_dir``; returns the written paths."""
     written = []
-    for rel, text in all_schemas().items():
+    for rel, text in all_schemas(service_configs).items():
         path = out_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text, encoding="utf-8")

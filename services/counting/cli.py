@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,15 +60,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", type=Path, help="counting service config YAML")
     p.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
     p.set_defaults(func=_cmd_count)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``count`` on its own (``python -m services.counting.cli``)."""
-    parser = argparse.ArgumentParser(prog="spbtrack")
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["count", *(sys.argv[1:] if argv is None else argv)])
-    return int(args.func(args))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

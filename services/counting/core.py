@@ -248,19 +248,6 @@ class SiteCounter:
             )
         return out
 
-    def dwell_now_s(self, zone_id: str) -> list[float]:
-        """Time spent so far by each track inside ``zone_id``, seconds."""
-        if self.last_stamp_ns is None:
-            return []
-        return [
-            (self.last_stamp_ns - m.zones[zone_id].enter_ns) / 1e9 for m in self._tracks.values() if zone_id in m.zones
-        ]
-
-    @property
-    def remembered_tracks(self) -> int:
-        """Tracks with per-track memory (bounded by ``max_tracks``)."""
-        return len(self._tracks)
-
     # ----------------------------------------------------------------------------------------------- update
     def reset_totals(self) -> None:
         """Set every total to zero (occupancy and per-track memory are kept)."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -79,15 +78,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, help="HTTP port (default 8090)")
     p.add_argument("--token", help="bearer token required by the page and the API")
     p.set_defaults(func=_cmd_dashboard)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``dashboard`` on its own (``python -m services.dashboard.cli``)."""
-    parser = argparse.ArgumentParser(prog="spbtrack")
-    register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["dashboard", *(sys.argv[1:] if argv is None else argv)])
-    return int(args.func(args))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

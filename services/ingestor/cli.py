@@ -10,6 +10,7 @@ from typing import Any
 
 from services.ingestor.decode_tool import DecodeToolError, decode_capture_report, write_frames
 from services.ingestor.profiles import PROFILES
+from shared.hesai import MODELS
 from shared.hesai.calibration import CalibrationError
 from shared.hesai.pcap import PcapError
 
@@ -27,7 +28,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("pcap", help="classic pcap file")
     p.add_argument("--out", required=True, help="output: FILE.npz (frame_0000, ...) or FILE.pcd (FILE_0000.pcd...)")
     p.add_argument("--profile", choices=PROFILES, default="default", help="option preset (default: default)")
-    p.add_argument("--model", choices=("qt128", "xt32", "qt64"), help="sensor model (default: detect)")
+    p.add_argument("--model", choices=MODELS.names(), help="sensor model (default: detect)")
     p.add_argument("--port", type=int, help="keep only UDP datagrams to this destination port")
     p.add_argument("--source", help="keep only datagrams from this source address")
     ft = p.add_mutually_exclusive_group()

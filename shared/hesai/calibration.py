@@ -20,15 +20,9 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-_CALIB_PACKAGE = "shared.hesai.calib"
+from shared.hesai.models import get_model
 
-#: Nominal calibration file names inside the package, per model.
-NOMINAL_ANGLE_FILES: dict[str, str] = {
-    "qt128": "qt128_angle_correction.csv",
-    "xt32": "xt32_angle_correction.csv",
-    "qt64": "qt64_angle_correction.csv",
-}
-NOMINAL_FIRETIME_FILES: dict[str, str] = {"qt128": "qt128_firetime_correction.csv"}
+_CALIB_PACKAGE = "shared.hesai.calib"
 
 
 class CalibrationError(ValueError):
@@ -71,12 +65,13 @@ class FiretimeTable:
         return int(self.firetime_us.shape[0])
 
 
-def _read_text(source: str | Path | None, model: str, table: dict[str, str]) -> str:
+def _read_text(source: str | Path | None, model: str, kind: str) -> str:
+    """The file at ``source``, or the model's nominal ``kind`` ("angle" or "firetime") file in the package."""
     if source is None:
-        try:
-            name = table[model]
-        except KeyError as exc:
-            raise CalibrationError(f"no nominal file for model {model!r}; valid: {sorted(table)}") from exc
+        spec = get_model(model)
+        name = spec.angle_file if kind == "angle" else spec.firetime_file
+        if name is None:
+            raise CalibrationError(f"model {model!r} has no nominal {kind} file")
         return resources.files(_CALIB_PACKAGE).joinpath(name).read_text(encoding="utf-8")
     return Path(source).read_text(encoding="utf-8")
 
@@ -158,9 +153,9 @@ def parse_firetime_csv(text: str, n_channels: int) -> FiretimeTable:
 
 def load_angle_calibration(model: str, path: str | Path | None = None) -> AngleCalibration:
     """Load the angle calibration for ``model``: the unit's file at ``path``, or the nominal one if None."""
-    return parse_angle_csv(_read_text(path, model, NOMINAL_ANGLE_FILES))
+    return parse_angle_csv(_read_text(path, model, "angle"))
 
 
 def load_firetime_table(model: str, n_channels: int, path: str | Path | None = None) -> FiretimeTable:
     """Load the firetime table for ``model``: the file at ``path``, or the nominal one if None."""
-    return parse_firetime_csv(_read_text(path, model, NOMINAL_FIRETIME_FILES), n_channels)
+    return parse_firetime_csv(_read_text(path, model, "firetime"), n_channels)

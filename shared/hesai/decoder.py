@@ -22,8 +22,9 @@ from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from shared.hesai import MODELS
 from shared.hesai.calibration import (
     AngleCalibration,
     CalibrationError,
@@ -96,7 +97,11 @@ class DecoderConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    model: Literal["qt128", "xt32", "qt64"] = Field("qt128", description="Sensor model (packet protocol).")
+    model: str = Field(
+        "qt128",
+        description="Sensor model (packet protocol), a name of the registry shared.hesai.MODELS.",
+        json_schema_extra={"enum": [*MODELS.names()]},
+    )
     angle_calibration_path: str | None = Field(
         None, description="The unit's angle correction CSV; None uses the nominal file shipped in the package."
     )
@@ -134,6 +139,12 @@ class DecoderConfig(BaseModel):
     sdk_angle_units: bool = Field(
         False, description="Truncate calibration angles to the Hesai SDK's 1/25600 deg units (to match its output)."
     )
+
+    @field_validator("model")
+    @classmethod
+    def _registered_model(cls, v: str) -> str:
+        MODELS.get(v)  # ValueError listing the registered names
+        return v
 
 
 @dataclass
@@ -297,7 +308,7 @@ class HesaiDecoder:
         self._cos_el = np.cos(elev)
         self._sin_el = np.sin(elev)
         self._offset_deg = cal.azimuth_offset_deg
-        if spec.name == "qt128":
+        if spec.firetime_file is not None:
             table = load_firetime_table(spec.name, spec.n_channels, self.config.firetime_path)
             if table.n_loops != spec.n_loops:
                 raise CalibrationError(f"firetime file has {table.n_loops} loops, expected {spec.n_loops}")
@@ -306,7 +317,7 @@ class HesaiDecoder:
         else:
             self._firetime_us = np.zeros((spec.n_loops, spec.n_channels))
             self._channel_time_ns = spec.channel_time_ns
-        self._apply_firetime = self.config.firetime_correction and spec.name == "qt128"
+        self._apply_firetime = self.config.firetime_correction and spec.firetime_file is not None
         lo, hi = self.config.min_range_m, self.config.max_range_m
         if self.config.sensor_range_limits:
             lo, hi = max(lo, spec.min_range_m), min(hi, spec.max_range_m)

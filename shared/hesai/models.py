@@ -15,11 +15,14 @@ delay); XT32 and QT64 per the public nebula driver's per-block and per-channel o
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+
+from shared.hesai import MODELS
 
 
 @dataclass(frozen=True)
@@ -69,7 +72,10 @@ class ModelSpec:
         block_time_ns: (block index array, n_returns) -> time offset of each block from the packet time, ns.
         channel_time_ns: (n_loops, n_channels) int64 time offset of each channel within its block, ns
             (for QT128 it comes from the firetime table instead).
+        angle_file: the nominal angle correction CSV shipped in ``shared/hesai/calib/``.
         reverse_first_last: the sensor sends first/last dual returns in the opposite block order.
+        firetime_file: the nominal firetime CSV there, or None when the model has no firetime table (its
+            ``channel_time_ns`` is then fixed).
     """
 
     name: str
@@ -82,7 +88,9 @@ class ModelSpec:
     layout: Callable[[int], Layout | None]
     block_time_ns: Callable[[npt.NDArray[np.int64], int], npt.NDArray[np.int64]]
     channel_time_ns: npt.NDArray[np.int64]
+    angle_file: str
     reverse_first_last: bool = False
+    firetime_file: str | None = None
 
 
 def _qt128_layout(flags: int) -> Layout | None:
@@ -152,60 +160,62 @@ _QT64_CHANNEL_NS = np.array(
     np.int64,
 )[None, :]  # fmt: skip
 
-MODELS: dict[str, ModelSpec] = {
-    "qt128": ModelSpec(
-        name="qt128",
-        protocol=(3, 2),
-        n_channels=128,
-        n_blocks=2,
-        min_range_m=0.05,
-        max_range_m=50.0,
-        n_loops=2,
-        layout=_qt128_layout,
-        block_time_ns=_qt128_block_time,
-        channel_time_ns=np.zeros((2, 128), np.int64),
-    ),
-    "xt32": ModelSpec(
-        name="xt32",
-        protocol=(6, 1),
-        n_channels=32,
-        n_blocks=8,
-        min_range_m=0.05,
-        max_range_m=120.0,
-        n_loops=1,
-        layout=lambda flags: _XT32_LAYOUT,
-        block_time_ns=_xt32_block_time,
-        channel_time_ns=(368 + 1512 * np.arange(32, dtype=np.int64))[None, :],
-        reverse_first_last=True,
-    ),
-    "qt64": ModelSpec(
-        name="qt64",
-        protocol=(3, 1),
-        n_channels=64,
-        n_blocks=4,
-        min_range_m=0.1,
-        max_range_m=60.0,
-        n_loops=1,
-        layout=lambda flags: _QT64_LAYOUT,
-        block_time_ns=_qt64_block_time,
-        channel_time_ns=_QT64_CHANNEL_NS,
-    ),
-}
-
-#: Protocol (major, minor) -> model key, for detecting the model of a capture.
-PROTOCOL_MODELS: dict[tuple[int, int], str] = {spec.protocol: key for key, spec in MODELS.items()}
+QT128 = ModelSpec(
+    name="qt128",
+    protocol=(3, 2),
+    n_channels=128,
+    n_blocks=2,
+    min_range_m=0.05,
+    max_range_m=50.0,
+    n_loops=2,
+    layout=_qt128_layout,
+    block_time_ns=_qt128_block_time,
+    channel_time_ns=np.zeros((2, 128), np.int64),
+    angle_file="qt128_angle_correction.csv",
+    firetime_file="qt128_firetime_correction.csv",
+)
+XT32 = ModelSpec(
+    name="xt32",
+    protocol=(6, 1),
+    n_channels=32,
+    n_blocks=8,
+    min_range_m=0.05,
+    max_range_m=120.0,
+    n_loops=1,
+    layout=lambda flags: _XT32_LAYOUT,
+    block_time_ns=_xt32_block_time,
+    channel_time_ns=(368 + 1512 * np.arange(32, dtype=np.int64))[None, :],
+    reverse_first_last=True,
+    angle_file="xt32_angle_correction.csv",
+)
+QT64 = ModelSpec(
+    name="qt64",
+    protocol=(3, 1),
+    n_channels=64,
+    n_blocks=4,
+    min_range_m=0.1,
+    max_range_m=60.0,
+    n_loops=1,
+    layout=lambda flags: _QT64_LAYOUT,
+    block_time_ns=_qt64_block_time,
+    channel_time_ns=_QT64_CHANNEL_NS,
+    angle_file="qt64_angle_correction.csv",
+)
 
 
 def get_model(name: str) -> ModelSpec:
-    """The spec of a model by key; raises ValueError listing the valid keys."""
-    try:
-        return MODELS[name]
-    except KeyError as exc:
-        raise ValueError(f"unknown Hesai model {name!r}; valid: {sorted(MODELS)}") from exc
+    """The spec of a registered model by key; raises ValueError listing the valid keys."""
+    return MODELS.get(name)
+
+
+@functools.cache
+def _protocol_models() -> dict[tuple[int, int], str]:
+    """Protocol (major, minor) -> model key of every registered model."""
+    return {MODELS.get(key).protocol: key for key in MODELS}
 
 
 def detect_model(payload: bytes) -> str | None:
     """The model key for a packet's protocol bytes, or None if it is not a supported Hesai packet."""
     if len(payload) < 12 or payload[0] != 0xEE or payload[1] != 0xFF:
         return None
-    return PROTOCOL_MODELS.get((payload[2], payload[3]))
+    return _protocol_models().get((payload[2], payload[3]))

@@ -18,12 +18,12 @@ import pytest
 from services.counting.service import CountingService, CountingServiceConfig
 from services.dashboard.hub import DashboardHub
 from services.tracker.service import TrackerService, TrackerServiceConfig
-from services.tracker.synthetic import Scene, SimSensor, Walker
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import MetricsConfig, SiteConfig
 from shared.messages import Event, Health, Occupancy, TrackFrame
 from tests.deploy.secure_router import SITE, Connect, wait_until
+from tests.synthetic import Scene, SimSensor, Walker
 
 pytestmark = pytest.mark.integration
 

@@ -21,13 +21,13 @@ from typing import Any, Literal
 import numpy as np
 import pytest
 
-from services.tracker.synthetic import Scene, SimSensor, Walker, crowd
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import TransportConfig
 from shared.messages import DetectionFrame, Health, TrackFrame
 from shared.transport import Transport, open_transport
 from tests.faults.harness import REPO_ROOT, Proc, RouterProc, transport_doc, wait_until, write_yaml
+from tests.synthetic import Scene, SimSensor, Walker, crowd
 
 PERIOD_NS = 100_000_000
 DAY_NS = 86_400 * 1_000_000_000

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from services.cli import SERVICE_CONFIGS
 from shared.schemas import all_schemas
 
 REPO = Path(__file__).resolve().parents[2]
@@ -11,7 +12,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_schema_files_are_current() -> None:
     out = REPO / "docs" / "schemas"
-    expected = all_schemas()
+    expected = all_schemas(SERVICE_CONFIGS)
     stale = [
         rel
         for rel, text in expected.items()

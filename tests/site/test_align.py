@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from benchmarks.align_accuracy import PERTURBATIONS, Perturbation, perturbed, render_static_frames
-from services.tracker.align import (
+from shared.calibration.align import (
     AlignmentError,
     AlignOptions,
     Plan,

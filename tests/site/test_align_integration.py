@@ -20,7 +20,7 @@ import yaml
 from services.demo.offline import run_offline
 from services.simulator.generate import SimulationOptions, generate
 from services.simulator.groundtruth import load_ground_truth
-from services.tracker.align import pose_errors
+from shared.calibration.align import pose_errors
 from shared.config import load_site
 from shared.geometry import Pose
 
@@ -97,22 +97,22 @@ def test_cli_fails_clearly_when_the_sensors_do_not_overlap(scene: Path) -> None:
 
 def test_cli_usage_errors(scene: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Bad arguments: exit 2 and a message (run in-process: no recording is decoded)."""
-    from services.tracker.calibrate import main
+    from services.cli import main as spbtrack
 
     site = str(scene / "site.yaml")
-    assert main(["--align", str(tmp_path)]) == 2
+    assert spbtrack(["calibrate", "--align", str(tmp_path)]) == 2
     assert "--config" in capsys.readouterr().err
-    assert main(["--align", "--config", site, "nobody=x.pcap"]) == 2
+    assert spbtrack(["calibrate", "--align", "--config", site, "nobody=x.pcap"]) == 2
     assert "no sensor 'nobody'" in capsys.readouterr().err
-    assert main(["--align", "--config", site, f"qt_west={tmp_path / 'missing.pcap'}"]) == 2
+    assert spbtrack(["calibrate", "--align", "--config", site, f"qt_west={tmp_path / 'missing.pcap'}"]) == 2
     assert "not found" in capsys.readouterr().err
-    assert main(["--align", "--config", site, f"qt_west={scene / 'pcap' / 'qt_west.pcap'}"]) == 2
+    assert spbtrack(["calibrate", "--align", "--config", site, f"qt_west={scene / 'pcap' / 'qt_west.pcap'}"]) == 2
     assert "two or more sensors" in capsys.readouterr().err
-    assert main([str(scene / "pcap" / "qt_west.pcap"), str(scene / "pcap" / "qt_east.pcap")]) == 2
+    assert spbtrack(["calibrate", str(scene / "pcap" / "qt_west.pcap"), str(scene / "pcap" / "qt_east.pcap")]) == 2
     assert "several only with --align" in capsys.readouterr().err
     junk = tmp_path / "qt_east.pcap"
     junk.write_bytes(b"not a capture at all")
-    assert main(["--align", "--config", site, str(scene / "pcap" / "qt_west.pcap"), str(junk)]) == 1
+    assert spbtrack(["calibrate", "--align", "--config", site, str(scene / "pcap" / "qt_west.pcap"), str(junk)]) == 1
     err = capsys.readouterr().err
     assert "alignment failed" in err and str(junk) in err and "pcap global header" in err
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
-from services.tracker.calibrate import CalibrationError, fit_floor, main, pose_block, pose_from_floor
+from services.cli import main as spbtrack
+from shared.calibration.floor import CalibrationError, fit_floor, pose_block, pose_from_floor
 from shared.config import PoseConfig
 from shared.geometry import Pose
 
@@ -69,12 +70,12 @@ def test_no_floor_is_a_clear_error() -> None:
 def test_cli_on_a_points_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     path = tmp_path / "room.npy"
     np.save(path, room_in_sensor_frame(3.0, 2.0, 12.0).astype(np.float32))
-    assert main([str(path), "--x-m", "1", "--y-m", "2", "--yaw-deg", "30"]) == 0
+    assert spbtrack(["calibrate", str(path), "--x-m", "1", "--y-m", "2", "--yaw-deg", "30"]) == 0
     out = capsys.readouterr().out
     block = yaml.safe_load("\n".join(line for line in out.splitlines() if not line.startswith("#")))
     assert block["pose"]["position_m"][2] == pytest.approx(3.0, abs=0.02)
     assert block["pose"]["rotation_deg"] == pytest.approx([2.0, 12.0, 30.0], abs=0.3)
-    assert main([str(tmp_path / "missing.npy")]) == 1
+    assert spbtrack(["calibrate", str(tmp_path / "missing.npy")]) == 1
 
 
 def test_real_qt128_capture(kit: Path) -> None:
@@ -82,7 +83,7 @@ def test_real_qt128_capture(kit: Path) -> None:
 
     Which of its horizontal planes is the floor is not known for this capture, so only the fit is checked.
     """
-    from services.tracker.calibrate import load_points
+    from services.ingestor.calibrate_tool import load_points
 
     pts = load_points(kit / "data" / "hesai" / "qt128" / "qt128_dual_2scans.pcap", frames=2)
     fit = fit_floor(pts, mount="any", min_height_m=0.3)

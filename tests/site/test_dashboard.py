@@ -25,7 +25,6 @@ from services.counting.service import CountingService, CountingServiceConfig
 from services.dashboard.app import BackgroundServer, DashboardConfig, create_app
 from services.dashboard.hub import DashboardHub
 from services.tracker.service import TrackerService, TrackerServiceConfig
-from services.tracker.synthetic import Scene, SimSensor, crowd
 from shared import keys
 from shared.codec import encode
 from shared.config import MetricsConfig, SiteConfig
@@ -34,6 +33,7 @@ from shared.service import HealthPublisher
 from shared.transport import open_transport
 from tests.browser import browser
 from tests.conftest import REPO_ROOT, client_config
+from tests.synthetic import Scene, SimSensor, crowd
 
 pytestmark = pytest.mark.integration
 

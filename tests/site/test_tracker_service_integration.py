@@ -16,13 +16,13 @@ import yaml
 from scipy.optimize import linear_sum_assignment
 
 from services.counting.service import CountingService, CountingServiceConfig
-from services.tracker.synthetic import Scene, SimSensor, Walker
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import MetricsConfig, SiteConfig
 from shared.messages import Health, TrackFrame
 from shared.transport import open_transport
 from tests.conftest import REPO_ROOT, client_config
+from tests.synthetic import Scene, SimSensor, Walker
 
 pytestmark = pytest.mark.integration
 

@@ -6,7 +6,7 @@ Pure (numpy and scipy only). For every sensor, from a few frames of its recordin
    least ``static_fraction`` of the frames, so people walking through do not bias the fit; each kept voxel gives the
    mean of its points.
 2. **Floor** (height, roll, pitch): the background is tilted by the rough roll and pitch, the floor plane is fitted
-   there by RANSAC and least squares (:func:`services.tracker.calibrate.fit_floor`), and the rotation that makes it
+   there by RANSAC and least squares (:func:`shared.calibration.floor.fit_floor`), and the rotation that makes it
    level is composed with the rough tilt. The result is a *levelled* cloud: the floor at z = 0, the sensor at
    ``(0, 0, height)``; only the yaw and x, y remain unknown.
 3. **Plan features**: background points on vertical surfaces (walls, columns, furniture sides: local normals within
@@ -38,7 +38,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from services.tracker.calibrate import CalibrationError, FloorFit, fit_floor
+from shared.calibration.floor import CalibrationError, FloorFit, fit_floor
 from shared.geometry import Pose, rotation_matrix, rotation_to_rpy_rad
 
 FloatArray = npt.NDArray[np.float64]

@@ -1,9 +1,9 @@
 """Synthetic people walking through overlapping sensor views: DetectionFrames with known ground truth.
 
-Used by the site tests and benchmarks to drive the tracker service over a real transport. Each person walks a
-straight segment at constant speed; each sensor sees the people within ``range_m`` of its position and reports a
-noisy box for each (independent noise per sensor, an optional miss rate), so overlapping sensors report the same
-person twice, as real ones do.
+A test helper (the site tests and the site benchmarks use it) to drive the tracker service over a real transport.
+Each person walks a straight segment at constant speed; each sensor sees the people within ``range_m`` of its
+position and reports a noisy box for each (independent noise per sensor, an optional miss rate), so overlapping
+sensors report the same person twice, as real ones do.
 """
 
 from __future__ import annotations
