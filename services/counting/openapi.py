@@ -1,7 +1,7 @@
 """The OpenAPI 3.1 description of the count history API, served at ``/openapi.json``.
 
 Built from :data:`ENDPOINTS`, which names every route with its query parameters; the API validates requests against
-the same parameter sets (``services.counting.api``), and tests/site/test_counting_openapi.py checks the document
+the same parameter sets (``services.counting.api``), and tests/counting/test_counting_openapi.py checks the document
 against the running server, so the description cannot drift from what is implemented.
 """
 

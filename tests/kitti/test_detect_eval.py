@@ -82,6 +82,7 @@ def test_camera_box_round_trip_to_lidar(tmp_path: Path) -> None:
 
 
 @pytest.mark.kitti
+@pytest.mark.slow
 def test_kitti_sequence_pedestrian_recall_at_three_fp_per_frame(kit: Path, tmp_path: Path) -> None:
     """The accuracy target: pedestrian recall >= 0.7 at <= 3 false positives per frame (centre distance 0.5 m)."""
     data = kit / "data" / "kitti_seq0000"

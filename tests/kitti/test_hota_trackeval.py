@@ -96,6 +96,7 @@ def synthetic_sequence(name: str, seed: int, n_frames: int = 40) -> SequenceData
     return SequenceData(name, frames)
 
 
+@pytest.mark.slow
 def test_hota_equals_trackeval_on_synthetic_sequences() -> None:
     seqs = [synthetic_sequence(f"{k:04d}", seed=k) for k in range(4)]
     # An empty-output sequence and a ground-truth-free one: TrackEval's early returns.
@@ -132,6 +133,7 @@ def kitti_data(kit: Path) -> Path:
 
 @pytest.mark.timeout(1800)  # the whole val split; a shared machine can be slow
 @pytest.mark.kitti
+@pytest.mark.slow
 def test_hota_equals_trackeval_on_the_val_split(kit: Path) -> None:
     data = kitti_data(kit)
     seqs = [track_sequence(load_sequence(data, s, 10), TrackerConfig()).data for s in list_sequences(data)]
@@ -140,6 +142,7 @@ def test_hota_equals_trackeval_on_the_val_split(kit: Path) -> None:
 
 @pytest.mark.timeout(1800)  # the whole val split; a shared machine can be slow
 @pytest.mark.kitti
+@pytest.mark.slow
 def test_hota_equals_trackeval_on_ab3dmot_val_output(kit: Path) -> None:
     data = kitti_data(kit)
     peer = data / "peer_results" / "ab3dmot_pointrcnn_val_10hz"

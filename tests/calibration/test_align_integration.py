@@ -24,6 +24,9 @@ from shared.calibration.align import pose_errors
 from shared.config import load_site
 from shared.geometry import Pose
 
+# Each test records simulated pcaps and runs the command in its own process (tens of seconds).
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[2]
 ROUGH_EAST: dict[str, Any] = {"position_m": [17.4, 7.7, 2.85], "rotation_deg": [1.0, 8.5, -171.0]}
 

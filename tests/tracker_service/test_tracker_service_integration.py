@@ -24,7 +24,7 @@ from shared.transport import open_transport
 from tests.conftest import REPO_ROOT, client_config
 from tests.synthetic import Scene, SimSensor, Walker
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 PERIOD_S = 0.1
 SITE_DOC = {

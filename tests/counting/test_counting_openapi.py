@@ -12,7 +12,7 @@ import pytest
 
 from services.counting.api import HistoryApi
 from services.counting.openapi import ENDPOINTS, openapi_document
-from tests.site.test_counting_api import api, request  # noqa: F401  (the module's fixture: a server with data)
+from tests.counting.test_counting_api import api, request  # noqa: F401  (the module's fixture: a server with data)
 
 EXAMPLES: dict[str, str] = {
     "resolution": "hour",
