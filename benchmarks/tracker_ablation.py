@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from services.tracker.core import TrackerConfig
-from services.tracker.kitti.evaluate import EVALUATORS, SequenceData, _match_frame, evaluate
 from services.tracker.kitti.run import default_data_dir, list_sequences, load_sequence, run_kitti, track_sequence
+from shared.kitti.track_eval import EVALUATORS, SequenceData, _match_frame, evaluate
 
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("default (KF, MCIoU-CIoU, stage 2 w/o fallback, births from 0.5)", {}),
