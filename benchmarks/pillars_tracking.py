@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
                 tracks: list[list[tuple[int, F64]]] = []
                 for k, (f, d) in enumerate(zip(frames, outs, strict=True)):
                     feats = d.features if use_fs else None
-                    out = tracker.step(k * 100_000_000, d.boxes, d.scores, feats, ego_xy_m=f.sensor_xy)
+                    out = tracker.step(k * 100_000_000, d.with_(features=feats), ego_xy_m=f.sensor_xy)
                     tracks.append([(t.id, np.asarray(t.box)) for t in out if t.state == "active"])
                 m = clear_mot(frames, tracks)
                 for key in totals:

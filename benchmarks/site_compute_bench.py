@@ -23,6 +23,7 @@ from services.tracker.fusion import SensorFrame  # noqa: E402
 from services.tracker.service import TrackerService, TrackerServiceConfig  # noqa: E402
 from services.tracker.synthetic import Scene, SimSensor, crowd  # noqa: E402
 from shared.config import MetricsConfig, SiteConfig  # noqa: E402
+from shared.detections import Detections  # noqa: E402
 from shared.transport_memory import MemoryBus, MemoryTransport  # noqa: E402
 
 SENSOR_XY = [(0.0, 0.0), (20.0, 0.0), (0.0, 20.0), (20.0, 20.0)]
@@ -61,8 +62,9 @@ def main() -> int:
             frames = []
             for s in sensors:
                 boxes, scores = scene.boxes(s, k * 0.1)
-                frames.append(SensorFrame(s.id, k, epoch + k * 100_000_000, time.time_ns(), boxes, scores))
-            dets.append(sum(len(f.boxes) for f in frames))
+                dets_k = Detections.of(boxes, scores)
+                frames.append(SensorFrame(s.id, k, epoch + k * 100_000_000, time.time_ns(), dets_k))
+            dets.append(sum(len(f.detections) for f in frames))
             w0, c0 = time.perf_counter(), time.process_time()
             svc.process_slot(frames)
             w1, c1 = time.perf_counter(), time.process_time()

@@ -21,6 +21,7 @@ import numpy as np  # noqa: E402
 
 from services.tracker.core import Tracker, TrackerConfig  # noqa: E402
 from services.tracker.kitti.run import default_data_dir, list_sequences, load_sequence  # noqa: E402
+from shared.detections import Detections  # noqa: E402
 
 
 def kitti_loop_fps(data: Path, repeat: int) -> tuple[int, float, float]:
@@ -43,7 +44,7 @@ def kitti_loop_fps(data: Path, repeat: int) -> tuple[int, float, float]:
         for frames_of_seq in per_frame:
             tr = Tracker(TrackerConfig())
             for i, (b, s) in enumerate(frames_of_seq):
-                tr.step(i * 100_000_000, b, s)
+                tr.step(i * 100_000_000, Detections.of(b, s))
         best = min(best, time.perf_counter() - t0)
         best_cpu = min(best_cpu, time.process_time() - c0)
     return frames, best, best_cpu
@@ -71,7 +72,7 @@ def crowd_ms_per_frame(n_people: int, n_frames: int = 100, seed: int = 0) -> tup
         boxes = np.concatenate([b, clutter])
         scores = np.concatenate([rng.uniform(0.5, 1.0, b.shape[0]), rng.uniform(0.3, 0.6, clutter.shape[0])])
         t0, c0 = time.perf_counter(), time.process_time()
-        tr.step(k * 100_000_000, boxes, scores)
+        tr.step(k * 100_000_000, Detections.of(boxes, scores))
         if k >= 10:
             times.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)

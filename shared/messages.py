@@ -29,6 +29,8 @@ from pydantic import (
     model_validator,
 )
 
+from shared.detections import Detections
+
 NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 _NAME_RE = re.compile(NAME_PATTERN)
 
@@ -212,6 +214,12 @@ class DetectionFrame(Message):
                 raise ValueError(f"features: dimension {self.features.shape[1]} exceeds {MAX_FEATURE_DIM}")
         check_array(self.time_offset_ns, "time_offset_ns", np.uint32, (m,))
         return self
+
+    def detections(self, box_times: bool = True) -> Detections:
+        """The frame's boxes as a :class:`~shared.detections.Detections` (float32, as on the wire), with the
+        per-box time offsets unless ``box_times`` is False."""
+        offsets = self.time_offset_ns if box_times else None
+        return Detections(self.boxes, self.scores, self.features, offsets_ns=offsets)
 
 
 class TrackState(StrEnum):

@@ -200,6 +200,11 @@ def install_stop_handlers(stop: threading.Event) -> None:
 class ServiceContext:
     """The pieces a service instance owns besides its algorithm: metrics, liveliness, health, stop event.
 
+    Building it creates the metrics registry and endpoint; :meth:`start` then declares the liveliness token and
+    starts the health thread. A service calls ``start`` once everything its health collector reads exists (at the
+    end of its own start-up), so the health thread never sees a half-built service and the token announces a
+    service that is ready.
+
     Args:
         transport: an open transport.
         site: the site the instance serves.
@@ -235,15 +240,28 @@ class ServiceContext:
             ["reason"],
             registry=self.registry,
         )
-        self._token: Closeable = transport.liveliness_token(keys.liveliness_key(site, service, self.instance))
+        self._token: Closeable | None = None
         self.health = HealthPublisher(
             transport, site, service, self.instance, period_s=health_period_s, collect=collect_health
-        ).start()
+        )
+
+    @property
+    def started(self) -> bool:
+        """True after :meth:`start`."""
+        return self._token is not None
+
+    def start(self) -> ServiceContext:
+        """Declare the liveliness token and start publishing health; idempotent."""
+        if self._token is None:
+            self._token = self.transport.liveliness_token(keys.liveliness_key(self.site, self.service, self.instance))
+            self.health.start()
+        return self
 
     def close(self) -> None:
-        """Publish a last ``down`` health, remove the liveliness token."""
+        """Publish a last ``down`` health (when started), remove the liveliness token, stop the metrics endpoint."""
         self.up.labels(self.site, self.service).set(0)
-        self.health.close()
-        self._token.close()
+        if self._token is not None:
+            self.health.close()
+            self._token.close()
         if self._metrics is not None:
             self._metrics.close()

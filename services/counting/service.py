@@ -194,6 +194,7 @@ class CountingService:
             site: c.last_seq for site, c in self.counters.items() if c.last_seq is not None
         }
         self._subs = [transport.subscribe(keys.tracks_key(s.site), "fifo", cfg.input_capacity) for s in sites]
+        self.ctx.start()
 
     # ------------------------------------------------------------------------------------------ metrics
     def _setup_metrics(self) -> None:

@@ -56,6 +56,7 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
             )
             hub = DashboardHub(transport, sites, cfg.trail_s, registry=ctx.registry)
             hubs.append(hub)
+            ctx.start()
             try:
                 app = create_app(hub, cfg)
                 print(f"dashboard on http://{cfg.host}:{cfg.port}/", flush=True)

@@ -29,24 +29,22 @@ from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from services.counting.core import CountingOptions, SiteCounter
 from services.demo.scene_eval import RunRecord, evaluate_run
-from services.detector.box_time import box_time_offsets_ns
-from services.detector.presets import backend_options
-from services.detector.registry import create_detector
+from services.detector.sensor import SensorDetector
 from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import IngestFrame, Ingestor
 from services.ingestor.service import PipelineOptions as IngestOptions
 from services.ingestor.service import ingestor_config
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
-from services.tracker.core import Tracker, TrackOutput
-from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
-from services.tracker.output import track_message
+from services.tracker.fusion import SensorFrame
 from services.tracker.service import TrackerServiceConfig
+from services.tracker.site import SiteTracker
 from shared.config import ConfigError, PcapSource, SensorConfig, SiteConfig, load_config, load_site
-from shared.messages import Event, Track, TrackFrame, TrackState
+from shared.detections import Detections
+from shared.messages import Event, TrackFrame, TrackState
 
 #: Bump when the cached detections of the same inputs would differ (a change of this module's detection step).
 CACHE_VERSION = 3
@@ -91,6 +89,22 @@ class SensorDetections:
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez_compressed(tmp, **arrays)
         tmp.replace(path)
+
+    def frame(self, i: int, box_times: bool = True) -> Detections:
+        """Frame ``i``'s detections (with the per-box time offsets unless ``box_times`` is False)."""
+        offsets = self.offsets_ns[i] if box_times and i < len(self.offsets_ns) else None
+        return Detections(self.boxes[i], self.scores[i], self.features[i], offsets_ns=offsets)
+
+    def append(self, stamp_ns: int, detections: Detections, points: int) -> None:
+        """Add the next frame's detections (float32, as a detector emits them)."""
+        self.stamps_ns.append(stamp_ns)
+        self.boxes.append(np.asarray(detections.boxes, np.float32))
+        self.scores.append(np.asarray(detections.scores, np.float32))
+        f = detections.features
+        self.features.append(None if f is None else np.asarray(f, np.float32))
+        self.points.append(points)
+        o = detections.offsets_ns
+        self.offsets_ns.append(None if o is None else np.asarray(o, np.uint32))
 
     @staticmethod
     def load(path: Path, sensor: str) -> SensorDetections:
@@ -145,12 +159,6 @@ def ingest_frames(sensor: SensorConfig, options: IngestOptions | None = None) ->
     return frames
 
 
-def detector_options(sensor: SensorConfig, backend: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The backend options the detector service gives this sensor (:func:`backend_options`), without a
-    background file: the model is learned from the recording's start, as in a fresh run."""
-    return backend_options(backend, sensor.model, dict(options or {}))
-
-
 def _cache_key(sensor: SensorConfig, backend: str, opts: dict[str, Any], version: str) -> str:
     assert isinstance(sensor.source, PcapSource)
     st = Path(sensor.source.path).stat()
@@ -178,57 +186,35 @@ def detect_sensor(
 ) -> SensorDetections:
     """One sensor's detections over its recording (read from ``cache_dir`` when cached there, else computed and
     cached)."""
-    opts = detector_options(sensor, backend, options)
-    detector = create_detector(backend, **opts)
+    # The detector service's own per-sensor object, without a background file: the model is learned from the
+    # recording's start, as in a fresh run.
+    sd = SensorDetector(sensor, backend, options)
     try:
         path = None
         if cache_dir is not None:
             # The resolved config (defaults included) when the backend exposes it, so a changed default is a miss.
-            config = getattr(detector, "config", None)
-            resolved = config.model_dump(mode="json") if isinstance(config, BaseModel) else opts
-            key = _cache_key(sensor, backend, resolved, f"{detector.name}-{detector.version}")
+            config = getattr(sd.detector, "config", None)
+            resolved = config.model_dump(mode="json") if isinstance(config, BaseModel) else sd.options
+            key = _cache_key(sensor, backend, resolved, f"{sd.name}-{sd.version}")
             path = Path(cache_dir) / f"{sensor.id}-{backend}-{key}.npz"
             if path.is_file():
                 return SensorDetections.load(path, sensor.id)
-        pose = sensor.pose.to_pose()
         out = SensorDetections(sensor.id)
         for fr in ingest_frames(sensor):
-            det = detector.detect(fr.points, pose, fr.stamp_ns)
-            out.stamps_ns.append(fr.stamp_ns)
-            out.boxes.append(np.asarray(det.boxes, np.float32))
-            out.scores.append(np.asarray(det.scores, np.float32))
-            out.features.append(None if det.features is None else np.asarray(det.features, np.float32))
-            out.points.append(int(fr.points.shape[0]))
-            out.offsets_ns.append(
-                None
-                if fr.time_offset_ns is None
-                else box_time_offsets_ns(fr.points, fr.time_offset_ns, det.boxes, pose)
-            )
+            out.append(fr.stamp_ns, sd.detect(fr.points, fr.stamp_ns, fr.time_offset_ns), int(fr.points.shape[0]))
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             out.save(path)
         return out
     finally:
-        detector.close()
+        sd.close()
 
 
-def _ego_xy(site: SiteConfig, cfg: TrackerServiceConfig) -> npt.NDArray[np.float64]:
-    if cfg.ego_xy_m is not None:
-        return np.asarray(cfg.ego_xy_m, dtype=np.float64)
-    if site.sensors:
-        return np.mean([s.pose.position_m[:2] for s in site.sensors], axis=0)
-    return np.zeros(2)
-
-
-def _tracks(outputs: list[TrackOutput], fused_sensors: list[list[str]]) -> list[Track]:
-    out = []
-    for o in outputs:
-        sensors = fused_sensors[o.detection_index] if o.detection_index is not None else []
-        try:
-            out.append(track_message(o, sensors))
-        except ValidationError:  # as the service: a track the contract refuses is left out, never published
-            continue
-    return out
+def run_slot(core: SiteTracker, frames: list[SensorFrame]) -> TrackFrame:
+    """One slot through the site pipeline, as the tracker service runs it; the TrackFrame it would publish
+    (``published_ns`` = the slot's stamp: offline there is no wall clock)."""
+    step = core.step(frames)
+    return core.frame(step, published_ns=step.stamp_ns)
 
 
 def track_and_count(
@@ -237,53 +223,33 @@ def track_and_count(
     tracker_cfg: TrackerServiceConfig | None = None,
     counting: CountingOptions | None = None,
 ) -> tuple[list[TrackFrame], list[Event], list[tuple[int, dict[str, int]]]]:
-    """Fuse, track and count: the tracker service's slot logic with every frame on time, then the counting core.
+    """Fuse, track and count: the tracker service's :class:`SiteTracker` with every frame on time (each
+    received at its own stamp), then the counting core.
 
     Returns the TrackFrames, the counting events, and per TrackFrame the zone occupancy ``(stamp_ns, {zone:
     count})``.
     """
     cfg = tracker_cfg or TrackerServiceConfig()
-    period_ns = round(1e9 / cfg.rate_hz)
-    buffer = SlotBuffer(period_ns, int(cfg.reorder_window_ms * 1e6), cfg.max_buffered_slots)
-    tracker = Tracker(cfg.tracker)
+    core = SiteTracker(site, cfg)
     counter = SiteCounter(site, counting)
-    ego = _ego_xy(site, cfg)
     expected = set(detections)
     inputs = sorted((stamp, sensor, i) for sensor, d in detections.items() for i, stamp in enumerate(d.stamps_ns))
     track_frames: list[TrackFrame] = []
     events: list[Event] = []
     occupancy: list[tuple[int, dict[str, int]]] = []
 
-    def run_slot(frames: list[SensorFrame]) -> None:
-        fused = fuse(frames, cfg.merge_distance_m, tracker.velocity_near if cfg.box_times else None)
-        outputs = tracker.step(
-            fused.stamp_ns,
-            fused.boxes,
-            fused.scores,
-            fused.features,
-            sensor_ids=[",".join(s) for s in fused.sensors],
-            ego_xy_m=ego,
-            det_stamps_ns=fused.times_ns,
-        )
-        tf = TrackFrame(
-            site=site.site,
-            stamp_ns=fused.stamp_ns,
-            seq=len(track_frames) + 1,
-            published_ns=fused.stamp_ns,
-            tracks=_tracks(outputs, fused.sensors),
-        )
+    def run(frames: list[SensorFrame]) -> None:
+        tf = run_slot(core, frames)
         track_frames.append(tf)
         events.extend(counter.process(tf))
         occupancy.append((tf.stamp_ns, {o.zone: o.count for o in counter.occupancy(tf.stamp_ns)}))
 
     for seq, (stamp, sensor, i) in enumerate(inputs):
-        d = detections[sensor]
-        offsets = d.offsets_ns[i] if cfg.box_times and i < len(d.offsets_ns) else None
-        buffer.push(SensorFrame(sensor, seq, stamp, stamp, d.boxes[i], d.scores[i], d.features[i], offsets))
-        for frames in buffer.pop_ready(stamp, expected):
-            run_slot(frames)
-    for frames in buffer.pop_ready(2**62, expected):
-        run_slot(frames)
+        core.push(SensorFrame(sensor, seq, stamp, stamp, detections[sensor].frame(i, cfg.box_times)))
+        for frames in core.pop_ready(stamp, expected):
+            run(frames)
+    for frames in core.pop_ready(2**62, expected):
+        run(frames)
     return track_frames, events, occupancy
 
 

@@ -35,7 +35,7 @@ from services.detector.evaluate import (
 from services.detector.evaluate import in_camera_fov as _in_fov
 from services.detector.kitti_data import KittiSequence, read_bin, read_kitti_detections
 from services.detector.presets import backend_options
-from services.detector.registry import default_registry
+from services.detector.registry import create_detector
 from shared.geometry import Pose
 
 F64 = npt.NDArray[np.float64]
@@ -183,7 +183,7 @@ def run_eval(args: argparse.Namespace) -> int:
     else:
         options = backend_options(args.backend, "kitti", json.loads(args.options) if args.options else None)
         try:
-            detector = default_registry().create(args.backend, **options)
+            detector = create_detector(args.backend, **options)
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

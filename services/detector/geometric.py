@@ -20,7 +20,7 @@ from services.detector.base import Detections, validate_points
 from services.detector.clusters import ClusterConfig, cluster_points
 from services.detector.features import FeatureConfig, describe
 from services.detector.ground import GroundConfig, estimate_ground
-from services.detector.shape import BoxConfig, ClusterShapes, ScoreConfig, cluster_shapes, person_score
+from services.detector.shape import BoxConfig, ScoreConfig, cluster_shapes, person_score
 from shared.boxes import nms_bev
 from shared.geometry import Pose, points_in_polygon
 
@@ -83,8 +83,6 @@ class GeometricDetector:
         self._background: BackgroundModel | None = None
         self._background_xy: tuple[float, float] | None = None
         self._closed = False
-        #: Shape statistics of every cluster of the last frame (diagnostics; replaced each frame).
-        self.last_shapes: ClusterShapes | None = None
 
     @property
     def background(self) -> BackgroundModel | None:
@@ -170,7 +168,6 @@ class GeometricDetector:
             float(pose.position_m[2]),
         )
         scores = person_score(shapes, cfg.score)
-        self.last_shapes = shapes
         features: F32 | None = None
         if cfg.features.enabled:
             dims = np.stack([shapes.top_m, shapes.major_m, shapes.minor_m], axis=1)

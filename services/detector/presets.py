@@ -9,9 +9,12 @@ QT64 -52.1 deg, XT32 -16 deg.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from shared.config import deep_merge
+from shared.registry import Registry
 
 SENSOR_PRESETS: dict[str, dict[str, Any]] = {
     "kitti": {
@@ -44,15 +47,56 @@ def with_preset(model: str, options: dict[str, Any] | None = None) -> dict[str, 
     return deep_merge(SENSOR_PRESETS[model], options or {})
 
 
-def backend_options(backend: str, model: str, options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The options a detector backend gets for a sensor model.
-
-    The geometric backend gets the sensor preset overridden by ``options``, and ``static_sensor`` (background
-    model on) unless the sensor is a moving KITTI vehicle; every other backend (e.g. ``pillars``) takes
-    ``options`` as given, since the presets are geometric settings.
-    """
-    if backend != "geometric":
-        return dict(options or {})
+def geometric_options(model: str, options: dict[str, Any], state_path: Path | None) -> dict[str, Any]:
+    """The geometric backend's options for a sensor model: the sensor preset overridden by ``options``,
+    ``static_sensor`` (background model on) unless the sensor is a moving KITTI vehicle, and the background file
+    ``state_path`` (unless ``options`` name one) for a static sensor."""
     opts = with_preset(model, options)
     opts.setdefault("static_sensor", model != "kitti")
+    if state_path is not None and opts["static_sensor"]:
+        background = dict(opts.get("background", {}))
+        background.setdefault("path", str(state_path))
+        opts["background"] = background
     return opts
+
+
+def check_geometric_options(options: dict[str, Any]) -> None:
+    """Raise ``ValueError`` (a pydantic ``ValidationError``) for options the geometric backend refuses."""
+    from services.detector.geometric import GeometricConfig
+
+    GeometricConfig.model_validate(options)
+
+
+def _as_given(model: str, options: dict[str, Any], state_path: Path | None) -> dict[str, Any]:
+    return dict(options)
+
+
+def _no_check(options: dict[str, Any]) -> None:
+    return None
+
+
+#: Per backend, how it derives its options for a sensor model (backends absent here take the options as given:
+#: the presets are geometric settings).
+OPTION_BUILDERS: Registry[Callable[[str, dict[str, Any], Path | None], dict[str, Any]]] = Registry("backend options")
+OPTION_BUILDERS.register("geometric", geometric_options)
+#: Per backend, a check of its options that runs at start (before the first frame); absent: none.
+OPTION_CHECKS: Registry[Callable[[dict[str, Any]], None]] = Registry("backend option check")
+OPTION_CHECKS.register("geometric", check_geometric_options)
+
+
+def backend_options(
+    backend: str, model: str, options: dict[str, Any] | None = None, state_path: Path | None = None
+) -> dict[str, Any]:
+    """The options a detector backend gets for a sensor model (and its per-sensor state file ``state_path``).
+
+    The backend's entry in :data:`OPTION_BUILDERS` derives them (the geometric backend: :func:`geometric_options`);
+    every other backend (e.g. ``pillars``) takes ``options`` as given.
+    """
+    build = OPTION_BUILDERS.get(backend) if backend in OPTION_BUILDERS else _as_given
+    return build(model, dict(options or {}), state_path)
+
+
+def check_options(backend: str, options: dict[str, Any]) -> None:
+    """Raise ``ValueError`` for backend options the backend refuses (so that bad options fail at start)."""
+    check = OPTION_CHECKS.get(backend) if backend in OPTION_CHECKS else _no_check
+    check(options)

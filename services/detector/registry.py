@@ -1,42 +1,23 @@
-"""The detector backends known to the project, loaded lazily by name.
+"""The detector backends known to the project, by name (one :class:`~shared.registry.Registry`).
 
 A backend is listed as ``name -> "module:factory"``; the module is imported only when the backend is created, so a
-backend with heavy dependencies (torch) costs nothing until used. To add a backend, add one entry to
-``BUILTIN_BACKENDS`` (its factory takes keyword options and returns a :class:`~services.detector.base.Detector`).
+backend with heavy dependencies (torch) costs nothing until used. To add a backend, register one entry on
+:data:`BACKENDS` (its factory takes keyword options and returns a :class:`~services.detector.base.Detector`); how
+it derives its options for a sensor model goes in :mod:`services.detector.presets`.
 """
 
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
-from services.detector.base import Detector, DetectorRegistry
+from services.detector.base import Detector, DetectorFactory
+from shared.registry import Registry
 
-BUILTIN_BACKENDS: dict[str, str] = {
-    "geometric": "services.detector.geometric:create",
-    "pillars": "services.detector.pillars.backend:create",
-}
-
-
-def _lazy(target: str) -> Any:
-    module_name, _, attr = target.partition(":")
-
-    def factory(**options: Any) -> Detector:
-        module = importlib.import_module(module_name)
-        built: Detector = getattr(module, attr)(**options)
-        return built
-
-    return factory
-
-
-def default_registry() -> DetectorRegistry:
-    """A new registry holding every built-in backend."""
-    registry = DetectorRegistry()
-    for name, target in BUILTIN_BACKENDS.items():
-        registry.register(name, _lazy(target))
-    return registry
+BACKENDS: Registry[DetectorFactory] = Registry("detector backend")
+BACKENDS.register("geometric", "services.detector.geometric:create")
+BACKENDS.register("pillars", "services.detector.pillars.backend:create")
 
 
 def create_detector(name: str, **options: Any) -> Detector:
-    """Build the backend ``name`` (ValueError listing the valid names when unknown)."""
-    return default_registry().create(name, **options)
+    """Build the backend ``name`` with its options (ValueError listing the valid names when unknown)."""
+    return BACKENDS.get(name)(**options)

@@ -27,11 +27,10 @@ from typing import Any
 from prometheus_client import Counter, Gauge, Histogram
 from pydantic import Field
 
-from services.detector.base import Detector
-from services.detector.box_time import box_time_offsets_ns
 from services.detector.ownership import owned_by
-from services.detector.presets import backend_options
-from services.detector.registry import default_registry
+from services.detector.presets import backend_options, check_options
+from services.detector.registry import BACKENDS
+from services.detector.sensor import SensorDetector
 from shared import keys
 from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
@@ -139,21 +138,18 @@ class DetectorService:
         self.site = site
         self.transport = transport
         self.sensors: dict[str, SensorConfig] = {s.id: s for s in site.sensors}
-        names = default_registry().names()
-        if cfg.backend not in names:
-            raise ValueError(f"unknown detector backend {cfg.backend!r}; valid names: {', '.join(names)}")
-        if cfg.backend == "geometric":
-            from services.detector.geometric import GeometricConfig
-
-            for sensor in self.sensors.values():  # bad detector options fail at start, not at the first frame
-                GeometricConfig.model_validate(self._options(sensor))
+        BACKENDS.get(cfg.backend)  # an unknown backend fails here, with the valid names
+        for sensor in self.sensors.values():  # bad detector options fail at start, not at the first frame
+            check_options(
+                cfg.backend, backend_options(cfg.backend, sensor.model, cfg.detector, self._state_path(sensor))
+            )
         self.ctx = ServiceContext(transport, site.site, SERVICE, cfg.instance, cfg.metrics, collect_health=self._health)
         self.instance = self.ctx.instance
         self._watch = transport.liveliness_watch(keys.liveliness_pattern(site.site, SERVICE))
         self._watch_version = -1
         self._subs: dict[str, Subscription] = {}
         self._pubs: dict[str, Publisher] = {}
-        self._detectors: dict[str, Detector] = {}
+        self._detectors: dict[str, SensorDetector] = {}
         self._dropped_base: dict[str, int] = {}
         self.drops: dict[str, int] = {}
         """Frames dropped so far, by reason (decode, wrong_key, detect, clock, stale, superseded)."""
@@ -247,21 +243,17 @@ class DetectorService:
         self.rebalances += 1
 
     # -- frames ------------------------------------------------------------------------------------------------
-    def _options(self, sensor: SensorConfig | None) -> dict[str, Any]:
-        model = sensor.model if sensor is not None else "qt128"
-        opts = backend_options(self.cfg.backend, model, dict(self.cfg.detector))
-        if self.cfg.backend == "geometric" and sensor is not None:
-            static = bool(opts.get("static_sensor"))
-            if static and self.cfg.background_dir is not None:
-                bg = dict(opts.get("background", {}))
-                bg.setdefault("path", str(background_path(self.cfg.background_dir, self.site.site, sensor.id)))
-                opts["background"] = bg
-        return opts
+    def _state_path(self, sensor: SensorConfig) -> Path | None:
+        """The sensor's backend state file (its background), or None to keep it in memory."""
+        if self.cfg.background_dir is None:
+            return None
+        return background_path(self.cfg.background_dir, self.site.site, sensor.id)
 
-    def _detector(self, sensor: str) -> Detector:
+    def _detector(self, sensor: str) -> SensorDetector:
         det = self._detectors.get(sensor)
         if det is None:
-            det = default_registry().create(self.cfg.backend, **self._options(self.sensors[sensor]))
+            cfg = self.sensors[sensor]
+            det = SensorDetector(cfg, self.cfg.backend, self.cfg.detector, self._state_path(cfg))
             self._detectors[sensor] = det
         return det
 
@@ -286,43 +278,24 @@ class DetectorService:
         if not frame.replay and not self.guard.check(sensor, frame.stamp_ns, received_ns):
             self._drop("clock")
             return None
-        pose = self.sensors[sensor].pose.to_pose()
-        t0 = time.perf_counter()
         try:
-            det = self._detector(sensor).detect(frame.points, pose, frame.stamp_ns)
+            out = self._detector(sensor).detect_frame(frame, received_ns)
         except ValueError as exc:
             self.detect_errors += 1
             self._drop("detect")
             log.warning("detector rejected frame %d of %s: %s", frame.seq, sensor, exc)
             return None
-        offsets = None
-        if frame.time_offset_ns is not None and len(det):
-            offsets = box_time_offsets_ns(frame.points, frame.time_offset_ns, det.boxes, pose)
-        ms = (time.perf_counter() - t0) * 1e3
-        out = DetectionFrame(
-            site=self.site.site,
-            sensor=sensor,
-            seq=frame.seq,
-            stamp_ns=frame.stamp_ns,
-            detector=self._detector(sensor).name,
-            detector_version=self._detector(sensor).version,
-            boxes=det.boxes,
-            scores=det.scores,
-            features=det.features,
-            time_offset_ns=offsets,
-            received_ns=received_ns,
-            inference_ms=ms,
-        )
+        ms = out.inference_ms
         if self._stalled() or sensor not in self._subs:
             # stopped while detecting: the frame is stale and the sensor may have moved meanwhile
             self._drop("stale")
             return None
         self._pubs[sensor].put(encode(out))
         self.frames_in += 1
-        self.detections += len(det)
+        self.detections += len(out.scores)
         self.last_inference_ms = ms
         self.m_frames.labels(sensor).inc()
-        self.m_dets.labels(sensor).inc(len(det))
+        self.m_dets.labels(sensor).inc(len(out.scores))
         self.m_infer.observe(ms)
         return out
 
@@ -432,10 +405,7 @@ class DetectorService:
             marker = relearn_marker(self.cfg.background_dir, self.site.site, sensor)
             if not marker.exists():
                 continue
-            det = self._detector(sensor)
-            relearn = getattr(det, "relearn_background", None)
-            if callable(relearn):
-                relearn()
+            self._detector(sensor).relearn()
             background_path(self.cfg.background_dir, self.site.site, sensor).unlink(missing_ok=True)
             marker.unlink(missing_ok=True)
             self.relearns += 1

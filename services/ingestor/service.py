@@ -218,6 +218,7 @@ class IngestService:
         self._health_at = time.monotonic()
         self._closing = False
         self.udp_unknown_source = 0
+        self.ctx.start()
 
     def _congestion(self, st: _SensorState) -> Congestion:
         """Flow-controlled replays block (their window bounds the queue); the others use the configured one."""

@@ -164,6 +164,7 @@ class MqttBridge:
             self._subs.append(transport.subscribe(keys.tracks_key(s), "ring", 1))
         self._queue_seen = [0] * len(self._subs)
         self._poller = threading.Thread(target=self._poll_counts, name="mqtt-counts", daemon=True)
+        self.ctx.start()
 
     # ------------------------------------------------------------------------------------------- metrics
     def _setup_metrics(self) -> None:

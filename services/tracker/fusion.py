@@ -21,6 +21,8 @@ import numpy as np
 import numpy.typing as npt
 from scipy.optimize import linear_sum_assignment
 
+from shared.detections import Detections
+
 FloatArray = npt.NDArray[np.float64]
 
 
@@ -33,20 +35,15 @@ class SensorFrame:
         seq: the source frame's sequence number.
         stamp_ns: scan time of the source frame.
         received_ns: host time the tracker received it.
-        boxes: (M, 7) float boxes in the site frame.
-        scores: (M,) probabilities.
-        features: (M, D) embeddings or None.
-        offsets_ns: (M,) time each box was seen minus ``stamp_ns``, or None (all at ``stamp_ns``).
+        detections: the frame's boxes (site frame), scores, optional features and optional ``offsets_ns`` (time
+            each box was seen minus ``stamp_ns``; None: all at ``stamp_ns``).
     """
 
     sensor: str
     seq: int
     stamp_ns: int
     received_ns: int
-    boxes: npt.NDArray[np.floating]
-    scores: npt.NDArray[np.floating]
-    features: npt.NDArray[np.floating] | None = None
-    offsets_ns: npt.NDArray[np.integer] | None = None
+    detections: Detections
 
 
 @dataclass
@@ -55,24 +52,44 @@ class Fused:
 
     Attributes:
         stamp_ns: time of the fused step (the newest frame's stamp).
-        boxes: (K, 7) float64.
-        scores: (K,) float64.
-        features: (K, D) float64 L2-normalised, or None when any frame of the slot lacks them.
-        sensors: per fused detection, the sensors that saw it.
+        detections: float64 boxes (K, 7) and scores (K,); features (K, D) L2-normalised, or None when any frame
+            of the slot lacks them; ``sensors``, per fused detection the sensors that saw it; ``times_ns`` (K,), the
+            time each was seen (a merged one: the score-weighted mean of its boxes' times, which is where a walker
+            at constant velocity is at the score-weighted centre).
         frames: the frames that went in.
         merged: number of boxes absorbed into another sensor's box.
-        times_ns: (K,) int64 time each fused detection was seen (a merged one: the score-weighted mean of its
-            boxes' times, which is where a walker at constant velocity is at the score-weighted centre).
     """
 
     stamp_ns: int
-    boxes: FloatArray
-    scores: FloatArray
-    features: FloatArray | None
-    sensors: list[list[str]]
+    detections: Detections
     frames: list[SensorFrame] = field(default_factory=list)
     merged: int = 0
-    times_ns: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def sensors(self) -> list[list[str]]:
+        """Per fused detection, the sensors that saw it."""
+        return [list(s) for s in self.detections.sensors or ()]
+
+    @property
+    def boxes(self) -> FloatArray:
+        """(K, 7) float64 merged boxes (``detections.boxes``)."""
+        return self.detections.boxes
+
+    @property
+    def scores(self) -> FloatArray:
+        """(K,) float64 scores (``detections.scores``)."""
+        return self.detections.scores
+
+    @property
+    def features(self) -> FloatArray | None:
+        """(K, D) unit features or None (``detections.features``)."""
+        return self.detections.features
+
+    @property
+    def times_ns(self) -> npt.NDArray[np.int64]:
+        """(K,) int64 time each fused detection was seen (``detections.times_ns``)."""
+        assert self.detections.times_ns is not None
+        return self.detections.times_ns
 
 
 def fuse(
@@ -92,15 +109,15 @@ def fuse(
     moments of their sweeps (box times) still pair up; the merged box itself keeps the score-weighted centre and time.
 
     Raises:
-        ValueError: when ``merge_distance_m`` is negative or a frame's arrays disagree in length.
+        ValueError: when ``merge_distance_m`` is negative.
     """
     if merge_distance_m < 0:
         raise ValueError(f"merge_distance_m must be >= 0, got {merge_distance_m}")
     frames = sorted(frames, key=lambda f: (f.sensor, f.stamp_ns))
     stamp = max((f.stamp_ns for f in frames), default=0)
-    dims = {f.features.shape[1] for f in frames if f.features is not None}
-    use_features = bool(frames) and all(f.features is not None for f in frames) and len(dims) == 1
-    dim = dims.pop() if use_features else 0
+    dims = {f.detections.feature_dim for f in frames}
+    use_features = bool(frames) and None not in dims and len(dims) == 1
+    dim = int(dims.pop() or 0) if use_features else 0
     boxes = np.zeros((0, 7))
     scores = np.zeros(0)
     feats = np.zeros((0, dim))
@@ -109,20 +126,14 @@ def fuse(
     sensors: list[list[str]] = []
     merged = 0
     for f in frames:
-        b = np.asarray(f.boxes, dtype=np.float64).reshape(-1, 7)
-        s = np.asarray(f.scores, dtype=np.float64).reshape(-1)
-        if s.shape[0] != b.shape[0]:
-            raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {s.shape[0]} scores")
-        fe = np.asarray(f.features, dtype=np.float64) if use_features and f.features is not None else None
-        if fe is not None and fe.shape[0] != b.shape[0]:
-            raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {fe.shape[0]} features")
+        det = f.detections
+        b = np.asarray(det.boxes, dtype=np.float64)
+        s = np.asarray(det.scores, dtype=np.float64)
+        fe = np.asarray(det.features, dtype=np.float64) if use_features and det.features is not None else None
         fe = fe if fe is not None else np.zeros((b.shape[0], dim))
         tb = np.full(b.shape[0], float(f.stamp_ns))
-        if f.offsets_ns is not None:
-            off = np.asarray(f.offsets_ns, dtype=np.float64).reshape(-1)
-            if off.shape[0] != b.shape[0]:
-                raise ValueError(f"frame of {f.sensor}: {b.shape[0]} boxes but {off.shape[0]} time offsets")
-            tb += off
+        if det.offsets_ns is not None:
+            tb += np.asarray(det.offsets_ns, dtype=np.float64)
         taken = np.zeros(b.shape[0], dtype=bool)
         b_at = b[:, :2].copy()
         if velocity_at is not None and b.shape[0]:
@@ -160,16 +171,14 @@ def fuse(
             fk = fe[keep]
             feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])
         sensors.extend([[f.sensor] for _ in range(int(keep.sum()))])
-    return Fused(
-        stamp_ns=stamp,
-        boxes=boxes,
-        scores=scores,
-        features=feats if use_features else None,
-        sensors=sensors,
-        frames=frames,
-        merged=merged,
+    fused = Detections(
+        boxes,
+        scores,
+        feats if use_features else None,
         times_ns=np.rint(times).astype(np.int64),
+        sensors=tuple(tuple(ss) for ss in sensors),
     )
+    return Fused(stamp_ns=stamp, detections=fused, frames=frames, merged=merged)
 
 
 @dataclass
@@ -227,10 +236,6 @@ class SlotBuffer:
         slot.frames[frame.sensor] = frame
         self._latest_slot_of[frame.sensor] = max(k, self._latest_slot_of.get(frame.sensor, k))
         return True
-
-    def forget_sensor(self, sensor: str) -> None:
-        """Stop remembering a sensor's progress (it timed out)."""
-        self._latest_slot_of.pop(sensor, None)
 
     def pop_ready(self, now_ns: int, expected: set[str]) -> list[list[SensorFrame]]:
         """Release every slot that is complete or whose reorder window has expired, oldest first."""

@@ -36,13 +36,13 @@ from typing import Any, Literal
 
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
 from services.tracker.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from services.tracker.core import StaleFrameError, Tracker, TrackerConfig, TrackOutput
-from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
-from services.tracker.output import track_message
+from services.tracker.core import StaleFrameError, Tracker, TrackerConfig
+from services.tracker.fusion import SensorFrame, SlotBuffer
 from services.tracker.presets import TRACKER_PRESETS, preset_options
+from services.tracker.site import SiteStep, SiteTracker
 from shared import keys
 from shared.clock import StampGuard, clamp_to_host
 from shared.codec import CodecError, decode, encode
@@ -55,7 +55,6 @@ from shared.transport import ChannelClosed, Sample, Transport
 log = logging.getLogger(__name__)
 
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
-_GONE_CAP = 4096
 
 
 class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
@@ -191,16 +190,11 @@ class TrackerService:
         self.site = site
         self.site_id = site.site
         self.transport = transport
-        self.period_ns = round(1e9 / cfg.rate_hz)
-        self.buffer = SlotBuffer(self.period_ns, int(cfg.reorder_window_ms * 1e6), cfg.max_buffered_slots)
+        self.core = SiteTracker(site, cfg)
+        """The pipeline itself (slots, fusion, tracker, life cycle); this class adds transport, checkpoints,
+        metrics and health."""
+        self.period_ns = self.core.period_ns
         self.known_sensors = {s.id for s in site.sensors}
-        if cfg.ego_xy_m is not None:
-            self.ego_xy_m = np.asarray(cfg.ego_xy_m, dtype=np.float64)
-        elif site.sensors:
-            self.ego_xy_m = np.mean([s.pose.position_m[:2] for s in site.sensors], axis=0)
-        else:
-            self.ego_xy_m = np.zeros(2)
-        self.tracker = Tracker(cfg.tracker)
         self.guard = StampGuard(cfg.clock.window(), what="DetectionFrame")
         self.monitor = DegradationMonitor(
             DegradationThresholds(
@@ -212,8 +206,6 @@ class TrackerService:
         )
         # The loop mutates the figures below, the health thread reads them: both under this lock.
         self._lock = threading.Lock()
-        self.seq = 0
-        self.track_sensors: dict[int, list[str]] = {}
         self.last_seen_ns: dict[str, int] = {}
         self.drops: dict[str, int] = {
             "late": 0,
@@ -235,12 +227,6 @@ class TrackerService:
         self._last_stamp_ns: int | None = None
         self.frames_in = 0
         self.frames_out = 0
-        self.births = 0
-        self.deaths = 0
-        self.reids = 0
-        self._prev_ids: set[int] = set()
-        self._max_id_seen = 0
-        self._gone: dict[int, int] = {}
         self._last_step_wall_ns = time.time_ns()
         self._last_published_ns = 0
         self._started_ns = time.time_ns()
@@ -265,6 +251,21 @@ class TrackerService:
         self._pub = transport.publisher(keys.tracks_key(self.site_id), congestion="drop")
         self._query = transport.queryable(keys.snapshot_key(self.site_id), self._on_snapshot_query)
         self._sub = transport.subscribe(keys.all_sensors_key(self.site_id, "detections"), "fifo", cfg.input_capacity)
+
+    @property
+    def tracker(self) -> Tracker:
+        """The site's tracker core."""
+        return self.core.tracker
+
+    @property
+    def buffer(self) -> SlotBuffer:
+        """The site's slot buffer."""
+        return self.core.buffer
+
+    @property
+    def seq(self) -> int:
+        """Sequence number of the last TrackFrame published."""
+        return self.core.seq
 
     # ---------------------------------------------------------------------------------------- metrics/health
     def _setup_metrics(self) -> None:
@@ -468,10 +469,7 @@ class TrackerService:
             return False
         if not svc.get("clean", False):
             log.warning("unclean stop before this start: track ids and TrackFrame seq skip ahead (seq %d)", seq)
-        self.tracker, self.seq, self.track_sensors, self._max_id_seen = tracker, seq, sensors, max_id
-        self._prev_ids = set(sensors)
-        if tracker.stamp_ns is not None:
-            self._release_through(self.buffer.slot_of(tracker.stamp_ns), "late")
+        self.core.restore(tracker, seq, sensors, max_id)
         log.info(
             "checkpoint restored from %s: %d live tracks, stamp %s, seq %d",
             path,
@@ -520,9 +518,9 @@ class TrackerService:
         """
         state = self.tracker.state_dict()
         state["next_id"] = max(int(state["next_id"]), time.time_ns() // 1_000_000)
-        self.tracker = Tracker.from_state_dict(state)
+        self.core.tracker = Tracker.from_state_dict(state)
         # The same for the output seq: fewer than one TrackFrame per millisecond was ever published.
-        self.seq = max(self.seq, time.time_ns() // 1_000_000)
+        self.core.seq = max(self.core.seq, time.time_ns() // 1_000_000)
         log.warning("track ids and seq start at %d (the checkpoint's are unknown)", state["next_id"])
 
     def checkpoint(self, clean: bool = False) -> None:
@@ -531,14 +529,10 @@ class TrackerService:
         if path is None:
             return
         t0 = time.perf_counter()
-        service = {
-            "seq": self.seq,
-            "track_sensors": {str(k): v for k, v in self.track_sensors.items()},
-            "max_id_seen": self._max_id_seen,
-            "clean": clean,
-        }
+        tracker_state, site_state = self.core.state()
+        service = {**site_state, "clean": clean}
         try:
-            save_checkpoint(path, self.site_id, time.time_ns(), self.tracker.state_dict(), service)
+            save_checkpoint(path, self.site_id, time.time_ns(), tracker_state, service)
         except (OSError, CheckpointError) as exc:
             log.error("checkpoint %s not written: %s", path, exc)
             self.ctx.errors.labels("checkpoint").inc()
@@ -551,10 +545,9 @@ class TrackerService:
 
     def _release_through(self, slot: int, reason: str) -> None:
         """Declare every slot up to ``slot`` done; the frames still buffered there are dropped as ``reason``."""
-        before = self.buffer.late
-        self.buffer.mark_released(slot)
-        if self.buffer.late > before:
-            self._drop(reason, self.buffer.late - before)
+        dropped = self.core.release_through(slot)
+        if dropped:
+            self._drop(reason, dropped)
 
     def _shed(self, sample: Sample) -> None:
         """Drop an input unread because it waited too long (reason ``backlog``)."""
@@ -622,21 +615,10 @@ class TrackerService:
         self._last_input_wall_ns = sample.received_ns
         # How far the inputs' timeline is behind the host clock: idle steps follow it (see idle_step).
         self._input_delay_ns = sample.received_ns - msg.stamp_ns
-        frame = SensorFrame(
-            msg.sensor,
-            msg.seq,
-            msg.stamp_ns,
-            sample.received_ns,
-            msg.boxes,
-            msg.scores,
-            msg.features,
-            msg.time_offset_ns if self.cfg.box_times else None,
-        )
-        superseded = self.buffer.superseded
-        if not self.buffer.push(frame):
-            self._drop("late")
-        elif self.buffer.superseded != superseded:
-            self._drop("superseded")
+        frame = SensorFrame(msg.sensor, msg.seq, msg.stamp_ns, sample.received_ns, msg.detections(self.cfg.box_times))
+        refused = self.core.push(frame)
+        if refused is not None:
+            self._drop(refused)
 
     def expected_sensors(self, now_ns: int) -> set[str]:
         """Sensors whose frames a slot waits for: those heard from within ``sensor_timeout_s``.
@@ -656,31 +638,21 @@ class TrackerService:
     def process_slot(self, frames: list[SensorFrame]) -> None:
         """Fuse, track and publish one slot."""
         site = self.site_id
-        t0 = time.perf_counter()
-        fused = fuse(frames, self.cfg.merge_distance_m, self.tracker.velocity_near if self.cfg.box_times else None)
-        t1 = time.perf_counter()
-        self.m_stage.labels(site, "fuse").observe(t1 - t0)
-        self.m_merged.inc(fused.merged)
         try:
-            outputs = self.tracker.step(
-                fused.stamp_ns,
-                fused.boxes,
-                fused.scores,
-                fused.features,
-                sensor_ids=[",".join(s) for s in fused.sensors],
-                ego_xy_m=self.ego_xy_m,
-                det_stamps_ns=fused.times_ns,
-            )
+            step = self.core.step(frames)
         except StaleFrameError:
             self._drop("stale", len(frames))
             return
         except ValueError as exc:
             self._drop("invalid", len(frames))
-            log.warning("slot at %d dropped: %s", fused.stamp_ns, exc)
+            log.warning("slot of %d frames dropped: %s", len(frames), exc)
             return
+        assert step.fused is not None
+        self.m_stage.labels(site, "fuse").observe(step.fuse_s)
+        self.m_merged.inc(step.fused.merged)
+        self.m_stage.labels(site, "step").observe(step.step_s)
         t2 = time.perf_counter()
-        self.m_stage.labels(site, "step").observe(t2 - t1)
-        self._publish(fused.stamp_ns, outputs, [s for s in fused.sensors])
+        self._publish(step)
         t3 = time.perf_counter()
         self.m_stage.labels(site, "publish").observe(t3 - t2)
         published_ns = self._last_published_ns
@@ -693,7 +665,7 @@ class TrackerService:
         for e2e in e2es:
             self.m_e2e.observe(e2e)
         with self._lock:
-            self._step_s.append(t2 - t1)
+            self._step_s.append(step.step_s)
             self._processing_s.append(proc_s)
             self._e2e_s.extend(e2es)
 
@@ -709,66 +681,31 @@ class TrackerService:
         if self.tracker.stamp_ns is not None and stamp <= self.tracker.stamp_ns:
             return
         self._release_through(self.buffer.slot_of(stamp), "late")
-        outputs = self.tracker.step(stamp, np.zeros((0, 7)), np.zeros(0), None, [], self.ego_xy_m)
-        self._publish(stamp, outputs, [])
+        self._publish(self.core.idle(stamp))
 
-    def _publish(self, stamp_ns: int, outputs: list[TrackOutput], fused_sensors: list[list[str]]) -> None:
-        tracks = []
-        ids = set()
-        counts = {"candidate": 0, "active": 0, "lost": 0}
-        for o in outputs:
-            ids.add(o.id)
-            if o.detection_index is not None and o.detection_index < len(fused_sensors):
-                self.track_sensors[o.id] = fused_sensors[o.detection_index]
-            sensors = self.track_sensors.get(o.id, []) if o.detection_index is not None else []
-            try:
-                track = track_message(o, sensors)
-            except ValidationError as exc:  # e.g. a diverged filter state: never publish NaN
-                self.ctx.errors.labels("invalid_track").inc()
-                log.warning("track %d left out of the frame: %s", o.id, exc.errors()[0].get("msg"))
-                continue
-            counts[o.state] += 1
-            tracks.append(track)
-        self._life_cycle(ids, stamp_ns)
-        self.seq += 1
-        published_ns = time.time_ns()
-        frame = TrackFrame(site=self.site_id, stamp_ns=stamp_ns, seq=self.seq, published_ns=published_ns, tracks=tracks)
+    def _publish(self, step: SiteStep) -> None:
+        for track_id, reason in step.invalid:
+            self.ctx.errors.labels("invalid_track").inc()
+            log.warning("track %d left out of the frame: %s", track_id, reason)
+        if step.births:
+            self.m_births.inc(step.births)
+        if step.reids:
+            self.m_reids.inc(step.reids)
+        if step.deaths:
+            self.m_deaths.inc(step.deaths)
+        frame = self.core.frame(step, published_ns=time.time_ns())
         payload = encode(frame)
         self._pub.put(payload)
         self._snapshot = payload
         self._last_published_ns = time.time_ns()  # after the put: latency figures include encoding and sending
         self._last_step_wall_ns = self._last_published_ns
-        self._last_stamp_ns = stamp_ns
+        self._last_stamp_ns = step.stamp_ns
         with self._lock:
             self.frames_out += 1
         self.m_published.inc()
-        self.m_lag.set((self._last_published_ns - stamp_ns) / 1e9)
-        for state, n in counts.items():
+        self.m_lag.set((self._last_published_ns - step.stamp_ns) / 1e9)
+        for state, n in step.counts.items():
             self.m_tracks.labels(self.site_id, state).set(n)
-
-    def _life_cycle(self, ids: set[int], stamp_ns: int) -> None:
-        new = [i for i in ids if i > self._max_id_seen]
-        back = [i for i in ids if i not in self._prev_ids and i in self._gone]
-        left = self._prev_ids - ids
-        if new:
-            self.births += len(new)
-            self.m_births.inc(len(new))
-            self._max_id_seen = max(new)
-        if back:
-            self.reids += len(back)
-            self.m_reids.inc(len(back))
-            for i in back:
-                del self._gone[i]
-        if left:
-            self.deaths += len(left)
-            self.m_deaths.inc(len(left))
-            for i in left:
-                self._gone[i] = stamp_ns
-            if len(self._gone) > _GONE_CAP:
-                for i in sorted(self._gone, key=self._gone.__getitem__)[: len(self._gone) - _GONE_CAP]:
-                    del self._gone[i]
-                    self.track_sensors.pop(i, None)
-        self._prev_ids = ids
 
     # ---------------------------------------------------------------------------------------- loop
     def _count_queue_drops(self) -> None:

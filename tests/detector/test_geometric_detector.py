@@ -9,7 +9,7 @@ from detector_scene import Person, Room
 from services.detector.base import Detections, Detector
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.presets import with_preset
-from services.detector.registry import create_detector, default_registry
+from services.detector.registry import create_detector
 from shared.geometry import Pose
 
 # The test room scans at 0.8 x 1.6 degrees: tell the score so (expected point counts).
@@ -29,8 +29,8 @@ def test_registry_creates_geometric_and_lists_names_on_error() -> None:
     det = create_detector("geometric")
     assert isinstance(det, Detector)
     assert det.name == "geometric"
-    with pytest.raises(ValueError, match="valid names: geometric"):
-        default_registry().create("nope")
+    with pytest.raises(ValueError, match="valid: geometric, pillars"):
+        create_detector("nope")
 
 
 def test_bad_points_are_rejected_or_dropped() -> None:

@@ -50,7 +50,7 @@ def test_context_serves_metrics_health_and_liveliness(transport_factory: Callabl
         MetricsConfig(port=0),
         health_period_s=0.1,
         collect_health=lambda: {"rates": {"frames_in": 10.0}},
-    )
+    ).start()
     try:
         assert ctx.metrics_address is not None
         host, port = ctx.metrics_address

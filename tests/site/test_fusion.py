@@ -16,6 +16,7 @@ from services.tracker.checkpoint import (
 )
 from services.tracker.core import Tracker
 from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from shared.detections import Detections
 
 MS = 1_000_000
 
@@ -31,7 +32,7 @@ def frame(
     boxes = np.array([[x, y, 0.85, 0.5, 0.6, 1.7, 0.0] for x, y in xy], dtype=np.float32).reshape(-1, 7)
     s = np.array(scores if scores is not None else [0.8] * len(xy), dtype=np.float32)
     offsets = None if offsets_ms is None else (np.array(offsets_ms) * MS).astype(np.uint32)
-    return SensorFrame(sensor, 0, stamp_ns, received_ns, boxes, s, None, offsets)
+    return SensorFrame(sensor, 0, stamp_ns, received_ns, Detections(boxes, s, offsets_ns=offsets))
 
 
 def test_duplicates_across_sensors_merge_but_neighbours_of_one_sensor_do_not() -> None:
@@ -59,8 +60,8 @@ def test_no_merge_with_zero_distance_and_bad_input() -> None:
 def test_features_kept_only_when_every_frame_has_them() -> None:
     a = frame("a", [(0.0, 0.0)])
     b = frame("b", [(0.1, 0.0)])
-    fa = SensorFrame("a", 0, 0, 0, a.boxes, a.scores, np.array([[1.0, 0.0]], dtype=np.float32))
-    fb = SensorFrame("b", 0, 0, 0, b.boxes, b.scores, np.array([[0.0, 1.0]], dtype=np.float32))
+    fa = SensorFrame("a", 0, 0, 0, a.detections.with_(features=np.array([[1.0, 0.0]], dtype=np.float32)))
+    fb = SensorFrame("b", 0, 0, 0, b.detections.with_(features=np.array([[0.0, 1.0]], dtype=np.float32)))
     both = fuse([fa, fb], 0.5)
     assert both.features is not None and np.allclose(np.linalg.norm(both.features, axis=1), 1.0)
     assert fuse([fa, b], 0.5).features is None
@@ -107,15 +108,15 @@ def test_checkpoint_round_trip_keeps_ids(tmp_path: Path) -> None:
         boxes = np.column_stack(
             [xy, np.full(2, 0.85), np.full(2, 0.5), np.full(2, 0.6), np.full(2, 1.7), np.zeros(2)]
         ) + rng.normal(0, 0.01, (2, 7))
-        out = tr.step(k * 100 * MS, boxes, np.full(2, 0.9))
+        out = tr.step(k * 100 * MS, Detections.of(boxes, np.full(2, 0.9)))
     path = tmp_path / "ckpt.msgpack"
     save_checkpoint(path, "hq", 123, tr.state_dict(), {"seq": 7})
     body = load_checkpoint(path, "hq")
     assert body is not None and body["service"] == {"seq": 7}
     restored = Tracker.from_state_dict(body["tracker"])
     boxes = np.array([[1.0, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0], [5.0, 1.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
-    a = tr.step(1000 * MS, boxes, np.full(2, 0.9))
-    b = restored.step(1000 * MS, boxes, np.full(2, 0.9))
+    a = tr.step(1000 * MS, Detections.of(boxes, np.full(2, 0.9)))
+    b = restored.step(1000 * MS, Detections.of(boxes, np.full(2, 0.9)))
     assert [o.id for o in a] == [o.id for o in b] == [o.id for o in out]
     assert [o.box for o in a] == [o.box for o in b]
     with pytest.raises(CheckpointError, match="site"):
@@ -139,9 +140,8 @@ def test_box_times_merge_by_score_and_default_to_the_frame_stamp() -> None:
     assert f.times_ns[merged] == pytest.approx((0.9 * 1010 + 0.3 * 1092) / 1.2 * MS, abs=1000)
     others = np.delete(f.times_ns, merged)
     assert sorted(others.tolist()) == [1001 * MS, 1040 * MS]
-    bad = SensorFrame("a", 0, 0, 0, a.boxes, a.scores, None, np.zeros(3, dtype=np.uint32))
-    with pytest.raises(ValueError, match="time offsets"):
-        fuse([bad], 0.5)
+    with pytest.raises(ValueError, match="offsets_ns"):
+        a.detections.with_(offsets_ns=np.zeros(3, dtype=np.uint32))
 
 
 def test_velocity_brings_two_sweeps_of_one_walker_together() -> None:
@@ -162,7 +162,7 @@ def test_tracker_velocity_near() -> None:
     tr = Tracker()
     for k in range(5):
         b = np.array([[1.2 * 0.1 * k, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0], [0.0, 5.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
-        tr.step(k * 100 * MS, b, np.array([0.9, 0.9]))
+        tr.step(k * 100 * MS, Detections.of(b, [0.9, 0.9]))
     v = tr.velocity_near(np.array([[0.5, 0.2], [0.1, 5.0], [9.0, 9.0]]), max_distance_m=1.0)
     assert v[0, 0] == pytest.approx(1.2, abs=0.25) and abs(v[1, 0]) < 0.2
     assert v[2].tolist() == [0.0, 0.0]

@@ -14,6 +14,7 @@ from services.tracker.service import TrackerService, TrackerServiceConfig
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import MetricsConfig, SiteConfig
+from shared.detections import Detections
 from shared.messages import DetectionFrame, TrackFrame
 from shared.transport_memory import MemoryBus, MemoryTransport
 
@@ -210,8 +211,8 @@ def test_a_checkpoint_from_the_future_is_restored_without_its_time(tmp_path: Pat
     now = time.time_ns()
     box = np.array([[0.5, 0.0, 0.85, 0.5, 0.6, 1.7, 0.0]])
     for k in range(5):  # a person tracked normally, then the poisoned step a day ahead
-        tracker.step(now - (6 - k) * PERIOD_NS, box, np.array([0.9]), None, ["a"], np.zeros(2))
-    tracker.step(now + DAY_NS, box, np.array([0.9]), None, ["a"], np.zeros(2))
+        tracker.step(now - (6 - k) * PERIOD_NS, Detections.of(box, [0.9]), np.zeros(2))
+    tracker.step(now + DAY_NS, Detections.of(box, [0.9]), np.zeros(2))
     service = {"seq": 6, "track_sensors": {"1": ["a"]}, "max_id_seen": 1, "clean": True}
     save_checkpoint(tmp_path / "ckpt", "hq", now, tracker.state_dict(), service)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -27,6 +27,7 @@ from services.tracker.core.filters import (
     wrap_pi,
 )
 from shared.boxes import bev_iou, nms_bev
+from shared.detections import Detections
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -55,64 +56,57 @@ class TrackOutput:
     age_s: float
     hits: int
     since_update_s: float
-    sensors: list[str] = field(default_factory=list)
     detection_index: int | None = None  # index of the input detection that updated it in this step
+
+
+def _column(dtype: type, *row_shape: int, saved: bool = True) -> dict[str, Any]:
+    """The metadata of a per-track array field of :class:`_Pool`: dtype, shape of one row, kept in checkpoints."""
+    return {"dtype": dtype, "row_shape": row_shape, "saved": saved}
 
 
 @dataclass
 class _Pool:
-    """Struct-of-arrays of all tracks (live and memory)."""
+    """Struct-of-arrays of all tracks (live and memory); every field is one row per track.
 
-    ids: IntArray
-    fs: FilterState
-    score: FloatArray
-    score_at_update: FloatArray
-    hits: IntArray
-    born_ns: IntArray
-    updated_ns: IntArray
-    ever_active: BoolArray
-    in_memory: BoolArray
-    feature: FloatArray | None
-    sensors: list[list[str]]
-    det: IntArray  # input detection index that updated the track in the current step, else -1
+    The fields are declared once, here: building, selecting, joining and checkpointing go through
+    :data:`_COLUMNS` (``feature`` is the one optional column, absent until a detection brought features).
+    """
+
+    ids: IntArray = field(metadata=_column(np.int64))
+    x: FloatArray = field(metadata=_column(np.float64, STATE_DIM))  # filter state
+    p: FloatArray = field(metadata=_column(np.float64, STATE_DIM, STATE_DIM))  # state covariance
+    r: FloatArray = field(metadata=_column(np.float64, MEAS_DIM, MEAS_DIM))  # measurement noise of the last update
+    score: FloatArray = field(metadata=_column(np.float64))
+    score_at_update: FloatArray = field(metadata=_column(np.float64))
+    hits: IntArray = field(metadata=_column(np.int64))
+    born_ns: IntArray = field(metadata=_column(np.int64))
+    updated_ns: IntArray = field(metadata=_column(np.int64))
+    ever_active: BoolArray = field(metadata=_column(np.bool_))
+    in_memory: BoolArray = field(metadata=_column(np.bool_))
+    # the input detection that updated the track in this step, else -1 (not checkpointed)
+    det: IntArray = field(metadata=_column(np.int64, saved=False))
+    feature: FloatArray | None = None  # (N, D) unit appearance embeddings, or None
+
+    @property
+    def fs(self) -> FilterState:
+        """The filter state of every track (views of ``x``, ``p``, ``r``: in-place writes reach the pool)."""
+        return FilterState(self.x, self.p, self.r)
+
+    @fs.setter
+    def fs(self, value: FilterState) -> None:
+        self.x, self.p, self.r = value.x, value.p, value.r
 
     @staticmethod
-    def empty(feature_dim: int | None) -> _Pool:
-        z = np.zeros
-        return _Pool(
-            ids=z(0, np.int64),
-            fs=FilterState(z((0, STATE_DIM)), z((0, STATE_DIM, STATE_DIM)), z((0, MEAS_DIM, MEAS_DIM))),
-            score=z(0),
-            score_at_update=z(0),
-            hits=z(0, np.int64),
-            born_ns=z(0, np.int64),
-            updated_ns=z(0, np.int64),
-            ever_active=z(0, bool),
-            in_memory=z(0, bool),
-            feature=None if feature_dim is None else z((0, feature_dim)),
-            sensors=[],
-            det=z(0, np.int64),
-        )
+    def empty() -> _Pool:
+        return _Pool(**{name: np.zeros((0, *shape), dtype) for name, (dtype, shape, _) in _COLUMNS.items()})
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
     def select(self, keep: BoolArray | IntArray) -> _Pool:
         idx = np.nonzero(keep)[0] if keep.dtype == bool else keep
-        return _Pool(
-            ids=self.ids[idx],
-            fs=FilterState(self.fs.x[idx], self.fs.p[idx], self.fs.r[idx]),
-            score=self.score[idx],
-            score_at_update=self.score_at_update[idx],
-            hits=self.hits[idx],
-            born_ns=self.born_ns[idx],
-            updated_ns=self.updated_ns[idx],
-            ever_active=self.ever_active[idx],
-            in_memory=self.in_memory[idx],
-            feature=None if self.feature is None else self.feature[idx],
-            sensors=[self.sensors[i] for i in idx.tolist()],
-            det=self.det[idx],
-        )
+        cols = {name: getattr(self, name)[idx] for name in _COLUMNS}
+        return _Pool(**cols, feature=None if self.feature is None else self.feature[idx])
 
     def extend(self, other: _Pool) -> _Pool:
         feat: FloatArray | None = None
@@ -121,24 +115,35 @@ class _Pool:
             mine = self.feature if self.feature is not None else np.zeros((len(self), dim))
             theirs = other.feature if other.feature is not None else np.zeros((len(other), dim))
             feat = np.concatenate([mine, theirs])
-        return _Pool(
-            ids=np.concatenate([self.ids, other.ids]),
-            fs=FilterState(
-                np.concatenate([self.fs.x, other.fs.x]),
-                np.concatenate([self.fs.p, other.fs.p]),
-                np.concatenate([self.fs.r, other.fs.r]),
-            ),
-            score=np.concatenate([self.score, other.score]),
-            score_at_update=np.concatenate([self.score_at_update, other.score_at_update]),
-            hits=np.concatenate([self.hits, other.hits]),
-            born_ns=np.concatenate([self.born_ns, other.born_ns]),
-            updated_ns=np.concatenate([self.updated_ns, other.updated_ns]),
-            ever_active=np.concatenate([self.ever_active, other.ever_active]),
-            in_memory=np.concatenate([self.in_memory, other.in_memory]),
-            feature=feat,
-            sensors=self.sensors + other.sensors,
-            det=np.concatenate([self.det, other.det]),
-        )
+        cols = {name: np.concatenate([getattr(self, name), getattr(other, name)]) for name in _COLUMNS}
+        return _Pool(**cols, feature=feat)
+
+    def state(self) -> dict[str, Any]:
+        """Copies of the checkpointed columns (and ``feature``), by name."""
+        out: dict[str, Any] = {name: getattr(self, name).copy() for name, (_, _, saved) in _COLUMNS.items() if saved}
+        out["feature"] = None if self.feature is None else self.feature.copy()
+        return out
+
+    @staticmethod
+    def from_state(state: dict[str, Any]) -> _Pool:
+        """The pool of :meth:`state` output (the unsaved columns reset); raises on missing keys or bad shapes."""
+        n = len(state["ids"])
+        cols: dict[str, Any] = {
+            name: np.asarray(state[name], dtype=dtype).reshape(n, *shape)
+            if saved
+            else np.full((n, *shape), -1, dtype=dtype)
+            for name, (dtype, shape, saved) in _COLUMNS.items()
+        }
+        feat = state["feature"]
+        return _Pool(**cols, feature=None if feat is None else np.asarray(feat, dtype=np.float64).reshape(n, -1))
+
+
+#: The per-track columns of :class:`_Pool`: name -> (dtype, row shape, kept in checkpoints).
+_COLUMNS: dict[str, tuple[type, tuple[int, ...], bool]] = {
+    f.name: (f.metadata["dtype"], f.metadata["row_shape"], f.metadata["saved"])
+    for f in fields(_Pool)
+    if "dtype" in f.metadata
+}
 
 
 class Tracker:
@@ -155,7 +160,7 @@ class Tracker:
         self.config = config or TrackerConfig()
         self._filter = make_filter(self.config.filter)
         self._affinity = get_affinity(self.config.association.metric)
-        self._pool = _Pool.empty(None)
+        self._pool = _Pool.empty()
         self._next_id = 1
         self._stamp_ns: int | None = None
         self._input_boxes: FloatArray = np.zeros((0, 7))
@@ -194,28 +199,20 @@ class Tracker:
         return out
 
     def step(
-        self,
-        stamp_ns: int,
-        boxes: npt.ArrayLike,
-        scores: npt.ArrayLike,
-        features: npt.ArrayLike | None = None,
-        sensor_ids: list[str] | None = None,
-        ego_xy_m: npt.ArrayLike | None = None,
-        det_stamps_ns: npt.ArrayLike | None = None,
+        self, stamp_ns: int, detections: Detections | None = None, ego_xy_m: npt.ArrayLike | None = None
     ) -> list[TrackOutput]:
         """Process one frame of detections.
 
         Args:
             stamp_ns: frame time, integer nanoseconds; must not go back in time.
-            boxes: (M, 7) boxes ``(x, y, z, l, w, h, yaw)`` in the site frame.
-            scores: (M,) detection probabilities in [0, 1].
-            features: optional (M, D) appearance embeddings (D fixed per tracker instance).
-            sensor_ids: optional per-detection sensor ids (length M).
+            detections: the frame's detections (None: an empty step). Used: ``boxes`` (M, 7) ``(x, y, z, l, w,
+                h, yaw)`` in the site frame, ``scores`` (M,) probabilities in [0, 1], optional ``features`` (M, D)
+                appearance embeddings (D fixed per tracker instance) and optional ``times_ns`` (M,), the time each
+                detection was seen (a spinning sensor sees a person when its sweep passes, up to a rotation after
+                the frame stamp). A track is compared with a detection at the detection's time (moved by its
+                velocity) and updated with the detection moved back to ``stamp_ns``, so boxes of one walker seen
+                at different moments agree. Without ``times_ns`` all are at ``stamp_ns``.
             ego_xy_m: optional (2,) ego / sensor position for the distance decay (else the configured default).
-            det_stamps_ns: optional (M,) time each detection was seen (a spinning sensor sees a person when its
-                sweep passes, up to a rotation after the frame stamp). A track is compared with a detection at
-                the detection's time (moved by its velocity) and updated with the detection moved back to
-                ``stamp_ns``, so boxes of one walker seen at different moments agree. Default: all at ``stamp_ns``.
 
         Returns:
             The live tracks (candidate, active and lost), in ID order.
@@ -224,16 +221,14 @@ class Tracker:
             StaleFrameError: ``stamp_ns`` is older than the previous frame.
             ValueError: malformed inputs.
         """
-        b, s, f, sens, ego = self._validate(boxes, scores, features, sensor_ids, ego_xy_m)
+        b, s, f, ego = self._validate(detections, ego_xy_m)
         stamp_ns = int(stamp_ns)
         det_dt: FloatArray = np.zeros(b.shape[0])
-        if det_stamps_ns is not None:
-            ds = np.asarray(det_stamps_ns, dtype=np.int64).reshape(-1)
-            if ds.shape[0] != b.shape[0]:
-                raise ValueError(f"det_stamps_ns must have shape ({b.shape[0]},), got {ds.shape}")
+        if detections is not None and detections.times_ns is not None:
+            ds = detections.times_ns.astype(np.int64, copy=False)
             det_dt = np.asarray((ds - stamp_ns) * 1e-9, dtype=np.float64)
             if np.any(np.abs(det_dt) > _MAX_DET_DT_S):
-                raise ValueError(f"det_stamps_ns must lie within {_MAX_DET_DT_S} s of stamp_ns")
+                raise ValueError(f"detection times must lie within {_MAX_DET_DT_S} s of stamp_ns")
         if self._stamp_ns is not None and stamp_ns < self._stamp_ns:
             raise StaleFrameError(f"frame at {stamp_ns} ns is older than the tracker time {self._stamp_ns} ns")
         dt_s = 0.0 if self._stamp_ns is None else (stamp_ns - self._stamp_ns) * 1e-9
@@ -247,7 +242,6 @@ class Tracker:
             keep = np.sort(nms_bev(b, s, nms_thr))
             b, s, det_index, det_dt = b[keep], s[keep], det_index[keep], det_dt[keep]
             f = None if f is None else f[keep]
-            sens = [sens[i] for i in keep.tolist()]
 
         self._predict(dt_s, stamp_ns)
         track_det = np.full(len(self._pool), -1, dtype=np.int64)
@@ -255,51 +249,29 @@ class Tracker:
         self._stage1(b, f, stamp_ns, track_det, det_used, det_dt)
         if self.config.association.stage2_enabled:
             self._stage2(b, f, stamp_ns, track_det, det_used)
-        self._update_matched(b, s, f, sens, stamp_ns, track_det, det_index, det_dt)
+        self._update_matched(b, s, f, stamp_ns, track_det, det_index, det_dt)
         self._age_unmatched(dt_s, stamp_ns, ego)
-        self._birth(b, s, f, stamp_ns, det_used, sens, det_index)
+        self._birth(b, s, f, stamp_ns, det_used, det_index)
         self._enforce_caps()
         return self._outputs(stamp_ns)
 
     # ------------------------------------------------------------------ steps
     def _validate(
-        self,
-        boxes: npt.ArrayLike,
-        scores: npt.ArrayLike,
-        features: npt.ArrayLike | None,
-        sensor_ids: list[str] | None,
-        ego_xy_m: npt.ArrayLike | None,
-    ) -> tuple[FloatArray, FloatArray, FloatArray | None, list[str], FloatArray]:
-        b = np.asarray(boxes, dtype=np.float64)
-        if b.size == 0:
-            b = b.reshape(0, 7)
-        if b.ndim != 2 or b.shape[1] != 7:
-            raise ValueError(f"boxes must have shape (M, 7), got {b.shape}")
-        s = np.asarray(scores, dtype=np.float64).reshape(-1)
-        if s.shape[0] != b.shape[0]:
-            raise ValueError(f"scores must have shape ({b.shape[0]},), got {s.shape}")
-        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(s))):
-            raise ValueError("boxes and scores must be finite")
-        if np.any((s < 0) | (s > 1)):
-            raise ValueError("scores must be probabilities in [0, 1]")
-        if np.any(b[:, 3:6] <= 0):
-            raise ValueError("box sizes l, w, h must be positive")
-        f: FloatArray | None = None
-        if features is not None:
-            f = np.asarray(features, dtype=np.float64)
-            if f.ndim != 2 or f.shape[0] != b.shape[0]:
-                raise ValueError(f"features must have shape ({b.shape[0]}, D), got {f.shape}")
-            if self._pool.feature is not None and f.shape[1] != self._pool.feature.shape[1]:
-                raise ValueError(f"feature dimension {f.shape[1]} != {self._pool.feature.shape[1]} seen before")
-            if not np.all(np.isfinite(f)):
-                raise ValueError("features must be finite")
-        sens = list(sensor_ids) if sensor_ids is not None else [""] * b.shape[0]
-        if len(sens) != b.shape[0]:
-            raise ValueError(f"sensor_ids must have length {b.shape[0]}, got {len(sens)}")
+        self, detections: Detections | None, ego_xy_m: npt.ArrayLike | None
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray]:
+        if detections is None:
+            b, s, f = np.zeros((0, 7)), np.zeros(0), None
+        else:
+            detections.check_values(positive_sizes=True)
+            b = detections.boxes.astype(np.float64, copy=False)
+            s = detections.scores.astype(np.float64, copy=False)
+            f = None if detections.features is None else detections.features.astype(np.float64, copy=False)
+        if f is not None and self._pool.feature is not None and f.shape[1] != self._pool.feature.shape[1]:
+            raise ValueError(f"feature dimension {f.shape[1]} != {self._pool.feature.shape[1]} seen before")
         ego = np.asarray(self.config.ego_xy_m if ego_xy_m is None else ego_xy_m, dtype=np.float64).reshape(-1)
         if ego.shape != (2,):
             raise ValueError(f"ego_xy_m must have shape (2,), got {ego.shape}")
-        return b, s, f, sens, ego
+        return b, s, f, ego
 
     def _since_update_s(self, stamp_ns: int) -> FloatArray:
         return np.asarray((stamp_ns - self._pool.updated_ns) * 1e-9, dtype=np.float64)
@@ -410,7 +382,6 @@ class Tracker:
         b: FloatArray,
         s: FloatArray,
         f: FloatArray | None,
-        sens: list[str],
         stamp_ns: int,
         track_det: IntArray,
         det_index: IntArray,
@@ -449,8 +420,6 @@ class Tracker:
             fresh = np.linalg.norm(old, axis=1) < 1e-12
             mixed = np.where(fresh[:, None], fn, mom * old + (1 - mom) * fn)
             pool.feature[ti] = mixed / np.maximum(np.linalg.norm(mixed, axis=1, keepdims=True), 1e-12)
-        for t, d in zip(ti.tolist(), di.tolist(), strict=True):
-            pool.sensors[t] = [sens[d]] if sens[d] else []
         life = self.config.life
         pool.ever_active[ti] |= (new_score >= life.f1_threshold) & (pool.hits[ti] >= life.min_hits_active)
 
@@ -481,7 +450,6 @@ class Tracker:
         f: FloatArray | None,
         stamp_ns: int,
         det_used: BoolArray,
-        sens: list[str],
         det_index: IntArray,
     ) -> None:
         life = self.config.life
@@ -506,7 +474,9 @@ class Tracker:
             feat = np.zeros((k, self._pool.feature.shape[1]))
         new = _Pool(
             ids=ids,
-            fs=fs,
+            x=fs.x,
+            p=fs.p,
+            r=fs.r,
             score=s.copy(),
             score_at_update=s.copy(),
             hits=np.ones(k, dtype=np.int64),
@@ -515,7 +485,6 @@ class Tracker:
             ever_active=(s >= life.f1_threshold) & (life.min_hits_active <= 1),
             in_memory=np.zeros(k, dtype=bool),
             feature=feat,
-            sensors=[[sens[i]] if sens[i] else [] for i in free_idx.tolist()],
             det=det_index[free_idx].astype(np.int64),
         )
         if self._pool.feature is None and feat is not None and len(self._pool):
@@ -603,7 +572,6 @@ class Tracker:
                     age_s=age_l[j],
                     hits=hits_l[j],
                     since_update_s=since_l[j],
-                    sensors=list(pool.sensors[i]),
                     detection_index=None if d < 0 else d,
                 )
             )
@@ -612,25 +580,12 @@ class Tracker:
     # ------------------------------------------------------------------ checkpointing
     def state_dict(self) -> dict[str, Any]:
         """The full tracker state as plain python / numpy values (versioned)."""
-        p = self._pool
         return {
             "version": STATE_DICT_VERSION,
             "config": self.config.model_dump(mode="json"),
             "next_id": self._next_id,
             "stamp_ns": self._stamp_ns,
-            "ids": p.ids.copy(),
-            "x": p.fs.x.copy(),
-            "p": p.fs.p.copy(),
-            "r": p.fs.r.copy(),
-            "score": p.score.copy(),
-            "score_at_update": p.score_at_update.copy(),
-            "hits": p.hits.copy(),
-            "born_ns": p.born_ns.copy(),
-            "updated_ns": p.updated_ns.copy(),
-            "ever_active": p.ever_active.copy(),
-            "in_memory": p.in_memory.copy(),
-            "feature": None if p.feature is None else p.feature.copy(),
-            "sensors": [list(s) for s in p.sensors],
+            **self._pool.state(),
         }
 
     @classmethod
@@ -641,30 +596,9 @@ class Tracker:
             raise ValueError(f"unsupported tracker state version {version!r} (expected {STATE_DICT_VERSION})")
         try:
             tr = cls(TrackerConfig.model_validate(state["config"]))
-            n = len(state["ids"])
-            feat = state["feature"]
-            pool = _Pool(
-                ids=np.asarray(state["ids"], dtype=np.int64).reshape(n),
-                fs=FilterState(
-                    np.asarray(state["x"], dtype=np.float64).reshape(n, STATE_DIM),
-                    np.asarray(state["p"], dtype=np.float64).reshape(n, STATE_DIM, STATE_DIM),
-                    np.asarray(state["r"], dtype=np.float64).reshape(n, MEAS_DIM, MEAS_DIM),
-                ),
-                score=np.asarray(state["score"], dtype=np.float64).reshape(n),
-                score_at_update=np.asarray(state["score_at_update"], dtype=np.float64).reshape(n),
-                hits=np.asarray(state["hits"], dtype=np.int64).reshape(n),
-                born_ns=np.asarray(state["born_ns"], dtype=np.int64).reshape(n),
-                updated_ns=np.asarray(state["updated_ns"], dtype=np.int64).reshape(n),
-                ever_active=np.asarray(state["ever_active"], dtype=bool).reshape(n),
-                in_memory=np.asarray(state["in_memory"], dtype=bool).reshape(n),
-                feature=None if feat is None else np.asarray(feat, dtype=np.float64).reshape(n, -1),
-                sensors=[[str(x) for x in s] for s in state["sensors"]],
-                det=np.full(n, -1, dtype=np.int64),
-            )
-            if len(pool.sensors) != n:
-                raise ValueError("sensors length does not match the track count")
+            pool = _Pool.from_state(state)
             next_id = int(state["next_id"])
-            if n and next_id <= int(pool.ids.max()):
+            if len(pool) and next_id <= int(pool.ids.max()):
                 raise ValueError("next_id must exceed every track id")
         except (KeyError, TypeError) as exc:
             raise ValueError(f"malformed tracker state: {exc}") from exc

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-from services.tracker.core import Tracker, TrackerConfig
+from services.tracker.core import TrackerConfig
+from services.tracker.fusion import SensorFrame
 from services.tracker.kitti.evaluate import FrameData, SequenceData, evaluate
 from services.tracker.kitti.io import (
     Calibration,
@@ -29,6 +30,8 @@ from services.tracker.kitti.io import (
     read_labels,
     read_sequence_lengths,
 )
+from services.tracker.site import SiteTracker, SiteTrackerOptions
+from shared.detections import Detections as SiteDetections
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -200,7 +203,8 @@ def track_sequence(
     seq: SequenceInput, config: TrackerConfig, image_wh: tuple[int, int] = DEFAULT_IMAGE_WH
 ) -> SequenceOutput:
     """Track one sequence; keep the tracks the live service would publish as active, inside the camera view."""
-    tracker = Tracker(config)
+    # The site pipeline of the live tracker service, one sensor, one frame per slot (no merging, no box times).
+    core = SiteTracker("kitti", SiteTrackerOptions(tracker=config, box_times=False))
     order = np.argsort(seq.det_frame, kind="stable")
     det_frame = seq.det_frame[order]
     boxes, scores = seq.det_boxes[order], seq.det_scores[order]
@@ -209,7 +213,9 @@ def track_sequence(
     t0 = time.perf_counter()
     for f in range(seq.n_frames):
         a, b = bounds[f], bounds[f + 1]
-        outs = tracker.step(f * seq.frame_period_ns, boxes[a:b], scores[a:b])
+        stamp = f * seq.frame_period_ns
+        dets = SiteDetections.of(boxes[a:b], scores[a:b])
+        outs = core.step([SensorFrame("kitti", f, stamp, stamp, dets)]).tracks
         act = [o for o in outs if o.state == "active"]
         per_frame_tracks.append(
             (

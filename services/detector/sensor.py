@@ -1,0 +1,112 @@
+"""One sensor's detection, pure: a PointFrame in, a DetectionFrame out, with the backend's state (its background).
+
+:class:`SensorDetector` is what the live detector worker (:mod:`services.detector.service`, one per owned sensor)
+and the offline runs (``spbtrack eval scene --offline``, ``spbtrack validate``) execute: the backend built from the
+registry with the options the backend derives for the sensor's model (:func:`~services.detector.presets.
+backend_options`), the sensor's site pose, and the time each box was seen (:mod:`services.detector.box_time`). It
+imports no transport, codec or metrics library.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.detector.base import Detector, Relearnable
+from services.detector.box_time import box_time_offsets_ns
+from services.detector.presets import backend_options
+from services.detector.registry import create_detector
+from shared.config import SensorConfig
+from shared.detections import Detections
+from shared.messages import DetectionFrame, PointFrame
+
+
+class SensorDetector:
+    """The detector of one sensor of a site.
+
+    Args:
+        sensor: the sensor's config (id, model, pose).
+        backend: detector backend name (see :mod:`services.detector.registry`).
+        options: backend options, merged over what the backend derives for the sensor's model.
+        state_path: where the backend keeps its per-sensor state (the geometric backend's background file);
+            None keeps it in memory.
+
+    Raises:
+        ValueError: an unknown backend (the valid names listed) or bad options.
+    """
+
+    def __init__(
+        self,
+        sensor: SensorConfig,
+        backend: str = "geometric",
+        options: dict[str, Any] | None = None,
+        state_path: Path | None = None,
+    ) -> None:
+        self.sensor = sensor
+        self.backend = backend
+        self.options = backend_options(backend, sensor.model, dict(options or {}), state_path)
+        self.pose = sensor.pose.to_pose()
+        self.detector: Detector = create_detector(backend, **self.options)
+
+    @property
+    def name(self) -> str:
+        """The backend's name."""
+        return self.detector.name
+
+    @property
+    def version(self) -> str:
+        """The backend's version or weights id."""
+        return self.detector.version
+
+    def detect(
+        self, points: npt.NDArray[np.float32], stamp_ns: int, time_offset_ns: npt.ArrayLike | None = None
+    ) -> Detections:
+        """The boxes of one frame (site frame), with ``offsets_ns`` (when each box was seen) when the points'
+        time offsets are given.
+
+        Raises:
+            ValueError: bad points (the backend refused them).
+        """
+        det = self.detector.detect(points, self.pose, stamp_ns)
+        if time_offset_ns is None:
+            return det
+        return det.with_(offsets_ns=box_time_offsets_ns(points, time_offset_ns, det.boxes, self.pose))
+
+    def detect_frame(self, frame: PointFrame, received_ns: int) -> DetectionFrame:
+        """The DetectionFrame of one PointFrame of this sensor (``inference_ms`` = the detection's run time).
+
+        Raises:
+            ValueError: bad points (the backend refused them).
+        """
+        t0 = time.perf_counter()
+        det = self.detect(frame.points, frame.stamp_ns, frame.time_offset_ns)
+        ms = (time.perf_counter() - t0) * 1e3
+        return DetectionFrame(
+            site=frame.site,
+            sensor=self.sensor.id,
+            seq=frame.seq,
+            stamp_ns=frame.stamp_ns,
+            detector=self.name,
+            detector_version=self.version,
+            boxes=np.asarray(det.boxes, np.float32),
+            scores=np.asarray(det.scores, np.float32),
+            features=None if det.features is None else np.asarray(det.features, np.float32),
+            time_offset_ns=det.offsets_ns,
+            received_ns=received_ns,
+            inference_ms=ms,
+        )
+
+    def relearn(self) -> bool:
+        """Start a new learning period of the backend's state (a background); False when it keeps none."""
+        if isinstance(self.detector, Relearnable):
+            self.detector.relearn_background()
+            return True
+        return False
+
+    def close(self) -> None:
+        """Release the backend and persist its state; idempotent."""
+        self.detector.close()
