@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -71,17 +72,17 @@ class Fused:
         return [list(s) for s in self.detections.sensors or ()]
 
     @property
-    def boxes(self) -> FloatArray:
+    def boxes(self) -> npt.NDArray[np.floating[Any]]:
         """(K, 7) float64 merged boxes (``detections.boxes``)."""
         return self.detections.boxes
 
     @property
-    def scores(self) -> FloatArray:
+    def scores(self) -> npt.NDArray[np.floating[Any]]:
         """(K,) float64 scores (``detections.scores``)."""
         return self.detections.scores
 
     @property
-    def features(self) -> FloatArray | None:
+    def features(self) -> npt.NDArray[np.floating[Any]] | None:
         """(K, D) unit features or None (``detections.features``)."""
         return self.detections.features
 
