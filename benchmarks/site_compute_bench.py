@@ -54,7 +54,7 @@ def main() -> int:
         TrackerServiceConfig(checkpoint_path=None, metrics=MetricsConfig(enabled=False)),
         site,
         MemoryTransport(MemoryBus()),
-    )
+    ).start()
     wall, cpu, dets = [], [], []
     epoch = time.time_ns() // 10**8 * 10**8
     try:

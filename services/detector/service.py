@@ -204,6 +204,12 @@ class DetectorService:
             registry=r,
         )
 
+    def start(self) -> DetectorService:
+        """Declare the liveliness token (the other workers then share the sensors with this one) and start
+        health; idempotent. :meth:`run` calls it."""
+        self.ctx.start()
+        return self
+
     # -- ownership ---------------------------------------------------------------------------------------------
     def live_workers(self) -> set[str]:
         """Instance ids of the live workers of this site (this one included)."""
@@ -413,6 +419,7 @@ class DetectorService:
 
     def run(self) -> None:
         """Serve until ``ctx.stop`` is set."""
+        self.start()
         log.info("detector worker %s serving site %s (%d sensors)", self.instance, self.site.site, len(self.sensors))
         self._mark = (time.monotonic(), time.thread_time())
         while not self.ctx.stop.is_set():

@@ -50,7 +50,7 @@ from shared.config import ClockWindowConfig, LogConfig, MetricsConfig, ServiceSe
 from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import DetectionFrame, HealthStatus, SensorHealth, TrackFrame
 from shared.service import ServiceContext
-from shared.transport import ChannelClosed, Sample, Transport
+from shared.transport import ChannelClosed, Closeable, Publisher, Sample, Subscription, Transport
 
 log = logging.getLogger(__name__)
 
@@ -247,10 +247,29 @@ class TrackerService:
             transport, self.site_id, "tracker", cfg.instance, cfg.metrics, cfg.health_period_s, self._health
         )
         self._setup_metrics()
+        self._pub: Publisher | None = None
+        self._query: Closeable | None = None
+        self._sub_or_none: Subscription | None = None
+
+    def start(self) -> TrackerService:
+        """Declare the output, the snapshot queryable and the input subscription, then the liveliness token and
+        health (:meth:`ServiceContext.start`); idempotent. :meth:`run` calls it."""
+        if self._sub_or_none is not None:
+            return self
         # Live output never blocks: a stopped subscriber must not stall the tracker (and everyone else) via the router.
-        self._pub = transport.publisher(keys.tracks_key(self.site_id), congestion="drop")
-        self._query = transport.queryable(keys.snapshot_key(self.site_id), self._on_snapshot_query)
-        self._sub = transport.subscribe(keys.all_sensors_key(self.site_id, "detections"), "fifo", cfg.input_capacity)
+        self._pub = self.transport.publisher(keys.tracks_key(self.site_id), congestion="drop")
+        self._query = self.transport.queryable(keys.snapshot_key(self.site_id), self._on_snapshot_query)
+        self._sub_or_none = self.transport.subscribe(
+            keys.all_sensors_key(self.site_id, "detections"), "fifo", self.cfg.input_capacity
+        )
+        self.ctx.start()
+        return self
+
+    @property
+    def _sub(self) -> Subscription:
+        if self._sub_or_none is None:
+            raise RuntimeError("TrackerService.start() was not called")
+        return self._sub_or_none
 
     @property
     def tracker(self) -> Tracker:
@@ -695,6 +714,8 @@ class TrackerService:
             self.m_deaths.inc(step.deaths)
         frame = self.core.frame(step, published_ns=time.time_ns())
         payload = encode(frame)
+        if self._pub is None:
+            raise RuntimeError("TrackerService.start() was not called")
         self._pub.put(payload)
         self._snapshot = payload
         self._last_published_ns = time.time_ns()  # after the put: latency figures include encoding and sending
@@ -793,6 +814,7 @@ class TrackerService:
     def run(self, stop: threading.Event | None = None) -> None:
         """Track until ``stop`` (default: the context's stop event) is set; checkpoint on the way out."""
         stop = stop or self.ctx.stop
+        self.start()
         try:
             while not stop.is_set() and not self.ctx.stop.is_set():
                 self.poll(self._next_timeout_s())
@@ -801,7 +823,7 @@ class TrackerService:
 
     def close(self) -> None:
         """Undeclare everything."""
-        self._sub.close()
-        self._query.close()
-        self._pub.close()
+        for part in (self._sub_or_none, self._query, self._pub):
+            if part is not None:
+                part.close()
         self.ctx.close()

@@ -60,7 +60,7 @@ def test_worker_detects_owned_sensors_counts_bad_frames_and_skips(tmp_path: Path
         background_dir=tmp_path / "bg",
     )
     with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
-        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        service = DetectorService(cfg, _site(tmp_path), worker_t).start()
         try:
             service.step()
             assert service.owned == {"a", "b"}  # the only worker owns every sensor
@@ -102,11 +102,11 @@ def test_a_joining_worker_takes_its_share_and_an_unknown_backend_is_refused(tmp_
     bus = MemoryBus()
     site = _site(tmp_path)
     with MemoryTransport(bus) as ta, MemoryTransport(bus) as tb:
-        a = DetectorService(DetectorServiceConfig(instance="wa", metrics={"enabled": False}), site, ta)
+        a = DetectorService(DetectorServiceConfig(instance="wa", metrics={"enabled": False}), site, ta).start()
         try:
             a.step()
             assert a.owned == {"a", "b"}
-            b = DetectorService(DetectorServiceConfig(instance="wb", metrics={"enabled": False}), site, tb)
+            b = DetectorService(DetectorServiceConfig(instance="wb", metrics={"enabled": False}), site, tb).start()
             try:
                 for _ in range(3):
                     a.step()
@@ -137,7 +137,7 @@ def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
     )
     points = Room(az_step_deg=2.0, el_step_deg=2.0).scan([])
     with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
-        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        service = DetectorService(cfg, _site(tmp_path), worker_t).start()
         try:
             service.step()
             pub = io.publisher(keys.points_key(SITE, "a"))
@@ -152,7 +152,7 @@ def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
                     )
                 )
                 service.step()
-            det = service._detectors["a"]
+            det = service._detectors["a"].detector
             assert det.background is not None and det.background.learned  # type: ignore[attr-defined]
             assert background_path(bg_dir, SITE, "a").exists()  # saved when learning ended
             request_relearn(bg_dir, SITE, ["a"])
@@ -207,7 +207,7 @@ def test_a_frame_from_the_future_is_dropped_as_clock_and_degrades_health(tmp_pat
     bus = MemoryBus()
     cfg = DetectorServiceConfig(instance="solo", metrics={"enabled": False}, background_dir=None)
     with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
-        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        service = DetectorService(cfg, _site(tmp_path), worker_t).start()
         try:
             service.step()
             out = io.subscribe(keys.all_sensors_key(SITE, "detections"), "fifo", 100)
@@ -235,7 +235,7 @@ def test_a_worker_that_did_not_run_drops_its_backlog_and_waits_for_its_token(tmp
         instance="solo", metrics={"enabled": False}, background_dir=None, stall_s=0.2, resume_settle_s=0.3
     )
     with MemoryTransport(bus) as worker_t, MemoryTransport(bus) as io:
-        service = DetectorService(cfg, _site(tmp_path), worker_t)
+        service = DetectorService(cfg, _site(tmp_path), worker_t).start()
         try:
             service.step()
             out = io.subscribe(keys.all_sensors_key(SITE, "detections"), "fifo", 100)

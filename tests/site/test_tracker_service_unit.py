@@ -51,7 +51,7 @@ def make(bus: MemoryBus, tmp_path: Path, **options: Any) -> TrackerService:
     cfg = TrackerServiceConfig(
         checkpoint_path=tmp_path / "ckpt", metrics=MetricsConfig(enabled=False), restore_id_gap=1000, **options
     )
-    return TrackerService(cfg, SITE, MemoryTransport(bus))
+    return TrackerService(cfg, SITE, MemoryTransport(bus)).start()
 
 
 def prom(svc: TrackerService, name: str, **labels: str) -> float:
