@@ -252,7 +252,7 @@ def zenoh_config(cfg: TransportConfig) -> Any:
     put("scouting/multicast/enabled", False)
     put("scouting/gossip/enabled", cfg.mode != "client")
     put("scouting/delay", 0)
-    if (cfg.connect and cfg.mode != "router") or cfg.connect:
+    if cfg.connect:
         put("connect/endpoints", cfg.connect)
     if cfg.listen:
         put("listen/endpoints", cfg.listen)

@@ -22,7 +22,7 @@ import numpy as np
 
 from services.demo.inputs import RecordingError, log_tail
 from services.demo.pipeline import Pipeline, PipelineOptions
-from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
+from services.demo.scene_eval import RunRecord, evaluate_run, format_summary, tracking_metrics
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
 from shared.messages import TrackState
@@ -251,27 +251,6 @@ def record_to_run(p: Pipeline, gt: GroundTruth, shift_periods: int = 0) -> RunRe
         if fr is not None:
             run.occupancy.setdefault(occ.zone, {})[fr.frame] = occ.count
     return run
-
-
-def format_summary(fig: dict[str, Any]) -> str:
-    """The accuracy summary printed at the end of a run."""
-    iou = fig["iou"]
-    lines = [
-        "accuracy against the ground truth (site frame, active tracks):",
-        f"  by BEV centre distance <= 0.5 m: MOTA {fig['mota']:.1f}  HOTA {fig['hota']:.1f}  IDS {fig['ids']}  "
-        f"recall {fig['recall']:.1f}  precision {fig['precision']:.1f}",
-        f"  by 3D IoU >= 0.25:               MOTA {iou['mota']:.1f}  HOTA {iou['hota']:.1f}  IDS {iou['ids']}  "
-        f"recall {iou['recall']:.1f}  precision {iou['precision']:.1f}",
-        f"  line crossings: counted {fig['counted_crossings']} of {fig['true_crossings']} true, "
-        f"count error {fig['count_error_pct']:.1f} %",
-    ]
-    for line, row in fig["lines"].items():
-        lines.append(f"    {line}: in {row['counted_in']}/{row['true_in']}, out {row['counted_out']}/{row['true_out']}")
-    if fig["zone_occupancy_mae"]:
-        zones = ", ".join(f"{z} {v:.2f}" for z, v in fig["zone_occupancy_mae"].items())
-        lines.append(f"  zone occupancy mean absolute error (persons): {zones}")
-    lines.append(f"  frames with published tracks: {fig['frames_evaluated']} of {fig['frames_total']}")
-    return "\n".join(lines)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

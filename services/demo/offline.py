@@ -32,7 +32,7 @@ import numpy.typing as npt
 from pydantic import BaseModel
 
 from services.counting.core import CountingOptions, SiteCounter
-from services.demo.scene_eval import RunRecord, evaluate_run
+from services.demo.scene_eval import RunRecord, evaluate_run, format_summary
 from services.detector.sensor import SensorDetector
 from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import IngestFrame, Ingestor
@@ -326,7 +326,6 @@ def add_offline_arguments(parser: argparse.ArgumentParser) -> None:
 def offline_command(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     """``spbtrack eval scene DIR --offline``: print the summary (and write ``--json``); 0, or 1/2 on errors."""
     from services.counting.service import CountingServiceConfig
-    from services.demo.cli import format_summary
     from services.detector.service import DetectorServiceConfig
 
     try:

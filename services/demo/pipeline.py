@@ -29,7 +29,7 @@ from services.demo.inputs import check_recordings
 from shared import keys
 from shared.codec import CodecError, decode
 from shared.config import KittiSource, PcapSource, SiteConfig, load_site
-from shared.messages import DetectionFrame, Event, EventKind, Health, HealthStatus, Occupancy, TrackFrame, TrackState
+from shared.messages import DetectionFrame, Event, EventKind, Health, HealthStatus, Occupancy, TrackFrame
 from shared.transport import Subscription, ZenohTransport, open_router, router_locators
 
 log = logging.getLogger(__name__)
@@ -506,11 +506,6 @@ class Pipeline:
         """Service instances reporting degraded (or down) health now, with their reasons (see also
         :attr:`degraded_during_replay`: the first reason of each instance degraded while the replay ran)."""
         return degraded_services(list(self.record.health.values()))
-
-    def active_count(self) -> int:
-        """Active tracks in the newest TrackFrame."""
-        tf = self.latest_tracks()
-        return 0 if tf is None else sum(1 for t in tf.tracks if t.state == TrackState.ACTIVE)
 
 
 class _Empty:

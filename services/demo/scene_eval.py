@@ -148,3 +148,24 @@ def evaluate_run(gt: GroundTruth, run: RunRecord) -> dict[str, Any]:
     out["frames_evaluated"] = len(run.tracks)
     out["frames_total"] = len(gt.frames)
     return out
+
+
+def format_summary(fig: dict[str, Any]) -> str:
+    """The accuracy summary printed at the end of a run."""
+    iou = fig["iou"]
+    lines = [
+        "accuracy against the ground truth (site frame, active tracks):",
+        f"  by BEV centre distance <= 0.5 m: MOTA {fig['mota']:.1f}  HOTA {fig['hota']:.1f}  IDS {fig['ids']}  "
+        f"recall {fig['recall']:.1f}  precision {fig['precision']:.1f}",
+        f"  by 3D IoU >= 0.25:               MOTA {iou['mota']:.1f}  HOTA {iou['hota']:.1f}  IDS {iou['ids']}  "
+        f"recall {iou['recall']:.1f}  precision {iou['precision']:.1f}",
+        f"  line crossings: counted {fig['counted_crossings']} of {fig['true_crossings']} true, "
+        f"count error {fig['count_error_pct']:.1f} %",
+    ]
+    for line, row in fig["lines"].items():
+        lines.append(f"    {line}: in {row['counted_in']}/{row['true_in']}, out {row['counted_out']}/{row['true_out']}")
+    if fig["zone_occupancy_mae"]:
+        zones = ", ".join(f"{z} {v:.2f}" for z, v in fig["zone_occupancy_mae"].items())
+        lines.append(f"  zone occupancy mean absolute error (persons): {zones}")
+    lines.append(f"  frames with published tracks: {fig['frames_evaluated']} of {fig['frames_total']}")
+    return "\n".join(lines)

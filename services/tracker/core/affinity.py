@@ -22,6 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.boxes import giou3d, iou3d
+from shared.registry import Registry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -61,21 +62,21 @@ def centre_distance_affinity(a: FloatArray, b: FloatArray) -> FloatArray:
     return 1.0 - np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1]) / 2.0
 
 
-AFFINITIES: dict[str, Callable[[FloatArray, FloatArray], FloatArray]] = {
-    "giou": giou_affinity,
-    "iou": iou_affinity,
-    "mciou_printed": mciou_printed,
-    "mciou_ciou": mciou_ciou,
-    "centre_distance": centre_distance_affinity,
-}
+#: Track-detection affinities by name (``AssociationConfig.metric``); register a new one here.
+AFFINITIES: Registry[Callable[[FloatArray, FloatArray], FloatArray]] = Registry("affinity")
+for _name, _fn in (
+    ("giou", giou_affinity),
+    ("iou", iou_affinity),
+    ("mciou_printed", mciou_printed),
+    ("mciou_ciou", mciou_ciou),
+    ("centre_distance", centre_distance_affinity),
+):
+    AFFINITIES.register(_name, _fn)
 
 
 def get_affinity(name: str) -> Callable[[FloatArray, FloatArray], FloatArray]:
     """The affinity function named ``name``; raises ``ValueError`` listing the valid names."""
-    try:
-        return AFFINITIES[name]
-    except KeyError:
-        raise ValueError(f"unknown affinity {name!r}; valid: {sorted(AFFINITIES)}") from None
+    return AFFINITIES.get(name)
 
 
 def feature_similarity(fa: FloatArray, fb: FloatArray) -> FloatArray:

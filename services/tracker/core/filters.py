@@ -27,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.tracker.core.config import FilterConfig
+from shared.registry import Registry
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -318,17 +319,12 @@ class DynamicUnscentedKalmanFilter(UnscentedKalmanFilter):
         return _apply_gain(state.x, state.p, r_new, nu, pzz, pxz, r_used)
 
 
-FILTERS: dict[str, Callable[[FilterConfig], MotionFilter]] = {
-    KalmanFilter.name: KalmanFilter,
-    UnscentedKalmanFilter.name: UnscentedKalmanFilter,
-    DynamicUnscentedKalmanFilter.name: DynamicUnscentedKalmanFilter,
-}
+#: Motion filters by name (``FilterConfig.name``); register a new one here.
+FILTERS: Registry[Callable[[FilterConfig], MotionFilter]] = Registry("motion filter")
+for _cls in (KalmanFilter, UnscentedKalmanFilter, DynamicUnscentedKalmanFilter):
+    FILTERS.register(_cls.name, _cls)
 
 
 def make_filter(cfg: FilterConfig) -> MotionFilter:
     """The motion filter named by ``cfg.name``; raises ``ValueError`` listing the valid names."""
-    try:
-        factory = FILTERS[cfg.name]
-    except KeyError:
-        raise ValueError(f"unknown filter {cfg.name!r}; valid: {sorted(FILTERS)}") from None
-    return factory(cfg)
+    return FILTERS.get(cfg.name)(cfg)
