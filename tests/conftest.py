@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -73,3 +75,31 @@ def transport_factory(request: pytest.FixtureRequest) -> Iterator[Callable[[], T
                     cm.__exit__(None, None, None)
     for t in opened:
         t.close()
+
+
+@dataclass(frozen=True)
+class OfflineScene:
+    """A short generated office scene with its detections computed once per session.
+
+    Attributes:
+        scene: the scene folder (``spbtrack simulate`` layout).
+        cache: the offline detection cache holding its detections (one ``.npz`` per sensor).
+        result: the offline run that filled the cache.
+    """
+
+    scene: Path
+    cache: Path
+    result: Any
+
+
+@pytest.fixture(scope="session")
+def offline_scene(tmp_path_factory: pytest.TempPathFactory) -> OfflineScene:
+    """Office, 5 people, 8 s, seed 4, run once through ``run_offline`` (the detection is most of the cost: every
+    test that needs it shares this run and its cache)."""
+    from services.demo.offline import run_offline
+    from services.simulator.generate import SimulationOptions, generate
+
+    out = tmp_path_factory.mktemp("offline-scene")
+    generate(SimulationOptions(scene="office", people=5, duration_s=8.0, seed=4), out)
+    cache = tmp_path_factory.mktemp("offline-cache")
+    return OfflineScene(out, cache, run_offline(out, cache_dir=cache))

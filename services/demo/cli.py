@@ -279,10 +279,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             gt = load_ground_truth(scene_dir)
         if args.speed is not None:
             speed = args.speed
+        if args.lockstep:
+            speed = 0.0  # as fast as the detector keeps up, each frame waiting for the previous one's detections
         options = PipelineOptions(
             site_path=site_path,
             run_dir=run_dir,
             speed=speed,
+            lockstep=args.lockstep,
             dashboard=not args.no_dashboard,
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
@@ -365,6 +368,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=None, help="replay speed factor (default 1 = real time)")
     p.add_argument("--backend", default="geometric", help="detector backend (geometric or pillars)")
     p.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="replay in lock-step instead of real time: each frame is sent once the previous one's detections "
+        "are out (no frame skipped, whatever the machine's load)",
+    )
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the accuracy figures to this JSON file")

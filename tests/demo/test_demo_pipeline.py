@@ -24,6 +24,7 @@ def test_demo_runs_the_whole_pipeline_and_meets_accuracy_floors(tmp_path: Path) 
         "--seed",
         "4",
         "--no-dashboard",
+        "--lockstep",  # replay paced by the detector, not the wall clock: no frame lost on a loaded machine
         "--run-dir",
         str(tmp_path / "run"),
         "--json",
@@ -37,8 +38,9 @@ def test_demo_runs_the_whole_pipeline_and_meets_accuracy_floors(tmp_path: Path) 
     assert "accuracy against the ground truth" in proc.stdout
     assert "every service was shut down" in proc.stdout
     fig = json.loads(out_json.read_text())
-    # Floors with a wide margin: real-time replay on a shared machine; they catch a broken stage, not tuning.
-    assert fig["frames_evaluated"] >= 0.8 * fig["frames_total"]
+    # Lock-step: every frame is scored, however busy the machine (real-time replay lost frames under load).
+    assert fig["frames_evaluated"] >= fig["frames_total"] - 2
+    # Floors with a wide margin: they catch a broken stage, not tuning.
     assert fig["recall"] >= 50.0 and fig["precision"] >= 60.0
     assert fig["mota"] >= 30.0
     assert fig["ids"] <= 10
