@@ -279,8 +279,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             gt = load_ground_truth(scene_dir)
         if args.speed is not None:
             speed = args.speed
-        if args.lockstep:
-            speed = 0.0  # as fast as the detector keeps up, each frame waiting for the previous one's detections
         options = PipelineOptions(
             site_path=site_path,
             run_dir=run_dir,
@@ -371,8 +369,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--lockstep",
         action="store_true",
-        help="replay in lock-step instead of real time: each frame is sent once the previous one's detections "
-        "are out (no frame skipped, whatever the machine's load)",
+        help="flow control: each frame is sent once the previous one's detections are out, never faster than "
+        "--speed (no frame skipped or lost, whatever the machine's load)",
     )
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")

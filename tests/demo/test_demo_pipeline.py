@@ -24,7 +24,7 @@ def test_demo_runs_the_whole_pipeline_and_meets_accuracy_floors(tmp_path: Path) 
         "--seed",
         "4",
         "--no-dashboard",
-        "--lockstep",  # replay paced by the detector, not the wall clock: no frame lost on a loaded machine
+        "--lockstep",  # each frame waits for the previous one's detections: none lost on a loaded machine
         "--run-dir",
         str(tmp_path / "run"),
         "--json",
