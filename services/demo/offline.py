@@ -5,10 +5,10 @@ The same pure cores as the multi-process pipeline, in the same order, without Ze
 1. each sensor's pcap -> :class:`~services.ingestor.pipeline.Ingestor` (the ingest service's decoder and
    frame-cut options), stamped with the recorded **sensor** time (no replay shift), so a frame lines up with the
    ground truth exactly;
-2. each frame -> the detector backend of that sensor (the detector service's per-model preset and options, with
-   the sensor's site pose);
-3. every frame -> the tracker service's :class:`~services.tracker.fusion.SlotBuffer` (all sensors' frames of a
-   slot, as if none were ever late) -> :func:`~services.tracker.fusion.fuse` -> :meth:`Tracker.step`;
+2. each frame -> the detector worker's own :class:`~services.detector.sensor.SensorDetector` of that sensor (the
+   backend with the options it derives for the sensor's model, the sensor's site pose, box times);
+3. every frame, received at its own stamp -> the tracker service's own :class:`~services.tracker.site.SiteTracker`
+   (slots, fusion, :meth:`Tracker.step`, the published tracks and their life cycle);
 4. each TrackFrame -> the counting core's :class:`~services.counting.core.SiteCounter`;
 5. :func:`~services.demo.scene_eval.evaluate_run`.
 
