@@ -117,6 +117,10 @@ class Recording:
     track_latency_ms: list[float] = field(default_factory=list)
 
 
+#: The stamps a lock-step replay may carry: they follow the recording at the detector's pace, so on a loaded machine
+#: they fall behind the host clock by as much as the replay is slower than real time (a minute on an 8 s scene).
+LOCKSTEP_CLOCK: dict[str, float] = {"behind_s": 3600.0}
+
 #: The pipeline's stages in order, by the service name in their Health messages.
 STAGES: dict[str, str] = {"ingest": "ingestor", "detect": "detector", "track": "tracker", "count": "counting"}
 
@@ -234,6 +238,8 @@ class Pipeline:
             body["reorder_window_ms"] = self.options.tracker_reorder_window_ms
         if self.options.tracker_idle_step_s is not None:
             body["idle_step_s"] = self.options.tracker_idle_step_s
+        if self.options.lockstep:
+            body["clock"] = LOCKSTEP_CLOCK
         return body
 
     def _spawn(self, name: str, command: str, config: Path, extra: list[str] | None = None) -> None:
@@ -291,6 +297,7 @@ class Pipeline:
                 {
                     **common,
                     "sites": [site],
+                    **({"clock": LOCKSTEP_CLOCK} if self.options.lockstep else {}),
                     "state_path": str(self.run_dir / "counting-state.json"),
                     "history_path": str(self.run_dir / "history.sqlite"),
                     "api": {"enabled": True, "host": "127.0.0.1", "port": api_port},

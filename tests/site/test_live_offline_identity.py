@@ -5,15 +5,20 @@ and through the live detector worker and tracker service over a real Zenoh route
 sent once the previous one's detections were published, and the tracker's loop turns (:meth:`TrackerService.poll`)
 once per DetectionFrame, so no slot is ever released for lack of time (wall-clock speed plays no part). The live
 stamps are the recorded ones shifted to the present by a whole number of slots (the tracker's clock window refuses
-a year-old stamp); every TrackFrame, track for track, field for field, is the offline one.
+a year-old stamp), and so are the offline path's (the fusion's time averages round with the stamps' magnitude):
+every DetectionFrame is the offline detections, and every TrackFrame, track for track, field for field, the
+offline one.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
-from services.demo.offline import ingest_frames
+import numpy as np
+
+from services.demo.offline import ingest_frames, track_and_count
 from services.detector.service import DetectorService, DetectorServiceConfig
 from services.tracker.service import TrackerService, TrackerServiceConfig
 from shared import keys
@@ -37,12 +42,14 @@ def _wait(cond: object, timeout_s: float) -> bool:
 
 def test_live_services_in_lock_step_publish_the_offline_tracks(offline_scene: OfflineScene, router: str) -> None:
     site = load_site(offline_scene.scene / "site.yaml")
-    offline = offline_scene.result.track_frames
+    dets = offline_scene.result.detections
     frames = sorted(
         ((fr.stamp_ns, s.id, fr) for s in site.sensors for fr in ingest_frames(s)), key=lambda x: (x[0], x[1])
     )
     # A whole number of slots (a multiple of 256 ns too: the stamps' float rounding in the fusion is unchanged).
     shift_ns = (time.time_ns() - frames[0][0] - 5_000_000_000) // PERIOD_NS * PERIOD_NS
+    shifted = {k: dataclasses.replace(d, stamps_ns=[t + shift_ns for t in d.stamps_ns]) for k, d in dets.items()}
+    offline, _, _ = track_and_count(site, shifted)
     lenient = {"ahead_s": 3600.0, "behind_s": 86_400.0, "jump_s": 3600.0}
     off = MetricsConfig(enabled=False)
     with (
@@ -96,6 +103,9 @@ def test_live_services_in_lock_step_publish_the_offline_tracks(offline_scene: Of
                 assert got is not None, f"no detections for {sensor} frame {fr.seq}"
                 det = decode(got.payload, DetectionFrame)
                 assert (det.sensor, det.seq) == (sensor, fr.seq)
+                i = dets[sensor].stamps_ns.index(stamp)
+                assert np.array_equal(det.boxes, dets[sensor].boxes[i]), f"{sensor} frame {fr.seq}: other boxes"
+                assert np.array_equal(det.scores, dets[sensor].scores[i])
                 before = tracker.frames_in
                 tracker.poll(10.0)  # one loop turn on this frame (waits for it to arrive)
                 assert tracker.frames_in > before, f"the tracker did not receive {sensor} frame {fr.seq}"
@@ -115,5 +125,5 @@ def test_live_services_in_lock_step_publish_the_offline_tracks(offline_scene: Of
     assert detector.drops == {} and tracker.drops.get("late", 0) <= 4, (tracker.drops, detector.drops)
     assert len(offline) > 50 and sum(len(tf.tracks) for tf in offline) > 100  # a real scene, not an empty one
     for a, b in zip(offline, live[: len(offline)], strict=True):
-        assert (b.stamp_ns - shift_ns, b.seq) == (a.stamp_ns, a.seq)
+        assert (b.stamp_ns, b.seq) == (a.stamp_ns, a.seq)
         assert b.tracks == a.tracks, f"TrackFrame {a.seq} differs"
