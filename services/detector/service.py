@@ -203,10 +203,13 @@ class DetectorService:
             buckets=(1, 2, 5, 10, 20, 35, 50, 75, 100, 200, 500),
             registry=r,
         )
+        # The token goes out as soon as the worker is built: the others release its sensors when they see it, so
+        # the earlier it is seen, the less a restarted worker's first frames overlap theirs.
+        self.start()
 
     def start(self) -> DetectorService:
         """Declare the liveliness token (the other workers then share the sensors with this one) and start
-        health; idempotent. :meth:`run` calls it."""
+        health; idempotent (the constructor calls it last, once everything health reads exists)."""
         self.ctx.start()
         return self
 
