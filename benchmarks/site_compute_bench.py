@@ -22,6 +22,7 @@ sys.path.insert(0, str(REPO))
 from services.tracker.fusion import SensorFrame  # noqa: E402
 from services.tracker.service import TrackerService, TrackerServiceConfig  # noqa: E402
 from shared.config import MetricsConfig, SiteConfig  # noqa: E402
+from shared.detections import Detections  # noqa: E402
 from shared.transport_memory import MemoryBus, MemoryTransport  # noqa: E402
 from tests.synthetic import Scene, SimSensor, crowd  # noqa: E402
 
@@ -53,7 +54,7 @@ def main() -> int:
         TrackerServiceConfig(checkpoint_path=None, metrics=MetricsConfig(enabled=False)),
         site,
         MemoryTransport(MemoryBus()),
-    )
+    ).start()
     wall, cpu, dets = [], [], []
     epoch = time.time_ns() // 10**8 * 10**8
     try:
@@ -61,8 +62,9 @@ def main() -> int:
             frames = []
             for s in sensors:
                 boxes, scores = scene.boxes(s, k * 0.1)
-                frames.append(SensorFrame(s.id, k, epoch + k * 100_000_000, time.time_ns(), boxes, scores))
-            dets.append(sum(len(f.boxes) for f in frames))
+                dets_k = Detections.of(boxes, scores)
+                frames.append(SensorFrame(s.id, k, epoch + k * 100_000_000, time.time_ns(), dets_k))
+            dets.append(sum(len(f.detections) for f in frames))
             w0, c0 = time.perf_counter(), time.process_time()
             svc.process_slot(frames)
             w1, c1 = time.perf_counter(), time.process_time()

@@ -22,7 +22,7 @@ import numpy as np
 
 from services.demo.inputs import RecordingError, log_tail
 from services.demo.pipeline import Pipeline, PipelineOptions
-from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
+from services.demo.scene_eval import RunRecord, evaluate_run, format_summary, tracking_metrics
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
 from shared.messages import TrackState
@@ -253,27 +253,6 @@ def record_to_run(p: Pipeline, gt: GroundTruth, shift_periods: int = 0) -> RunRe
     return run
 
 
-def format_summary(fig: dict[str, Any]) -> str:
-    """The accuracy summary printed at the end of a run."""
-    iou = fig["iou"]
-    lines = [
-        "accuracy against the ground truth (site frame, active tracks):",
-        f"  by BEV centre distance <= 0.5 m: MOTA {fig['mota']:.1f}  HOTA {fig['hota']:.1f}  IDS {fig['ids']}  "
-        f"recall {fig['recall']:.1f}  precision {fig['precision']:.1f}",
-        f"  by 3D IoU >= 0.25:               MOTA {iou['mota']:.1f}  HOTA {iou['hota']:.1f}  IDS {iou['ids']}  "
-        f"recall {iou['recall']:.1f}  precision {iou['precision']:.1f}",
-        f"  line crossings: counted {fig['counted_crossings']} of {fig['true_crossings']} true, "
-        f"count error {fig['count_error_pct']:.1f} %",
-    ]
-    for line, row in fig["lines"].items():
-        lines.append(f"    {line}: in {row['counted_in']}/{row['true_in']}, out {row['counted_out']}/{row['true_out']}")
-    if fig["zone_occupancy_mae"]:
-        zones = ", ".join(f"{z} {v:.2f}" for z, v in fig["zone_occupancy_mae"].items())
-        lines.append(f"  zone occupancy mean absolute error (persons): {zones}")
-    lines.append(f"  frames with published tracks: {fig['frames_evaluated']} of {fig['frames_total']}")
-    return "\n".join(lines)
-
-
 def _cmd_demo(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-demo-"))
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -304,6 +283,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             site_path=site_path,
             run_dir=run_dir,
             speed=speed,
+            lockstep=args.lockstep,
             dashboard=not args.no_dashboard,
             dashboard_port=args.dashboard_port,
             detector_backend=args.backend,
@@ -386,6 +366,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=None, help="replay speed factor (default 1 = real time)")
     p.add_argument("--backend", default="geometric", help="detector backend (geometric or pillars)")
     p.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="flow control: each frame is sent once the previous one's detections are out, never faster than "
+        "--speed (no frame skipped or lost, whatever the machine's load)",
+    )
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")
     p.add_argument("--json", help="write the accuracy figures to this JSON file")

@@ -35,6 +35,9 @@ from shared.kitti.detect_eval import (
     reliability,
     summarise,
 )
+from services.detector.presets import backend_options
+from services.detector.registry import create_detector
+from shared.geometry import Pose
 from shared.kitti.detect_eval import in_camera_fov as _in_fov
 from shared.kitti.sequence import KittiSequence, read_bin, read_kitti_detections
 
@@ -183,7 +186,7 @@ def run_eval(args: argparse.Namespace) -> int:
     else:
         options = backend_options(args.backend, "kitti", json.loads(args.options) if args.options else None)
         try:
-            detector = default_registry().create(args.backend, **options)
+            detector = create_detector(args.backend, **options)
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
