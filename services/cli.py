@@ -17,9 +17,9 @@ from collections.abc import Sequence
 #: module, so no command pays for the imports of the others (tests/foundation/test_cli.py keeps the table equal to
 #: what the modules register).
 COMMANDS: dict[str, tuple[str, str]] = {
-    "router": ("services.router", "run a Zenoh router in this process (the embedded default)"),
-    "check": ("services.router", "check an installation: a round trip of messages through a router"),
-    "schemas": ("services.router", "write the JSON Schemas of the messages and configs"),
+    "router": ("services.router_cli", "run a Zenoh router in this process (the embedded default)"),
+    "check": ("services.router_cli", "check an installation: a round trip of messages through a router"),
+    "schemas": ("services.router_cli", "write the JSON Schemas of the messages and configs"),
     "demo": (
         "services.demo.cli",
         "run the whole pipeline (router, ingestor, detector, tracker, counting, dashboard) on a scene",

@@ -10,7 +10,6 @@ import argparse
 import logging
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 from pydantic import Field
@@ -48,7 +47,8 @@ def run_router(cfg: RouterConfig, stop: threading.Event, ready: threading.Event 
     return locators
 
 
-def _cmd_router(args: argparse.Namespace) -> int:
+def cmd_router(args: argparse.Namespace) -> int:
+    """``spbtrack router``: run a router until SIGINT/SIGTERM (the parser is in ``services.router_cli``)."""
     overrides: dict[str, object] = {}
     if args.listen:
         overrides["listen"] = args.listen
@@ -138,7 +138,8 @@ def round_trip(endpoint: str | None = None, frames: int = 20, points: int = 115_
         return run(router_locators(r)[0])
 
 
-def _cmd_check(args: argparse.Namespace) -> int:
+def cmd_check(args: argparse.Namespace) -> int:
+    """``spbtrack check``: a round trip of messages through a router, with its figures."""
     setup_logging(LogConfig(format="text", level="WARNING"), "check")
     print("starting a Zenoh router on 127.0.0.1 and sending PointFrames and a TrackFrame through it...")
     figures = round_trip(args.endpoint, frames=args.frames)
@@ -150,30 +151,10 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``router`` and ``check``."""
-    p = subparsers.add_parser("router", help="run a Zenoh router in this process (the embedded default)")
-    p.add_argument("--config", type=Path, help="router config YAML (see deploy/config/router.yaml)")
-    p.add_argument("--listen", nargs="+", help="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--connect", nargs="+", help="other routers to link with")
-    p.set_defaults(func=_cmd_router)
-    c = subparsers.add_parser("check", help="check an installation: a round trip of messages through a router")
-    c.add_argument("--endpoint", help="use this running router instead of starting one")
-    c.add_argument("--frames", type=int, default=20, help="PointFrames to send (115k points each)")
-    c.set_defaults(func=_cmd_check)
-    register_tools(subparsers)
-
-
-def _cmd_schemas(args: argparse.Namespace) -> int:
+def cmd_schemas(args: argparse.Namespace) -> int:
+    """``spbtrack schemas``: write the JSON Schemas of the messages and configs."""
     from shared.schemas import write_schemas
 
     for path in write_schemas(args.out):
         print(path)
     return 0
-
-
-def register_tools(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``schemas``."""
-    s = subparsers.add_parser("schemas", help="write the JSON Schemas of the messages and configs")
-    s.add_argument("--out", type=Path, default=Path("docs/schemas"), help="output folder")
-    s.set_defaults(func=_cmd_schemas)

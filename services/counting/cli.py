@@ -7,11 +7,11 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from shared.config import ConfigError
-from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
-from shared.transport import Transport
+if TYPE_CHECKING:
+    from shared.transport import Transport
+
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +36,8 @@ class _CountingWithApi:
 def _cmd_count(args: argparse.Namespace) -> int:
     from services.counting.api import HistoryApi
     from services.counting.service import CountingService, CountingServiceConfig
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
 
     try:
         cfg = load_service_config(CountingServiceConfig, args.config, common_overrides(args, sites_field="sites"))

@@ -9,10 +9,6 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from shared.config import ConfigError, load_config, load_site
-from shared.service import ServiceContext, setup_logging
-from shared.transport import TransportError, open_transport
-
 log = logging.getLogger(__name__)
 
 
@@ -21,6 +17,9 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
 
     from services.dashboard.app import DashboardConfig, create_app
     from services.dashboard.hub import DashboardHub
+    from shared.config import ConfigError, load_config, load_site
+    from shared.service import ServiceContext, setup_logging
+    from shared.transport import TransportError, open_transport
 
     overrides: dict[str, Any] = {}
     if args.site:

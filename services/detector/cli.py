@@ -6,14 +6,13 @@ import argparse
 import logging
 import sys
 
-from shared.config import ConfigError
-from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
-
 log = logging.getLogger(__name__)
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     from services.detector.service import DetectorService, DetectorServiceConfig
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
 
     overrides = common_overrides(args)
     if args.backend:
@@ -28,6 +27,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
 def _cmd_relearn(args: argparse.Namespace) -> int:
     from services.detector.service import DetectorServiceConfig, request_relearn
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites
 
     try:
         cfg = load_service_config(DetectorServiceConfig, args.config, common_overrides(args))

@@ -8,10 +8,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from services.ingestor.decode_tool import DecodeToolError, decode_capture_report, write_frames
-from services.ingestor.hesai.calibration import CalibrationError
-from services.ingestor.pcap import PcapError
-from services.ingestor.profiles import PROFILES
+#: The option presets of ``spbtrack decode`` (``services.ingestor.profiles.PROFILES``, spelled out here so that
+#: ``--help`` imports no decoder; tests/foundation/test_cli.py keeps the two equal).
+PROFILE_NAMES: tuple[str, ...] = ("default", "nebula", "sdk")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -26,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("pcap", help="classic pcap file")
     p.add_argument("--out", required=True, help="output: FILE.npz (frame_0000, ...) or FILE.pcd (FILE_0000.pcd...)")
-    p.add_argument("--profile", choices=PROFILES, default="default", help="option preset (default: default)")
+    p.add_argument("--profile", choices=PROFILE_NAMES, default="default", help="option preset (default: default)")
     p.add_argument("--model", choices=("qt128", "xt32", "qt64"), help="sensor model (default: detect)")
     p.add_argument("--port", type=int, help="keep only UDP datagrams to this destination port")
     p.add_argument("--source", help="keep only datagrams from this source address")
@@ -58,6 +57,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _decode_main(args: argparse.Namespace) -> int:
+    from services.ingestor.decode_tool import DecodeToolError, decode_capture_report, write_frames
+    from services.ingestor.hesai.calibration import CalibrationError
+    from services.ingestor.pcap import PcapError
+
     overrides: dict[str, Any] = {}
     if args.firetime is not None:
         overrides["firetime_correction"] = args.firetime

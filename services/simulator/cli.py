@@ -6,10 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from pydantic import ValidationError
-
-from services.simulator.generate import SimulationOptions, generate
-from services.simulator.scenes import SCENES
+#: The scenes ``--scene`` offers (``services.simulator.scenes.SCENES``, spelled out so that ``--help`` imports no
+#: scene geometry; tests/foundation/test_cli.py keeps the two equal).
+SCENE_NAMES: tuple[str, ...] = ("corridor", "lobby", "office")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -23,7 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "(see docs/simulator.md for the folder layout)."
         ),
     )
-    p.add_argument("--scene", choices=sorted(SCENES), default="office", help="scene to build (default office)")
+    p.add_argument("--scene", choices=SCENE_NAMES, default="office", help="scene to build (default office)")
     p.add_argument("--people", type=int, default=20, help="people kept in the scene (default 20)")
     p.add_argument("--duration", type=float, default=60.0, help="recording length, seconds (default 60)")
     p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
@@ -38,6 +37,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``spbtrack simulate``; returns the exit code."""
+    from pydantic import ValidationError
+
+    from services.simulator.generate import SimulationOptions, generate
+
     try:
         options = SimulationOptions(
             scene=args.scene,

@@ -7,16 +7,19 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from shared.config import ConfigError
-from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
-from shared.transport import Transport
+if TYPE_CHECKING:
+    from shared.transport import Transport
+
 
 log = logging.getLogger(__name__)
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
     from services.tracker.service import TrackerService, TrackerServiceConfig
+    from shared.config import ConfigError
+    from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
 
     overrides = common_overrides(args)
     if args.checkpoint:

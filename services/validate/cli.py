@@ -17,25 +17,13 @@ import json
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from pydantic import ValidationError
-
-from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
-from services.validate.core import Crossing, OccupancySample, ValidationTargets, build_report
-from services.validate.reference import (
-    CountRow,
-    OccupancyRow,
-    ReferenceInputError,
-    ground_truth_crossings,
-    ground_truth_occupancy,
-    load_counts_csv,
-    load_occupancy_csv,
-    resolve_counts,
-    resolve_occupancy,
-    site_zone,
-)
-from shared.config import ConfigError, PcapSource, SiteConfig, load_config, load_site
+if TYPE_CHECKING:
+    from services.simulator.groundtruth import GroundTruth
+    from services.validate.core import Crossing, OccupancySample
+    from services.validate.reference import CountRow, OccupancyRow
+    from shared.config import SiteConfig
 
 PROG = "spbtrack validate"
 
@@ -45,6 +33,9 @@ class InputError(Exception):
 
 
 def _site_and_truth(recording: Path) -> tuple[Path, SiteConfig, GroundTruth | None]:
+    from services.simulator.groundtruth import load_ground_truth
+    from shared.config import load_site
+
     if recording.is_dir():
         site_path = recording / "site.yaml"
         if not site_path.is_file():
@@ -57,6 +48,8 @@ def _site_and_truth(recording: Path) -> tuple[Path, SiteConfig, GroundTruth | No
 
 
 def _check_recordings(site_path: Path, site: SiteConfig) -> None:
+    from shared.config import PcapSource
+
     if not site.sensors:
         raise InputError(f"{site_path}: the site has no sensors")
     for sensor in site.sensors:
@@ -96,6 +89,8 @@ def run_counts(
     from services.demo.offline import detect_sensor, track_and_count
     from services.detector.service import DetectorServiceConfig
     from services.tracker.service import TrackerServiceConfig
+    from services.validate.core import Crossing
+    from shared.config import load_config
 
     # As 'spbtrack eval scene --offline': the config files (if any), then the environment.
     det_cfg = load_config(DetectorServiceConfig, args.detect_config)
@@ -119,6 +114,19 @@ def _iso(stamp_ns: int) -> str:
 def validate(args: argparse.Namespace) -> dict[str, Any]:
     """Build the report of ``spbtrack validate`` (raises InputError, ConfigError, GroundTruthError,
     ReferenceInputError on bad input)."""
+    from pydantic import ValidationError
+
+    from services.validate.core import ValidationTargets, build_report
+    from services.validate.reference import (
+        ground_truth_crossings,
+        ground_truth_occupancy,
+        load_counts_csv,
+        load_occupancy_csv,
+        resolve_counts,
+        resolve_occupancy,
+        site_zone,
+    )
+
     recording = Path(args.recording)
     site_path, site, gt = _site_and_truth(recording)
     _check_recordings(site_path, site)
@@ -198,7 +206,10 @@ def _write(path: str, text: str) -> None:
 
 def command(args: argparse.Namespace) -> int:
     """``spbtrack validate``: print the report, write ``--json`` / ``--html``; 0 pass, 1 fail, 2 bad input."""
+    from services.simulator.groundtruth import GroundTruthError
+    from services.validate.reference import ReferenceInputError
     from services.validate.render import format_html, format_text
+    from shared.config import ConfigError
 
     try:
         report = validate(args)

@@ -8,6 +8,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from services import cli
 from tests.conftest import REPO_ROOT
 
@@ -61,3 +63,49 @@ def test_help_imports_no_command_module_and_a_command_imports_only_its_own() -> 
     rc, modules = _imported_after(["mqtt", "--help"])
     assert rc == 0 and "services.mqtt.cli" in modules
     assert not heavy & modules, heavy & modules  # the command's own heavy imports wait for its handler
+
+
+#: Modules too heavy for ``spbtrack <command> --help`` (each costs tenths of a second of CPU or more to import).
+HEAVY_MODULES = frozenset({"numpy", "scipy", "torch", "zenoh", "prometheus_client", "pydantic"})
+
+
+#: Commands whose module still imports numpy (and more) at the top: their parsers live beside the evaluation and
+#: demo code that uses it. Strict: a command that becomes light must leave this set.
+HEAVY_HELP_PENDING = frozenset({("demo",), ("calibrate",), ("eval", "scene"), ("eval", "kitti"), ("eval", "detector")})
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        pytest.param(
+            argv,
+            id="-".join(argv),
+            marks=[pytest.mark.xfail(strict=True, reason="imports numpy at the top")]
+            if tuple(argv) in HEAVY_HELP_PENDING
+            else [],
+        )
+        for argv in [[name] for name in cli.COMMANDS] + [["eval", name] for name in cli.EVAL_COMMANDS]
+    ],
+)
+def test_command_help_imports_no_heavy_module(argv: list[str]) -> None:
+    """``spbtrack <command> --help`` builds the command's parser without its handler's heavy imports."""
+    rc, modules = _imported_after([*argv, "--help"])
+    assert rc == 0
+    module = (cli.EVAL_COMMANDS if argv[0] == "eval" else cli.COMMANDS)[argv[-1]][0]
+    assert module in modules  # the command's own parser was built (not the table's one-line stub)
+    heavy = sorted(HEAVY_MODULES & modules)
+    assert not heavy, heavy
+
+
+def test_the_decode_presets_listed_by_the_command_are_the_decoders() -> None:
+    from services.ingestor import cli as ingest_cli
+    from services.ingestor.profiles import PROFILES
+
+    assert ingest_cli.PROFILE_NAMES == PROFILES
+
+
+def test_the_scenes_listed_by_simulate_are_the_simulators() -> None:
+    from services.simulator import cli as simulate_cli
+    from services.simulator.scenes import SCENES
+
+    assert tuple(sorted(SCENES)) == simulate_cli.SCENE_NAMES
