@@ -223,6 +223,7 @@ class Row:
 
     label: str
     k: int
+    workers: int = 1
     cpu_pct: dict[str, float] = field(default_factory=dict)
     drops: dict[str, dict[str, float]] = field(default_factory=dict)
     upstream_lost: float = 0.0
@@ -250,7 +251,8 @@ class Row:
         )
         lat = "-" if self.p50_ms is None else f"{self.p50_ms:.0f}/{self.p99_ms:.0f}"
         return (
-            f"{self.label:<6} K={self.k:<2} cpu% {cpu} | total {total:5.1f} per-sensor {total / self.k:5.1f}"
+            f"{self.label:<6} K={self.k:<2} w={self.workers} cpu% {cpu}"
+            f" | total {total:5.1f} per-sensor {total / self.k:5.1f}"
             f" | drops {drops} (lost upstream {self.upstream_lost:.0f})"
             f" | frames in {self.frames_in:.0f} out {self.frames_out:.0f}"
             f" | p50/p99 ms {lat} | load {self.load[0]:.2f}->{self.load[1]:.2f}"
@@ -319,7 +321,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             collector.start()
             det = {"site": str(site), "backend": args.backend, "background_dir": str(run / "background")}
             det_cfg = cfg("detect", det)
-            workers = resolve_workers(args.workers, k)
+            workers = row.workers = resolve_workers(args.workers, k, args.backend)
             for i in range(workers):
                 services.append(
                     Service(f"detector-{i}", ["detect", "--config", det_cfg, "--instance", f"d{i}"], run, env)
@@ -397,13 +399,13 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
-def resolve_workers(spec: str, k: int) -> int:
+def resolve_workers(spec: str, k: int, backend: str) -> int:
     """Detector workers for ``k`` sensors: a number, or ``auto`` (the detector's own sizing rule)."""
     if spec != "auto":
         return int(spec)
     from services.detector.pool import auto_workers
 
-    return auto_workers(k)
+    return auto_workers(k, backend)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -102,6 +103,41 @@ EXAMPLE_CONFIGS: dict[str, str] = {
 }
 
 
+#: Thread-pool sizes of the math libraries (OpenMP, which torch also reads, OpenBLAS, MKL, numexpr, Accelerate).
+THREAD_POOL_VARS: tuple[str, ...] = (
+    "OMP_NUM_THREADS",
+    "OPENBLAS_NUM_THREADS",
+    "MKL_NUM_THREADS",
+    "NUMEXPR_NUM_THREADS",
+    "VECLIB_MAXIMUM_THREADS",
+)
+#: Threads per math pool in a service process unless set: ``$SPBTRACK_THREADS`` or this.
+DEFAULT_SERVICE_THREADS = 1
+
+
+def cap_thread_pools(command: str | None, env: dict[str, str] | os._Environ[str] = os.environ) -> dict[str, str]:
+    """Size the math libraries' thread pools of a long-running service process before they are imported.
+
+    A site runs one process per service and one per detector worker on a few cores; pools sized to the machine
+    (OpenBLAS and torch start one thread per core) make every process's matrix work compete with the other
+    services for every core. Each service command (:data:`SERVICE_CONFIGS`) therefore gets
+    ``$SPBTRACK_THREADS`` threads per pool (default :data:`DEFAULT_SERVICE_THREADS`); a variable the user set
+    wins. Other commands (training, evaluations, tools) keep the libraries' defaults. Returns what it set.
+    """
+    if command not in SERVICE_CONFIGS:
+        return {}
+    threads = env.get("SPBTRACK_THREADS", "").strip() or str(DEFAULT_SERVICE_THREADS)
+    if not threads.isdigit() or int(threads) < 1:
+        print(
+            f"spbtrack: SPBTRACK_THREADS={threads!r} is not a positive integer; using {DEFAULT_SERVICE_THREADS}",
+            file=sys.stderr,
+        )
+        threads = str(DEFAULT_SERVICE_THREADS)
+    set_now = {var: threads for var in THREAD_POOL_VARS if not env.get(var)}
+    env.update(set_now)
+    return set_now
+
+
 def build_parser(command: str | None = None, eval_command: str | None = None) -> argparse.ArgumentParser:
     """The argument parser of ``spbtrack``.
 
@@ -155,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``spbtrack`` console script; returns the process exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     command, eval_command = _chosen(argv)
+    cap_thread_pools(command)  # before the command's module imports numpy or torch
     parser = build_parser(command or "", eval_command)
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)

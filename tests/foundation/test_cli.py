@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import subprocess
 import sys
 
@@ -109,3 +110,34 @@ def test_the_scenes_listed_by_simulate_are_the_simulators() -> None:
     from services.simulator.scenes import SCENES
 
     assert tuple(sorted(SCENES)) == simulate_cli.SCENE_NAMES
+
+
+def _env_after(argv: list[str], env: dict[str, str]) -> dict[str, str]:
+    """The thread-pool variables in a fresh process after ``spbtrack <argv>`` (with ``env`` as its environment)."""
+    code = (
+        "import json, os\n"
+        "from services import cli\n"
+        f"try:\n    cli.main({argv!r})\nexcept SystemExit:\n    pass\n"
+        "print(json.dumps({k: os.environ.get(k) for k in cli.THREAD_POOL_VARS}))\n"
+    )
+    base = {k: v for k, v in os.environ.items() if k not in cli.THREAD_POOL_VARS and k != "SPBTRACK_THREADS"}
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=REPO_ROOT,
+        check=True,
+        env={**base, **env},
+    )
+    return dict(json.loads(out.stdout.strip().splitlines()[-1]))
+
+
+def test_service_commands_cap_the_math_thread_pools_unless_the_user_set_them() -> None:
+    for command in ("detect", "ingest", "track", "count", "router"):
+        assert set(_env_after([command, "--help"], {}).values()) == {"1"}, command
+    got = _env_after(["detect", "--help"], {"OMP_NUM_THREADS": "3", "SPBTRACK_THREADS": "2"})
+    assert got["OMP_NUM_THREADS"] == "3"  # the user's own setting wins
+    assert got["OPENBLAS_NUM_THREADS"] == "2"  # SPBTRACK_THREADS sizes the rest
+    # Tools and evaluations keep the libraries' own sizing (they run alone and may use every core).
+    assert set(_env_after(["simulate", "--help"], {}).values()) == {None}
