@@ -149,6 +149,13 @@ class UdpReceiver:
         self.close()
 
 
+REPLAY_BURST_S = 0.002
+"""A paced replay that has to wait sleeps until this long after the record's due time, so the records that fall
+due meanwhile come out together: one sleep per burst instead of one per datagram (a QT128 sends about 9,000
+datagrams a second; a sleep and wake-up per datagram cost a fifth of a core per sensor). A record is never released
+before its due time and at most this much after it, about what a live sensor's datagrams wait in a socket buffer."""
+
+
 def _pace(
     speed: float,
     stop: threading.Event | None,
@@ -219,6 +226,7 @@ def replay_pcap(
             if due is not None:
                 delay = (due - time.monotonic_ns()) / 1e9
                 if delay > 0:
+                    delay += REPLAY_BURST_S
                     if stop is not None:
                         if stop.wait(delay):
                             return

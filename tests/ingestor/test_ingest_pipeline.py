@@ -14,9 +14,10 @@ import pytest
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.hesai.crc import crc32_mpeg2, crc32_mpeg2_rows
 from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
-from services.ingestor.pcap import read_udp_payloads
+from services.ingestor.pcap import PcapReader, read_udp_payloads
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
-from services.ingestor.sources import UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
+from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.sources import REPLAY_BURST_S, UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
 QT128 = FIX / "qt128" / "qt128_dual_2scans.pcap"
@@ -310,3 +311,21 @@ def test_a_paced_kitti_replay_held_up_does_not_burst_its_backlog(tmp_path: Path)
     after = np.diff(np.asarray(stamps[3:], dtype=np.int64)) / 1e9
     assert len(stamps) == 40  # every frame still comes out
     assert (after < 0.025).sum() <= 1, f"{(after < 0.025).sum()} frames burst out after the stall"
+
+
+def test_replay_pacing_sleeps_once_per_burst_not_once_per_datagram() -> None:
+    """A paced replay waits in bursts: the records due while it slept come out together, none before its time."""
+    sleeps: list[float] = []
+
+    def sleep(s: float) -> None:
+        sleeps.append(s)
+        time.sleep(s)
+
+    clock = ReplayClock(1.0)
+    stamps = [rec.ts_ns for rec in PcapReader(QT128)]
+    out_ns = [time.monotonic_ns() for _ in replay_pcap(QT128, clock=clock, sleep=sleep)]
+    assert len(out_ns) == len(stamps) == 1800
+    due_ns = [clock.due_monotonic_ns(0, ts) for ts in stamps]
+    assert all(o >= d for o, d in zip(out_ns, due_ns, strict=True) if d is not None)  # never early
+    # 1800 datagrams over 0.2 s: one sleep per datagram would be ~1800; bursts of REPLAY_BURST_S make it ~100.
+    assert 0 < len(sleeps) <= 0.2 / REPLAY_BURST_S * 2 + 10, len(sleeps)
