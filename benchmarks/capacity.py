@@ -228,11 +228,34 @@ class Row:
     drops: dict[str, dict[str, float]] = field(default_factory=dict)
     upstream_lost: float = 0.0
     frames_in: float = 0.0
+    frames_detected: float = 0.0
+    elapsed_s: float = 0.0
     frames_out: float = 0.0
     p50_ms: float | None = None
     p99_ms: float | None = None
     load: tuple[float, float] = (0.0, 0.0)
     error: str = ""
+
+    def ms_per_frame(self) -> dict[str, float]:
+        """CPU per frame, ms: ingest per PointFrame published, detect per frame detected, the rest per PointFrame.
+
+        Unlike CPU percent, this holds on a loaded machine where the pipeline gets fewer frames through.
+        """
+        out: dict[str, float] = {}
+        for stage, frames in (("ingest", self.frames_in), ("detect", self.frames_detected)):
+            if frames > 0:
+                out[stage] = 10.0 * self.cpu_pct.get(stage, 0.0) * self.elapsed_s / frames
+        if self.frames_in > 0:
+            rest = sum(v for k, v in self.cpu_pct.items() if k not in ("ingest", "detect"))
+            out["rest"] = 10.0 * rest * self.elapsed_s / self.frames_in
+        return out
+
+    def projected_sensors(self, cores: int, rate_hz: float = 10.0) -> float | None:
+        """Sensors ``cores`` could carry at ``rate_hz`` from the CPU per frame alone (no headroom, no load)."""
+        ms = self.ms_per_frame()
+        if not {"ingest", "detect", "rest"} <= set(ms):
+            return None
+        return cores * 1000.0 / (rate_hz * sum(ms.values()))
 
     @property
     def total_drops(self) -> float:
@@ -256,6 +279,16 @@ class Row:
             f" | drops {drops} (lost upstream {self.upstream_lost:.0f})"
             f" | frames in {self.frames_in:.0f} out {self.frames_out:.0f}"
             f" | p50/p99 ms {lat} | load {self.load[0]:.2f}->{self.load[1]:.2f}"
+        )
+
+    def cost_line(self, cores: int) -> str:
+        """CPU per frame by stage and the sensors it projects for ``cores`` cores."""
+        ms = self.ms_per_frame()
+        proj = self.projected_sensors(cores)
+        return (
+            "         CPU ms/frame: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in ms.items())
+            + (f" -> {proj:.1f} sensors on {cores} cores at 10 Hz from CPU alone" if proj else "")
         )
 
 
@@ -356,6 +389,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             after_cpu = {s.name: cpu_s(s.proc.pid) for s in services}
             after_ctr = {s.name: s.counters() for s in services}
             row.load = (load0, os.getloadavg()[0])
+            row.elapsed_s = elapsed
             dead = [s.name for s in services if not s.alive()]
             if dead:
                 raise RuntimeError(f"exited during the window: {dead} (logs in {run})")
@@ -373,6 +407,10 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 if stage == "ingest":
                     row.frames_in = after_ctr[s.name].get("spb_ingest_frames_total", 0.0) - before_ctr[s.name].get(
                         "spb_ingest_frames_total", 0.0
+                    )
+                if stage == "detect":
+                    row.frames_detected += a.get("spb_detector_frames_total", 0.0) - b.get(
+                        "spb_detector_frames_total", 0.0
                     )
                 if stage == "track":
                     row.frames_out = after_ctr[s.name].get("spb_tracker_frames_published_total", 0.0) - before_ctr[
@@ -450,6 +488,8 @@ def main(argv: list[str] | None = None) -> int:
             row = run_k(args, k, code, label)
             rows.append(row)
             print(row.line(), flush=True)
+            if not row.error:
+                print(row.cost_line(len(os.sched_getaffinity(0))), flush=True)
             detail = {s: {n: v for n, v in d.items() if v} for s, d in row.drops.items()}
             detail = {s: d for s, d in detail.items() if d}
             if detail:
