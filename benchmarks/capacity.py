@@ -62,7 +62,6 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 DROP_COUNTERS: dict[str, tuple[str, ...]] = {
     "ingest": (
         "spb_ingest_drops_total",
-        "spb_ingest_incomplete_frames_total",
         "spb_ingest_lost_packets_total",
         "spb_ingest_flow_timeouts_total",
     ),
@@ -73,6 +72,8 @@ DROP_COUNTERS: dict[str, tuple[str, ...]] = {
 #: DetectionFrames missing from a sensor's sequence at the tracker: the losses of every stage before it (the
 #: detector's drops again, plus any lost in transit), shown apart and never added to the stages' drops.
 UPSTREAM_LOST = "spb_tracker_upstream_lost_frames_total"
+#: Frames the ingest closed early and published all the same (a looped recording's wrap): shown, not a loss.
+INCOMPLETE = "spb_ingest_incomplete_frames_total"
 STAGE_OF = {"ingestor": "ingest", "tracker": "track", "counting": "count", "router": "router"}
 
 
@@ -227,6 +228,7 @@ class Row:
     cpu_pct: dict[str, float] = field(default_factory=dict)
     drops: dict[str, dict[str, float]] = field(default_factory=dict)
     upstream_lost: float = 0.0
+    incomplete: float = 0.0
     frames_in: float = 0.0
     frames_detected: float = 0.0
     elapsed_s: float = 0.0
@@ -277,7 +279,7 @@ class Row:
             f"{self.label:<6} K={self.k:<2} w={self.workers} cpu% {cpu}"
             f" | total {total:5.1f} per-sensor {total / self.k:5.1f}"
             f" | drops {drops} (lost upstream {self.upstream_lost:.0f})"
-            f" | frames in {self.frames_in:.0f} out {self.frames_out:.0f}"
+            f" | frames in {self.frames_in:.0f} (incomplete {self.incomplete:.0f}) out {self.frames_out:.0f}"
             f" | p50/p99 ms {lat} | load {self.load[0]:.2f}->{self.load[1]:.2f}"
         )
 
@@ -404,6 +406,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                     for key in keys_:
                         bucket[key] = bucket.get(key, 0.0) + a.get(key, 0.0) - b.get(key, 0.0)
                 row.upstream_lost += a.get(UPSTREAM_LOST, 0.0) - b.get(UPSTREAM_LOST, 0.0)
+                row.incomplete += a.get(INCOMPLETE, 0.0) - b.get(INCOMPLETE, 0.0)
                 if stage == "ingest":
                     row.frames_in = after_ctr[s.name].get("spb_ingest_frames_total", 0.0) - before_ctr[s.name].get(
                         "spb_ingest_frames_total", 0.0
