@@ -14,10 +14,11 @@ from __future__ import annotations
 import math
 import os
 
-#: Detector CPU per live QT128 sensor at 10 Hz, cores, by backend (benchmarks/capacity.py; docs/capacity.md).
-DETECT_CORES_PER_SENSOR: dict[str, float] = {"geometric": 0.18, "pillars": 0.6}
+#: Detector CPU per live QT128 sensor at 10 Hz, cores, by backend: geometric 15-18 ms a frame (docs/detector.md),
+#: pillars 122 ms a frame in benchmarks/capacity.py --backend pillars (docs/capacity.md).
+DETECT_CORES_PER_SENSOR: dict[str, float] = {"geometric": 0.18, "pillars": 1.2}
 #: Used for a backend the table does not list.
-DEFAULT_CORES_PER_SENSOR = 0.6
+DEFAULT_CORES_PER_SENSOR = 1.2
 
 
 def available_cores() -> int:
