@@ -23,7 +23,7 @@ import numpy.typing as npt
 
 from services.detector.base import Detector
 from services.detector.presets import backend_options
-from services.detector.registry import default_registry
+from services.detector.registry import create_detector
 from shared.geometry import Pose
 from shared.kitti.detect_eval import (
     CENTRE_05,
@@ -35,9 +35,6 @@ from shared.kitti.detect_eval import (
     reliability,
     summarise,
 )
-from services.detector.presets import backend_options
-from services.detector.registry import create_detector
-from shared.geometry import Pose
 from shared.kitti.detect_eval import in_camera_fov as _in_fov
 from shared.kitti.sequence import KittiSequence, read_bin, read_kitti_detections
 

@@ -30,6 +30,8 @@ ORCHESTRATORS = ("services.demo", "services.validate", "services.cli", "services
 ALLOWED: dict[tuple[str, str], str] = {
     # `spbtrack schemas` (registered by the router module) names every service config from the command table.
     ("services.router", "services.cli"): "the schemas tool reads SERVICE_CONFIGS",
+    # The router's parsers live apart from its handlers so that `spbtrack router --help` imports no Zenoh.
+    ("services.router_cli", "services.router"): "the router's command handlers, imported when a command runs",
     # The learned detector's training data are rendered by the simulator; that export is moving to a library
     # (shared/sim) with the simulator-realism work. Remove this entry when services/detector/pillars/data.py
     # imports it from there.
