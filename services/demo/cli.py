@@ -3,7 +3,9 @@
 ``spbtrack demo`` with no arguments generates (or reuses from the user's cache) a 60 s office scene, runs router,
 ingestor, detector, tracker, counting and dashboard as separate processes over Zenoh replaying at real time,
 prints live counts, and ends with the accuracy against the scene's ground truth. ``--pcap``, ``--kitti-dir`` and
-``--config`` run it on a real recording or a user's site config instead.
+``--config`` run it on a real recording or a user's site config instead. With labels (a KITTI folder's label file, a
+scene's ground truth) the live line and the summary also give the precision and recall of the people in view
+(services/demo/truth.py); KITTI input uses the tracker preset tuned on KITTI.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -23,9 +26,20 @@ import numpy as np
 from services.demo.inputs import RecordingError, log_tail
 from services.demo.pipeline import Pipeline, PipelineOptions
 from services.demo.scene_eval import RunRecord, evaluate_run, tracking_metrics
+from services.demo.truth import (
+    KittiTruth,
+    LabelError,
+    LiveScore,
+    SceneTruth,
+    find_kitti_labels,
+    live_text,
+    score_frames,
+    shown_people,
+    summary_text,
+)
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
-from shared.messages import TrackState
+from shared.messages import TrackFrame, TrackState
 
 DEFAULT_SCENE = "office"
 DEFAULT_PEOPLE = 12
@@ -41,6 +55,12 @@ DEMO_DETECTOR_QUEUE = 1
 DEMO_DETECTOR_WORKERS = 1
 DEMO_REORDER_WINDOW_MS = 300.0
 DEMO_IDLE_STEP_S = 1.5
+#: KITTI input: the tracker preset tuned on KITTI, and the output threshold of "people in view" (confirmed tracks
+#: scoring at or above it). 0.8 is the lowest at which the count stays within 2 of the labelled count on at least
+#: 90 % of the frames of KITTI sequence 0000 (the only labelled real points at hand, so it is tuned on them); lower
+#: thresholds show more of the cyclist and far more clutter (docs/detector.md).
+KITTI_TRACKER_PRESET = "core"
+KITTI_MIN_SCORE = 0.8
 
 
 def cache_dir() -> Path:
@@ -85,16 +105,19 @@ def _single_sensor_site(sensor: SensorConfig, site: str, run_dir: Path) -> Path:
     return path
 
 
-def _status_line(p: Pipeline, t0: float) -> str:
+def _status_line(p: Pipeline, t0: float, score: LiveScore | None = None, min_score: float = 0.0) -> str:
     rec = p.record
     tf = p.latest_tracks()
-    people = 0 if tf is None else sum(1 for t in tf.tracks if t.state == TrackState.ACTIVE)
+    people = 0 if tf is None else len(shown_people(tf.tracks, min_score))
     zones = ", ".join(f"{z} {o.count}" for z, o in sorted(rec.occupancy.items()))
     lines = ", ".join(
         f"{line} in {rec.in_count.get(line, 0)} out {rec.out_count.get(line, 0)}"
         for line in [x.id for x in p.site.lines]
     )
     parts = [f"t={time.monotonic() - t0:5.1f}s", f"people in view {people}"]
+    if score is not None:
+        score.update(rec.track_frames)
+        parts.append(live_text(score.tally, score.latest, "labelled"))
     if zones:
         parts.append(f"zones: {zones}")
     if lines:
@@ -160,8 +183,12 @@ def run_pipeline(
     drain_s: float = 2.0,
     max_wall_s: float | None = None,
     announce: bool = True,
+    people: tuple[KittiTruth | SceneTruth, float] | None = None,
 ) -> tuple[Pipeline, dict[str, Any] | None]:
     """Run the pipeline until the replay ends; returns it and, with ground truth, the accuracy figures.
+
+    With ``people`` (labels and the output threshold), the live line also shows the people in view scored against
+    the labels (see :mod:`services.demo.truth`).
 
     Raises:
         RecordingError: a recording cannot be replayed (checked before any service starts).
@@ -180,13 +207,15 @@ def run_pipeline(
         print(f"router: {pipeline.endpoint}; logs and configs in {pipeline.run_dir}", file=out, flush=True)
         t0 = time.monotonic()
         last_print = 0.0
+        scorer = None if people is None else LiveScore(people[0], people[1], _frame_of(pipeline, people[0]))
+        min_score = 0.0 if people is None else people[1]
         while pipeline.ingest_running():
             time.sleep(0.1)
             pipeline.poll()
             _raise_if_failed(pipeline)
             now = time.monotonic()
             if live and now - last_print >= 1.0:
-                print(_status_line(pipeline, t0), file=out, flush=True)
+                print(_status_line(pipeline, t0, scorer, min_score), file=out, flush=True)
                 last_print = now
             if max_wall_s is not None and now - t0 > max_wall_s:
                 raise RuntimeError(f"the replay did not finish within {max_wall_s:.0f} s")
@@ -197,7 +226,7 @@ def run_pipeline(
             pipeline.poll()
             _raise_if_failed(pipeline)
         if live:
-            print(_status_line(pipeline, t0), file=out, flush=True)
+            print(_status_line(pipeline, t0, scorer, min_score), file=out, flush=True)
         if pipeline.record.detection_frames == 0:
             raise ServiceFailure(
                 "the replay ended without a single detection frame: nothing was decoded from the recordings; "
@@ -253,6 +282,33 @@ def record_to_run(p: Pipeline, gt: GroundTruth, shift_periods: int = 0) -> RunRe
     return run
 
 
+def _frame_of(
+    p: Pipeline, truth: KittiTruth | SceneTruth, shift_periods: int = 0
+) -> Callable[[TrackFrame], int | None]:
+    """Which labelled frame a TrackFrame shows: a KITTI frame by the replayed frame's number (the detections'
+    ``seq`` at the same stamp), a scene's frame by its scan time (the replay offset removed)."""
+    if isinstance(truth, KittiTruth):
+        seqs = p.record.detection_seqs
+        return lambda tf: None if tf.stamp_ns not in seqs else truth.frame_of_seq(seqs[tf.stamp_ns])
+
+    def scene_frame(tf: TrackFrame) -> int | None:
+        offset = p.replay_offset_ns()
+        if offset is None:
+            return None
+        return truth.frame_at(tf.stamp_ns - offset - shift_periods * truth.gt.period_ns)
+
+    return scene_frame
+
+
+def score_people(
+    p: Pipeline, truth: KittiTruth | SceneTruth, min_score: float, shift_periods: int = 0
+) -> dict[str, Any]:
+    """Precision and recall of the people in view of the whole run against the labels, and the summary's text."""
+    tally = score_frames(truth, p.record.track_frames, min_score, _frame_of(p, truth, shift_periods))
+    what = "KITTI labels, camera field of view" if isinstance(truth, KittiTruth) else "the scene's ground truth"
+    return dict(tally.as_dict(), min_score=min_score, text=summary_text(tally, what, min_score, truth.match_distance_m))
+
+
 def format_summary(fig: dict[str, Any]) -> str:
     """The accuracy summary printed at the end of a run."""
     iou = fig["iou"]
@@ -275,9 +331,11 @@ def format_summary(fig: dict[str, Any]) -> str:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-demo-"))
+    run_dir = Path(args.run_dir).resolve() if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-demo-"))
     run_dir.mkdir(parents=True, exist_ok=True)
     gt: GroundTruth | None = None
+    truth: KittiTruth | SceneTruth | None = None
+    preset: str | None = None
     speed: float | None = 1.0
     try:
         if args.config:
@@ -294,10 +352,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 folder = folder / "velodyne"
             sensor = SensorConfig(id="velodyne", model="kitti", source=KittiSource(path=folder, rate_hz=10.0))
             site_path = _single_sensor_site(sensor, "kitti", run_dir)
+            preset = KITTI_TRACKER_PRESET
+            labels = find_kitti_labels(folder)
+            truth = None if labels is None else KittiTruth.load(labels, folder)
         else:
             scene_dir = cached_scene(args.scene, args.people, args.duration, args.seed)
             site_path = scene_dir / "site.yaml"
             gt = load_ground_truth(scene_dir)
+            truth = SceneTruth(gt)
+        min_score = args.min_score if args.min_score is not None else (KITTI_MIN_SCORE if args.kitti_dir else 0.0)
         if args.speed is not None:
             speed = args.speed
         options = PipelineOptions(
@@ -311,9 +374,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             detector_queue=args.detector_queue,
             tracker_reorder_window_ms=args.reorder_window_ms,
             tracker_idle_step_s=args.idle_step_s,
+            tracker_preset=preset,
         )
-        pipeline, figures = run_pipeline(options, gt)
-    except (ConfigError, RecordingError) as exc:
+        people = None if truth is None else (truth, min_score)
+        pipeline, figures = run_pipeline(options, gt, people=people)
+    except (ConfigError, RecordingError, LabelError) as exc:
         print(f"spbtrack demo: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -324,9 +389,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 1
     if figures is not None:
         print(format_summary(figures))
+    in_view = None
+    if truth is not None:
+        shift = int(figures.get("alignment_shift_periods", 0)) if figures else 0
+        in_view = score_people(pipeline, truth, min_score, shift)
+        print(in_view.pop("text"))
     print(format_losses(pipeline.losses(), figures, pipeline.degraded_during_replay), flush=True)
     if args.json:
         doc = dict(figures or {}, losses=pipeline.losses(), degraded=pipeline.degraded_during_replay)
+        if in_view is not None:
+            doc["people_in_view"] = in_view
         Path(args.json).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     print("demo finished: every service was shut down")
     return 0
@@ -343,7 +415,7 @@ def _cmd_eval_scene(args: argparse.Namespace) -> int:
     except GroundTruthError as exc:
         print(f"spbtrack eval scene: {exc}", file=sys.stderr)
         return 2
-    run_dir = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-eval-"))
+    run_dir = Path(args.run_dir).resolve() if args.run_dir else Path(tempfile.mkdtemp(prefix="spbtrack-eval-"))
     options = PipelineOptions(
         site_path=scene_dir / "site.yaml",
         run_dir=run_dir,
@@ -385,6 +457,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated scene")
     p.add_argument("--speed", type=float, default=None, help="replay speed factor (default 1 = real time)")
     p.add_argument("--backend", default="geometric", help="detector backend (geometric or pillars)")
+    p.add_argument(
+        "--min-score",
+        type=float,
+        default=None,
+        help="output threshold: confirmed tracks scoring at or above it are the people in view "
+        f"(default {KITTI_MIN_SCORE:g} with --kitti-dir, else 0: every confirmed track)",
+    )
     p.add_argument("--no-dashboard", action="store_true", help="do not start the web dashboard")
     p.add_argument("--dashboard-port", type=int, default=8090, help="dashboard HTTP port (0 = any free port)")
     p.add_argument("--run-dir", help="folder for configs, logs and state (default: a new temporary folder)")

@@ -81,6 +81,7 @@ class PipelineOptions:
         loop: replay the recordings in a loop (a soak); the run then ends only when stopped.
         keep_history: keep every TrackFrame and occupancy received (for the accuracy summary); off keeps only the
             newest (a long run).
+        tracker_preset: the tracker's ``tracker_preset`` (None: the service's default).
     """
 
     site_path: Path
@@ -98,6 +99,7 @@ class PipelineOptions:
     lockstep: bool = False
     loop: bool = False
     keep_history: bool = True
+    tracker_preset: str | None = None
 
 
 @dataclass
@@ -110,6 +112,7 @@ class Recording:
     occupancy_history: list[Occupancy] = field(default_factory=list)
     detection_offsets_ns: list[int] = field(default_factory=list)
     detection_frames: int = 0
+    detection_seqs: dict[int, int] = field(default_factory=dict)
     bad_messages: int = 0
     in_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     out_count: dict[str, int] = field(default_factory=lambda: defaultdict(int))
@@ -234,6 +237,8 @@ class Pipeline:
             body["reorder_window_ms"] = self.options.tracker_reorder_window_ms
         if self.options.tracker_idle_step_s is not None:
             body["idle_step_s"] = self.options.tracker_idle_step_s
+        if self.options.tracker_preset is not None:
+            body["tracker_preset"] = self.options.tracker_preset
         return body
 
     def _spawn(self, name: str, command: str, config: Path, extra: list[str] | None = None) -> None:
@@ -470,6 +475,8 @@ class Pipeline:
                     continue
                 rec.detection_frames += 1
                 self._last_detection_mono = time.monotonic()
+                if self.options.keep_history:
+                    rec.detection_seqs[det.stamp_ns] = det.seq  # a replayed frame's number, by its stamp
                 if (
                     self.gt_first_stamp_ns is not None
                     and self.gt_period_ns
