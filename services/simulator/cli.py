@@ -9,6 +9,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from services.simulator.generate import SimulationOptions, generate
+from services.simulator.render import QT128_FITTED_NOISE
 from services.simulator.scenes import SCENES
 
 
@@ -27,17 +28,55 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--people", type=int, default=20, help="people kept in the scene (default 20)")
     p.add_argument("--duration", type=float, default=60.0, help="recording length, seconds (default 60)")
     p.add_argument("--seed", type=int, default=0, help="random seed; same seed, same bytes (default 0)")
-    p.add_argument("--out", type=Path, required=True, help="output folder (created)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (created; required unless --compare-real)")
     p.add_argument("--hz", type=int, choices=(5, 10, 20), default=10, help="rotation rate = frame rate (default 10)")
     p.add_argument("--dual", action="store_true", help="dual-return packets (last + strongest)")
     p.add_argument("--site", default=None, help="site id in the generated config (default: the scene name)")
     p.add_argument("--workers", type=int, default=None, help="processes rendering in parallel (default: one per core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--noise",
+        choices=("default", "fitted"),
+        default="default",
+        help="measurement noise: the default model, or the one fitted to the real QT128 capture (docs/simulator.md)",
+    )
+    p.add_argument(
+        "--compare-real",
+        type=Path,
+        default=None,
+        metavar="PCAP",
+        help="instead of generating: compare a real dual-return QT128 capture with a generated room seen from the "
+        "same pose (return fractions, range noise on planes, reflectivity, dual returns) and fit the noise model",
+    )
+    p.add_argument("--json", type=Path, default=None, help="with --compare-real: write the report to this file")
     p.set_defaults(func=run)
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    """``spbtrack simulate --compare-real PCAP``: print the realism report (and write ``--json``)."""
+    import json
+
+    from services.ingestor.pcap import PcapError
+    from services.simulator.realism import compare_real, format_report
+
+    try:
+        report = compare_real(args.compare_real, seed=args.seed)
+    except (OSError, PcapError, ValueError) as exc:
+        print(f"spbtrack simulate: {exc}", file=sys.stderr)
+        return 2
+    print(format_report(report))
+    if args.json:
+        args.json.write_text(json.dumps(report.as_dict(), indent=2) + "\n", encoding="utf-8")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``spbtrack simulate``; returns the exit code."""
+    if args.compare_real is not None:
+        return compare_command(args)
+    if args.out is None:
+        print("spbtrack simulate: --out is required (or --compare-real PCAP)", file=sys.stderr)
+        return 2
     try:
         options = SimulationOptions(
             scene=args.scene,
@@ -47,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
             rotation_hz=args.hz,
             dual=args.dual,
             site=args.site,
+            **({"noise": QT128_FITTED_NOISE} if args.noise == "fitted" else {}),
         )
     except ValidationError as exc:
         for err in exc.errors():

@@ -66,6 +66,14 @@ class NoiseOptions(BaseModel):
     )
 
 
+#: Noise fitted to the real QT128 capture (the kit's ``data/hesai/qt128``, an indoor room) by ``spbtrack simulate
+#: --compare-real`` (services/simulator/realism.py; before/after figures in docs/simulator.md): range noise along the
+#: beam on the room's planes (surface roughness included), random dropout from the missing returns an empty box room
+#: does not explain, and the reflectivity spread on the planes. The defaults of :class:`NoiseOptions` stay as they
+#: were: every scene figure and the tuned presets were measured with them.
+QT128_FITTED_NOISE = NoiseOptions(range_sigma_m=0.0181, dropout_probability=0.0124, intensity_sigma=11.5)
+
+
 @dataclass
 class PersonPose:
     """A posed person handed to the renderer.
