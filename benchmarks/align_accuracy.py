@@ -20,11 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from services.simulator.beams import Qt128Calibration, rotation_schedule
-from services.simulator.render import NoiseOptions, SensorRenderer
-from services.simulator.scenes import build_scene
 from services.tracker.align import AlignOptions, SensorAlignment, align_site, pose_errors
 from shared.geometry import Pose
+from shared.sim.beams import Qt128Calibration, rotation_schedule
+from shared.sim.render import NoiseOptions, SensorRenderer
+from shared.sim.scenes import build_scene
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -19,11 +19,11 @@ import numpy as np
 from services.detector.evaluate import CENTRE_05, Accumulator, fit_platt, match_frame, reliability, summarise
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.presets import with_preset
-from services.simulator.beams import Qt128Calibration, rotation_schedule
-from services.simulator.people import BodyArrays, WalkerSimulation, pose_bodies, posed_boxes
-from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
-from services.simulator.scenes import build_scene
 from shared.geometry import Pose
+from shared.sim.beams import Qt128Calibration, rotation_schedule
+from shared.sim.people import BodyArrays, WalkerSimulation, pose_bodies, posed_boxes
+from shared.sim.render import NoiseOptions, PersonPose, SensorRenderer
+from shared.sim.scenes import build_scene
 
 
 def main(argv: list[str] | None = None) -> int:

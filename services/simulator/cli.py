@@ -9,8 +9,8 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from services.simulator.generate import SimulationOptions, generate
-from services.simulator.render import QT128_FITTED_NOISE
-from services.simulator.scenes import SCENES
+from shared.sim.render import QT128_FITTED_NOISE
+from shared.sim.scenes import SCENES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

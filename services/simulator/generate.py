@@ -36,9 +36,13 @@ import numpy.typing as npt
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from services.simulator.beams import ROUNDS_PER_S, Qt128Calibration, rotation_schedule
 from services.simulator.pcap_batch import BatchPcapWriter, pcap_global_header
-from services.simulator.people import (
+from services.simulator.qt128_encoder import Qt128PacketEncoder
+from shared.config import LineConfig, PcapSource, PoseConfig, SensorConfig, SiteConfig, ZoneConfig
+from shared.geometry import points_in_polygon
+from shared.messages import NAME_PATTERN
+from shared.sim.beams import ROUNDS_PER_S, Qt128Calibration, rotation_schedule
+from shared.sim.people import (
     BodyArrays,
     Trajectories,
     WalkerOptions,
@@ -46,12 +50,8 @@ from services.simulator.people import (
     pose_bodies,
     posed_boxes,
 )
-from services.simulator.qt128_encoder import Qt128PacketEncoder
-from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
-from services.simulator.scenes import SCENES, CountingLine, Scene, build_scene
-from shared.config import LineConfig, PcapSource, PoseConfig, SensorConfig, SiteConfig, ZoneConfig
-from shared.geometry import points_in_polygon
-from shared.messages import NAME_PATTERN
+from shared.sim.render import NoiseOptions, PersonPose, SensorRenderer
+from shared.sim.scenes import SCENES, CountingLine, Scene, build_scene
 
 FloatArray = npt.NDArray[np.float64]
 

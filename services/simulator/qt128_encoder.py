@@ -19,7 +19,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.ingestor.hesai.crc import crc32_mpeg2_rows
-from services.simulator.beams import N_CHANNELS, ROUND_PERIOD_NS, RotationSchedule
+from shared.sim.beams import N_CHANNELS, ROUND_PERIOD_NS, RotationSchedule
 
 PACKET_SIZE = 1127
 DIS_UNIT_MM = 4

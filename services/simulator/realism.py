@@ -35,11 +35,11 @@ import numpy.typing as npt
 
 from services.ingestor.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder, ReturnKind
 from services.ingestor.pcap import PcapReader
-from services.simulator.beams import SEQ1_CHANNELS, SEQ2_CHANNELS, Qt128Calibration, rotation_schedule
 from services.simulator.qt128_encoder import Qt128PacketEncoder
-from services.simulator.render import NoiseOptions, SensorRenderer
-from services.simulator.scenes import Scene, SensorSpec
 from shared.geometry import rotation_to_rpy_rad
+from shared.sim.beams import SEQ1_CHANNELS, SEQ2_CHANNELS, Qt128Calibration, rotation_schedule
+from shared.sim.render import NoiseOptions, SensorRenderer
+from shared.sim.scenes import Scene, SensorSpec
 
 F64 = npt.NDArray[np.float64]
 

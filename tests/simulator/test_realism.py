@@ -21,7 +21,7 @@ from services.simulator.realism import (
     scan_stats,
     simulated_scan,
 )
-from services.simulator.render import QT128_FITTED_NOISE, NoiseOptions
+from shared.sim.render import QT128_FITTED_NOISE, NoiseOptions
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 KIT = Path(os.environ.get("SPBTRACK_KIT_DIR", str(REPO_ROOT.parent / "shared")))

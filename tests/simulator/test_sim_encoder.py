@@ -10,12 +10,12 @@ import pytest
 from services.ingestor.hesai.crc import crc32_mpeg2
 from services.ingestor.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
 from services.ingestor.pcap import PcapReader
-from services.simulator.beams import Qt128Calibration, RotationSchedule, azimuth_step_cdeg, rotation_schedule
 from services.simulator.pcap_batch import BatchPcapWriter
-from services.simulator.people import BodyParams, body_primitives
 from services.simulator.qt128_encoder import PACKET_SIZE, Qt128PacketEncoder
-from services.simulator.render import NoiseOptions, PersonPose, RenderedRotation, SensorRenderer
-from services.simulator.scenes import build_scene
+from shared.sim.beams import Qt128Calibration, RotationSchedule, azimuth_step_cdeg, rotation_schedule
+from shared.sim.people import BodyParams, body_primitives
+from shared.sim.render import NoiseOptions, PersonPose, RenderedRotation, SensorRenderer
+from shared.sim.scenes import build_scene
 
 START_NS = 1_767_258_000_123_456_789
 

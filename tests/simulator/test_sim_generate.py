@@ -17,9 +17,9 @@ from services.ingestor.pcap import PcapReader
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.simulator.generate import SimulationOptions, crossing_direction, generate
 from services.simulator.groundtruth import GroundTruthError, load_ground_truth
-from services.simulator.scenes import build_scene
 from shared.config import load_site
 from shared.geometry import points_in_polygon
+from shared.sim.scenes import build_scene
 
 
 def _frames(out: Path) -> list[dict[str, Any]]:

@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.simulator.generate import crossing_direction
-from services.simulator.raycast import ray_box_entry, ray_box_exit, ray_ellipsoids, ray_vertical_cylinder
-from services.simulator.scenes import CountingLine
+from shared.sim.raycast import ray_box_entry, ray_box_exit, ray_ellipsoids, ray_vertical_cylinder
+from shared.sim.scenes import CountingLine
 
 
 def _unit(v: list[list[float]]) -> np.ndarray:

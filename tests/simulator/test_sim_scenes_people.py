@@ -10,7 +10,8 @@ import pytest
 from services.ingestor.pcap import PcapReader, PcapWriter
 from services.simulator.generate import crossing_direction
 from services.simulator.pcap_batch import BatchPcapWriter
-from services.simulator.people import (
+from shared.config import LineConfig, ZoneConfig
+from shared.sim.people import (
     BodyArrays,
     BodyParams,
     WalkerOptions,
@@ -18,8 +19,7 @@ from services.simulator.people import (
     pose_bodies,
     posed_boxes,
 )
-from services.simulator.scenes import SCENES, build_scene, check_scene, segment_blocked
-from shared.config import LineConfig, ZoneConfig
+from shared.sim.scenes import SCENES, build_scene, check_scene, segment_blocked
 
 
 def test_batch_writer_is_byte_identical_to_the_ingestor_writer(tmp_path: Path) -> None:

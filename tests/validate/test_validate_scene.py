@@ -19,7 +19,7 @@ import yaml
 from services.cli import main as spbtrack
 from services.simulator.generate import SimulationOptions, generate
 from services.simulator.groundtruth import load_ground_truth
-from services.simulator.people import WalkerOptions
+from shared.sim.people import WalkerOptions
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"

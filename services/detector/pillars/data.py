@@ -121,10 +121,10 @@ def render_source(
     src: SimSource, z_range_m: tuple[float, float] = (-0.3, 2.6), half_extent_m: float = 20.0
 ) -> list[FrameSample]:
     """Ray-cast the frames of one simulated source (single return, the strongest)."""
-    from services.simulator.beams import Qt128Calibration, rotation_schedule
-    from services.simulator.people import WalkerSimulation, body_box, body_primitives
-    from services.simulator.render import NoiseOptions, PersonPose, SensorRenderer
-    from services.simulator.scenes import SensorSpec, build_scene
+    from shared.sim.beams import Qt128Calibration, rotation_schedule
+    from shared.sim.people import WalkerSimulation, body_box, body_primitives
+    from shared.sim.render import NoiseOptions, PersonPose, SensorRenderer
+    from shared.sim.scenes import SensorSpec, build_scene
 
     scene = build_scene(src.scene)
     rng = np.random.default_rng(src.seed)

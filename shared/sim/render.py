@@ -20,8 +20,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.simulator.beams import RotationSchedule
-from services.simulator.raycast import (
+from shared.geometry import Pose
+from shared.sim.beams import RotationSchedule
+from shared.sim.raycast import (
     box_hit_normal_axis,
     inverse_directions,
     ray_box_entry,
@@ -29,8 +30,7 @@ from services.simulator.raycast import (
     ray_ellipsoids,
     ray_vertical_cylinder,
 )
-from services.simulator.scenes import Scene, SensorSpec
-from shared.geometry import Pose
+from shared.sim.scenes import Scene, SensorSpec
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from services.simulator.scenes import Scene
+from shared.sim.scenes import Scene
 
 FloatArray = npt.NDArray[np.float64]
 Sampled = tuple[npt.NDArray[np.bool_], FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
