@@ -50,7 +50,7 @@ def run_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.threads)
     scenes = tuple(args.scenes.split(",")) if args.scenes else DEFAULT_SCENES
     cache = Path(args.cache_dir) if args.cache_dir else None
-    train_src = default_sources(range(args.train_seeds), args.frames_per_source, scenes)
+    train_src = default_sources(range(args.train_seeds), args.frames_per_source, scenes, args.domain_randomise)
     val_src = default_sources(range(1000, 1000 + args.val_seeds), args.val_frames_per_source, scenes)
     t0 = time.perf_counter()
     train_frames: list[FrameSample] = []
@@ -89,6 +89,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--cache-dir", default=None, help="folder caching the rendered frames (.npz per source)")
     p.add_argument("--scenes", default=None, help=f"comma-separated scenes (default {','.join(DEFAULT_SCENES)})")
     p.add_argument("--train-seeds", type=int, default=10, help="training seeds per scene (seeds 0..N-1)")
+    p.add_argument(
+        "--domain-randomise",
+        action="store_true",
+        help="training sensors at 1.5-4 m, pitch 0-30 deg, every other source with the noise fitted to the real "
+        "QT128 (validation sources stay as they were); pair with the augmentation in a --config file",
+    )
     p.add_argument("--val-seeds", type=int, default=3, help="validation seeds per scene (seeds 1000..)")
     p.add_argument("--frames-per-source", type=int, default=20, help="frames rendered per training source")
     p.add_argument("--val-frames-per-source", type=int, default=10, help="frames rendered per validation source")
