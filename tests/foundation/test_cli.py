@@ -107,7 +107,7 @@ def test_the_decode_presets_listed_by_the_command_are_the_decoders() -> None:
 
 def test_the_scenes_listed_by_simulate_are_the_simulators() -> None:
     from services.simulator import cli as simulate_cli
-    from services.simulator.scenes import SCENES
+    from shared.sim.scenes import SCENES
 
     assert tuple(sorted(SCENES)) == simulate_cli.SCENE_NAMES
 

@@ -32,10 +32,6 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("services.router", "services.cli"): "the schemas tool reads SERVICE_CONFIGS",
     # The router's parsers live apart from its handlers so that `spbtrack router --help` imports no Zenoh.
     ("services.router_cli", "services.router"): "the router's command handlers, imported when a command runs",
-    # The learned detector's training data are rendered by the simulator; that export is moving to a library
-    # (shared/sim) with the simulator-realism work. Remove this entry when services/detector/pillars/data.py
-    # imports it from there.
-    ("services.detector.pillars.data", "services.simulator"): "training-data export, until it is a library",
 }
 
 #: Modules and packages that must not import zenoh at module level (prefix match on the dotted name).

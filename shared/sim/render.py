@@ -20,8 +20,9 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.simulator.beams import RotationSchedule
-from services.simulator.raycast import (
+from shared.geometry import Pose
+from shared.sim.beams import RotationSchedule
+from shared.sim.raycast import (
     box_hit_normal_axis,
     inverse_directions,
     ray_box_entry,
@@ -29,8 +30,7 @@ from services.simulator.raycast import (
     ray_ellipsoids,
     ray_vertical_cylinder,
 )
-from services.simulator.scenes import Scene, SensorSpec
-from shared.geometry import Pose
+from shared.sim.scenes import Scene, SensorSpec
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -64,6 +64,14 @@ class NoiseOptions(BaseModel):
         description="Dual return: beams passing a person's outline closer than this (0 centre, 1 outline, in "
         "ellipsoid units) also return from the background behind",
     )
+
+
+#: Noise fitted to the real QT128 capture (the kit's ``data/hesai/qt128``, an indoor room) by ``spbtrack simulate
+#: --compare-real`` (services/simulator/realism.py; before/after figures in docs/simulator.md): range noise along the
+#: beam on the room's planes (surface roughness included), random dropout from the missing returns an empty box room
+#: does not explain, and the reflectivity spread on the planes. The defaults of :class:`NoiseOptions` stay as they
+#: were: every scene figure and the tuned presets were measured with them.
+QT128_FITTED_NOISE = NoiseOptions(range_sigma_m=0.0181, dropout_probability=0.0124, intensity_sigma=11.5)
 
 
 @dataclass
