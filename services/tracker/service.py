@@ -27,34 +27,29 @@ Reliability rules (see docs/site.md, "Tracker service"):
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
-from prometheus_client import Counter, Gauge, Histogram
+from prometheus_client import Counter, Gauge
 from pydantic import Field, model_validator
 
-from services.tracker.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from services.tracker.checkpoint import CheckpointError, TrackerCheckpoints
 from services.tracker.core import StaleFrameError, Tracker, TrackerConfig
 from services.tracker.fusion import SensorFrame, SlotBuffer
 from services.tracker.presets import TRACKER_PRESETS, preset_options
 from services.tracker.site import SiteStep, SiteTracker
+from services.tracker.telemetry import TrackerTelemetry
 from shared import keys
-from shared.clock import StampGuard, clamp_to_host
+from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
 from shared.config import ClockWindowConfig, LogConfig, MetricsConfig, ServiceSettings, SiteConfig, TransportConfig
-from shared.degrade import DegradationMonitor, DegradationThresholds
-from shared.messages import DetectionFrame, HealthStatus, SensorHealth, TrackFrame
+from shared.messages import DetectionFrame, TrackFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Closeable, Publisher, Sample, Subscription, Transport
 
 log = logging.getLogger(__name__)
-
-LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 
 
 class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
@@ -169,13 +164,6 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
         return {**data, "tracker": preset_options(preset, given)}
 
 
-def _percentiles_ms(values: list[float]) -> tuple[float, float]:
-    if not values:
-        return 0.0, 0.0
-    arr = np.fromiter(values, dtype=np.float64)
-    return float(np.percentile(arr, 50) * 1e3), float(np.percentile(arr, 99) * 1e3)
-
-
 class TrackerService:
     """One site's tracker on an open transport; :meth:`run` until ``stop`` is set.
 
@@ -191,62 +179,29 @@ class TrackerService:
         self.site_id = site.site
         self.transport = transport
         self.core = SiteTracker(site, cfg)
-        """The pipeline itself (slots, fusion, tracker, life cycle); this class adds transport, checkpoints,
-        metrics and health."""
+        """The pipeline itself (slots, fusion, tracker, life cycle); this class adds transport and the loop,
+        :attr:`checkpoints` and :attr:`telemetry` the rest."""
         self.period_ns = self.core.period_ns
         self.known_sensors = {s.id for s in site.sensors}
         self.guard = StampGuard(cfg.clock.window(), what="DetectionFrame")
-        self.monitor = DegradationMonitor(
-            DegradationThresholds(
-                window_s=cfg.degraded_window_s,
-                max_drop_fraction=cfg.degraded_drop_fraction,
-                min_drops=cfg.degraded_min_drops,
-                max_lag_s=cfg.max_lag_s,
-            )
-        )
-        # The loop mutates the figures below, the health thread reads them: both under this lock.
-        self._lock = threading.Lock()
-        self.last_seen_ns: dict[str, int] = {}
-        self.drops: dict[str, int] = {
-            "late": 0,
-            "decode": 0,
-            "unknown_sensor": 0,
-            "site": 0,
-            "superseded": 0,
-            "stale": 0,
-            "queue": 0,
-            "clock": 0,
-            "backlog": 0,
-        }
-        self.upstream_lost: dict[str, int] = {}
-        self._last_seq: dict[str, int] = {}
-        self._shed_of: dict[str, int] = {}  # inputs of a sensor dropped here since its last tracked frame
-        self._queue_dropped = 0
-        self._queue_credit = 0  # queue drops not yet matched to a seq gap
         self._last_turn_mono: float | None = None
-        self._last_stamp_ns: int | None = None
-        self.frames_in = 0
-        self.frames_out = 0
         self._last_step_wall_ns = time.time_ns()
         self._last_published_ns = 0
-        self._started_ns = time.time_ns()
         self._first_input_ns: int | None = None
         # After a start, idle steps wait a sensor timeout longer: a restored state must not be aged by empty
         # steps before the subscriptions deliver again.
         self._last_input_wall_ns = time.time_ns() + int(cfg.sensor_timeout_s * 1e9)
         self._input_delay_ns = 0
-        self._processing_s: deque[float] = deque(maxlen=1000)
-        self._e2e_s: deque[float] = deque(maxlen=1000)
-        self._step_s: deque[float] = deque(maxlen=1000)
-        self._rate_history: deque[tuple[float, int, int]] = deque()  # health side, under its own lock
-        self._rate_lock = threading.Lock()
         self._snapshot: bytes = encode(TrackFrame(site=self.site_id, stamp_ns=time.time_ns(), tracks=[]))
         self._last_checkpoint = time.monotonic()
-        self.restored = self._restore()
+        self.checkpoints = TrackerCheckpoints(cfg, self.site_id, self.core)
+        """Checkpoint restore and writes."""
+        self.restored = self.checkpoints.restore()
         self.ctx = ServiceContext(
             transport, self.site_id, "tracker", cfg.instance, cfg.metrics, cfg.health_period_s, self._health
         )
-        self._setup_metrics()
+        self.telemetry = TrackerTelemetry(cfg, self.site_id, self.known_sensors, self.ctx.registry, self.guard)
+        """Metrics, drop accounting and the health document."""
         self._pub: Publisher | None = None
         self._query: Closeable | None = None
         self._sub_or_none: Subscription | None = None
@@ -286,277 +241,66 @@ class TrackerService:
         """Sequence number of the last TrackFrame published."""
         return self.core.seq
 
-    # ---------------------------------------------------------------------------------------- metrics/health
-    def _setup_metrics(self) -> None:
-        r = self.ctx.registry
-        s = self.site_id
-        self.m_tracks = Gauge("spb_tracker_tracks", "Published tracks by state", ["site", "state"], registry=r)
-        self.m_births = Counter("spb_tracker_births", "New track ids", ["site"], registry=r).labels(s)
-        self.m_deaths = Counter("spb_tracker_deaths", "Tracks that left the output", ["site"], registry=r).labels(s)
-        self.m_reids = Counter(
-            "spb_tracker_reidentifications", "Tracks back in the output after leaving it", ["site"], registry=r
-        ).labels(s)
-        self.m_stage = Histogram(
-            "spb_tracker_stage_seconds",
-            "Time per pipeline stage",
-            ["site", "stage"],
-            registry=r,
-            buckets=LATENCY_BUCKETS_S,
-        )
-        self.m_processing = Histogram(
-            "spb_tracker_processing_latency_seconds",
-            "Newest input of a slot received -> its tracks published",
-            ["site"],
-            registry=r,
-            buckets=LATENCY_BUCKETS_S,
-        ).labels(s)
-        self.m_wait = Histogram(
-            "spb_tracker_input_wait_seconds",
-            "Oldest to newest input of a slot received (waiting for sensors)",
-            ["site"],
-            registry=r,
-            buckets=LATENCY_BUCKETS_S,
-        ).labels(s)
-        self.m_e2e = Histogram(
-            "spb_tracker_end_to_end_latency_seconds",
-            "Frame stamp -> tracks published, per input frame",
-            ["site"],
-            registry=r,
-            buckets=LATENCY_BUCKETS_S,
-        ).labels(s)
-        self.m_inputs = Counter("spb_tracker_inputs", "DetectionFrames received", ["site", "sensor"], registry=r)
-        self.m_dropped = Counter(
-            "spb_tracker_dropped_inputs", "DetectionFrames dropped, by reason", ["site", "reason"], registry=r
-        )
-        for reason in self.drops:
-            self.m_dropped.labels(s, reason)
-        self.m_upstream_lost = Counter(
-            "spb_tracker_upstream_lost_frames",
-            "DetectionFrames that never reached the tracker (gaps in a sensor's frame seq)",
-            ["site", "sensor"],
-            registry=r,
-        )
-        self.m_lag = Gauge(
-            "spb_tracker_lag_seconds", "Real time minus the stamp of the latest TrackFrame", ["site"], registry=r
-        ).labels(s)
-        self.m_published = Counter(
-            "spb_tracker_frames_published", "TrackFrames published", ["site"], registry=r
-        ).labels(s)
-        self.m_merged = Counter(
-            "spb_tracker_merged_detections", "Boxes merged into another sensor's box", ["site"], registry=r
-        ).labels(s)
-        self.m_sensor_up = Gauge(
-            "spb_tracker_sensor_up", "1 while a sensor's detections arrive", ["site", "sensor"], registry=r
-        )
-        self.m_sensor_age = Gauge(
-            "spb_tracker_sensor_last_frame_age_seconds",
-            "Time since a sensor's last DetectionFrame",
-            ["site", "sensor"],
-            registry=r,
-        )
-        for sensor in sorted(self.known_sensors):
-            self.m_sensor_up.labels(s, sensor).set(0)
+    @property
+    def drops(self) -> dict[str, int]:
+        """Inputs dropped so far, by reason (the telemetry's figures)."""
+        return self.telemetry.drops
 
-    def _drop(self, reason: str, n: int = 1) -> None:
-        with self._lock:
-            self.drops[reason] = self.drops.get(reason, 0) + n
-        self.m_dropped.labels(self.site_id, reason).inc(n)
+    @property
+    def upstream_lost(self) -> dict[str, int]:
+        """Frames lost before this service, by sensor (gaps in their seq)."""
+        return self.telemetry.upstream_lost
 
-    def _sensor_states(
-        self, now_ns: int, last_seen: dict[str, int], lost: dict[str, int], clock: dict[str, str]
-    ) -> dict[str, SensorHealth]:
-        out = {}
-        timeout_ns = int(self.cfg.sensor_timeout_s * 1e9)
-        for sensor in sorted(self.known_sensors | set(last_seen) | set(clock)):
-            seen = last_seen.get(sensor)
-            notes = []
-            if sensor in clock:
-                notes.append(f"clock: {clock[sensor]}")
-            if lost.get(sensor):
-                notes.append(f"{lost[sensor]} frames lost upstream")
-            if seen is None:
-                status, detail = HealthStatus.DOWN, "no usable detections yet"
-            elif now_ns - seen > timeout_ns:
-                status, detail = HealthStatus.DOWN, f"no usable detections for {(now_ns - seen) / 1e9:.1f} s"
-            else:
-                status = HealthStatus.DEGRADED if sensor in clock else HealthStatus.OK
-                detail = ""
-            text = "; ".join([d for d in (detail, *notes) if d])[:512]
-            out[sensor] = SensorHealth(status=status, no_packets=status == HealthStatus.DOWN, detail=text)
-        return out
+    @property
+    def last_seen_ns(self) -> dict[str, int]:
+        """Receive time of each sensor's latest accepted DetectionFrame."""
+        return self.telemetry.last_seen_ns
+
+    @property
+    def frames_in(self) -> int:
+        """DetectionFrames accepted so far."""
+        return self.telemetry.frames_in
+
+    @property
+    def frames_out(self) -> int:
+        """TrackFrames published so far."""
+        return self.telemetry.frames_out
+
+    @property
+    def m_merged(self) -> Counter:
+        """The merged-detections counter of this site."""
+        return self.telemetry.m_merged
+
+    @property
+    def m_tracks(self) -> Gauge:
+        """The published-tracks gauge."""
+        return self.telemetry.m_tracks
 
     def lag_s(self, now_ns: int | None = None) -> float | None:
         """Real time minus the stamp of the latest TrackFrame, seconds; None before the first."""
-        stamp = self._last_stamp_ns
-        if stamp is None:
-            return None
-        return ((time.time_ns() if now_ns is None else now_ns) - stamp) / 1e9
+        return self.telemetry.lag_s(now_ns)
 
     def _health(self) -> dict[str, Any]:
-        """The health figures, from a snapshot taken under the loop's lock (runs on the health thread)."""
-        now_ns = time.time_ns()
-        now = time.monotonic()
-        with self._lock:
-            last_seen = dict(self.last_seen_ns)
-            drops = dict(self.drops)
-            lost = dict(self.upstream_lost)
-            processing = list(self._processing_s)
-            e2e = list(self._e2e_s)
-            step = list(self._step_s)
-            frames_in, frames_out = self.frames_in, self.frames_out
-        clock = self.guard.degraded(now_ns)
-        sensors = self._sensor_states(now_ns, last_seen, lost, clock)
-        for sensor, st in sensors.items():
-            self.m_sensor_up.labels(self.site_id, sensor).set(1 if st.status != HealthStatus.DOWN else 0)
-            seen = last_seen.get(sensor)
-            if seen is not None:
-                self.m_sensor_age.labels(self.site_id, sensor).set((now_ns - seen) / 1e9)
-        proc50, proc99 = _percentiles_ms(processing)
-        e2e50, e2e99 = _percentiles_ms(e2e)
-        step50, step99 = _percentiles_ms(step)
-        with self._rate_lock:
-            hist = self._rate_history
-            hist.append((now, frames_in, frames_out))
-            while len(hist) > 1 and hist[1][0] <= now - 5.0:
-                hist.popleft()
-            t0, in0, out0 = hist[0]
-            n_hist = len(hist)
-        if n_hist > 1:
-            span_s = max(1e-3, now - t0)
-            rate_in, rate_out = (frames_in - in0) / span_s, (frames_out - out0) / span_s
-        else:
-            span_s = max(1e-3, min(5.0, (now_ns - self._started_ns) / 1e9))
-            rate_in, rate_out = frames_in / span_s, frames_out / span_s
-        lag = self.lag_s(now_ns)
-        if lag is not None:
-            self.m_lag.set(lag)
-        down = [k for k, v in sensors.items() if v.status == HealthStatus.DOWN]
-        extra = [f"sensors down: {', '.join(down)}"] if down else []
-        extra += [f"sensor {k} clock: {v}" for k, v in sorted(clock.items())]
-        own = {k: v for k, v in drops.items() if k != "upstream_lost"}
-        status, detail = self.monitor.evaluate(now, own, frames_in, lag_s=lag, extra_reasons=extra)
-        if lost:
-            drops["upstream_lost"] = sum(lost.values())
-        return {
-            "status": status,
-            "rates": {"frames_in": rate_in, "frames_out": rate_out},
-            "drops": drops,
-            "latency_ms": {
-                "processing_p50": proc50,
-                "processing_p99": proc99,
-                "end_to_end_p50": e2e50,
-                "end_to_end_p99": e2e99,
-                "step_p50": step50,
-                "step_p99": step99,
-            },
-            "sensors": sensors,
-            "detail": detail,
-        }
+        """The health document (runs on the health thread; see :meth:`TrackerTelemetry.health`)."""
+        return self.telemetry.health()
+
+    def _drop(self, reason: str, n: int = 1) -> None:
+        self.telemetry.drop(reason, n)
 
     # ---------------------------------------------------------------------------------------- checkpoint
-    def _restore(self) -> bool:
-        path = self.cfg.checkpoint_path
-        if path is None:
-            return False
-        try:
-            body = load_checkpoint(path, self.site_id)
-        except CheckpointError as exc:
-            log.error("checkpoint %s not restored, starting fresh: %s", path, exc)
-            self._skip_unknown_ids()
-            return False
-        if body is None:
-            return False
-        now_ns = time.time_ns()
-        try:
-            # The running config wins over the one stored with the state.
-            state = {**body["tracker"], "config": self.cfg.tracker.model_dump(mode="json")}
-            svc = body["service"]
-            saved_ns = int(body.get("saved_ns", now_ns))
-            self._clamp_restored_time(state, min(saved_ns, now_ns), now_ns)
-            seq = int(svc.get("seq", 0))
-            if not svc.get("clean", False):
-                # The process died after this checkpoint: ids born since then are unknown, so skip past them
-                # (ids are never reused), and so are the seqs published since (never republished).
-                state["next_id"] = int(state["next_id"]) + self.cfg.restore_id_gap
-                seq += self._seq_skip(saved_ns, now_ns)
-            tracker = Tracker.from_state_dict(state)
-            sensors = {int(k): [str(x) for x in v] for k, v in svc.get("track_sensors", {}).items()}
-            max_id = int(svc.get("max_id_seen", 0))
-        except (ValueError, TypeError, KeyError) as exc:
-            log.error("checkpoint %s not usable, starting fresh: %s", path, exc)
-            self._skip_unknown_ids()
-            return False
-        if not svc.get("clean", False):
-            log.warning("unclean stop before this start: track ids and TrackFrame seq skip ahead (seq %d)", seq)
-        self.core.restore(tracker, seq, sensors, max_id)
-        log.info(
-            "checkpoint restored from %s: %d live tracks, stamp %s, seq %d",
-            path,
-            tracker.num_live,
-            tracker.stamp_ns,
-            seq,
-        )
-        return True
-
-    def _seq_skip(self, saved_ns: int, now_ns: int) -> int:
-        """How far ``seq`` skips after an unclean stop: more than can have been published since the checkpoint.
-
-        At most one TrackFrame per slot goes out, at the output rate (bursts of released slots included, twice
-        the rate is a safe bound), during at most the time since the checkpoint was written; one checkpoint period
-        and ``restore_seq_margin`` cover a host clock that moved in between.
-        """
-        elapsed_s = max(0.0, (now_ns - saved_ns) / 1e9) + self.cfg.checkpoint_period_s
-        return math.ceil(2.0 * elapsed_s * self.cfg.rate_hz) + self.cfg.restore_seq_margin
-
-    def _clamp_restored_time(self, state: dict[str, Any], ref_ns: int, now_ns: int) -> None:
-        """Restore a checkpoint without a tracker time from the future (the tracks and ids are kept).
-
-        A checkpoint saved after a frame stamped ahead of the host clock would hold the site's clock there: every
-        real input after the restart would be late. The stored time is dropped (the clock starts afresh from the
-        next input) and the tracks' times are brought back to the checkpoint's wall time at the latest.
-        """
-        stamp = state.get("stamp_ns")
-        if stamp is None or clamp_to_host(int(stamp), now_ns, self.cfg.clock.ahead_s) is not None:
-            return
-        log.warning(
-            "checkpoint tracker time %.3f s ahead of the host clock: restored without it (tracks and ids kept)",
-            (int(stamp) - now_ns) / 1e9,
-            extra={"reason": "clock"},
-        )
-        state["stamp_ns"] = None
-        for name in ("born_ns", "updated_ns"):
-            if name in state:
-                state[name] = np.minimum(np.asarray(state[name], dtype=np.int64), np.int64(ref_ns))
-
-    def _skip_unknown_ids(self) -> None:
-        """Start a fresh tracker's ids past any id an earlier instance can have given out.
-
-        A checkpoint file exists but cannot be used, so the ids already published are unknown; ids are never
-        reused, so new ones start at the current Unix time in milliseconds (an earlier instance would have had to
-        give out more than one id per millisecond of its life to reach it).
-        """
-        state = self.tracker.state_dict()
-        state["next_id"] = max(int(state["next_id"]), time.time_ns() // 1_000_000)
-        self.core.tracker = Tracker.from_state_dict(state)
-        # The same for the output seq: fewer than one TrackFrame per millisecond was ever published.
-        self.core.seq = max(self.core.seq, time.time_ns() // 1_000_000)
-        log.warning("track ids and seq start at %d (the checkpoint's are unknown)", state["next_id"])
-
     def checkpoint(self, clean: bool = False) -> None:
         """Write the checkpoint now (atomically); ``clean`` marks the last one of an orderly stop."""
         path = self.cfg.checkpoint_path
         if path is None:
             return
         t0 = time.perf_counter()
-        tracker_state, site_state = self.core.state()
-        service = {**site_state, "clean": clean}
         try:
-            save_checkpoint(path, self.site_id, time.time_ns(), tracker_state, service)
+            self.checkpoints.save(clean)
         except (OSError, CheckpointError) as exc:
             log.error("checkpoint %s not written: %s", path, exc)
             self.ctx.errors.labels("checkpoint").inc()
             return
-        self.m_stage.labels(self.site_id, "checkpoint").observe(time.perf_counter() - t0)
+        self.telemetry.stage("checkpoint", time.perf_counter() - t0)
 
     # ---------------------------------------------------------------------------------------- input
     def _on_snapshot_query(self, key: str, parameters: str) -> bytes:
@@ -573,32 +317,7 @@ class TrackerService:
         self._drop("backlog")
         parts = sample.key.split("/")
         if len(parts) >= 3:
-            with self._lock:
-                self._shed_of[parts[2]] = self._shed_of.get(parts[2], 0) + 1
-
-    def _track_seq(self, sensor: str, seq: int) -> None:
-        """Count the frames of ``sensor`` that never arrived (gaps in its frame seq), not those lost here.
-
-        A DetectionFrame carries the seq of the PointFrame it was detected in (the ingestor's per-sensor frame
-        counter), so a frame the detector skipped or lost in a failover is a gap. Frames this service shed unread
-        or refused for their stamp are subtracted from their sensor's next gap; the input queue's own drops
-        (which do not say whose frame they were) are a credit that later gaps of any sensor use up, so the total
-        is never inflated by drops already counted as ``queue``. A seq far below the last one is a restarted
-        source (counting starts again); a repeated or slightly older one is ignored.
-        """
-        with self._lock:
-            last = self._last_seq.get(sensor)
-            own = self._shed_of.pop(sensor, 0)
-            if last is None or seq > last or seq < last - 100:
-                self._last_seq[sensor] = seq
-            gap = seq - last - 1 - own if last is not None and seq > last + 1 else 0
-            used = min(max(gap, 0), self._queue_credit)
-            self._queue_credit -= used
-            lost = gap - used
-            if lost > 0:
-                self.upstream_lost[sensor] = self.upstream_lost.get(sensor, 0) + lost
-        if lost > 0:
-            self.m_upstream_lost.labels(self.site_id, sensor).inc(lost)
+            self.telemetry.dropped_here(parts[2])
 
     def handle_sample(self, sample: Sample) -> None:
         """Decode one DetectionFrame, check its stamp and put it in the slot buffer (or count why not)."""
@@ -620,15 +339,11 @@ class TrackerService:
         # refused frame moves nothing, not even the sensor's seq: it is counted as 'clock', not as lost upstream.
         if not self.guard.check(msg.sensor, msg.stamp_ns, sample.received_ns):
             self._drop("clock")
-            with self._lock:
-                self._shed_of[msg.sensor] = self._shed_of.get(msg.sensor, 0) + 1
+            self.telemetry.dropped_here(msg.sensor)
             return
-        self._track_seq(msg.sensor, msg.seq)
-        self.m_stage.labels(self.site_id, "decode").observe(time.perf_counter() - t0)
-        with self._lock:
-            self.frames_in += 1
-            self.last_seen_ns[msg.sensor] = sample.received_ns
-        self.m_inputs.labels(self.site_id, msg.sensor).inc()
+        self.telemetry.track_seq(msg.sensor, msg.seq)
+        self.telemetry.stage("decode", time.perf_counter() - t0)
+        self.telemetry.input_accepted(msg.sensor, sample.received_ns)
         if self._first_input_ns is None:
             self._first_input_ns = sample.received_ns
         self._last_input_wall_ns = sample.received_ns
@@ -656,7 +371,6 @@ class TrackerService:
     # ---------------------------------------------------------------------------------------- processing
     def process_slot(self, frames: list[SensorFrame]) -> None:
         """Fuse, track and publish one slot."""
-        site = self.site_id
         try:
             step = self.core.step(frames)
         except StaleFrameError:
@@ -666,27 +380,10 @@ class TrackerService:
             self._drop("invalid", len(frames))
             log.warning("slot of %d frames dropped: %s", len(frames), exc)
             return
-        assert step.fused is not None
-        self.m_stage.labels(site, "fuse").observe(step.fuse_s)
-        self.m_merged.inc(step.fused.merged)
-        self.m_stage.labels(site, "step").observe(step.step_s)
+        self.telemetry.slot_stepped(step)
         t2 = time.perf_counter()
         self._publish(step)
-        t3 = time.perf_counter()
-        self.m_stage.labels(site, "publish").observe(t3 - t2)
-        published_ns = self._last_published_ns
-        newest = max(f.received_ns for f in frames)
-        oldest = min(f.received_ns for f in frames)
-        proc_s = max(0.0, (published_ns - newest) / 1e9)
-        self.m_processing.observe(proc_s)
-        self.m_wait.observe(max(0.0, (newest - oldest) / 1e9))
-        e2es = [max(0.0, (published_ns - f.stamp_ns) / 1e9) for f in frames]
-        for e2e in e2es:
-            self.m_e2e.observe(e2e)
-        with self._lock:
-            self._step_s.append(step.step_s)
-            self._processing_s.append(proc_s)
-            self._e2e_s.extend(e2es)
+        self.telemetry.slot_published(step, frames, time.perf_counter() - t2, self._last_published_ns)
 
     def idle_step(self, now_ns: int) -> None:
         """An empty step at ``now - idle_step_s`` on the inputs' timeline (no input arrived): tracks coast and age out.
@@ -706,12 +403,7 @@ class TrackerService:
         for track_id, reason in step.invalid:
             self.ctx.errors.labels("invalid_track").inc()
             log.warning("track %d left out of the frame: %s", track_id, reason)
-        if step.births:
-            self.m_births.inc(step.births)
-        if step.reids:
-            self.m_reids.inc(step.reids)
-        if step.deaths:
-            self.m_deaths.inc(step.deaths)
+        self.telemetry.step_counted(step)
         frame = self.core.frame(step, published_ns=time.time_ns())
         payload = encode(frame)
         if self._pub is None:
@@ -720,23 +412,12 @@ class TrackerService:
         self._snapshot = payload
         self._last_published_ns = time.time_ns()  # after the put: latency figures include encoding and sending
         self._last_step_wall_ns = self._last_published_ns
-        self._last_stamp_ns = step.stamp_ns
-        with self._lock:
-            self.frames_out += 1
-        self.m_published.inc()
-        self.m_lag.set((self._last_published_ns - step.stamp_ns) / 1e9)
-        for state, n in step.counts.items():
-            self.m_tracks.labels(self.site_id, state).set(n)
+        self.telemetry.frame_published(step, self._last_published_ns)
 
     # ---------------------------------------------------------------------------------------- loop
     def _count_queue_drops(self) -> None:
         """Carry the subscription's own drop count (a full input queue) into the ``queue`` drop counter."""
-        dropped = self._sub.dropped
-        if dropped > self._queue_dropped:
-            self._drop("queue", dropped - self._queue_dropped)
-            with self._lock:
-                self._queue_credit += dropped - self._queue_dropped
-                self._queue_dropped = dropped
+        self.telemetry.queue_dropped(self._sub.dropped)
 
     def _resumed(self, timeout_s: float) -> None:
         """Called after the loop was away far longer than it waits: shed what is older than ``max_lag_s``.
