@@ -24,13 +24,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from prometheus_client import Counter, Gauge, Histogram
 from pydantic import Field
 
 from services.detector.ownership import owned_by
 from services.detector.presets import backend_options, check_options
 from services.detector.registry import BACKENDS
 from services.detector.sensor import SensorDetector
+from services.detector.telemetry import DetectorTelemetry
 from shared import keys
 from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
@@ -43,7 +43,6 @@ from shared.config import (
     SiteConfig,
     TransportConfig,
 )
-from shared.degrade import DegradationMonitor, DegradationThresholds
 from shared.messages import DetectionFrame, PointFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Publisher, Subscription, Transport
@@ -151,10 +150,7 @@ class DetectorService:
         self._pubs: dict[str, Publisher] = {}
         self._detectors: dict[str, SensorDetector] = {}
         self._dropped_base: dict[str, int] = {}
-        self.drops: dict[str, int] = {}
-        """Frames dropped so far, by reason (decode, wrong_key, detect, clock, stale, superseded)."""
         self.stall_s = cfg.stall_s if cfg.stall_s is not None else transport_lease_s(cfg.transport)
-        self.stalls = 0
         self._resumed_at: float | None = None
         self._token_seen_at: float | None = None
         self._token_check_at = 0.0
@@ -163,46 +159,11 @@ class DetectorService:
             cfg.clock.window(),
             what="PointFrame",
         )
-        self.monitor = DegradationMonitor(
-            DegradationThresholds(window_s=cfg.degraded_window_s, max_drop_fraction=cfg.degraded_drop_fraction)
-        )
-        self.frames_in = 0
-        self.detections = 0
-        self.skipped = 0
-        self.decode_errors = 0
-        self.detect_errors = 0
-        self.last_inference_ms = 0.0
+        self.telemetry = DetectorTelemetry(cfg, self.ctx.registry, self.guard)
+        """Metrics, drop counts and the health document."""
         self.rebalances = 0
         self.relearns = 0
-        self._health_mark = (time.monotonic(), 0, 0)
         self._last_relearn_check = 0.0
-        r = self.ctx.registry
-        self.m_frames = Counter("spb_detector_frames", "Point frames detected", ["sensor"], registry=r)
-        self.m_dets = Counter("spb_detector_detections", "Boxes published", ["sensor"], registry=r)
-        self.m_skipped = Counter("spb_detector_skipped_frames", "Frames replaced by newer ones", ["sensor"], registry=r)
-        self.m_drops = Counter(
-            "spb_detector_dropped_frames",
-            "Frames dropped, by reason (decode, wrong_key, detect, clock, stale, superseded)",
-            ["reason"],
-            registry=r,
-        )
-        self.m_stalls = Counter(
-            "spb_detector_stalls", "Times the worker found it had not run for longer than stall_s", registry=r
-        )
-        self.m_age = Histogram(
-            "spb_detector_input_age_seconds",
-            "Receive time minus the PointFrame's stamp, s; negative = arrived before its stamp (never clipped)",
-            ["sensor"],
-            buckets=(-1.0, -0.1, -0.02, -0.005, 0.0, 0.005, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 5.0),
-            registry=r,
-        )
-        self.m_owned = Gauge("spb_detector_owned_sensors", "Sensors this worker owns", registry=r)
-        self.m_infer = Histogram(
-            "spb_detector_inference_ms",
-            "Detector run time per frame, milliseconds",
-            buckets=(1, 2, 5, 10, 20, 35, 50, 75, 100, 200, 500),
-            registry=r,
-        )
         # The token goes out as soon as the worker is built: the others release its sensors when they see it, so
         # the earlier it is seen, the less a restarted worker's first frames overlap theirs.
         self.start()
@@ -248,7 +209,7 @@ class DetectorService:
             if sensor not in self._pubs:
                 self._pubs[sensor] = self.transport.publisher(keys.detections_key(self.site.site, sensor), "drop")
             log.info("took sensor %s", sensor)
-        self.m_owned.set(len(self._subs))
+        self.telemetry.owned(len(self._subs))
         self.rebalances += 1
 
     # -- frames ------------------------------------------------------------------------------------------------
@@ -267,22 +228,20 @@ class DetectorService:
         return det
 
     def _drop(self, reason: str, n: int = 1) -> None:
-        self.drops[reason] = self.drops.get(reason, 0) + n
-        self.m_drops.labels(reason).inc(n)
+        self.telemetry.drop(reason, n)
 
     def process(self, sensor: str, payload: bytes, received_ns: int) -> DetectionFrame | None:
         """Detect one encoded PointFrame and publish its DetectionFrame; bad input is counted and dropped."""
         try:
             frame = decode(payload, PointFrame)
         except CodecError as exc:
-            self.decode_errors += 1
-            self._drop("decode")
+            self.telemetry.decode_error()
             log.warning("dropped an undecodable frame of %s: %s", sensor, exc)
             return None
         if frame.site != self.site.site or frame.sensor != sensor:
             self._drop("wrong_key")
             return None
-        self.m_age.labels(sensor).observe((received_ns - frame.stamp_ns) / 1e9)
+        self.telemetry.input_age(sensor, (received_ns - frame.stamp_ns) / 1e9)
         # a replayed frame in no-skip or speed-0 mode follows the recording's time, not the host clock: not checked
         if not frame.replay and not self.guard.check(sensor, frame.stamp_ns, received_ns):
             self._drop("clock")
@@ -290,8 +249,7 @@ class DetectorService:
         try:
             out = self._detector(sensor).detect_frame(frame, received_ns)
         except ValueError as exc:
-            self.detect_errors += 1
-            self._drop("detect")
+            self.telemetry.detect_error()
             log.warning("detector rejected frame %d of %s: %s", frame.seq, sensor, exc)
             return None
         ms = out.inference_ms
@@ -300,12 +258,7 @@ class DetectorService:
             self._drop("stale")
             return None
         self._pubs[sensor].put(encode(out))
-        self.frames_in += 1
-        self.detections += len(out.scores)
-        self.last_inference_ms = ms
-        self.m_frames.labels(sensor).inc()
-        self.m_dets.labels(sensor).inc(len(out.scores))
-        self.m_infer.observe(ms)
+        self.telemetry.detected(sensor, len(out.scores), ms)
         return out
 
     def _count_skips(self) -> None:
@@ -313,9 +266,7 @@ class DetectorService:
             dropped = sub.dropped
             new = dropped - self._dropped_base.get(sensor, 0)
             if new > 0:
-                self.skipped += new
-                self.m_skipped.labels(sensor).inc(new)
-                self._drop("superseded", new)
+                self.telemetry.superseded(sensor, new)
                 self._dropped_base[sensor] = dropped
 
     # -- stalls ------------------------------------------------------------------------------------------------
@@ -328,8 +279,7 @@ class DetectorService:
         off_cpu_s = (mono - last_mono) - (cpu - last_cpu)
         if off_cpu_s <= self.stall_s:
             return False
-        self.stalls += 1
-        self.m_stalls.inc()
+        self.telemetry.stalled()
         self._resumed_at = mono
         self._token_seen_at = None
         self._token_check_at = 0.0
@@ -430,28 +380,49 @@ class DetectorService:
                 self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
 
     def _health(self) -> dict[str, Any]:
-        now = time.monotonic()
-        last_t, last_frames, last_dets = self._health_mark
-        dt = max(now - last_t, 1e-6)
-        rates = {
-            "frames_per_s": (self.frames_in - last_frames) / dt,
-            "detections_per_s": (self.detections - last_dets) / dt,
-            "owned_sensors": float(len(self._subs)),
-        }
-        self._health_mark = (now, self.frames_in, self.detections)
-        drops = dict(self.drops)  # a copy: the worker thread adds to it
-        extra = [f"sensor {s} clock: {why}" for s, why in sorted(self.guard.degraded(time.time_ns()).items())]
-        if self._resumed_at is not None:
-            extra.append("resuming after a stall")
-        status, reason = self.monitor.evaluate(now, drops, self.frames_in, extra_reasons=extra)
-        owns = f"owns {','.join(sorted(self._subs)) or '-'}; {len(self.live_workers())} live workers"
-        return {
-            "status": status,
-            "rates": rates,
-            "drops": {**drops, "skipped": self.skipped, "stalls": self.stalls},
-            "latency_ms": {"inference_last": self.last_inference_ms},
-            "detail": f"{reason}; {owns}" if reason else owns,
-        }
+        """The health document (runs on the health thread; see :meth:`DetectorTelemetry.health`)."""
+        return self.telemetry.health(list(self._subs), len(self.live_workers()), self._resumed_at is not None)
+
+    # -- figures (the telemetry's) -----------------------------------------------------------------------------
+    @property
+    def drops(self) -> dict[str, int]:
+        """Frames dropped so far, by reason (decode, wrong_key, detect, clock, stale, superseded)."""
+        return self.telemetry.drops
+
+    @property
+    def frames_in(self) -> int:
+        """Frames detected and published so far."""
+        return self.telemetry.frames_in
+
+    @property
+    def detections(self) -> int:
+        """Boxes published so far."""
+        return self.telemetry.detections
+
+    @property
+    def skipped(self) -> int:
+        """Frames replaced by newer ones so far."""
+        return self.telemetry.skipped
+
+    @property
+    def decode_errors(self) -> int:
+        """Undecodable frames so far."""
+        return self.telemetry.decode_errors
+
+    @property
+    def detect_errors(self) -> int:
+        """Frames the detector rejected so far."""
+        return self.telemetry.detect_errors
+
+    @property
+    def stalls(self) -> int:
+        """Times the worker found it had not run for longer than ``stall_s``."""
+        return self.telemetry.stalls
+
+    @property
+    def last_inference_ms(self) -> float:
+        """Detector run time of the latest frame, milliseconds."""
+        return self.telemetry.last_inference_ms
 
     def close(self) -> None:
         """Persist detector state, close subscriptions, remove the liveliness token."""
