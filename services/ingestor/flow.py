@@ -6,7 +6,8 @@ loses frames. With ``flow_control.max_in_flight_frames = N`` the ingest subscrib
 has arrived (or ``timeout_s`` passes: the frame goes out anyway and the timeout is counted). At most N frames
 are then published and not yet detected, so with ``N <=`` the detector's ring capacity (``input_capacity``)
 none is overwritten. The replay's pace is the detector's; at speed 0 this is lock-step. The waiting itself
-lives in the service (``IngestService._hold``), which also keeps the replayed sensors in step.
+lives in the service (``IngestService._hold``), which also keeps the replayed sensors in step; what each sensor has
+in flight is in :class:`FlowLedger`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,9 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -103,3 +107,67 @@ class FlowGate:
     def close(self) -> None:
         """Close the subscription."""
         self.subscription.close()
+
+
+@dataclass
+class _Entry:
+    """The flow book-keeping of one sensor (under :class:`FlowLedger`'s lock)."""
+
+    gate: FlowGate
+    pending_ns: int | None = None
+    last_ns: int | None = None
+    in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
+
+
+class FlowLedger:
+    """What each flow-controlled sensor has published and not yet seen detected, and the frame it holds back.
+
+    Each sensor's thread writes its own entry (:meth:`holding`, :meth:`published`) and reads the others'
+    (:meth:`behind`), all under one lock.
+
+    Args:
+        max_lead_s: recorded time a sensor's frame may be ahead of another sensor's oldest undetected frame, s.
+    """
+
+    def __init__(self, max_lead_s: float) -> None:
+        self._lock = threading.Lock()
+        self._lead_ns = int(max_lead_s * 1e9)
+        self._entries: dict[str, _Entry] = {}
+
+    def track(self, sensor: str, gate: FlowGate) -> None:
+        """Keep the book of ``sensor``, whose detections ``gate`` reports."""
+        with self._lock:
+            self._entries[sensor] = _Entry(gate)
+
+    def _progress_ns(self, entry: _Entry) -> int | None:
+        """Stamp up to which a sensor is done: its oldest published frame not yet detected, else the frame it
+        holds, else its last published frame (None before its first frame). Caller holds the lock."""
+        detected = entry.gate.poll()
+        while entry.in_flight and entry.in_flight[0][0] <= detected:
+            entry.in_flight.popleft()
+        if entry.in_flight:
+            return entry.in_flight[0][1]
+        return entry.pending_ns if entry.pending_ns is not None else entry.last_ns
+
+    def behind(self, others: Iterable[str], stamp_ns: int) -> list[str]:
+        """Those of ``others`` still busy with a frame more than ``max_lead_s`` older than ``stamp_ns``."""
+        out = []
+        with self._lock:
+            for sensor in others:
+                done = self._progress_ns(self._entries[sensor])
+                if done is None or stamp_ns - done > self._lead_ns:
+                    out.append(sensor)
+        return out
+
+    def holding(self, sensor: str, stamp_ns: int) -> None:
+        """``sensor`` holds back its frame stamped ``stamp_ns``."""
+        with self._lock:
+            self._entries[sensor].pending_ns = stamp_ns
+
+    def published(self, sensor: str, seq: int, stamp_ns: int) -> None:
+        """Frame ``seq`` of ``sensor`` is out (or failed: a later detection clears it)."""
+        with self._lock:
+            entry = self._entries[sensor]
+            entry.pending_ns = None
+            entry.last_ns = stamp_ns
+            entry.in_flight.append((seq, stamp_ns))

@@ -16,7 +16,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -25,7 +24,7 @@ import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.ingestor.flow import FlowControlOptions, FlowGate
+from services.ingestor.flow import FlowControlOptions, FlowGate, FlowLedger
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
@@ -153,9 +152,6 @@ class _SensorState:
     error: str = ""
     gate: FlowGate | None = None
     aligned_with: list[_SensorState] = field(default_factory=list)
-    pending_ns: int | None = None
-    last_ns: int | None = None
-    in_flight: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=1024))
     flow_timeouts: int = 0
     unmatched: int = 0
     clock_fallbacks: int = 0
@@ -198,7 +194,8 @@ class IngestService:
             st = _SensorState(sensor)
             st.ingestor = pipelines.get(sensor.id)
             self.states[sensor.id] = st
-        self._flow_lock = threading.Lock()
+        self.flow = FlowLedger(cfg.flow_control.max_lead_s)
+        """What the flow-controlled sensors have in flight (their threads share it)."""
         self.clock_guard = StampGuard(
             cfg.clock.window(),
             what="sensor clock",
@@ -234,6 +231,7 @@ class IngestService:
                 continue
             sub = self.transport.subscribe(keys.detections_key(self.site.site, sid), "ring", 16)
             st.gate = FlowGate(sub, self.site.site, sid)
+            self.flow.track(sid, st.gate)
             log.info("sensor %s: flow control, at most %d frames in flight", sid, fc.max_in_flight_frames)
         if fc.align_sensors:
             for sid, st in self.states.items():
@@ -339,29 +337,9 @@ class IngestService:
         self.m_fault.labels(*sid).set(len(c.fault_codes))
 
     # ------------------------------------------------------------------ publishing
-    def _progress_ns(self, other: _SensorState) -> int | None:
-        """Stamp up to which ``other`` is done: its oldest published frame not yet detected, else the frame it
-        holds, else its last published frame (None before its first frame). Caller holds ``_flow_lock``."""
-        assert other.gate is not None
-        detected = other.gate.poll()
-        while other.in_flight and other.in_flight[0][0] <= detected:
-            other.in_flight.popleft()
-        if other.in_flight:
-            return other.in_flight[0][1]
-        return other.pending_ns if other.pending_ns is not None else other.last_ns
-
     def _others_behind(self, st: _SensorState, stamp_ns: int) -> list[str]:
         """The aligned sensors still busy with a frame more than ``max_lead_s`` older than ``stamp_ns``."""
-        lead_ns = int(self.cfg.flow_control.max_lead_s * 1e9)
-        behind = []
-        with self._flow_lock:
-            for other in st.aligned_with:
-                if other.ended:
-                    continue
-                done = self._progress_ns(other)
-                if done is None or stamp_ns - done > lead_ns:
-                    behind.append(other.sensor.id)
-        return behind
+        return self.flow.behind([o.sensor.id for o in st.aligned_with if not o.ended], stamp_ns)
 
     def _hold(self, st: _SensorState, stamp_ns: int) -> None:
         """Flow control: wait for this sensor's detections and for the sensors replayed alongside.
@@ -374,8 +352,7 @@ class IngestService:
         stop = self.ctx.stop
         sid = (self.site.site, st.sensor.id)
         need = st.seq - fc.max_in_flight_frames
-        with self._flow_lock:
-            st.pending_ns = stamp_ns
+        self.flow.holding(st.sensor.id, stamp_ns)
         t0 = time.monotonic()
         deadline = t0 + fc.timeout_s
         detected = st.gate.poll()
@@ -408,10 +385,7 @@ class IngestService:
         """Flow control book-keeping once frame ``seq`` is out (or failed: a later detection clears it)."""
         if st.gate is None:
             return
-        with self._flow_lock:
-            st.pending_ns = None
-            st.last_ns = stamp_ns
-            st.in_flight.append((seq, stamp_ns))
+        self.flow.published(st.sensor.id, seq, stamp_ns)
 
     def _sane_stamp(self, st: _SensorState, frame: IngestFrame) -> tuple[int, str]:
         """The frame's stamp and clock, checked against the host clock that received it.
