@@ -23,7 +23,7 @@ The largest K with zero drops over the window is printed at the end. The machine
 average is printed with every row, and ``--compare-ref DIR`` runs the same K with the code of another checkout
 (``PYTHONPATH=DIR``) right before each K of this one, so the two are measured under the same load.
 
-    PYTHONPATH=$PWD SPBTRACK_KIT_DIR=/work/shared .venv/bin/python benchmarks/capacity.py --k 1,2,4 --duration-s 30
+    PYTHONPATH=$PWD SPBTRACK_KIT_DIR=../shared .venv/bin/python benchmarks/capacity.py --k 1,2,4 --duration-s 30
     ... benchmarks/capacity.py --backend pillars --k 1,2
     ... benchmarks/capacity.py --compare-ref /path/to/other/checkout --k 2,4
 """
