@@ -53,6 +53,8 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from shared.atomic import build_dir_atomically  # noqa: E402  (after the repository is on the path)
+
 #: Seed of the first generated scene; sensor ``i`` replays sensor ``i % 2`` of scene ``SEED0 + i // 2``.
 SEED0 = 11
 #: Ticks per second of /proc/<pid>/stat's CPU times.
@@ -92,10 +94,9 @@ def scene(seed: int, people: int, duration_s: float) -> Path:
     target = cache_dir() / name
     if (target / "site.yaml").is_file():
         return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=target.parent))
     print(f"generating {name} into {target.parent} ...", flush=True)
-    try:
+
+    def simulate(tmp: Path) -> None:
         subprocess.run(
             [
                 *(sys.executable, "-m", "services", "simulate", "--scene", "office", "--people", str(people)),
@@ -105,13 +106,8 @@ def scene(seed: int, people: int, duration_s: float) -> Path:
             env=child_env(REPO, {}),
             stdout=subprocess.DEVNULL,
         )
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return target
+
+    return build_dir_atomically(target, simulate)
 
 
 def capacity_site(k: int, people: int, duration_s: float, out: Path) -> Path:

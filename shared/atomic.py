@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -37,3 +39,22 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
             os.fsync(dir_fd)
         finally:
             os.close(dir_fd)
+
+
+def build_dir_atomically(target: Path, build: Callable[[Path], object]) -> Path:
+    """Build a folder with ``build(tmp)`` in a temporary sibling, then move it to ``target`` in one rename.
+
+    A reader never sees a half-built ``target`` (an interrupted build leaves only the temporary folder, which is
+    removed); an existing ``target`` is replaced. Returns ``target``.
+    """
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}-", dir=target.parent))
+    try:
+        build(tmp)
+        if target.exists():
+            shutil.rmtree(target)
+        tmp.rename(target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target

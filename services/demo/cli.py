@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -38,6 +37,7 @@ from services.demo.truth import (
     summary_text,
 )
 from services.simulator.groundtruth import GroundTruth, GroundTruthError, load_ground_truth
+from shared.atomic import build_dir_atomically
 from shared.config import ConfigError, KittiSource, PcapSource, SensorConfig, SiteConfig
 from shared.messages import TrackFrame, TrackState
 
@@ -82,18 +82,9 @@ def cached_scene(scene: str, people: int, duration_s: float, seed: int, out: Tex
     if (target / "ground_truth" / "scene.json").is_file():
         print(f"reusing the generated scene {target}", file=out, flush=True)
         return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=target.parent))
     print(f"generating the {scene} scene ({people} people, {duration_s:g} s) into {target} ...", file=out, flush=True)
-    try:
-        generate(SimulationOptions(scene=scene, people=people, duration_s=duration_s, seed=seed), tmp)
-        if target.exists():
-            shutil.rmtree(target)
-        tmp.rename(target)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return target
+    options = SimulationOptions(scene=scene, people=people, duration_s=duration_s, seed=seed)
+    return build_dir_atomically(target, lambda tmp: generate(options, tmp))
 
 
 def _single_sensor_site(sensor: SensorConfig, site: str, run_dir: Path) -> Path:
