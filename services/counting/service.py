@@ -50,6 +50,7 @@ from shared.config import (
     load_site,
 )
 from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.droplog import DropLog
 from shared.messages import Event, EventKind, Occupancy, TrackFrame
 from shared.service import ServiceContext
 from shared.transport import ChannelClosed, Closeable, Publisher, Transport
@@ -224,6 +225,7 @@ class CountingService:
         self.m_drops = Counter("spb_counting_drops", "TrackFrames dropped or missed, by reason", ["reason"], registry=r)
         for reason in DROP_REASONS:
             self.m_drops.labels(reason)
+        self.drop_log = DropLog(log, "TrackFrames")
         self.m_lag = Gauge(
             "spb_counting_lag_seconds",
             "Receive time minus stamp of the last counted TrackFrame (negative: it arrived before its stamp)",
@@ -262,6 +264,7 @@ class CountingService:
         """Count ``n`` dropped (or missed) TrackFrames; the caller holds ``self.lock``."""
         self._drops[reason] = self._drops.get(reason, 0) + n
         self.m_drops.labels(reason).inc(n)
+        self.drop_log.note(reason, n)
 
     def _sync_queue_drops(self) -> None:
         """Fold the input queues' overflow drops into the drop counters."""
@@ -292,6 +295,7 @@ class CountingService:
 
     def _health(self) -> dict[str, Any]:
         # Runs on the health thread: every figure is read under the lock.
+        self.drop_log.tick()
         now = time.monotonic()
         drops = self.drops()
         idle_s = self.cfg.degraded.idle_s
@@ -553,7 +557,8 @@ class CountingService:
         }
 
     def close(self) -> None:
-        """Undeclare everything and release the history."""
+        """Undeclare everything, release the history and log the drops not logged yet."""
+        self.drop_log.flush()
         for sub in self._subs:
             sub.close()
         for t in self._extra_tokens:

@@ -425,7 +425,8 @@ class DetectorService:
         return self.telemetry.last_inference_ms
 
     def close(self) -> None:
-        """Persist detector state, close subscriptions, remove the liveliness token."""
+        """Persist detector state, close subscriptions, remove the liveliness token, log pending drops."""
+        self.telemetry.drop_log.flush()
         for det in self._detectors.values():
             det.close()
         for sub in self._subs.values():

@@ -8,6 +8,7 @@ health thread.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Collection
 from typing import TYPE_CHECKING, Any
@@ -16,9 +17,12 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 from shared.clock import StampGuard
 from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.droplog import DropLog
 
 if TYPE_CHECKING:
     from services.detector.service import DetectorServiceConfig
+
+log = logging.getLogger(__name__)
 
 
 class DetectorTelemetry:
@@ -37,6 +41,8 @@ class DetectorTelemetry:
         )
         self.drops: dict[str, int] = {}
         """Frames dropped so far, by reason (decode, wrong_key, detect, clock, stale, superseded)."""
+        self.drop_log = DropLog(log, "frames")
+        """The log side of the drops: the first of each reason at once, then a summary per interval."""
         self.frames_in = 0
         self.detections = 0
         self.skipped = 0
@@ -78,6 +84,7 @@ class DetectorTelemetry:
         """Count ``n`` frames dropped for ``reason``."""
         self.drops[reason] = self.drops.get(reason, 0) + n
         self.m_drops.labels(reason).inc(n)
+        self.drop_log.note(reason, n)
 
     def decode_error(self) -> None:
         """A PointFrame could not be decoded (dropped as ``decode``)."""
@@ -126,6 +133,7 @@ class DetectorTelemetry:
             live_workers: how many live workers the site has (this one included).
             resuming: True while the worker waits after a stall before publishing again.
         """
+        self.drop_log.tick()
         now = time.monotonic()
         last_t, last_frames, last_dets = self._health_mark
         dt = max(now - last_t, 1e-6)

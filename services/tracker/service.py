@@ -503,7 +503,8 @@ class TrackerService:
             self.checkpoint(clean=True)
 
     def close(self) -> None:
-        """Undeclare everything."""
+        """Undeclare everything (and log the drops not logged yet)."""
+        self.telemetry.drop_log.flush()
         for part in (self._sub_or_none, self._query, self._pub):
             if part is not None:
                 part.close()

@@ -8,6 +8,7 @@ lock.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections import deque
@@ -20,10 +21,13 @@ from services.tracker.fusion import SensorFrame
 from services.tracker.site import SiteStep
 from shared.clock import StampGuard
 from shared.degrade import DegradationMonitor, DegradationThresholds
+from shared.droplog import DropLog
 from shared.messages import HealthStatus, SensorHealth
 
 if TYPE_CHECKING:
     from services.tracker.service import TrackerServiceConfig
+
+log = logging.getLogger(__name__)
 
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 
@@ -80,6 +84,8 @@ class TrackerTelemetry:
             "clock": 0,
             "backlog": 0,
         }
+        self.drop_log = DropLog(log, "inputs")
+        """The log side of the drops: the first of each reason at once, then a summary per interval."""
         self.upstream_lost: dict[str, int] = {}
         self._last_seq: dict[str, int] = {}
         self._shed_of: dict[str, int] = {}  # inputs of a sensor dropped here since its last tracked frame
@@ -171,6 +177,7 @@ class TrackerTelemetry:
         with self.lock:
             self.drops[reason] = self.drops.get(reason, 0) + n
         self.m_dropped.labels(self.site_id, reason).inc(n)
+        self.drop_log.note(reason, n)
 
     def dropped_here(self, sensor: str) -> None:
         """One input of ``sensor`` was dropped by this service: not to be counted as lost upstream."""
@@ -295,6 +302,7 @@ class TrackerTelemetry:
 
     def health(self) -> dict[str, Any]:
         """The health figures, from a snapshot taken under the loop's lock (runs on the health thread)."""
+        self.drop_log.tick()
         now_ns = time.time_ns()
         now = time.monotonic()
         with self.lock:

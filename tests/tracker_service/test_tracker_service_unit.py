@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import sys
 import threading
 import time
@@ -9,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from services.tracker.service import TrackerService, TrackerServiceConfig
 from shared import keys
@@ -73,7 +75,7 @@ def run_slots(
         svc.poll(0.01)
 
 
-def test_slots_fuse_both_sensors_and_bad_inputs_are_counted(tmp_path: Path) -> None:
+def test_slots_fuse_both_sensors_and_bad_inputs_are_counted(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     bus = MemoryBus()
     svc = make(bus, tmp_path)
     out = MemoryTransport(bus)
@@ -92,8 +94,12 @@ def test_slots_fuse_both_sensors_and_bad_inputs_are_counted(tmp_path: Path) -> N
         pub.put(b"not msgpack")
         pub.put(det("a", t0, [(0.0, 0.0)]))  # a slot long released: late
         out.publisher(keys.detections_key("hq", "zz")).put(det("zz", t0 + 20 * PERIOD_NS, [(0.0, 0.0)]))
-        svc.poll(0.01)
+        with caplog.at_level(logging.WARNING, logger="services.tracker.telemetry"):
+            svc.poll(0.01)
         assert svc.drops["decode"] == 1 and svc.drops["late"] == 1 and svc.drops["unknown_sensor"] == 1
+        logged = " | ".join(r.getMessage() for r in caplog.records if r.name == "services.tracker.telemetry")
+        for reason in ("decode", "late", "unknown_sensor"):  # every drop is logged as well as counted
+            assert f"inputs dropped: 1, reason {reason}" in logged, logged
         snap = decode(out.get(keys.snapshot_key("hq"))[0], TrackFrame)
         assert snap.seq == frames[-1].seq
     finally:
