@@ -76,6 +76,9 @@ DROP_COUNTERS: dict[str, tuple[str, ...]] = {
 UPSTREAM_LOST = "spb_tracker_upstream_lost_frames_total"
 #: Frames the ingest closed early and published all the same (a looped recording's wrap): shown, not a loss.
 INCOMPLETE = "spb_ingest_incomplete_frames_total"
+#: Partial scans at a looped recording's two ends, kept back by the ingest (``loop_fragment``): an artefact of
+#: looping the recordings, not a loss of the sensor's data; shown, not counted as a drop.
+LOOP_FRAGMENT = "spb_ingest_drops_total:loop_fragment"
 STAGE_OF = {"ingestor": "ingest", "tracker": "track", "counting": "count", "router": "router"}
 
 
@@ -225,6 +228,7 @@ class Row:
     drops: dict[str, dict[str, float]] = field(default_factory=dict)
     upstream_lost: float = 0.0
     incomplete: float = 0.0
+    loop_fragments: float = 0.0
     frames_in: float = 0.0
     frames_detected: float = 0.0
     elapsed_s: float = 0.0
@@ -275,7 +279,8 @@ class Row:
             f"{self.label:<6} K={self.k:<2} w={self.workers} cpu% {cpu}"
             f" | total {total:5.1f} per-sensor {total / self.k:5.1f}"
             f" | drops {drops} (lost upstream {self.upstream_lost:.0f})"
-            f" | frames in {self.frames_in:.0f} (incomplete {self.incomplete:.0f}) out {self.frames_out:.0f}"
+            f" | frames in {self.frames_in:.0f} (incomplete {self.incomplete:.0f}, loop fragments kept back"
+            f" {self.loop_fragments:.0f}) out {self.frames_out:.0f}"
             f" | p50/p99 ms {lat} | load {self.load[0]:.2f}->{self.load[1]:.2f}"
         )
 
@@ -400,6 +405,9 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 for name in DROP_COUNTERS.get(stage, ()):
                     keys_ = [n for n in a if n.startswith(name + ":")] or [name]
                     for key in keys_:
+                        if key == LOOP_FRAGMENT:
+                            row.loop_fragments += a.get(key, 0.0) - b.get(key, 0.0)
+                            continue
                         bucket[key] = bucket.get(key, 0.0) + a.get(key, 0.0) - b.get(key, 0.0)
                 row.upstream_lost += a.get(UPSTREAM_LOST, 0.0) - b.get(UPSTREAM_LOST, 0.0)
                 row.incomplete += a.get(INCOMPLETE, 0.0) - b.get(INCOMPLETE, 0.0)

@@ -9,6 +9,13 @@ sensor stamps are shifted to the present by the offset of a :class:`~services.in
 (pass one clock to every sensor of a recording so they share it): one constant per replay pass, moved only
 when the recording loops (``restart()``) or its sensor time goes backwards, never because pacing lags.
 Packet loss is counted from the u32 UDP sequence, which wraps.
+
+A looped recording rarely starts and ends at a cut: its last pass ends with the first packets of a scan and the
+next pass begins with the last packets of another. ``end_pass()`` (at a pass's last datagram) and ``restart()``
+emit the last whole scan of the pass at once and keep back such *loop fragments* (incomplete frames with less
+than ``LOOP_FRAGMENT_FRACTION`` of the packets of the last complete frame, at the two ends of a pass boundary):
+published, a fragment would replace the whole scan before it in a detector's newest-frame channel and land in a
+tracker slot already released. They are counted in ``drops["loop_fragment"]``, never given a frame number.
 """
 
 from __future__ import annotations
@@ -27,6 +34,9 @@ from services.ingestor.replay_clock import ReplayClock
 from shared.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
 
 _U32 = 1 << 32
+#: An incomplete frame at a looped recording's pass boundary with fewer packets than this fraction of the last
+#: complete frame's is a loop fragment: kept back and counted, not published.
+LOOP_FRAGMENT_FRACTION = 0.5
 _MAX_FAULT_CODES = 64
 
 
@@ -141,6 +151,8 @@ class Ingestor:
         self._discontinuities = 0
         self._last_sensor_stamp_ns: int | None = None
         self._seq = 0
+        self._full_packets = 0  # packets of the last complete frame (0 before the first)
+        self._trim_leading = False  # the next frame is the first of a new replay pass
 
     # ------------------------------------------------------------------ input
     def feed(self, payload: bytes, recv_ns: int) -> list[IngestFrame]:
@@ -181,13 +193,18 @@ class Ingestor:
 
     def flush(self) -> list[IngestFrame]:
         """Decode everything buffered and emit every pending frame (end of input)."""
-        out = self._process() if self._buf else []
-        out.extend(self._stamp_all(self.assembler.flush()))
-        return out
+        return self._flush(trim=False)
+
+    def end_pass(self) -> list[IngestFrame]:
+        """The last datagram of a looped recording's pass was fed: emit its pending frames now, loop fragments
+        kept back (see the module docstring), rather than when the next pass's first datagram comes."""
+        return self._flush(trim=True)
 
     def restart(self) -> list[IngestFrame]:
-        """Flush, then forget the UDP sequence and start a new replay pass (before a looped capture restarts)."""
-        out = self.flush()
+        """Flush (loop fragments kept back), then forget the UDP sequence and start a new replay pass (before a
+        looped capture restarts)."""
+        out = self._flush(trim=True)
+        self._trim_leading = True
         self._last_seq = None
         self._pass += 1
         self._discontinuities = 0
@@ -260,8 +277,27 @@ class Ingestor:
                 if code in c.fault_codes or len(c.fault_codes) < _MAX_FAULT_CODES:
                     c.fault_codes[code] += count
 
+    def _is_fragment(self, frame: AssembledFrame) -> bool:
+        return not frame.complete and frame.n_packets < LOOP_FRAGMENT_FRACTION * self._full_packets
+
+    def _flush(self, trim: bool) -> list[IngestFrame]:
+        out = self._process() if self._buf else []
+        pending = self.assembler.flush()
+        if trim:  # at a pass boundary: keep the loop fragments back
+            kept = [f for f in pending if not self._is_fragment(f)]
+            if len(kept) < len(pending):
+                self.counters.drops["loop_fragment"] += len(pending) - len(kept)
+            pending = kept
+        out.extend(self._stamp_all(pending))
+        return out
+
     def _stamp_all(self, frames: list[AssembledFrame]) -> list[IngestFrame]:
         self.counters.time_jumps = self.assembler.time_jumps
+        if self._trim_leading and frames:
+            self._trim_leading = False
+            if self._is_fragment(frames[0]):  # the tail of a scan, at the start of a new pass
+                self.counters.drops["loop_fragment"] += 1
+                frames = frames[1:]
         return [self._stamp(f) for f in frames]
 
     def _stamp(self, frame: AssembledFrame) -> IngestFrame:
@@ -286,6 +322,8 @@ class Ingestor:
         offsets = offsets.astype(np.uint32)
         c.frames += 1
         c.incomplete_frames += 0 if frame.complete else 1
+        if frame.complete:
+            self._full_packets = frame.n_packets
         c.points_last_frame = frame.n_points
         c.last_frame_ns = frame.last_recv_ns
         out = IngestFrame(

@@ -562,6 +562,8 @@ class IngestService:
                 frames += st.ingestor.restart()
                 current = d.loop
             frames += self._timed_feed(st, d.payload, d.recv_ns)
+            if d.end_of_pass and src.loop:  # the pass's last scan goes out now, not when the next pass begins
+                frames += st.ingestor.end_pass()
             now = time.monotonic()
             if now - last_poll > 0.01:
                 frames += st.ingestor.poll(d.recv_ns)
@@ -669,7 +671,9 @@ class IngestService:
         if self._closing:  # the last message at shutdown says down
             return {"status": HealthStatus.DOWN, "rates": rates, "drops": drops, "sensors": sensors}
         extra = [f"sensor {sid}: {h.detail or h.status.value}" for sid, h in sensors.items() if h.status != "ok"]
-        losses = {k: v for k, v in drops.items() if not k.endswith((".unmatched", ".clock_fallback"))}
+        # not losses: unmatched datagrams, host-clock stamps, and the partial scans at a looped recording's ends
+        not_lost = (".unmatched", ".clock_fallback", ".loop_fragment")
+        losses = {k: v for k, v in drops.items() if not k.endswith(not_lost)}
         handled = sum(st.datagrams for st in self.states.values())
         status, reason = self.monitor.evaluate(mono, losses, handled, extra_reasons=extra)
         return {

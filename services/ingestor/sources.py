@@ -75,12 +75,14 @@ class Datagram:
         recv_ns: host time it was handed out, ns since the epoch.
         loop: replay pass (0 for live data and the first pass).
         source: sender address (live data; empty for replays).
+        end_of_pass: the last datagram of a replay pass (of every pass, looped or not).
     """
 
     payload: bytes
     recv_ns: int
     loop: int = 0
     source: str = ""
+    end_of_pass: bool = False
 
 
 class UdpReceiver:
@@ -218,7 +220,9 @@ def replay_pcap(
     passes = 0
     while True:
         seen = False
-        for rec in PcapReader(path, udp_port, source_ip):
+        records = iter(PcapReader(path, udp_port, source_ip))
+        rec = next(records, None)
+        while rec is not None:
             seen = True
             if stop is not None and stop.is_set():
                 return
@@ -232,7 +236,9 @@ def replay_pcap(
                             return
                     else:
                         sleep(delay)
-            yield Datagram(rec.payload, time.time_ns(), passes)
+            following = next(records, None)  # one record ahead: the last of a pass says so
+            yield Datagram(rec.payload, time.time_ns(), passes, end_of_pass=following is None)
+            rec = following
         passes += 1
         if not loop or not seen or (max_loops is not None and passes >= max_loops):
             return

@@ -268,9 +268,35 @@ def test_looped_replay_through_the_pipeline() -> None:
             current = d.loop
         frames += ing.feed(d.payload, d.recv_ns)
     frames += ing.flush()
-    assert len(frames) == 9
+    # Each pass is [the rest of a scan (898 packets), a whole scan (947), the start of a scan (49)]. At the two
+    # restarts the 49-packet starts are loop fragments: kept back and counted, never numbered; the end of the
+    # input (no restart after it) keeps its last frame as before.
+    assert [f.n_packets for f in frames] == [898, 947, 898, 947, 898, 947, 49]
+    assert ing.counters.drops["loop_fragment"] == 2
     assert ing.counters.lost_packets == 0 and ing.counters.sequence_resets == 0
-    assert [f.seq for f in frames] == list(range(9))
+    assert [f.seq for f in frames] == list(range(7))
+
+
+def test_a_pass_ends_at_its_last_datagram_without_fragments() -> None:
+    """With ``end_pass()`` at the datagram marked ``end_of_pass`` the pass's last scan goes out at once; the
+    fragments at both ends of the boundary (the tail of a pass, the head of the next) are kept back."""
+    ing = Ingestor(IngestorConfig(clock="sensor", replay=True))
+    out: list[tuple[int, int, bool]] = []  # (pass, packets, emitted at the pass's last datagram)
+    current = 0
+    ends = 0
+    for d in replay_pcap(QT128, speed=0, loop=True, max_loops=3):
+        if d.loop != current:
+            assert ing.restart() == []  # end_pass() emitted everything already
+            current = d.loop
+        out += [(d.loop, f.n_packets, False) for f in ing.feed(d.payload, d.recv_ns)]
+        if d.end_of_pass:
+            ends += 1
+            out += [(d.loop, f.n_packets, True) for f in ing.end_pass()]
+    assert ends == 3
+    assert [(p, n) for p, n, _ in out] == [(0, 898), (0, 947), (1, 898), (1, 947), (2, 898), (2, 947)]
+    assert [at_end for _, _, at_end in out] == [False, True] * 3  # each pass's whole scan, at its last datagram
+    assert ing.counters.drops["loop_fragment"] == 3
+    assert [f.n_packets for f in ing.flush()] == []
 
 
 def test_kitti_folder_source(tmp_path: Path) -> None:

@@ -80,11 +80,12 @@ def test_looped_replay_reanchors_once_per_loop_for_all_sensors() -> None:
     span_ns = 0
     for name in ("a", "b"):
         frames, _ = out[name]
-        assert len(frames) == 9
+        # 3 frames a pass, less the two loop fragments kept back at the restarts (the last pass keeps its third)
+        assert len(frames) == 7
         per_frame = [f.stamp_ns - f.sensor_stamp_ns for f in frames]
-        assert per_frame == [offsets[k // 3][1] for k in range(9)]  # one offset per pass, shared
+        assert per_frame == [offsets[k // 2][1] for k in range(6)] + [offsets[2][1]]  # one offset per pass, shared
         stamps = [f.stamp_ns for f in frames]
-        assert stamps == sorted(stamps) and len(set(stamps)) == 9  # never backwards across a loop
+        assert stamps == sorted(stamps) and len(set(stamps)) == 7  # never backwards across a loop
         span_ns = frames[2].sensor_stamp_ns - frames[0].sensor_stamp_ns
     # each pass starts after the stamps of the one before (at speed 0 the replay outruns the wall clock)
     assert offsets[1][1] - offsets[0][1] >= span_ns + 0.1e9
