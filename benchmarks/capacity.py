@@ -26,6 +26,7 @@ average is printed with every row, and ``--compare-ref DIR`` runs the same K wit
     PYTHONPATH=$PWD SPBTRACK_KIT_DIR=../shared .venv/bin/python benchmarks/capacity.py --k 1,2,4 --duration-s 30
     ... benchmarks/capacity.py --backend pillars --k 1,2
     ... benchmarks/capacity.py --compare-ref /path/to/other/checkout --k 2,4
+    ... benchmarks/capacity.py --ingest-procs auto --workers auto   # sensors dealt among ingest processes
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import shutil
 import signal
@@ -80,6 +82,14 @@ INCOMPLETE = "spb_ingest_incomplete_frames_total"
 #: looping the recordings, not a loss of the sensor's data; shown, not counted as a drop.
 LOOP_FRAGMENT = "spb_ingest_drops_total:loop_fragment"
 STAGE_OF = {"ingestor": "ingest", "tracker": "track", "counting": "count", "router": "router"}
+#: CPU of one core an ingest process spends per replayed QT128 dual-return sensor at 10 Hz (about 45-50 ms a frame
+#: on the development machine, replay included); ``--ingest-procs auto`` sizes the ingest processes from it.
+INGEST_CORES_PER_SENSOR = 0.5
+
+
+def stage_of(service_name: str) -> str:
+    """The stage a benchmark process belongs to: ``ingestor-1`` -> ingest, ``detector-0`` -> detect."""
+    return STAGE_OF.get(service_name.split("-", 1)[0], "detect")
 
 
 def cache_dir() -> Path:
@@ -224,6 +234,7 @@ class Row:
     label: str
     k: int
     workers: int = 1
+    ingest_procs: int = 1
     cpu_pct: dict[str, float] = field(default_factory=dict)
     drops: dict[str, dict[str, float]] = field(default_factory=dict)
     upstream_lost: float = 0.0
@@ -276,7 +287,7 @@ class Row:
         )
         lat = "-" if self.p50_ms is None else f"{self.p50_ms:.0f}/{self.p99_ms:.0f}"
         return (
-            f"{self.label:<6} K={self.k:<2} w={self.workers} cpu% {cpu}"
+            f"{self.label:<6} K={self.k:<2} w={self.workers} i={self.ingest_procs} cpu% {cpu}"
             f" | total {total:5.1f} per-sensor {total / self.k:5.1f}"
             f" | drops {drops} (lost upstream {self.upstream_lost:.0f})"
             f" | frames in {self.frames_in:.0f} (incomplete {self.incomplete:.0f}, loop fragments kept back"
@@ -376,7 +387,11 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 if dead or time.monotonic() > deadline:
                     raise RuntimeError(f"services not up: dead {dead}, up {sorted(up)}")
                 watch.wait_change(watch.version, 0.2)
-            services.append(Service("ingestor", ["ingest", "--config", cfg("ingest", {"site": str(site)})], run, env))
+            procs = row.ingest_procs = resolve_ingest_procs(args.ingest_procs, k)
+            ids = [f"s{i:02d}" for i in range(k)]
+            for i in range(procs):  # sensors dealt round-robin: one Python process runs on one core at a time
+                ing = {"site": str(site), "sensors": ids[i::procs]}
+                services.append(Service(f"ingestor-{i}", ["ingest", "--config", cfg(f"ingest{i}", ing)], run, env))
             time.sleep(args.warmup_s)
             dead = [s.name for s in services if not s.alive()]
             if dead:
@@ -397,7 +412,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             if dead:
                 raise RuntimeError(f"exited during the window: {dead} (logs in {run})")
             for s in services:
-                stage = STAGE_OF.get(s.name, "detect")
+                stage = stage_of(s.name)
                 used = (after_cpu[s.name] or 0.0) - before_cpu[s.name]
                 row.cpu_pct[stage] = row.cpu_pct.get(stage, 0.0) + 100.0 * used / elapsed
                 a, b = after_ctr[s.name], before_ctr[s.name]
@@ -412,9 +427,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 row.upstream_lost += a.get(UPSTREAM_LOST, 0.0) - b.get(UPSTREAM_LOST, 0.0)
                 row.incomplete += a.get(INCOMPLETE, 0.0) - b.get(INCOMPLETE, 0.0)
                 if stage == "ingest":
-                    row.frames_in = after_ctr[s.name].get("spb_ingest_frames_total", 0.0) - before_ctr[s.name].get(
-                        "spb_ingest_frames_total", 0.0
-                    )
+                    row.frames_in += a.get("spb_ingest_frames_total", 0.0) - b.get("spb_ingest_frames_total", 0.0)
                 if stage == "detect":
                     row.frames_detected += a.get("spb_detector_frames_total", 0.0) - b.get(
                         "spb_detector_frames_total", 0.0
@@ -444,6 +457,15 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
+def resolve_ingest_procs(spec: str, k: int) -> int:
+    """Ingest processes for ``k`` replayed sensors: a number, or ``auto``: enough that none needs more than one
+    core (``INGEST_CORES_PER_SENSOR``), at most one per core and one per sensor."""
+    if spec != "auto":
+        return max(1, min(int(spec), k))
+    cores = len(os.sched_getaffinity(0))
+    return max(1, min(k, cores, math.ceil(k * INGEST_CORES_PER_SENSOR)))
+
+
 def resolve_workers(spec: str, k: int, backend: str) -> int:
     """Detector workers for ``k`` sensors: a number, or ``auto`` (the detector's own sizing rule)."""
     if spec != "auto":
@@ -461,6 +483,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-s", type=float, default=20.0, help="start-up before the window, s (default 20)")
     ap.add_argument("--backend", default="geometric", help="detector backend: geometric (default) or pillars")
     ap.add_argument("--workers", default="1", help="detector worker processes: a number or auto (default 1)")
+    ap.add_argument(
+        "--ingest-procs", default="1", help="ingest processes, the sensors dealt among them: a number or auto"
+    )
     ap.add_argument("--people", type=int, default=12, help="people in each generated scene (default 12)")
     ap.add_argument("--scene-s", type=float, default=20.0, help="length of each looped recording, s (default 20)")
     ap.add_argument("--reorder-window-ms", type=float, default=300.0, help="tracker's reorder window, ms")
