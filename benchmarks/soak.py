@@ -30,13 +30,9 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.demo.cli import (  # noqa: E402
-    DEMO_DETECTOR_QUEUE,
-    DEMO_IDLE_STEP_S,
-    DEMO_REORDER_WINDOW_MS,
-    cached_scene,
-)
+from services.demo.cli import cached_scene  # noqa: E402
 from services.demo.inputs import log_tail  # noqa: E402
+from services.demo.parser import DEMO_DETECTOR_QUEUE, DEMO_IDLE_STEP_S, DEMO_REORDER_WINDOW_MS  # noqa: E402
 from services.demo.pipeline import Pipeline, PipelineOptions  # noqa: E402
 from services.simulator.groundtruth import load_ground_truth  # noqa: E402
 from shared.config import load_site  # noqa: E402

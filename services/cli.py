@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("services.router_cli", "check an installation: a round trip of messages through a router"),
     "schemas": ("services.router_cli", "write the JSON Schemas of the messages and configs"),
     "demo": (
-        "services.demo.cli",
+        "services.demo.parser",
         "run the whole pipeline (router, ingestor, detector, tracker, counting, dashboard) on a scene",
     ),
     "decode": ("services.ingestor.cli", "decode a Hesai pcap capture to .npz (one array per frame) or .pcd files"),
@@ -45,7 +45,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "track": ("services.tracker.cli", "track the people of one site from every sensor's detections"),
     "calibrate": (
-        "services.ingestor.calibrate_tool",
+        "services.ingestor.cli",
         "estimate a static sensor's height, roll and pitch from the floor, or with --align every sensor's full pose "
         "against a reference sensor; prints the pose blocks",
     ),
@@ -64,14 +64,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 #: Every ``spbtrack eval`` command: the module whose ``register_eval(subparsers)`` adds it, and its help.
 EVAL_COMMANDS: dict[str, tuple[str, str]] = {
     "scene": (
-        "services.demo.cli",
+        "services.demo.parser",
         "run the whole pipeline over Zenoh on a generated scene and score it against its ground truth",
     ),
     "kitti": (
-        "services.tracker.kitti.command",
+        "services.tracker.kitti.parser",
         "KITTI 3D MOT evaluation (Pedestrian, 3D IoU 0.25) of the tracker, or of any tracker's result files",
     ),
-    "detector": ("services.detector.eval_cli", "detection figures on a labelled KITTI sequence with points"),
+    "detector": ("services.detector.eval_parser", "detection figures on a labelled KITTI sequence with points"),
 }
 
 #: Modules that add top-level commands.

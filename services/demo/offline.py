@@ -306,23 +306,6 @@ def run_offline(
     return OfflineResult(evaluate_run(gt, run), run, frames, events, dets)
 
 
-def add_offline_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options of ``spbtrack eval scene --offline`` (added to the ``eval scene`` parser)."""
-    parser.add_argument(
-        "--offline",
-        action="store_true",
-        help="run the same cores in this one process, deterministically (no Zenoh, recorded sensor stamps)",
-    )
-    parser.add_argument(
-        "--cache-dir", help="with --offline: folder of cached detections (.npz per sensor, backend and options)"
-    )
-    parser.add_argument(
-        "--detect-config", help="with --offline: a 'spbtrack detect' config (backend, detector options)"
-    )
-    parser.add_argument("--track-config", help="with --offline: a 'spbtrack track' config (tracker, rate, fusion)")
-    parser.add_argument("--count-config", help="with --offline: a 'spbtrack count' config (counting rules)")
-
-
 def offline_command(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
     """``spbtrack eval scene DIR --offline``: print the summary (and write ``--json``); 0, or 1/2 on errors."""
     from services.counting.service import CountingServiceConfig

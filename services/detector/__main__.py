@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from services.detector.cli import register
-from services.detector.eval_cli import register_eval
+from services.detector.eval_parser import register_eval
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@ view, pedestrian and cyclist recall, precision, false positives per frame and AP
 and by 3D IoU (0.25), at several score thresholds and at the threshold that maximises F1. ``--json`` writes the
 pedestrian figures by centre distance at the best-F1 threshold under ``recall``, ``precision``, ``fp_per_frame``,
 ``ap``, ``threshold`` (and the same with a ``_cyclist`` suffix), all fractions in [0, 1], plus ``details``.
+The parser is :mod:`services.detector.eval_parser` (``--help`` imports no numpy); this is the handler.
 """
 
 from __future__ import annotations
@@ -204,19 +205,3 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(summary_json(results, stats), indent=2) + "\n")
     return 0
-
-
-def register_eval(eval_subparsers: argparse._SubParsersAction) -> None:
-    """Add ``detector`` to the ``spbtrack eval`` group."""
-    p = eval_subparsers.add_parser("detector", help="detection figures on a labelled KITTI sequence with points")
-    p.add_argument("--data", default=None, help=f"sequence folder (default: {DEFAULT_DATA} beside the repo)")
-    p.add_argument("--json", default=None, help="write the summary figures to this JSON file")
-    p.add_argument("--backend", default="geometric", help="detector backend name (default: geometric)")
-    p.add_argument("--options", default=None, help="detector options as a JSON object (merged over the preset)")
-    p.add_argument("--detections", default=None, help="score a KITTI detection file instead of running a detector")
-    p.add_argument(
-        "--ignore-related",
-        action="store_true",
-        help="ignore detections on the other person class (default: count them as false positives)",
-    )
-    p.set_defaults(func=run_eval)

@@ -9,6 +9,8 @@ every sensor of a site against a reference sensor, from recordings of the overla
 poses in the site config; prints one pose block per sensor and the residuals, and exits non-zero when a sensor could
 not be aligned (too little overlap).
 
+The command's parser is in :mod:`services.ingestor.cli` (``--help`` imports no numpy).
+
 Inputs: a Hesai pcap (decoded by the ingest pipeline), a KITTI-style ``.bin`` (float32 x, y, z, intensity), a
 ``.npy`` array ``(N, >= 3)``, or live PointFrames of one sensor over Zenoh.
 """
@@ -25,7 +27,6 @@ import numpy as np
 import numpy.typing as npt
 
 from shared.calibration.floor import CalibrationError, fit_floor, pose_block, pose_from_floor
-from shared.hesai import MODELS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -108,7 +109,8 @@ def live_points(endpoint: list[str], site: str, sensor: str, frames: int, timeou
     return np.concatenate(chunks).astype(np.float64)
 
 
-def _cmd_calibrate(args: argparse.Namespace) -> int:
+def run_calibrate(args: argparse.Namespace) -> int:
+    """``spbtrack calibrate`` (the arguments of its parser in :mod:`services.ingestor.cli`); the exit code."""
     if args.align:
         return _cmd_align(args)
     if len(args.recording) > 1:
@@ -260,64 +262,3 @@ def _cmd_align(args: argparse.Namespace) -> int:
         print(f"calibrate --align: {len(failed)} of {len(results)} sensors not aligned", file=sys.stderr)
         return 1
     return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``calibrate``."""
-    p = subparsers.add_parser(
-        "calibrate",
-        help="estimate a static sensor's height, roll and pitch from the floor, or with --align every sensor's full "
-        "pose against a reference sensor; prints the pose blocks",
-    )
-    p.add_argument(
-        "recording",
-        nargs="*",
-        type=Path,
-        help="pcap, KITTI .bin or .npy points (sensor frame); with --align: a folder written by spbtrack simulate "
-        "(or holding <sensor>.pcap files), pcaps named <sensor>.pcap, or SENSOR=PATH pairs (default: the pcap "
-        "sources of --config)",
-    )
-    p.add_argument(
-        "--align",
-        action="store_true",
-        help="align every sensor of --config to a reference sensor from the static scene (yaw, x, y, height, roll, "
-        "pitch)",
-    )
-    p.add_argument("--config", type=Path, help="--align: site config YAML with the sensors' rough poses")
-    p.add_argument("--reference", help="--align: sensor that defines the site frame (default: the config's first)")
-    p.add_argument("--out", type=Path, help="--align: write the site config with the aligned poses to this file")
-    p.add_argument(
-        "--yaw-search-deg", type=float, default=12.0, help="--align: largest yaw error of a rough pose, degrees"
-    )
-    p.add_argument(
-        "--min-mutual-inliers",
-        type=int,
-        default=None,
-        help="--align: fewer mutual inliers with the reference fails a sensor (default 100)",
-    )
-    p.add_argument("--model", choices=MODELS.names(), help="sensor model of a pcap (detected when unset)")
-    p.add_argument("--frames", type=int, default=10, help="frames to use (default 10)")
-    p.add_argument("--site", help="live: site id")
-    p.add_argument("--sensor", help="live: sensor id")
-    p.add_argument("--connect", nargs="+", default=["tcp/127.0.0.1:7447"], help="live: router endpoints")
-    p.add_argument("--timeout-s", type=float, default=10.0, help="live: how long to wait for frames")
-    p.add_argument("--max-tilt-deg", type=float, default=30.0, help="largest floor tilt in the sensor frame")
-    p.add_argument(
-        "--mount",
-        choices=["upright", "inverted", "any"],
-        default="upright",
-        help="upright (default), inverted (hung upside down from a ceiling) or any",
-    )
-    p.add_argument(
-        "--min-inlier-fraction",
-        type=float,
-        default=None,
-        help="--align: a smaller share of a sensor's wall points near the reference fails it (default 0.15)",
-    )
-    p.add_argument("--min-height-m", type=float, default=0.3, help="the floor is at least this far below, metres")
-    p.add_argument("--threshold-m", type=float, default=0.03, help="RANSAC inlier distance, metres")
-    p.add_argument("--iterations", type=int, default=500, help="RANSAC hypotheses")
-    p.add_argument("--x-m", type=float, default=0.0, help="sensor x in the site plan (printed as given)")
-    p.add_argument("--y-m", type=float, default=0.0, help="sensor y in the site plan (printed as given)")
-    p.add_argument("--yaw-deg", type=float, default=0.0, help="sensor yaw in the site plan (printed as given)")
-    p.set_defaults(func=_cmd_calibrate)

@@ -1,4 +1,6 @@
-"""Commands of the ingestor: ``spbtrack decode`` (offline capture decoding) and ``spbtrack ingest`` (the service)."""
+"""Commands of the ingestor: ``spbtrack decode`` (offline capture decoding), ``spbtrack ingest`` (the service) and
+``spbtrack calibrate`` (a sensor's pose from the static scene). The parsers import no numpy; each handler imports
+its own code."""
 
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ PROFILE_NAMES: tuple[str, ...] = ("default", "nebula", "sdk")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add the ``decode`` and ``ingest`` commands."""
+    """Add the ``decode``, ``ingest`` and ``calibrate`` commands."""
     p = subparsers.add_parser(
         "decode",
         help="decode a Hesai pcap capture to .npz (one array per frame) or .pcd files",
@@ -56,6 +58,64 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--connect", nargs="+", help="router endpoints, e.g. tcp/127.0.0.1:7447")
     q.add_argument("--exit-at-end", action="store_true", help="stop when every (non-looping) replay has ended")
     q.set_defaults(func=_ingest_main)
+
+    c = subparsers.add_parser(
+        "calibrate",
+        help="estimate a static sensor's height, roll and pitch from the floor, or with --align every sensor's full "
+        "pose against a reference sensor; prints the pose blocks",
+    )
+    c.add_argument(
+        "recording",
+        nargs="*",
+        type=Path,
+        help="pcap, KITTI .bin or .npy points (sensor frame); with --align: a folder written by spbtrack simulate "
+        "(or holding <sensor>.pcap files), pcaps named <sensor>.pcap, or SENSOR=PATH pairs (default: the pcap "
+        "sources of --config)",
+    )
+    c.add_argument(
+        "--align",
+        action="store_true",
+        help="align every sensor of --config to a reference sensor from the static scene (yaw, x, y, height, roll, "
+        "pitch)",
+    )
+    c.add_argument("--config", type=Path, help="--align: site config YAML with the sensors' rough poses")
+    c.add_argument("--reference", help="--align: sensor that defines the site frame (default: the config's first)")
+    c.add_argument("--out", type=Path, help="--align: write the site config with the aligned poses to this file")
+    c.add_argument(
+        "--yaw-search-deg", type=float, default=12.0, help="--align: largest yaw error of a rough pose, degrees"
+    )
+    c.add_argument(
+        "--min-mutual-inliers",
+        type=int,
+        default=None,
+        help="--align: fewer mutual inliers with the reference fails a sensor (default 100)",
+    )
+    c.add_argument("--model", choices=MODELS.names(), help="sensor model of a pcap (detected when unset)")
+    c.add_argument("--frames", type=int, default=10, help="frames to use (default 10)")
+    c.add_argument("--site", help="live: site id")
+    c.add_argument("--sensor", help="live: sensor id")
+    c.add_argument("--connect", nargs="+", default=["tcp/127.0.0.1:7447"], help="live: router endpoints")
+    c.add_argument("--timeout-s", type=float, default=10.0, help="live: how long to wait for frames")
+    c.add_argument("--max-tilt-deg", type=float, default=30.0, help="largest floor tilt in the sensor frame")
+    c.add_argument(
+        "--mount",
+        choices=["upright", "inverted", "any"],
+        default="upright",
+        help="upright (default), inverted (hung upside down from a ceiling) or any",
+    )
+    c.add_argument(
+        "--min-inlier-fraction",
+        type=float,
+        default=None,
+        help="--align: a smaller share of a sensor's wall points near the reference fails it (default 0.15)",
+    )
+    c.add_argument("--min-height-m", type=float, default=0.3, help="the floor is at least this far below, metres")
+    c.add_argument("--threshold-m", type=float, default=0.03, help="RANSAC inlier distance, metres")
+    c.add_argument("--iterations", type=int, default=500, help="RANSAC hypotheses")
+    c.add_argument("--x-m", type=float, default=0.0, help="sensor x in the site plan (printed as given)")
+    c.add_argument("--y-m", type=float, default=0.0, help="sensor y in the site plan (printed as given)")
+    c.add_argument("--yaw-deg", type=float, default=0.0, help="sensor yaw in the site plan (printed as given)")
+    c.set_defaults(func=_calibrate_main)
 
 
 def _decode_main(args: argparse.Namespace) -> int:
@@ -132,3 +192,9 @@ def _ingest_main(args: argparse.Namespace) -> int:
         return service
 
     return serve("ingestor", cfg.log, cfg.transport, build, command="ingest")
+
+
+def _calibrate_main(args: argparse.Namespace) -> int:
+    from services.ingestor.calibrate_tool import run_calibrate
+
+    return run_calibrate(args)

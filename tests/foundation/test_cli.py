@@ -70,21 +70,10 @@ def test_help_imports_no_command_module_and_a_command_imports_only_its_own() -> 
 HEAVY_MODULES = frozenset({"numpy", "scipy", "torch", "zenoh", "prometheus_client", "pydantic"})
 
 
-#: Commands whose module still imports numpy (and more) at the top: their parsers live beside the evaluation and
-#: demo code that uses it. Strict: a command that becomes light must leave this set.
-HEAVY_HELP_PENDING = frozenset({("demo",), ("calibrate",), ("eval", "scene"), ("eval", "kitti"), ("eval", "detector")})
-
-
 @pytest.mark.parametrize(
     "argv",
     [
-        pytest.param(
-            argv,
-            id="-".join(argv),
-            marks=[pytest.mark.xfail(strict=True, reason="imports numpy at the top")]
-            if tuple(argv) in HEAVY_HELP_PENDING
-            else [],
-        )
+        pytest.param(argv, id="-".join(argv))
         for argv in [[name] for name in cli.COMMANDS] + [["eval", name] for name in cli.EVAL_COMMANDS]
     ],
 )
@@ -103,6 +92,15 @@ def test_the_decode_presets_listed_by_the_command_are_the_decoders() -> None:
     from services.ingestor.profiles import PROFILES
 
     assert ingest_cli.PROFILE_NAMES == PROFILES
+
+
+def test_the_kitti_evaluation_choices_listed_by_its_parser_are_the_evaluations() -> None:
+    from services.tracker.kitti import parser
+    from services.tracker.kitti.run import DEFAULT_IMAGE_WH
+    from shared.kitti.track_eval import EVALUATORS
+
+    assert parser.EVALUATOR_NAMES == EVALUATORS
+    assert parser.IMAGE_WH == DEFAULT_IMAGE_WH
 
 
 def test_the_scenes_listed_by_simulate_are_the_simulators() -> None:
