@@ -35,6 +35,8 @@ _MAGICS: dict[bytes, tuple[str, int]] = {
 }
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 _MAX_RECORD = 262_144
+_FIRST_BLOCK_BYTES = 1 << 16  # the first read: a replay's first datagrams, a file's first record time, come at once
+_BLOCK_BYTES = 1 << 22  # later reads (a record straddling two reads is joined; a record is at most 256 KiB)
 
 
 class PcapError(ValueError):
@@ -74,6 +76,8 @@ class PcapReader:
         self.path = Path(path)
         self.udp_port = udp_port
         self.src_addr = str(ipaddress.ip_address(src_addr)) if src_addr else None
+        # the source filter of the IPv4 short path, on the packed address (an IPv6 filter never matches there)
+        self._src_packed = ipaddress.ip_address(src_addr).packed if src_addr else None
         self.skipped: Counter[str] = Counter()
         self.records = 0
         with self.path.open("rb") as fh:
@@ -82,6 +86,7 @@ class PcapReader:
             self._endian, self._ts_scale, self.linktype = self._parse_header(header)
         except PcapError as exc:
             raise PcapError(f"{self.path}: {exc}") from exc
+        self._rec_hdr = struct.Struct(self._endian + "IIII")
 
     @staticmethod
     def _parse_header(header: bytes) -> tuple[str, int, int]:
@@ -99,31 +104,119 @@ class PcapReader:
         return endian, scale, linktype
 
     def __iter__(self) -> Iterator[UdpRecord]:
-        rec_hdr = struct.Struct(self._endian + "IIII")
+        for stamps, payloads, addresses in self.blocks(addresses=True):
+            assert addresses is not None
+            for ts_ns, payload, (src, dst) in zip(stamps, payloads, addresses, strict=True):
+                yield UdpRecord(ts_ns, payload, src, dst)
+
+    def blocks(
+        self, addresses: bool = False
+    ) -> Iterator[tuple[list[int], list[bytes], list[tuple[tuple[str, int], tuple[str, int]]] | None]]:
+        """The kept datagrams block by block, as the file is read: (capture times ns, payloads, addresses).
+
+        Reads the file in large blocks (64 KiB first, so the first record comes at once, then up to 4 MiB) and
+        parses each record's headers straight from the block, with no object per datagram; the common
+        Ethernet / IPv4 / UDP record takes a short path. ``addresses`` adds ((src, sport), (dst, dport)) per
+        datagram (None otherwise: building the address strings costs as much as the rest of the parsing).
+        Skips and truncation are counted as for the iteration.
+        """
+        size = _FIRST_BLOCK_BYTES
         with self.path.open("rb") as fh:
             fh.seek(24)
-            yield from self._iter_records(fh, rec_hdr)
+            tail = b""
+            while True:
+                chunk = fh.read(size)
+                size = min(size * 4, _BLOCK_BYTES)
+                buf = tail + chunk if tail else chunk
+                stamps: list[int] = []
+                payloads: list[bytes] = []
+                addrs: list[tuple[tuple[str, int], tuple[str, int]]] | None = [] if addresses else None
+                pos, corrupt = self._scan(buf, stamps, payloads, addrs)
+                if stamps:
+                    yield stamps, payloads, addrs
+                if corrupt:
+                    return
+                tail = buf[pos:]
+                if not chunk:
+                    if tail:  # the file ends inside a record
+                        self.skipped["truncated"] += 1
+                    return
 
-    def _iter_records(self, fh: BinaryIO, rec_hdr: struct.Struct) -> Iterator[UdpRecord]:
-        while True:
-            head = fh.read(16)
-            if not head:
-                return
-            if len(head) < 16:
-                self.skipped["truncated"] += 1
-                return
-            ts_s, ts_frac, incl_len, _orig_len = rec_hdr.unpack(head)
+    def _scan(
+        self,
+        buf: bytes,
+        stamps: list[int],
+        payloads: list[bytes],
+        addrs: list[tuple[tuple[str, int], tuple[str, int]]] | None,
+    ) -> tuple[int, bool]:
+        """Parse the whole records at the start of ``buf`` into the lists; returns (the offset after the last whole
+        record, whether a corrupt record length ends the file)."""
+        unpack = self._rec_hdr.unpack_from
+        scale = self._ts_scale
+        ethernet = self.linktype == LINKTYPE_ETHERNET
+        port = self.udp_port
+        src_filter = self._src_packed
+        skipped = self.skipped
+        n = len(buf)
+        pos = 0
+        records = 0
+        corrupt = False
+        while pos + 16 <= n:
+            ts_s, ts_frac, incl_len, _orig_len = unpack(buf, pos)
             if incl_len > _MAX_RECORD:
-                self.skipped["truncated"] += 1  # corrupt length: nothing after it can be trusted
-                return
-            data = fh.read(incl_len)
-            if len(data) < incl_len:
-                self.skipped["truncated"] += 1
-                return
-            self.records += 1
-            rec = self._parse_frame(data, ts_s * 1_000_000_000 + ts_frac * self._ts_scale)
+                skipped["truncated"] += 1  # corrupt length: nothing after it can be trusted
+                corrupt = True
+                break
+            start = pos + 16
+            stop = start + incl_len
+            if stop > n:
+                break
+            pos = stop
+            records += 1
+            ts_ns = ts_s * 1_000_000_000 + ts_frac * scale
+            ip = start + 14
+            # Ethernet II, IPv4 without options (IHL 5), not a fragment (flags MF and offset 0), UDP
+            if (
+                ethernet
+                and incl_len >= 34
+                and buf[start + 12] == 0x08
+                and buf[start + 13] == 0x00
+                and buf[ip] == 0x45
+                and buf[ip + 9] == 17
+                and not (buf[ip + 6] & 0x3F or buf[ip + 7])
+            ):
+                total = (buf[ip + 2] << 8) | buf[ip + 3]
+                end = min(stop, ip + total) if total >= 20 else stop
+                udp = ip + 20
+                if end < udp + 8:
+                    skipped["short_udp"] += 1
+                    continue
+                dport = (buf[udp + 2] << 8) | buf[udp + 3]
+                if port is not None and dport != port:
+                    skipped["port_filtered"] += 1
+                    continue
+                if src_filter is not None and buf[ip + 12 : ip + 16] != src_filter:
+                    skipped["source_filtered"] += 1
+                    continue
+                length = (buf[udp + 4] << 8) | buf[udp + 5]
+                room = end - udp
+                if length > room:
+                    skipped["udp_truncated"] += 1
+                stamps.append(ts_ns)
+                payloads.append(buf[udp + 8 : udp + length if 8 <= length <= room else end])
+                if addrs is not None:
+                    sport = (buf[udp] << 8) | buf[udp + 1]
+                    src = socket.inet_ntoa(buf[ip + 12 : ip + 16])
+                    addrs.append(((src, sport), (socket.inet_ntoa(buf[ip + 16 : ip + 20]), dport)))
+                continue
+            rec = self._parse_frame(buf[start:stop], ts_ns)
             if rec is not None:
-                yield rec
+                stamps.append(rec.ts_ns)
+                payloads.append(rec.payload)
+                if addrs is not None:
+                    addrs.append((rec.src, rec.dst))
+        self.records += records
+        return pos, corrupt
 
     def _parse_frame(self, data: bytes, ts_ns: int) -> UdpRecord | None:
         off = 0
@@ -230,9 +323,9 @@ def read_udp_payloads(
     """All UDP payloads of a capture with their capture times (ns)."""
     payloads: list[bytes] = []
     stamps: list[int] = []
-    for rec in PcapReader(path, udp_port, src_addr):
-        payloads.append(rec.payload)
-        stamps.append(rec.ts_ns)
+    for block_stamps, block_payloads, _ in PcapReader(path, udp_port, src_addr).blocks():
+        payloads += block_payloads
+        stamps += block_stamps
     return payloads, stamps
 
 

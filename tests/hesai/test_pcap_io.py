@@ -141,3 +141,70 @@ def test_writer_round_trips_the_real_capture(tmp_path: Path, linktype: int) -> N
 def test_writer_rejects_mixed_address_families(tmp_path: Path) -> None:
     with PcapWriter(tmp_path / "x.pcap") as w, pytest.raises(ValueError, match="IPv4 or both IPv6"):
         w.write_udp(b"x", 0, src=("::1", 1), dst=("1.2.3.4", 2))
+
+
+def test_records_are_the_same_whatever_the_read_block_size(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Records straddling the reads are joined: tiny blocks give the same records and counts as the defaults."""
+    import shared.hesai.pcap as pcap
+
+    path = FIX / "qt128" / "qt128_dual_2scans.pcap"
+    whole = [(r.ts_ns, r.payload, r.src, r.dst) for r in PcapReader(path)]
+    monkeypatch.setattr(pcap, "_FIRST_BLOCK_BYTES", 100)  # smaller than one record
+    monkeypatch.setattr(pcap, "_BLOCK_BYTES", 1500)  # about one record
+    reader = PcapReader(path)
+    assert [(r.ts_ns, r.payload, r.src, r.dst) for r in reader] == whole
+    assert reader.records == len(whole) == 1800 and not reader.skipped
+    blocks = list(PcapReader(path).blocks())
+    assert len(blocks) > 100
+    assert [p for _, payloads, _ in blocks for p in payloads] == [w[1] for w in whole]
+    assert all(addrs is None for _, _, addrs in blocks)
+
+
+def _edge_case_frames(ts: int) -> list[tuple[int, bytes]]:
+    """IPv4/UDP records on the short path's edges: lengths that disagree, short headers, filters."""
+    good = _ipv4("10.0.0.2", "10.0.0.1", _udp(10000, 2368, b"payload"))
+    udp_long = bytearray(good)
+    udp_long[24:26] = struct.pack("!H", 8 + 50)  # the UDP length claims more than the frame holds
+    udp_tiny = bytearray(good)
+    udp_tiny[24:26] = struct.pack("!H", 3)  # a UDP length below its own header: the rest of the frame is kept
+    ip_short = bytearray(good)
+    ip_short[2:4] = struct.pack("!H", 20 + 8 + 3)  # the IP total length ends inside the payload
+    ip_tiny = bytearray(good)
+    ip_tiny[2:4] = struct.pack("!H", 4)  # an IP total length below its header: ignored
+    frames = [
+        good,
+        bytes(udp_long),
+        bytes(udp_tiny),
+        bytes(ip_short),
+        bytes(ip_tiny),
+        good + b"\0" * 12,  # Ethernet padding after the datagram
+        good[:25],  # ends inside the UDP header
+        good[:12],  # ends inside the IP header
+        _ipv4("10.0.0.9", "10.0.0.1", _udp(10000, 2368, b"other source")),
+        _ipv4("10.0.0.2", "10.0.0.1", _udp(10000, 9999, b"other port")),
+        _ipv4("10.0.0.2", "10.0.0.1", _udp(1, 2368, b"frag"), flags_frag=0x2001),
+    ]
+    return [(ts + k * 1000, _eth(f, 0x0800)) for k, f in enumerate(frames)]
+
+
+@pytest.mark.parametrize("filters", [(None, None), (2368, "10.0.0.2"), (None, "fe80::2")])
+def test_the_ipv4_short_path_agrees_with_the_general_parser(
+    tmp_path: Path, filters: tuple[int | None, str | None]
+) -> None:
+    path = tmp_path / "edges.pcap"
+    frames = _edge_case_frames(1_600_000_000_000_000_000)
+    _write_pcap(path, frames, "<", True)
+    port, source = filters
+    reader = PcapReader(path, udp_port=port, src_addr=source)
+    got = [(r.ts_ns, r.payload, r.src, r.dst) for r in reader]
+    general = PcapReader(path, udp_port=port, src_addr=source)  # each record through the general parser alone
+    expected = [
+        (r.ts_ns, r.payload, r.src, r.dst)
+        for r in (general._parse_frame(frame, ts) for ts, frame in frames)
+        if r is not None
+    ]
+    assert got == expected
+    assert reader.skipped == general.skipped
+    if port is None and source is None:
+        assert [g[1] for g in got] == [b"payload"] * 3 + [b"pay"] + [b"payload"] * 2 + [b"other source", b"other port"]
+        assert reader.skipped == {"udp_truncated": 2, "short_udp": 1, "short_ip": 1, "ip_fragment": 1}
