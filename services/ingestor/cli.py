@@ -165,6 +165,9 @@ def _decode_main(args: argparse.Namespace) -> int:
 
 
 def _ingest_main(args: argparse.Namespace) -> int:
+    from services.ingestor.memory import keep_freed_memory
+
+    keep_freed_memory()  # before the first frame's arrays are allocated (see the module)
     from services.ingestor.service import IngestService, IngestServiceConfig, chosen_sensors
     from shared.config import ConfigError
     from shared.runner import common_overrides, config_error, load_service_config, load_sites, serve
