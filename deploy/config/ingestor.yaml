@@ -13,8 +13,8 @@ pipeline:
   verify_crc: false
   cut: channel            # per-channel cut on the corrected azimuth; 'packet' cuts like the Hesai SDK
   cut_angle_deg: 0.0
-  batch_packets: 128      # datagrams decoded together (~14 ms of a dual-return QT128)
-  batch_max_delay_s: 0.01
+  batch_packets: 1024     # most datagrams decoded together (a dual-return QT128 frame: 970; frames end at their cut)
+  batch_max_delay_s: 0.1   # fallback wait before a partial batch is decoded
 metrics:
   host: 127.0.0.1
   port: 9101

@@ -1,7 +1,10 @@
 """The pure ingest pipeline of one sensor: datagrams in, stamped frames out, with counters for health.
 
 ``Ingestor.feed(payload, recv_ns)`` buffers datagrams and decodes them in batches (``batch_packets``), so the
-vectorised decoder runs over many packets at once; ``poll(now_ns)`` decodes a partial batch once it is
+vectorised decoder runs over many packets at once; with ``decode_at_frame_end`` it also decodes as soon as a
+datagram's raw azimuth shows the frame cut was passed (every channel of the frame is then in), so a frame comes out
+at once and a batch can be as long as a frame (a batch's fixed cost is about a millisecond: a QT128 frame decoded in
+one batch costs half what it costs in batches of 128). ``poll(now_ns)`` decodes a partial batch once it is
 ``batch_max_delay_s`` old and flushes the pending frames after ``idle_flush_s`` without packets, so a
 stalled sensor never holds a frame back. Stamps follow the Contracts: ``clock="sensor"`` uses the scan's
 sensor time, ``clock="host"`` maps it onto the host receive time of its first packet; with ``replay=True``
@@ -44,6 +47,11 @@ class IngestorConfig(BaseModel):
     batch_packets: int = Field(256, ge=1, le=8192, description="Datagrams decoded together (latency vs. cost).")
     batch_max_delay_s: float = Field(
         0.02, gt=0.0, le=1.0, description="poll() decodes a partial batch once its oldest datagram is this old, s."
+    )
+    decode_at_frame_end: bool = Field(
+        True,
+        description="Also decode as soon as a datagram past the frame cut arrives (its raw azimuth read from its "
+        "bytes), so a frame is out without waiting for a batch to fill, and batches can be a frame long.",
     )
     idle_flush_s: float = Field(
         0.5, gt=0.0, le=60.0, description="poll() flushes pending frames after this long without datagrams, s."
@@ -141,6 +149,11 @@ class Ingestor:
         self._discontinuities = 0
         self._last_sensor_stamp_ns: int | None = None
         self._seq = 0
+        # frame-end watch: the raw block azimuth (0.01 deg) past which every channel of a frame has crossed the cut
+        cut = self.config.assembler
+        margin_deg = self.decoder.max_azimuth_term_deg() + 1.0 if cut.cut == "channel" else 0.0
+        self._frame_end_cdeg = round((cut.cut_angle_deg + margin_deg) * 100) % 36000
+        self._last_rel_cdeg = -1
 
     # ------------------------------------------------------------------ input
     def feed(self, payload: bytes, recv_ns: int) -> list[IngestFrame]:
@@ -149,24 +162,43 @@ class Ingestor:
         self._buf_recv.append(recv_ns)
         self.counters.datagrams += 1
         self.counters.last_datagram_ns = recv_ns
-        if len(self._buf) >= self.config.batch_packets:
+        if len(self._buf) >= self.config.batch_packets or self._past_frame_end(payload):
             return self._process()
         return []
 
     def feed_many(self, payloads: list[bytes], recv_ns: list[int] | npt.NDArray[np.int64]) -> list[IngestFrame]:
-        """Add many datagrams at once; returns the frames they complete."""
+        """Add many datagrams at once; returns the frames they complete (the frames :meth:`feed` one datagram at a
+        time gives). Batches hold ``batch_packets``; the frame-end watch looks at the last datagram only."""
         out: list[IngestFrame] = []
         n = self.config.batch_packets
-        recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else list(recv_ns)
-        for i in range(0, len(payloads), n):
-            self._buf.extend(payloads[i : i + n])
-            self._buf_recv.extend(recv[i : i + n])
-            self.counters.datagrams += len(payloads[i : i + n])
+        recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else recv_ns
+        if len(recv) != len(payloads):
+            raise ValueError(f"{len(payloads)} payloads but {len(recv)} receive times")
+        i, total = 0, len(payloads)
+        while i < total:
+            take = n - len(self._buf)
+            self._buf += payloads[i : i + take]
+            self._buf_recv += recv[i : i + take]
+            i += take
             if len(self._buf) >= n:
                 out.extend(self._process())
-        if recv:
+        self.counters.datagrams += total
+        if total:
             self.counters.last_datagram_ns = int(recv[-1])
+            if self._past_frame_end(payloads[-1]) and self._buf:
+                out.extend(self._process())
         return out
+
+    def _past_frame_end(self, payload: bytes) -> bool:
+        """True when ``payload``'s raw azimuth has passed the frame-end angle since the last datagram watched."""
+        if not self.config.decode_at_frame_end:
+            return False
+        az = self.decoder.packet_azimuth_cdeg(payload)
+        if az < 0:
+            return False
+        rel = (az - self._frame_end_cdeg) % 36000
+        prev, self._last_rel_cdeg = self._last_rel_cdeg, rel
+        return prev - rel > 18000  # wrapped: the angle was passed (never on the first datagram: prev is -1)
 
     def poll(self, now_ns: int | None = None) -> list[IngestFrame]:
         """Decode a stale partial batch and flush frames after an idle period; call regularly when live."""
@@ -183,6 +215,7 @@ class Ingestor:
         """Decode everything buffered and emit every pending frame (end of input)."""
         out = self._process() if self._buf else []
         out.extend(self._stamp_all(self.assembler.flush()))
+        self._last_rel_cdeg = -1
         return out
 
     def restart(self) -> list[IngestFrame]:

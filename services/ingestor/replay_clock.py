@@ -75,11 +75,16 @@ class ReplayClock:
         The first call of a pass starts that pass for every sensor; without a registered recording the first
         record seen becomes the origin.
         """
-        if self.speed <= 0:
-            return None
+        due = self.due_many(pass_index, [recorded_ns])
+        return None if due is None else due[0]
+
+    def due_many(self, pass_index: int, recorded_ns: list[int]) -> list[int] | None:
+        """:meth:`due_monotonic_ns` of several records of one pass at once (one lock for all); None at speed 0."""
+        if self.speed <= 0 or not recorded_ns:
+            return None if self.speed <= 0 else []
         with self._lock:
             if self._origin_ns is None:
-                self._origin_ns = int(recorded_ns)
+                self._origin_ns = int(recorded_ns[0])
             origin = self._origin_ns
             start = self._pass_start_ns.get(pass_index)
             if start is None:
@@ -89,9 +94,11 @@ class ReplayClock:
                     span_ns = self._max_recorded_ns - origin + self._gap_ns
                     start = max(start, before + int(span_ns / self.speed))
                 self._pass_start_ns[pass_index] = start
-            if self._max_recorded_ns is None or recorded_ns > self._max_recorded_ns:
-                self._max_recorded_ns = int(recorded_ns)
-        return start + int(max(0, recorded_ns - origin) / self.speed)
+            latest = max(recorded_ns)
+            if self._max_recorded_ns is None or latest > self._max_recorded_ns:
+                self._max_recorded_ns = int(latest)
+        speed = self.speed
+        return [start + int(max(0, ts - origin) / speed) for ts in recorded_ns]
 
     # ------------------------------------------------------------------ stamps
     def offset_ns(self, epoch: Epoch, first_recv_ns: int, first_sensor_ns: int) -> int:

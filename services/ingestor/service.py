@@ -34,7 +34,7 @@ from services.ingestor.sources import (
     check_recording,
     first_record_ns,
     replay_kitti,
-    replay_pcap,
+    replay_pcap_bursts,
 )
 from shared import keys
 from shared.clock import StampGuard
@@ -71,8 +71,19 @@ class PipelineOptions(BaseModel):
     verify_crc: bool = Field(False, description="Check QT128 CRC-32/MPEG-2 checksums and drop failures")
     cut: Literal["channel", "packet"] = Field("channel", description="Frame cut rule (see services.ingestor.frames)")
     cut_angle_deg: float = Field(0.0, ge=0.0, lt=360.0, description="Cut azimuth, Hesai degrees")
-    batch_packets: int = Field(128, ge=1, le=8192, description="Datagrams decoded together")
-    batch_max_delay_s: float = Field(0.01, gt=0.0, le=1.0, description="Max wait before a partial batch, s")
+    batch_packets: int = Field(
+        1024,
+        ge=1,
+        le=8192,
+        description="Datagrams decoded together at most (a dual-return QT128 frame is 970; a frame is decoded as "
+        "soon as a datagram past its cut arrives, so a batch is a frame and no more latency than one datagram)",
+    )
+    batch_max_delay_s: float = Field(
+        0.1,
+        gt=0.0,
+        le=1.0,
+        description="Max wait before a partial batch, s (a fallback: frames end at their cut, see batch_packets)",
+    )
 
 
 class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
@@ -507,15 +518,21 @@ class IngestService:
                 log.error("publish failed for %s: %s", st.sensor.id, exc)
         self._sync_metrics(st)
 
-    def _timed_feed(self, st: _SensorState, payload: bytes, recv_ns: int) -> list[IngestFrame]:
+    def _timed_feed_many(self, st: _SensorState, payloads: list[bytes], recv_ns: list[int]) -> list[IngestFrame]:
+        """Feed many datagrams, a decode batch's worth at a time, so the decode histogram sees each batch."""
         assert st.ingestor is not None
-        before = st.ingestor.counters.decode_s_total
-        out = st.ingestor.feed(payload, recv_ns)
-        spent = st.ingestor.counters.decode_s_total - before
-        if spent > 0:
-            self.m_decode.labels(self.site.site, st.sensor.id).observe(spent)
-        st.datagrams += 1
-        st.last_input_ns = recv_ns
+        ing = st.ingestor
+        step = ing.config.batch_packets
+        out: list[IngestFrame] = []
+        for i in range(0, len(payloads), step):
+            before = ing.counters.decode_s_total
+            out += ing.feed_many(payloads[i : i + step], recv_ns[i : i + step])
+            spent = ing.counters.decode_s_total - before
+            if spent > 0:
+                self.m_decode.labels(self.site.site, st.sensor.id).observe(spent)
+        if payloads:
+            st.datagrams += len(payloads)
+            st.last_input_ns = recv_ns[-1]
         return out
 
     # ------------------------------------------------------------------ sources
@@ -533,18 +550,20 @@ class IngestService:
             log.info("sensors %s: UDP %s:%d (buffer %d B)", ids, first.bind_host, rx.port, rx.buffer_bytes)
             next_sync = time.monotonic() + 0.5
             while not stop.is_set():
-                frames: dict[str, list[IngestFrame]] = {st.sensor.id: [] for st in group}
+                got: dict[str, tuple[list[bytes], list[int]]] = {st.sensor.id: ([], []) for st in group}
                 for d in rx.receive(0.05):
                     st = by_source.get(d.source) if shared else group[0]
                     if st is None:
                         self.udp_unknown_source += 1
                         self.ctx.errors.labels("udp_unknown_source").inc()
                         continue
-                    frames[st.sensor.id] += self._timed_feed(st, d.payload, d.recv_ns)
+                    payloads, recv = got[st.sensor.id]
+                    payloads.append(d.payload)
+                    recv.append(d.recv_ns)
                 now = time.monotonic()
                 for st in group:
                     assert st.ingestor is not None
-                    out = frames[st.sensor.id] + st.ingestor.poll()
+                    out = self._timed_feed_many(st, *got[st.sensor.id]) + st.ingestor.poll()
                     if out or now >= next_sync:
                         self._emit(st, out)
                 if now >= next_sync:
@@ -556,15 +575,16 @@ class IngestService:
         current = 0
         last_poll = next_sync = time.monotonic()
         clock = self.replay_clocks.get(st.sensor.id)
-        for d in replay_pcap(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock):
+        bursts = replay_pcap_bursts(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock)
+        for burst in bursts:
             frames: list[IngestFrame] = []
-            if d.loop != current:
+            if burst.loop != current:
                 frames += st.ingestor.restart()
-                current = d.loop
-            frames += self._timed_feed(st, d.payload, d.recv_ns)
+                current = burst.loop
+            frames += self._timed_feed_many(st, burst.payloads, [burst.recv_ns] * len(burst.payloads))
             now = time.monotonic()
             if now - last_poll > 0.01:
-                frames += st.ingestor.poll(d.recv_ns)
+                frames += st.ingestor.poll(burst.recv_ns)
                 last_poll = now
             if frames or now >= next_sync:
                 self._emit(st, frames)

@@ -6,7 +6,9 @@ Each source is pure Python + sockets/files (no transport); the service drives th
 can restart its pipeline between passes). Several files replayed side by side share one
 :class:`~services.ingestor.replay_clock.ReplayClock` (``clock=``): one start time and one recorded origin for
 all of them, so they keep the recording's relative timing. Receive times are host times (``time.time_ns``) at
-the moment a datagram is handed out, so a replay looks live.
+the moment a datagram is handed out, so a replay looks live. :func:`replay_pcap_bursts` hands the datagrams out
+in bursts (those due together, one receive time each), as a socket read returns what arrived meanwhile;
+:func:`replay_pcap` one at a time.
 """
 
 from __future__ import annotations
@@ -190,6 +192,80 @@ def _pace(
     return wait
 
 
+@dataclass(frozen=True)
+class DatagramBurst:
+    """Datagrams of a replay handed out together (those due by the same wake-up).
+
+    Attributes:
+        payloads: the UDP payloads, in recorded order.
+        recv_ns: host time the burst was handed out, ns since the epoch (the receive time of each of them).
+        loop: replay pass.
+    """
+
+    payloads: list[bytes]
+    recv_ns: int
+    loop: int = 0
+
+
+REPLAY_MAX_BURST = 128
+"""Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
+
+
+def replay_pcap_bursts(
+    path: str | Path,
+    udp_port: int | None = None,
+    source_ip: str | None = None,
+    speed: float = 1.0,
+    loop: bool = False,
+    max_loops: int | None = None,
+    stop: threading.Event | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: ReplayClock | None = None,
+    max_burst: int = REPLAY_MAX_BURST,
+) -> Iterator[DatagramBurst]:
+    """Replay a capture's UDP payloads with pacing, in bursts: each burst holds the records due by the time it is
+    handed out (at most ``max_burst``; see :data:`REPLAY_BURST_S`). No record comes before its due time. The
+    records are read from the file in blocks (:meth:`~shared.hesai.pcap.PcapReader.blocks`), so a datagram costs
+    no Python object of its own until it reaches the consumer. Arguments as :func:`replay_pcap`.
+    """
+    if max_burst < 1:
+        raise ValueError(f"max_burst must be >= 1, got {max_burst}")
+    pacer = clock or ReplayClock(speed)
+    passes = 0
+    while True:
+        seen = False
+        for stamps, payloads, _ in PcapReader(path, udp_port, source_ip).blocks():
+            seen = True
+            dues = pacer.due_many(passes, stamps)
+            n = len(payloads)
+            i = 0
+            while i < n:
+                if stop is not None and stop.is_set():
+                    return
+                limit = min(n, i + max_burst)
+                if dues is None:
+                    j = limit
+                else:
+                    now = time.monotonic_ns()
+                    delay = (dues[i] - now) / 1e9
+                    if delay > 0:
+                        delay += REPLAY_BURST_S
+                        if stop is not None:
+                            if stop.wait(delay):
+                                return
+                        else:
+                            sleep(delay)
+                        now = time.monotonic_ns()
+                    j = i + 1
+                    while j < limit and dues[j] <= now:
+                        j += 1
+                yield DatagramBurst(payloads[i:j], time.time_ns(), passes)
+                i = j
+        passes += 1
+        if not loop or not seen or (max_loops is not None and passes >= max_loops):
+            return
+
+
 def replay_pcap(
     path: str | Path,
     udp_port: int | None = None,
@@ -201,7 +277,7 @@ def replay_pcap(
     sleep: Callable[[float], None] = time.sleep,
     clock: ReplayClock | None = None,
 ) -> Iterator[Datagram]:
-    """Replay a capture's UDP payloads with pacing (see the module docstring).
+    """Replay a capture's UDP payloads with pacing, one datagram at a time (see the module docstring).
 
     Args:
         path: classic pcap file.
@@ -214,34 +290,17 @@ def replay_pcap(
         sleep: the sleep function (tests may pass a fake).
         clock: the pacing shared with other files replayed alongside; a private one of ``speed`` when None.
     """
-    pacer = clock or ReplayClock(speed)
-    passes = 0
-    while True:
-        seen = False
-        for rec in PcapReader(path, udp_port, source_ip):
-            seen = True
+    for burst in replay_pcap_bursts(path, udp_port, source_ip, speed, loop, max_loops, stop, sleep, clock):
+        for payload in burst.payloads:
             if stop is not None and stop.is_set():
                 return
-            due = pacer.due_monotonic_ns(passes, rec.ts_ns)
-            if due is not None:
-                delay = (due - time.monotonic_ns()) / 1e9
-                if delay > 0:
-                    delay += REPLAY_BURST_S
-                    if stop is not None:
-                        if stop.wait(delay):
-                            return
-                    else:
-                        sleep(delay)
-            yield Datagram(rec.payload, time.time_ns(), passes)
-        passes += 1
-        if not loop or not seen or (max_loops is not None and passes >= max_loops):
-            return
+            yield Datagram(payload, time.time_ns(), burst.loop)
 
 
 def first_record_ns(path: str | Path, udp_port: int | None = None, source_ip: str | None = None) -> int | None:
     """Recorded time of a capture's first kept UDP record (None if it has none)."""
-    for rec in PcapReader(path, udp_port, source_ip):
-        return rec.ts_ns
+    for stamps, _payloads, _ in PcapReader(path, udp_port, source_ip).blocks():
+        return stamps[0]
     return None
 
 

@@ -90,6 +90,7 @@ _LITTLE_ENDIAN = sys.byteorder == "little"
 _AZ_STEPS = 36000  # block azimuths per turn (0.01 deg)
 _UNIT_CACHE_BYTES = 16 << 20  # bound of the cached unit-direction rows per decoder
 _UNIT_CACHE_RPMS = 16  # motor speeds cached at once
+_MAX_RPM = 1200  # the fastest motor speed of the supported models (20 Hz)
 
 
 class DecoderConfig(BaseModel):
@@ -336,6 +337,25 @@ class HesaiDecoder:
         self._unit_table = np.empty((0, spec.n_channels, 4), np.float32)
         self._unit_count = 0
         self._unit_max_rows = max(2048, _UNIT_CACHE_BYTES // (spec.n_channels * 16))
+
+    def max_azimuth_term_deg(self, max_rpm: int = _MAX_RPM) -> float:
+        """The largest magnitude of a channel's azimuth term (offset + firing-time shift up to ``max_rpm``), degrees:
+        a firing's channels all lie within this of its block azimuth."""
+        shift = np.abs(self._firetime_us).max() * max_rpm * 6e-6 if self._apply_firetime else 0.0
+        return float(np.abs(self._offset_deg).max() + shift)
+
+    def packet_azimuth_cdeg(self, payload: bytes) -> int:
+        """Raw azimuth (0.01 deg) of a datagram's first block, read from its bytes without decoding it; -1 when the
+        datagram is not a packet of this model's layout (too short, another start, an unknown layout or length).
+        Cheap enough to call per datagram (the ingest watches it to decode as soon as a frame is complete)."""
+        n = len(payload)
+        if n < 12 or payload[0] != 0xEE or payload[1] != 0xFF:
+            return -1
+        layout = self._layout(payload[11])
+        if layout is None or layout.size != n:
+            return -1
+        off = layout.body_offset
+        return payload[off] | (payload[off + 1] << 8)
 
     # ------------------------------------------------------------------ validation / extraction
     def _layout(self, flags: int) -> Layout | None:

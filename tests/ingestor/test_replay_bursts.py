@@ -1,0 +1,65 @@
+"""Replay in bursts: every record once and in order, none before its time, and the same frames as one by one."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.ingestor.pipeline import Ingestor, IngestorConfig
+from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.sources import replay_pcap, replay_pcap_bursts
+from shared.hesai.pcap import read_udp_payloads
+
+QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
+
+
+def test_bursts_hand_out_every_record_once_in_order() -> None:
+    payloads, _ = read_udp_payloads(QT128)
+    bursts = list(replay_pcap_bursts(QT128, speed=0.0, loop=True, max_loops=2, max_burst=100))
+    assert all(1 <= len(b.payloads) <= 100 for b in bursts)
+    assert [b.loop for b in bursts] == sorted(b.loop for b in bursts)
+    for k in (0, 1):
+        assert [p for b in bursts if b.loop == k for p in b.payloads] == payloads
+    assert [d.payload for d in replay_pcap(QT128, speed=0.0)] == payloads
+    with pytest.raises(ValueError, match="max_burst"):
+        next(replay_pcap_bursts(QT128, max_burst=0))
+
+
+def test_paced_bursts_are_never_early_and_come_together() -> None:
+    clock = ReplayClock(2.0)
+    out: list[tuple[int, int]] = []  # (records in the burst, monotonic time handed out)
+    for b in replay_pcap_bursts(QT128, clock=clock):
+        out.append((len(b.payloads), time.monotonic_ns()))
+    _, stamps = read_udp_payloads(QT128)
+    due = clock.due_many(0, stamps)
+    assert due is not None and sum(n for n, _ in out) == len(stamps) == 1800
+    k = 0
+    for n, at in out:
+        assert max(due[k : k + n]) <= at  # no record of a burst is handed out before its due time
+        k += n
+    # 0.1 s at twice the speed: bursts of about 2 ms of records, far fewer than one per datagram
+    assert len(out) < 400, len(out)
+
+
+def test_feeding_bursts_gives_the_frames_of_feeding_one_by_one() -> None:
+    payloads, stamps = read_udp_payloads(QT128)
+    cfg = IngestorConfig(clock="sensor", batch_packets=128)
+    one = Ingestor(cfg)
+    frames_one = [f for p, t in zip(payloads, stamps, strict=True) for f in one.feed(p, t)] + one.flush()
+    many = Ingestor(cfg)
+    frames_many = []
+    for i in range(0, len(payloads), 37):  # bursts that do not line up with the decode batches
+        frames_many += many.feed_many(payloads[i : i + 37], stamps[i : i + 37])
+    frames_many += many.flush()
+    assert len(frames_one) == len(frames_many) == 3
+    for a, b in zip(frames_one, frames_many, strict=True):
+        assert (a.seq, a.stamp_ns, a.n_packets, a.complete) == (b.seq, b.stamp_ns, b.n_packets, b.complete)
+        for name in ("points", "time_offset_ns", "ring", "return_id", "return_index"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert one.counters.datagrams == many.counters.datagrams == 1800
+    assert one.counters.last_datagram_ns == many.counters.last_datagram_ns
+    with pytest.raises(ValueError, match="receive times"):
+        many.feed_many(payloads[:3], stamps[:2])
