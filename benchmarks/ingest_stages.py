@@ -1,0 +1,253 @@
+"""Where the ingest's CPU goes, stage by stage, per QT128 frame; and the same for another checkout, in turn.
+
+On the first ``--seconds`` of one recording (default: the capacity benchmark's first office recording when it has
+been generated, else the real QT128 capture), each stage alone, CPU time of this thread (so other load on the
+machine inflates it as little as possible), best of ``--passes``:
+
+* ``read``: the pcap records to payloads (``PcapReader``), as a replay reads them;
+* ``replay``: the replay source the ingest service reads (speed 0: no pacing), records handed out;
+* ``decode``: decode + frame assembly + stamping, fed as the service feeds it (``Ingestor``);
+* ``message``: each frame to a validated ``PointFrame`` and its msgpack bytes;
+* ``service``: the ingest service itself (``IngestService``, the replay at speed 0 on an in-memory transport with
+  one subscriber): CPU time of the whole process per frame published, every thread. This is the ingest's cost
+  without the Zenoh hop (``benchmarks/transport_bench.py`` measures that).
+
+Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
+``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
+this checkout, alternately, and prints the medians and the ratio this / ref of every stage, so both are measured
+under the same load.
+
+    PYTHONPATH=$PWD .venv/bin/python benchmarks/ingest_stages.py [--pcap FILE] [--seconds 4] [--passes 3]
+    ... benchmarks/ingest_stages.py --compare-ref /path/to/other/checkout --rounds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURE = REPO / "tests" / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
+STAGES = ("read", "replay", "decode", "message", "service")
+
+
+def default_pcap() -> Path:
+    """The capacity benchmark's first office recording if generated (a dual-return QT128, 12 people), else the
+    real two-turn capture of the test fixtures."""
+    cache = Path(os.environ.get("SPBTRACK_CACHE_DIR", Path.home() / ".cache" / "spbtrack"))
+    for scene in sorted((cache / "capacity").glob("office-dual-*")):
+        pcap = scene / "pcap" / "qt_west.pcap"
+        if pcap.is_file():
+            return pcap
+    return FIXTURE
+
+
+def head_of_capture(src: Path, seconds: float, out: Path) -> int:
+    """Copy the records of the first ``seconds`` of a classic pcap to ``out`` byte for byte; returns the count."""
+    import struct
+
+    data = src.read_bytes()
+    endian = "<" if data[:4] in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1") else ">"
+    nano = data[:4] in (b"\x4d\x3c\xb2\xa1", b"\xa1\xb2\x3c\x4d")
+    pos, n, first = 24, 0, None
+    rec = struct.Struct(endian + "IIII")
+    while pos + 16 <= len(data):
+        ts_s, ts_frac, incl, _ = rec.unpack_from(data, pos)
+        t = ts_s + ts_frac * (1e-9 if nano else 1e-6)
+        first = t if first is None else first
+        if t - first > seconds or pos + 16 + incl > len(data):
+            break
+        pos += 16 + incl
+        n += 1
+    out.write_bytes(data[:pos])
+    return n
+
+
+def _best(fn: Callable[[], object], passes: int) -> float:
+    best = float("inf")
+    for _ in range(passes):
+        t0 = time.thread_time()
+        fn()
+        best = min(best, time.thread_time() - t0)
+    return best
+
+
+def measure(pcap: Path, passes: int, default_malloc: bool = False) -> dict[str, float]:
+    """CPU ms per frame of every stage on ``pcap`` (already cut to length), with the code on ``sys.path``.
+
+    As the ingest command does at start, the process first keeps its freed memory (``services.ingestor.memory``)
+    if the checkout has that and ``default_malloc`` is False.
+    """
+    try:
+        from services.ingestor.memory import keep_freed_memory
+    except ImportError:  # a checkout without it
+        kept = False
+    else:
+        kept = False if default_malloc else keep_freed_memory()
+    import numpy as np
+
+    from services.ingestor import sources
+    from services.ingestor.pipeline import Ingestor, IngestorConfig
+    from services.ingestor.service import IngestService, IngestServiceConfig, PipelineOptions, ingestor_config
+    from shared.codec import encode
+    from shared.config import MetricsConfig, PcapSource, SensorConfig, SiteConfig
+    from shared.hesai.pcap import PcapReader
+    from shared.messages import PointFrame
+    from shared.transport_memory import MemoryBus, MemoryTransport
+
+    sensor = SensorConfig(id="qt", model="qt128", clock="sensor", source=PcapSource(path=pcap, speed=0.0))
+    opts = PipelineOptions()
+    cfg: IngestorConfig = ingestor_config(sensor, opts)
+    bursts = getattr(sources, "replay_pcap_bursts", None)  # this checkout's replay source, if it has one
+
+    def read() -> None:
+        for _rec in PcapReader(pcap):
+            pass
+
+    def replay() -> None:
+        if bursts is not None:
+            for _b in bursts(pcap, speed=0.0):
+                pass
+        else:
+            for _d in sources.replay_pcap(pcap, speed=0.0):
+                pass
+
+    records = [(d.payload, d.recv_ns) for d in sources.replay_pcap(pcap, speed=0.0)]
+    frames_out: list[Any] = []
+
+    def decode() -> None:
+        ing = Ingestor(cfg)
+        out = []
+        if bursts is not None:  # the service feeds the replay's bursts
+            b = sources.REPLAY_MAX_BURST
+            for i in range(0, len(records), b):
+                chunk = records[i : i + b]
+                out += ing.feed_many([p for p, _ in chunk], [r for _, r in chunk])
+        else:  # the service fed one datagram at a time
+            for payload, recv in records:
+                out += ing.feed(payload, recv)
+        out += ing.flush()
+        frames_out[:] = out
+
+    decode()  # warm the decoder's tables; keeps the frames for the message stage
+    n_frames = len(frames_out)
+
+    def message() -> None:
+        for k, f in enumerate(frames_out):
+            msg = PointFrame(
+                site="bench", sensor="qt", seq=k, stamp_ns=f.stamp_ns, received_ns=f.received_ns, replay=f.replay,
+                clock=f.clock, model="qt128", points=f.points, time_offset_ns=f.time_offset_ns, ring=f.ring,
+                return_id=f.return_index,
+            )  # fmt: skip
+            encode(msg)
+
+    out = {name: _best(fn, passes) * 1e3 / n_frames for name, fn in
+           (("read", read), ("replay", replay), ("decode", decode), ("message", message))}  # fmt: skip
+
+    best = float("inf")
+    published = 0
+    for _ in range(passes):
+        bus = MemoryBus()
+        site = SiteConfig(site="bench", sensors=[sensor])
+        scfg = IngestServiceConfig(metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True)
+        with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
+            sub = sub_t.subscribe("spb/bench/qt/points", "ring", 4)
+            service = IngestService(scfg, site, pub_t)
+            t0 = time.process_time()
+            runner = threading.Thread(target=service.run)
+            runner.start()
+            runner.join()
+            spent = time.process_time() - t0
+            published = service.states["qt"].frames
+            service.close()
+            sub.close()
+        best = min(best, spent)
+    out["service"] = best * 1e3 / max(published, 1)
+    out["frames"] = float(n_frames)
+    out["kept_freed_memory"] = float(kept)
+    out["frames_published"] = float(published)
+    out["datagrams"] = float(len(records))
+    out["points_per_frame"] = float(np.mean([f.points.shape[0] for f in frames_out])) if frames_out else 0.0
+    return out
+
+
+def _run_child(code_dir: Path, args: argparse.Namespace, pcap: Path) -> dict[str, float]:
+    env = {**os.environ, "PYTHONPATH": str(code_dir)}
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--pcap", str(pcap), "--seconds", "0",
+           "--passes", str(args.passes), "--json", "-"]  # fmt: skip
+    if args.default_malloc:
+        cmd.append("--default-malloc")
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True, cwd=code_dir)
+    return dict(json.loads(done.stdout.strip().splitlines()[-1]))
+
+
+def _load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the figures (one checkout, or two in turn)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--pcap", type=Path, default=None, help="recording (default: see above)")
+    p.add_argument("--seconds", type=float, default=4.0, help="use the first seconds of it (0 = all of it)")
+    p.add_argument("--passes", type=int, default=3, help="timed passes per stage (best is kept)")
+    p.add_argument(
+        "--default-malloc", action="store_true", help="leave glibc's thresholds alone (the ingest command raises them)"
+    )
+    p.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also run the code of DIR, in turn")
+    p.add_argument("--rounds", type=int, default=3, help="with --compare-ref: runs of each checkout")
+    p.add_argument("--json", default=None, help="write the figures to this file ('-': print them as JSON)")
+    args = p.parse_args(argv)
+    src = args.pcap or default_pcap()
+    with tempfile.TemporaryDirectory(prefix="spbtrack-ingest-stages-") as tmp:
+        pcap = src
+        if args.seconds > 0:
+            pcap = Path(tmp) / "head.pcap"
+            head_of_capture(src, args.seconds, pcap)
+        if args.compare_ref is None:
+            res: dict[str, Any] = measure(pcap, args.passes, args.default_malloc)
+            if args.json == "-":
+                print(json.dumps(res))
+                return 0
+            print(f"{src.name}: {res['frames']:.0f} frames, {res['datagrams']:.0f} datagrams, "
+                  f"{res['points_per_frame']:.0f} points/frame; freed memory kept: {bool(res['kept_freed_memory'])}; "
+                  f"CPU ms per frame (load {_load()}):")  # fmt: skip
+            for name in STAGES:
+                print(f"  {name:8s} {res[name]:7.2f}")
+        else:
+            runs: dict[str, list[dict[str, float]]] = {"ref": [], "this": []}
+            loads = [_load()]
+            for _ in range(args.rounds):
+                runs["ref"].append(_run_child(args.compare_ref.resolve(), args, pcap))
+                runs["this"].append(_run_child(REPO, args, pcap))
+                loads.append(_load())
+            med = {k: {s: statistics.median(r[s] for r in v) for s in STAGES} for k, v in runs.items()}
+            res = {"median": med, "runs": runs, "load": loads}
+            frames = runs["this"][0]["frames"]
+            print(f"{src.name}: {frames:.0f} frames; CPU ms per frame, median of {args.rounds} runs each, "
+                  f"alternating (load average before and after each round: {' | '.join(loads)})")  # fmt: skip
+            print(f"  {'stage':8s} {'ref':>8s} {'this':>8s} {'this/ref':>9s}   ratios per round")
+            for s in STAGES:
+                ratios = [t[s] / r[s] for r, t in zip(runs["ref"], runs["this"], strict=True)]
+                print(f"  {s:8s} {med['ref'][s]:8.2f} {med['this'][s]:8.2f} {med['this'][s] / med['ref'][s]:9.2f}"
+                      f"   {' '.join(f'{x:.2f}' for x in ratios)}")  # fmt: skip
+        if args.json and args.json != "-":
+            Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
