@@ -10,7 +10,8 @@ machine inflates it as little as possible), best of ``--passes``:
 * ``message``: each frame to a validated ``PointFrame`` and its msgpack bytes;
 * ``service``: the ingest service itself (``IngestService``, the replay at speed 0 on an in-memory transport with
   one subscriber): CPU time of the whole process per frame published, every thread. This is the ingest's cost
-  without the Zenoh hop (``benchmarks/transport_bench.py`` measures that).
+  without the Zenoh hop (``benchmarks/transport_bench.py`` measures that);
+* ``paced``: the same at real time (speed 1, pacing included, one pass): what a replayed sensor costs live.
 
 Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
 ``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
@@ -41,7 +42,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = REPO / "tests" / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
-STAGES = ("read", "replay", "decode", "message", "service")
+STAGES = ("read", "replay", "decode", "message", "service", "paced")
 
 
 def default_pcap() -> Path:
@@ -157,11 +158,11 @@ def measure(pcap: Path, passes: int, default_malloc: bool = False) -> dict[str, 
     out = {name: _best(fn, passes) * 1e3 / n_frames for name, fn in
            (("read", read), ("replay", replay), ("decode", decode), ("message", message))}  # fmt: skip
 
-    best = float("inf")
-    published = 0
-    for _ in range(passes):
+    def run_service(speed: float) -> tuple[float, int]:
         bus = MemoryBus()
-        site = SiteConfig(site="bench", sensors=[sensor])
+        site = SiteConfig(
+            site="bench", sensors=[sensor.model_copy(update={"source": PcapSource(path=pcap, speed=speed)})]
+        )
         scfg = IngestServiceConfig(metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True)
         with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
             sub = sub_t.subscribe("spb/bench/qt/points", "ring", 4)
@@ -174,8 +175,12 @@ def measure(pcap: Path, passes: int, default_malloc: bool = False) -> dict[str, 
             published = service.states["qt"].frames
             service.close()
             sub.close()
-        best = min(best, spent)
-    out["service"] = best * 1e3 / max(published, 1)
+        return spent, published
+
+    runs = [run_service(0.0) for _ in range(passes)]
+    out["service"] = min(spent * 1e3 / max(n, 1) for spent, n in runs)
+    spent, published = run_service(1.0)
+    out["paced"] = spent * 1e3 / max(published, 1)
     out["frames"] = float(n_frames)
     out["kept_freed_memory"] = float(kept)
     out["frames_published"] = float(published)
