@@ -30,6 +30,8 @@ from services.ingestor.replay_clock import ReplayClock
 from shared.hesai.decoder import DecodedBatch, DecoderConfig, HesaiDecoder
 
 _U32 = 1 << 32
+#: Datagrams over which :meth:`Ingestor.feed_many` searches for a frame's end (fewer than any model's frame holds).
+FRAME_END_RUN = 64
 _MAX_FAULT_CODES = 64
 
 
@@ -167,38 +169,86 @@ class Ingestor:
         return []
 
     def feed_many(self, payloads: list[bytes], recv_ns: list[int] | npt.NDArray[np.int64]) -> list[IngestFrame]:
-        """Add many datagrams at once; returns the frames they complete (the frames :meth:`feed` one datagram at a
-        time gives). Batches hold ``batch_packets``; the frame-end watch looks at the last datagram only."""
-        out: list[IngestFrame] = []
-        n = self.config.batch_packets
+        """Add many datagrams at once; returns the frames they complete: those of :meth:`feed` one datagram at a
+        time, decoded in the same batches (a frame's end is found by a search over each run of
+        :data:`FRAME_END_RUN` datagrams, so the watch reads a few azimuths per run, not one per datagram)."""
         recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else recv_ns
         if len(recv) != len(payloads):
             raise ValueError(f"{len(payloads)} payloads but {len(recv)} receive times")
-        i, total = 0, len(payloads)
-        while i < total:
-            take = n - len(self._buf)
+        out: list[IngestFrame] = []
+        total = len(payloads)
+        for start in range(0, total, FRAME_END_RUN):
+            stop = min(total, start + FRAME_END_RUN)
+            end = self._frame_end_in(payloads, start, stop)
+            if end < 0:
+                out += self._fill(payloads, recv, start, stop)
+            else:  # decode right after the datagram past the frame's end, as feed() would
+                out += self._fill(payloads, recv, start, end + 1)
+                if self._buf:
+                    out += self._process()
+                out += self._fill(payloads, recv, end + 1, stop)
+        self.counters.datagrams += total
+        if total:
+            self.counters.last_datagram_ns = int(recv[-1])
+        return out
+
+    def _fill(self, payloads: list[bytes], recv: list[int], start: int, stop: int) -> list[IngestFrame]:
+        """Buffer ``payloads[start:stop]``, decoding each time the buffer holds ``batch_packets``."""
+        out: list[IngestFrame] = []
+        n = self.config.batch_packets
+        i = start
+        while i < stop:
+            take = min(n - len(self._buf), stop - i)
             self._buf += payloads[i : i + take]
             self._buf_recv += recv[i : i + take]
             i += take
             if len(self._buf) >= n:
-                out.extend(self._process())
-        self.counters.datagrams += total
-        if total:
-            self.counters.last_datagram_ns = int(recv[-1])
-            if self._past_frame_end(payloads[-1]) and self._buf:
-                out.extend(self._process())
+                out += self._process()
         return out
+
+    def _relative_cdeg(self, payload: bytes) -> int:
+        """A datagram's raw azimuth from the frame-end angle, in [0, 36000); -1 for a datagram that is no packet."""
+        az = self.decoder.packet_azimuth_cdeg(payload)
+        return -1 if az < 0 else (az - self._frame_end_cdeg) % 36000
 
     def _past_frame_end(self, payload: bytes) -> bool:
         """True when ``payload``'s raw azimuth has passed the frame-end angle since the last datagram watched."""
         if not self.config.decode_at_frame_end:
             return False
-        az = self.decoder.packet_azimuth_cdeg(payload)
-        if az < 0:
+        rel = self._relative_cdeg(payload)
+        if rel < 0:
             return False
-        rel = (az - self._frame_end_cdeg) % 36000
         prev, self._last_rel_cdeg = self._last_rel_cdeg, rel
         return prev - rel > 18000  # wrapped: the angle was passed (never on the first datagram: prev is -1)
+
+    def _frame_end_in(self, payloads: list[bytes], start: int, stop: int) -> int:
+        """Index of the first datagram of ``payloads[start:stop]`` past the frame-end angle, or -1.
+
+        The last datagram tells whether the angle was passed since the last one watched; if it was, a binary
+        search finds the first datagram past it (the run is shorter than a frame, so it holds one crossing at
+        most; a datagram that is no packet makes the search read every datagram instead).
+        """
+        if not self.config.decode_at_frame_end or start >= stop:
+            return -1
+        prev = self._last_rel_cdeg
+        if not self._past_frame_end(payloads[stop - 1]):
+            return -1
+
+        def wrapped(k: int) -> int:  # 1 past the angle, 0 before it, -1 no packet
+            rel = self._relative_cdeg(payloads[k])
+            return -1 if rel < 0 else int(prev - rel > 18000)
+
+        lo, hi = start, stop - 1  # the first wrapped index lies in [lo, hi]; hi is wrapped
+        while lo < hi:
+            mid = (lo + hi) // 2
+            w = wrapped(mid)
+            if w < 0:
+                return next(k for k in range(start, stop) if wrapped(k) == 1)
+            if w:
+                hi = mid
+            else:
+                lo = mid + 1
+        return lo
 
     def poll(self, now_ns: int | None = None) -> list[IngestFrame]:
         """Decode a stale partial batch and flush frames after an idle period; call regularly when live."""

@@ -62,3 +62,19 @@ def test_packet_azimuth_is_the_decoded_block_azimuth() -> None:
         assert dec.packet_azimuth_cdeg(b"\xcd\xdc" + payloads[0][2:]) == -1  # a fault message
         assert dec.packet_azimuth_cdeg(b"") == -1
         assert 0.0 <= dec.max_azimuth_term_deg() < 20.0  # a few degrees of offset, the firing-time shift at 20 Hz
+
+
+@pytest.mark.parametrize("burst", [1, 37, 200])
+def test_bursts_put_a_frame_out_at_the_datagram_feed_does(burst: int) -> None:
+    payloads, stamps = read_udp_payloads(QT128)
+    cfg = IngestorConfig(clock="sensor", batch_packets=8192)
+    one, _ = _feed(cfg, payloads, stamps)
+    ing = Ingestor(cfg)
+    many: list[tuple[int, IngestFrame]] = []
+    for i in range(0, len(payloads), burst):
+        many += [(i, f) for f in ing.feed_many(payloads[i : i + burst], stamps[i : i + burst])]
+    many += [(len(payloads), f) for f in ing.flush()]
+    # each frame from the burst holding the datagram whose feed() put it out
+    assert [min(k // burst * burst, len(payloads)) if k < len(payloads) else k for k, _ in one] == [k for k, _ in many]
+    for (_, a), (_, b) in zip(one, many, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
