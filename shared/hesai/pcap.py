@@ -36,7 +36,8 @@ _MAGICS: dict[bytes, tuple[str, int]] = {
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 _MAX_RECORD = 262_144
 _FIRST_BLOCK_BYTES = 1 << 16  # the first read: a replay's first datagrams, a file's first record time, come at once
-_BLOCK_BYTES = 1 << 22  # later reads (a record straddling two reads is joined; a record is at most 256 KiB)
+_BLOCK_BYTES = 1 << 18  # later reads: about 220 QT128 records, whose payloads stay in cache until read (measured
+# 2.0 us a datagram against 2.5-3.7 with 1-4 MiB); a record straddling two reads is joined (it is at most 256 KiB)
 
 
 class PcapError(ValueError):
@@ -114,7 +115,7 @@ class PcapReader:
     ) -> Iterator[tuple[list[int], list[bytes], list[tuple[tuple[str, int], tuple[str, int]]] | None]]:
         """The kept datagrams block by block, as the file is read: (capture times ns, payloads, addresses).
 
-        Reads the file in large blocks (64 KiB first, so the first record comes at once, then up to 4 MiB) and
+        Reads the file in large blocks (64 KiB first, so the first record comes at once, then 256 KiB) and
         parses each record's headers straight from the block, with no object per datagram; the common
         Ethernet / IPv4 / UDP record takes a short path. ``addresses`` adds ((src, sport), (dst, dport)) per
         datagram (None otherwise: building the address strings costs as much as the rest of the parsing).
