@@ -98,6 +98,9 @@ class ReplayClock:
             if self._max_recorded_ns is None or latest > self._max_recorded_ns:
                 self._max_recorded_ns = int(latest)
         speed = self.speed
+        if speed == 1.0:  # integer arithmetic, as exact as the float one (recorded spans are far below 2**53 ns)
+            shift = start - origin
+            return [ts + shift if ts > origin else start for ts in recorded_ns]
         return [start + int(max(0, ts - origin) / speed) for ts in recorded_ns]
 
     # ------------------------------------------------------------------ stamps

@@ -63,3 +63,18 @@ def test_feeding_bursts_gives_the_frames_of_feeding_one_by_one() -> None:
     assert one.counters.last_datagram_ns == many.counters.last_datagram_ns
     with pytest.raises(ValueError, match="receive times"):
         many.feed_many(payloads[:3], stamps[:2])
+
+
+@pytest.mark.parametrize("speed", [1.0, 2.5])
+def test_due_times_of_a_block_are_those_of_one_record_at_a_time(speed: float) -> None:
+    now = [5_000_000_000]
+    clock = ReplayClock(speed, monotonic_ns=lambda: now[0])
+    origin = 1_600_000_000_000_000_000
+    clock.add_recording(origin)
+    rng = np.random.default_rng(3)
+    stamps = [origin + int(v) for v in rng.integers(-(10**9), 10**12, 2000)]  # some before the origin
+    due = clock.due_many(0, stamps)
+    assert due is not None
+    assert due == [5_000_000_000 + int(max(0, ts - origin) / speed) for ts in stamps]
+    assert [clock.due_monotonic_ns(0, ts) for ts in stamps[:50]] == due[:50]
+    assert ReplayClock(0.0).due_many(0, stamps) is None
