@@ -1,7 +1,10 @@
 """The pure ingest pipeline of one sensor: datagrams in, stamped frames out, with counters for health.
 
 ``Ingestor.feed(payload, recv_ns)`` buffers datagrams and decodes them in batches (``batch_packets``), so the
-vectorised decoder runs over many packets at once; ``poll(now_ns)`` decodes a partial batch once it is
+vectorised decoder runs over many packets at once; with ``decode_at_frame_end`` it also decodes as soon as a
+datagram's raw azimuth shows the frame cut was passed (every channel of the frame is then in), so a frame comes out
+at once and a batch can be as long as a frame (a batch's fixed cost is about a millisecond: a QT128 frame decoded in
+one batch costs half what it costs in batches of 128). ``poll(now_ns)`` decodes a partial batch once it is
 ``batch_max_delay_s`` old and flushes the pending frames after ``idle_flush_s`` without packets, so a
 stalled sensor never holds a frame back. Stamps follow the Contracts: ``clock="sensor"`` uses the scan's
 sensor time, ``clock="host"`` maps it onto the host receive time of its first packet; with ``replay=True``
@@ -37,6 +40,8 @@ _U32 = 1 << 32
 #: An incomplete frame at a looped recording's pass boundary with fewer packets than this fraction of the last
 #: complete frame's is a loop fragment: kept back and counted, not published.
 LOOP_FRAGMENT_FRACTION = 0.5
+#: Datagrams over which :meth:`Ingestor.feed_many` searches for a frame's end (fewer than any model's frame holds).
+FRAME_END_RUN = 64
 _MAX_FAULT_CODES = 64
 
 
@@ -54,6 +59,11 @@ class IngestorConfig(BaseModel):
     batch_packets: int = Field(256, ge=1, le=8192, description="Datagrams decoded together (latency vs. cost).")
     batch_max_delay_s: float = Field(
         0.02, gt=0.0, le=1.0, description="poll() decodes a partial batch once its oldest datagram is this old, s."
+    )
+    decode_at_frame_end: bool = Field(
+        True,
+        description="Also decode as soon as a datagram past the frame cut arrives (its raw azimuth read from its "
+        "bytes), so a frame is out without waiting for a batch to fill, and batches can be a frame long.",
     )
     idle_flush_s: float = Field(
         0.5, gt=0.0, le=60.0, description="poll() flushes pending frames after this long without datagrams, s."
@@ -153,6 +163,11 @@ class Ingestor:
         self._seq = 0
         self._full_packets = 0  # packets of the last complete frame (0 before the first)
         self._trim_leading = False  # the next frame is the first of a new replay pass
+        # frame-end watch: the raw block azimuth (0.01 deg) past which every channel of a frame has crossed the cut
+        cut = self.config.assembler
+        margin_deg = self.decoder.max_azimuth_term_deg() + 1.0 if cut.cut == "channel" else 0.0
+        self._frame_end_cdeg = round((cut.cut_angle_deg + margin_deg) * 100) % 36000
+        self._last_rel_cdeg = -1
 
     # ------------------------------------------------------------------ input
     def feed(self, payload: bytes, recv_ns: int) -> list[IngestFrame]:
@@ -161,24 +176,91 @@ class Ingestor:
         self._buf_recv.append(recv_ns)
         self.counters.datagrams += 1
         self.counters.last_datagram_ns = recv_ns
-        if len(self._buf) >= self.config.batch_packets:
+        if len(self._buf) >= self.config.batch_packets or self._past_frame_end(payload):
             return self._process()
         return []
 
     def feed_many(self, payloads: list[bytes], recv_ns: list[int] | npt.NDArray[np.int64]) -> list[IngestFrame]:
-        """Add many datagrams at once; returns the frames they complete."""
+        """Add many datagrams at once; returns the frames they complete: those of :meth:`feed` one datagram at a
+        time, decoded in the same batches (a frame's end is found by a search over each run of
+        :data:`FRAME_END_RUN` datagrams, so the watch reads a few azimuths per run, not one per datagram)."""
+        recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else recv_ns
+        if len(recv) != len(payloads):
+            raise ValueError(f"{len(payloads)} payloads but {len(recv)} receive times")
         out: list[IngestFrame] = []
-        n = self.config.batch_packets
-        recv = recv_ns.tolist() if isinstance(recv_ns, np.ndarray) else list(recv_ns)
-        for i in range(0, len(payloads), n):
-            self._buf.extend(payloads[i : i + n])
-            self._buf_recv.extend(recv[i : i + n])
-            self.counters.datagrams += len(payloads[i : i + n])
-            if len(self._buf) >= n:
-                out.extend(self._process())
-        if recv:
+        total = len(payloads)
+        for start in range(0, total, FRAME_END_RUN):
+            stop = min(total, start + FRAME_END_RUN)
+            end = self._frame_end_in(payloads, start, stop)
+            if end < 0:
+                out += self._fill(payloads, recv, start, stop)
+            else:  # decode right after the datagram past the frame's end, as feed() would
+                out += self._fill(payloads, recv, start, end + 1)
+                if self._buf:
+                    out += self._process()
+                out += self._fill(payloads, recv, end + 1, stop)
+        self.counters.datagrams += total
+        if total:
             self.counters.last_datagram_ns = int(recv[-1])
         return out
+
+    def _fill(self, payloads: list[bytes], recv: list[int], start: int, stop: int) -> list[IngestFrame]:
+        """Buffer ``payloads[start:stop]``, decoding each time the buffer holds ``batch_packets``."""
+        out: list[IngestFrame] = []
+        n = self.config.batch_packets
+        i = start
+        while i < stop:
+            take = min(n - len(self._buf), stop - i)
+            self._buf += payloads[i : i + take]
+            self._buf_recv += recv[i : i + take]
+            i += take
+            if len(self._buf) >= n:
+                out += self._process()
+        return out
+
+    def _relative_cdeg(self, payload: bytes) -> int:
+        """A datagram's raw azimuth from the frame-end angle, in [0, 36000); -1 for a datagram that is no packet."""
+        az = self.decoder.packet_azimuth_cdeg(payload)
+        return -1 if az < 0 else (az - self._frame_end_cdeg) % 36000
+
+    def _past_frame_end(self, payload: bytes) -> bool:
+        """True when ``payload``'s raw azimuth has passed the frame-end angle since the last datagram watched."""
+        if not self.config.decode_at_frame_end:
+            return False
+        rel = self._relative_cdeg(payload)
+        if rel < 0:
+            return False
+        prev, self._last_rel_cdeg = self._last_rel_cdeg, rel
+        return prev - rel > 18000  # wrapped: the angle was passed (never on the first datagram: prev is -1)
+
+    def _frame_end_in(self, payloads: list[bytes], start: int, stop: int) -> int:
+        """Index of the first datagram of ``payloads[start:stop]`` past the frame-end angle, or -1.
+
+        The last datagram tells whether the angle was passed since the last one watched; if it was, a binary
+        search finds the first datagram past it (the run is shorter than a frame, so it holds one crossing at
+        most; a datagram that is no packet makes the search read every datagram instead).
+        """
+        if not self.config.decode_at_frame_end or start >= stop:
+            return -1
+        prev = self._last_rel_cdeg
+        if not self._past_frame_end(payloads[stop - 1]):
+            return -1
+
+        def wrapped(k: int) -> int:  # 1 past the angle, 0 before it, -1 no packet
+            rel = self._relative_cdeg(payloads[k])
+            return -1 if rel < 0 else int(prev - rel > 18000)
+
+        lo, hi = start, stop - 1  # the first wrapped index lies in [lo, hi]; hi is wrapped
+        while lo < hi:
+            mid = (lo + hi) // 2
+            w = wrapped(mid)
+            if w < 0:
+                return next(k for k in range(start, stop) if wrapped(k) == 1)
+            if w:
+                hi = mid
+            else:
+                lo = mid + 1
+        return lo
 
     def poll(self, now_ns: int | None = None) -> list[IngestFrame]:
         """Decode a stale partial batch and flush frames after an idle period; call regularly when live."""
@@ -289,6 +371,7 @@ class Ingestor:
                 self.counters.drops["loop_fragment"] += len(pending) - len(kept)
             pending = kept
         out.extend(self._stamp_all(pending))
+        self._last_rel_cdeg = -1
         return out
 
     def _stamp_all(self, frames: list[AssembledFrame]) -> list[IngestFrame]:
