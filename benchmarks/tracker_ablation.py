@@ -1,13 +1,19 @@
 """Ablations of the tracker on the KITTI val split (PointRCNN, 3D IoU 0.25) at 10 Hz and 5 Hz.
 
 Usage: .venv/bin/python benchmarks/tracker_ablation.py [--data DIR] [--seqs ...] [--hota] [--only TEXT ...]
-                                                       [--order-bound]
+                                                       [--order-bound] [--misses]
 Prints one markdown table row per variant (each a single change from the default config).
 
 ``--order-bound`` instead prints what the score ordering alone can give the default config's output: the same boxes
 and IDs, each track scored by the fraction of its boxes that match ground truth (known only from the labels, so an
 upper bound, not a tracker). Tracks on no person then fall below every threshold; sAMOTA, MOTA and recall of that
 ordering bound what any output score (calibration, shaping) can reach without changing the output itself.
+
+``--misses`` instead sorts every ground-truth box (Pedestrian, not ignored) by why the default config's active output
+inside the camera view does or does not cover it (3D IoU >= 0.25 with some active box, no one-to-one matching): the
+part of recall that a tracker change could still add (a live track there that is not active, an unused detection) and
+the part it cannot (no detection and no track near; split by whether the person was covered earlier, which only long
+coasting could reach, or never yet, which no online tracker can).
 """
 
 from __future__ import annotations
@@ -18,9 +24,31 @@ from typing import Any
 
 import numpy as np
 
-from services.tracker.core import TrackerConfig
-from services.tracker.kitti.run import default_data_dir, list_sequences, load_sequence, run_kitti, track_sequence
+from services.tracker.core import Tracker, TrackerConfig
+from services.tracker.kitti.run import (
+    DEFAULT_IMAGE_WH,
+    default_data_dir,
+    list_sequences,
+    load_sequence,
+    run_kitti,
+    track_sequence,
+)
+from shared.boxes import iou3d_matrix
+from shared.detections import Detections
+from shared.kitti.io import boxes_to_camera, camera_to_boxes, project_boxes_2d
 from shared.kitti.track_eval import EVALUATORS, SequenceData, _match_frame, evaluate
+
+MISS_CLASSES = (
+    "covered",
+    "covered, by a coasting box",
+    "live track there, not active (coasting)",
+    "live track there, not active (updated, score below f1_threshold)",
+    "live track there, outside the camera view",
+    "unused detection there",
+    "no detection, a live track within 1 m",
+    "no detection, nothing within 1 m, covered earlier",
+    "no detection, nothing within 1 m, never covered yet",
+)
 
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("default (KF, MCIoU-CIoU, stage 2 w/o fallback, births from 0.5)", {}),
@@ -73,6 +101,62 @@ def order_bound(data: Path, seqs: list[str], hz: int, config: TrackerConfig) -> 
     return out
 
 
+def misses(data: Path, seqs: list[str], hz: int, config: TrackerConfig) -> dict[str, int]:
+    """Ground-truth boxes of ``seqs`` per :data:`MISS_CLASSES` entry under ``config`` (see the module docstring).
+
+    "covered, by a coasting box" is a subset of "covered"; the other entries add up to the ground truth.
+    """
+    counts = dict.fromkeys(MISS_CLASSES, 0)
+    for name in seqs:
+        seq = load_sequence(data, name, hz)
+        tracker = Tracker(config)
+        order = np.argsort(seq.det_frame, kind="stable")
+        det_frame, det_boxes, det_scores = seq.det_frame[order], seq.det_boxes[order], seq.det_scores[order]
+        bounds = np.searchsorted(det_frame, np.arange(seq.n_frames + 1))
+        gt_boxes = camera_to_boxes(seq.gt_cam, seq.calib)  # the LiDAR frame of the tracker
+        person = np.array([t == "Pedestrian" for t in seq.gt_types], dtype=bool) & (seq.gt_ids != -1)
+        person &= ~seq.gt_ignored
+        covered_before: set[int] = set()
+        for f in range(seq.n_frames):
+            b, s = det_boxes[bounds[f] : bounds[f + 1]], det_scores[bounds[f] : bounds[f + 1]]
+            outs = tracker.step(f * seq.frame_period_ns, Detections.of(b, s))
+            gi = np.nonzero((seq.gt_frame == f) & person)[0]
+            if gi.size == 0:
+                continue
+            tb = np.array([o.box for o in outs], dtype=np.float64).reshape(-1, 7)
+            in_view = project_boxes_2d(boxes_to_camera(tb, seq.calib), seq.calib, DEFAULT_IMAGE_WH)[1]
+            active = np.array([o.state == "active" for o in outs], dtype=bool) & in_view
+            coasting = np.array([o.since_update_s > 1e-9 for o in outs], dtype=bool)
+            used = np.zeros(b.shape[0], dtype=bool)
+            used[[o.detection_index for o in outs if o.detection_index is not None]] = True
+            g = gt_boxes[gi]
+            iou_t = iou3d_matrix(g, tb) if tb.shape[0] else np.zeros((gi.size, 0))
+            iou_d = iou3d_matrix(g, b) if b.shape[0] else np.zeros((gi.size, 0))
+            for k, gid in enumerate(seq.gt_ids[gi].tolist()):
+                on_t, on_d = iou_t[k] >= 0.25, iou_d[k] >= 0.25
+                if np.any(on_t & active):
+                    counts["covered"] += 1
+                    counts["covered, by a coasting box"] += int(np.all(coasting[on_t & active]))
+                    covered_before.add(gid)
+                elif np.any(on_t):
+                    i = int(np.flatnonzero(on_t)[0])
+                    if not in_view[i]:
+                        counts["live track there, outside the camera view"] += 1
+                    elif coasting[i]:
+                        counts["live track there, not active (coasting)"] += 1
+                    else:
+                        counts["live track there, not active (updated, score below f1_threshold)"] += 1
+                elif np.any(on_d & ~used):
+                    counts["unused detection there"] += 1
+                elif tb.shape[0] and float(np.min(np.hypot(*(tb[:, :2] - g[k, :2]).T))) < 1.0:
+                    counts["no detection, a live track within 1 m"] += 1
+                elif gid in covered_before:
+                    counts["no detection, nothing within 1 m, covered earlier"] += 1
+                else:
+                    counts["no detection, nothing within 1 m, never covered yet"] += 1
+    return counts
+
+
 def main() -> None:
     """Run every variant at both rates and print a markdown table."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -83,9 +167,20 @@ def main() -> None:
         "--only", nargs="+", default=None, help="run only the variants whose name contains one of these texts"
     )
     ap.add_argument("--order-bound", action="store_true", help="print the score-ordering bound of the default")
+    ap.add_argument("--misses", action="store_true", help="print why ground-truth boxes are not covered")
     args = ap.parse_args()
     data = args.data or default_data_dir()
     seqs = args.seqs or list_sequences(data)
+    if args.misses:
+        print("| ground-truth box | 10 Hz | 5 Hz |")
+        print("|---|---|---|")
+        per_rate = [misses(data, seqs, hz, TrackerConfig()) for hz in (10, 5)]
+        totals = [sum(v for k, v in c.items() if k != "covered, by a coasting box") for c in per_rate]
+        for key in MISS_CLASSES:
+            cells = [f"{c[key]} ({100 * c[key] / max(n, 1):.1f} %)" for c, n in zip(per_rate, totals, strict=True)]
+            print(f"| {key} | " + " | ".join(cells) + " |")
+        print(f"| all | {totals[0]} | {totals[1]} |")
+        return
     if args.order_bound:
         print("| rate | scores | sAMOTA | AMOTA | MOTA | IDS | recall |")
         print("|---|---|---|---|---|---|---|")
