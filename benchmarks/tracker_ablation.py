@@ -51,7 +51,7 @@ MISS_CLASSES = (
 )
 
 VARIANTS: list[tuple[str, dict[str, Any]]] = [
-    ("default (KF, MCIoU-CIoU, stage 2 w/o fallback, births from 0.5)", {}),
+    ("default (KF, MCIoU-CIoU, stage 2 w/o fallback, births from 0.5, coasting 0.45 s blended)", {}),
     ("filter UKF", {"filter": {"name": "ukf"}}),
     ("filter D-UKF", {"filter": {"name": "dukf"}}),
     ("affinity GIoU", {"association": {"metric": "giou"}}),
@@ -65,6 +65,10 @@ VARIANTS: list[tuple[str, dict[str, Any]]] = [
     ("zero initial velocity", {"filter": {"init_velocity": "zero"}}),
     ("publish filtered box", {"publish_box": "filtered"}),
     ("no active coasting", {"life": {"active_coast_s": 0.0}}),
+    (
+        "coasting 0.25 s, decayed score (the previous default)",
+        {"life": {"active_coast_s": 0.25, "coast_score": "decayed"}},
+    ),
     ("f1_threshold 0.5", {"life": {"f1_threshold": 0.5}}),
     ("f1_threshold 0.7", {"life": {"f1_threshold": 0.7}}),
     ("birth_min_score 0.3 (the previous default)", {"life": {"birth_min_score": 0.3}}),

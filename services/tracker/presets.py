@@ -28,6 +28,10 @@ noisier and whose static false positives (furniture that looks like a standing p
   raises sAMOTA and MOTA on the tuning and the held-out sequences); indoors, clutter is handled by
   ``min_hits_active`` and ``f1_threshold`` above, and 0.5 has not been measured on the scenes.
 
+* ``life.active_coast_s = 0.25`` and ``life.coast_score = "decayed"``: coasting tracks are published for 0.25 s
+  with their decayed score, the coasting the scene figures were measured with. The core's longer coasting with a
+  blended score (0.45 s) is tuned on KITTI and has not been measured on the scenes.
+
 ``core`` is the core defaults unchanged (use it for KITTI-like outdoor data).
 """
 
@@ -47,7 +51,14 @@ TRACKER_PRESETS: dict[str, dict[str, Any]] = {
             "stage1_min_affinity": -0.2,
             "stage1_min_affinity_relax_per_s": 1.0,
         },
-        "life": {"min_hits_active": 3, "f1_threshold": 0.45, "death_on_match": "all", "birth_min_score": 0.3},
+        "life": {
+            "min_hits_active": 3,
+            "f1_threshold": 0.45,
+            "death_on_match": "all",
+            "birth_min_score": 0.3,
+            "active_coast_s": 0.25,
+            "coast_score": "decayed",
+        },
     },
 }
 

@@ -234,7 +234,9 @@ def test_features_may_come_and_go() -> None:
 
 
 def test_lpf_and_distance_decay() -> None:
-    cfg = TrackerConfig.model_validate({"life": {"score_hits_scale": 0.0, "omega_lpf": 0.7, "max_coast_s": 5.0}})
+    cfg = TrackerConfig.model_validate(
+        {"life": {"score_hits_scale": 0.0, "omega_lpf": 0.7, "max_coast_s": 5.0, "coast_score": "decayed"}}
+    )
     tr = Tracker(cfg)
     step(tr, 0, people(0.0, 1), np.array([0.9]))
     out = step(tr, int(0.1 * NS), people(0.1, 1), np.array([0.5]))
@@ -280,3 +282,31 @@ def test_birth_min_score_gates_births_but_not_updates() -> None:
     assert len(first) == 1
     out = step(tr, int(0.1 * NS), people(0.1, 1), np.array([low]))
     assert [(o.id, o.since_update_s, o.hits) for o in out] == [(first[0].id, 0.0, 2)]
+
+
+def test_coasting_score_modes() -> None:
+    """A coasting track publishes its decayed score, its last update's score, or the blend of both; only the
+    published score changes: the life cycle (how long it stays active) follows the decayed score in every mode."""
+    states: dict[str, list[str]] = {}
+    first: dict[str, float] = {}
+    for mode in ("decayed", "last_update", "blend"):
+        cfg = TrackerConfig.model_validate(
+            {"life": {"coast_score": mode, "coast_score_blend": 0.25, "score_hits_scale": 0.0, "active_coast_s": 1.0}}
+        )
+        tr = Tracker(cfg)
+        for k in range(6):
+            out = step(tr, int(0.1 * k * NS), people(0.1 * k, 1), np.array([0.9]))
+        updated = out[0].score
+        states[mode] = []
+        for k in range(6, 14):
+            out = step(tr, int(0.1 * k * NS), np.zeros((0, 7)), np.zeros(0))
+            states[mode].append(out[0].state if out else "gone")
+            if k == 6:
+                first[mode] = out[0].score
+    life = TrackerConfig().life
+    decayed = updated - (life.decay_per_frame + life.cdd_weight * 0.8 / life.max_range_m)  # about 0.8 m from ego
+    assert first["decayed"] == pytest.approx(decayed, abs=1e-3)
+    assert first["last_update"] == pytest.approx(updated)
+    assert first["blend"] == pytest.approx(0.25 * updated + 0.75 * decayed, abs=1e-3)
+    assert states["decayed"] == states["last_update"] == states["blend"]
+    assert states["decayed"][0] == "active" and "active" not in states["decayed"][-3:]

@@ -197,7 +197,7 @@ class LifeCycleConfig(BaseModel):
         description="An unmatched track leaves the live pool after this long without an update, s.",
     )
     active_coast_s: float = Field(
-        0.25,
+        0.45,
         ge=0,
         description="An unmatched track stays 'active' (published) for this long after its update, s.",
     )
@@ -207,10 +207,18 @@ class LifeCycleConfig(BaseModel):
         description="Published score = smoothed score * (1 - exp(-hits / score_hits_scale)): short tracks are "
         "less certain than long ones (0 disables).",
     )
-    coast_score: Literal["decayed", "last_update"] = Field(
-        "decayed",
-        description="Score published for a coasting track: its decayed life-cycle score, or the score of its "
-        "last update (the decay then only governs the life cycle).",
+    coast_score: Literal["decayed", "last_update", "blend"] = Field(
+        "blend",
+        description="Score published for a coasting track: its decayed life-cycle score, the score of its "
+        "last update (the decay then only governs the life cycle), or 'blend': coast_score_blend * last update + "
+        "(1 - coast_score_blend) * decayed (the published score falls more slowly than the life-cycle score).",
+    )
+    coast_score_blend: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="Weight of the last update's score in the 'blend' coasting score, 0..1 (0 = decayed, "
+        "1 = last_update).",
     )
     coast_overlap_iou: float = Field(
         1.0,

@@ -547,9 +547,15 @@ class Tracker:
             boxes[upd, :2] = self._input_boxes[pool.det[upd], :2] + self._input_shift[pool.det[upd]]
         since = self._since_update_s(stamp_ns)
         age = (stamp_ns - pool.born_ns) * 1e-9
-        k = self.config.life.score_hits_scale
+        life = self.config.life
+        k = life.score_hits_scale
         hit_factor = 1.0 - np.exp(-pool.hits / k) if k > 0 else np.ones(len(pool))
-        base = pool.score_at_update if self.config.life.coast_score == "last_update" else pool.score
+        if life.coast_score == "last_update":
+            base = pool.score_at_update
+        elif life.coast_score == "blend":
+            base = life.coast_score_blend * pool.score_at_update + (1.0 - life.coast_score_blend) * pool.score
+        else:
+            base = pool.score
         score = np.clip(base * hit_factor, 0.0, 1.0)
         live = np.nonzero(~pool.in_memory)[0]
         # Convert once to python values (per-element numpy scalars are slow in a crowd).
