@@ -132,3 +132,51 @@ def rotation_schedule(
         ray_time_ns=ray_time_ns,
         directions=dirs,
     )
+
+
+#: Beam elevations of a Velodyne HDL-64E (the KITTI car's sensor), degrees: an upper block of 32 beams from +2 to
+#: -8.33 deg and a lower block of 32 from -8.83 to -24.33 deg (nominal figures; the real beams are unevenly spaced).
+HDL64E_ELEVATIONS_DEG = np.r_[np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.33, 32)]
+#: Azimuth step of an HDL-64E at 10 Hz, degrees.
+HDL64E_AZIMUTH_STEP_DEG = 0.17
+
+
+def spinning_schedule(
+    elevations_deg: npt.ArrayLike, azimuth_step_deg: float, rotation_hz: int = 10
+) -> RotationSchedule:
+    """The rays of one rotation of a generic spinning sensor: every beam fires at every azimuth step.
+
+    The channels of one azimuth step fire together (one round); the directions follow the same convention as the
+    QT128 schedule (azimuth clockwise from the sensor's +Y, seen as ``(cos t cos p, -cos t sin p, sin t)``).
+
+    Raises:
+        ValueError: an empty elevation list, or an azimuth step outside (0, 10] degrees.
+    """
+    elev = np.asarray(elevations_deg, dtype=np.float64).reshape(-1)
+    if len(elev) == 0:
+        raise ValueError("elevations_deg must name at least one beam")
+    if not 0.0 < azimuth_step_deg <= 10.0:
+        raise ValueError(f"azimuth_step_deg must be in (0, 10], got {azimuth_step_deg}")
+    if rotation_hz <= 0:
+        raise ValueError(f"rotation_hz must be > 0, got {rotation_hz}")
+    n_rounds = round(360.0 / azimuth_step_deg)
+    period_ns = 1e9 / rotation_hz
+    rounds = np.arange(n_rounds, dtype=np.int64)
+    block_az = np.round(rounds * (36000.0 / n_rounds)).astype(np.int64)
+    n_ch = len(elev)
+    ray_round = np.repeat(rounds, n_ch)
+    ray_channel = np.tile(np.arange(n_ch, dtype=np.int64), n_rounds)
+    phi = np.deg2rad(block_az[ray_round] / 100.0)
+    theta = np.deg2rad(elev[ray_channel])
+    ct = np.cos(theta)
+    dirs = np.stack([ct * np.cos(phi), -ct * np.sin(phi), np.sin(theta)], axis=1)
+    return RotationSchedule(
+        rotation_hz=rotation_hz,
+        n_rounds=n_rounds,
+        block_azimuth_cdeg=block_az,
+        round_sequence=np.zeros(n_rounds, dtype=np.int64),
+        ray_round=ray_round,
+        ray_channel=ray_channel,
+        ray_time_ns=(ray_round * (period_ns / n_rounds)).astype(np.float64),
+        directions=dirs,
+    )
