@@ -67,6 +67,19 @@ def check_geometric_options(options: dict[str, Any]) -> None:
     GeometricConfig.model_validate(options)
 
 
+def pointnet_options(model: str, options: dict[str, Any], state_path: Path | None) -> dict[str, Any]:
+    """The ``geometric+pointnet`` backend's options: its ``geometric`` part derived as the geometric backend's
+    (:func:`geometric_options`), the rest as given."""
+    opts = dict(options)
+    opts["geometric"] = geometric_options(model, dict(opts.get("geometric", {})), state_path)
+    return opts
+
+
+def check_pointnet_options(options: dict[str, Any]) -> None:
+    """Raise ``ValueError`` for ``geometric+pointnet`` options whose geometric part the geometric backend refuses."""
+    check_geometric_options(dict(options.get("geometric", {})))
+
+
 def _as_given(model: str, options: dict[str, Any], state_path: Path | None) -> dict[str, Any]:
     return dict(options)
 
@@ -79,9 +92,11 @@ def _no_check(options: dict[str, Any]) -> None:
 #: the presets are geometric settings).
 OPTION_BUILDERS: Registry[Callable[[str, dict[str, Any], Path | None], dict[str, Any]]] = Registry("backend options")
 OPTION_BUILDERS.register("geometric", geometric_options)
+OPTION_BUILDERS.register("geometric+pointnet", pointnet_options)
 #: Per backend, a check of its options that runs at start (before the first frame); absent: none.
 OPTION_CHECKS: Registry[Callable[[dict[str, Any]], None]] = Registry("backend option check")
 OPTION_CHECKS.register("geometric", check_geometric_options)
+OPTION_CHECKS.register("geometric+pointnet", check_pointnet_options)
 
 
 def backend_options(

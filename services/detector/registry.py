@@ -16,6 +16,7 @@ from shared.registry import Registry
 BACKENDS: Registry[DetectorFactory] = Registry("detector backend")
 BACKENDS.register("geometric", "services.detector.geometric:create")
 BACKENDS.register("pillars", "services.detector.pillars.backend:create")
+BACKENDS.register("geometric+pointnet", "services.detector.pointnet.backend:create")
 
 
 def create_detector(name: str, **options: Any) -> Detector:
