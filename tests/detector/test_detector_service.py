@@ -119,7 +119,7 @@ def test_a_joining_worker_takes_its_share_and_an_unknown_backend_is_refused(tmp_
             assert a.owned == {"a", "b"}  # the leaver's sensors come back
         finally:
             a.close()
-        with pytest.raises(ValueError, match="valid: geometric, pillars"):
+        with pytest.raises(ValueError, match=r"valid: geometric, geometric\+pointnet, pillars"):
             DetectorService(DetectorServiceConfig(instance="wc", backend="nope"), site, ta)
 
 

@@ -29,7 +29,7 @@ def test_registry_creates_geometric_and_lists_names_on_error() -> None:
     det = create_detector("geometric")
     assert isinstance(det, Detector)
     assert det.name == "geometric"
-    with pytest.raises(ValueError, match="valid: geometric, pillars"):
+    with pytest.raises(ValueError, match=r"valid: geometric, geometric\+pointnet, pillars"):
         create_detector("nope")
 
 
