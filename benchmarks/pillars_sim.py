@@ -5,7 +5,15 @@ headings), runs both backends through the shared detector interface, and prints 
 and for re-ID the cosine between embeddings of the same person in different frames of a recording vs different
 people (mean of each, and the AUC: the chance that a same-person pair scores above a different-person pair).
 
+With ``--street-seeds N`` the backends also run on N held-out generated streets (``shared/sim/street.py``, seeds
+2000..; HDL-64E pattern from a car's height; the ``kitti`` preset; pillars is skipped there: it is an indoor model).
+``geometric+pointnet`` (and ``geometric+pointnet:network``, its classifier's score alone) is the geometric backend's
+boxes re-scored by the cluster classifier; it sees the sensor at its true height above the floor (as trained), where
+the other rows put the sensor's pose on the floor as the figures recorded before were measured (``geometric:true-
+height`` runs the geometric backend the same way).
+
     .venv/bin/python benchmarks/pillars_sim.py [--seeds 3] [--frames 10] [--json out.json] [--threads 2]
+        [--backends geometric,pillars,geometric+pointnet] [--street-seeds 6]
 """
 
 from __future__ import annotations
@@ -30,13 +38,35 @@ from shared.kitti.detect_eval import CENTRE_05, Accumulator, match_frame, summar
 F64 = npt.NDArray[np.float64]
 
 
-def run_detector(detector: Detector, frame: FrameSample) -> tuple[F64, F64, F64 | None]:
-    """Boxes, scores and features of one sample (points given relative to the sensor, gravity-aligned)."""
+def street_samples(seed: int, n_frames: int) -> list[FrameSample]:
+    """Held-out street frames as samples (the road at z = 0 below the sensor, reflectivity in [0, 1] as KITTI's)."""
+    from shared.sim.street import render_street
+
+    out = []
+    for i, f in enumerate(render_street(seed, n_frames)):
+        pts = f.points.copy()
+        pts[:, 2] += f.sensor_height_m
+        pts[:, 3] /= 255.0
+        boxes = f.boxes.copy()
+        boxes[:, 2] += f.sensor_height_m
+        ids = np.arange(len(f.boxes), dtype=np.int64) + 1000 * i
+        out.append(FrameSample(pts, np.zeros(2), boxes, f.hits, ids, f"street_{seed}", f.sensor_height_m))
+    return out
+
+
+def run_detector(detector: Detector, frame: FrameSample, true_height: bool = False) -> tuple[F64, F64, F64 | None]:
+    """Boxes, scores and features of one sample (points given relative to the sensor, gravity-aligned).
+
+    By default the sensor's pose is put on the floor (z = 0, as the figures recorded before were measured); with
+    ``true_height`` at its real height above the floor (when the sample knows it).
+    """
     sx, sy = float(frame.sensor_xy[0]), float(frame.sensor_xy[1])
+    sz = float(frame.sensor_z_m) if true_height and np.isfinite(frame.sensor_z_m) else 0.0
     pts = frame.points.copy()
     pts[:, 0] -= sx
     pts[:, 1] -= sy
-    det = detector.detect(pts, Pose((sx, sy, 0.0)), 0)
+    pts[:, 2] -= sz
+    det = detector.detect(pts, Pose((sx, sy, sz)), 0)
     feats = None if det.features is None else det.features.astype(np.float64)
     return det.boxes.astype(np.float64), det.scores.astype(np.float64), feats
 
@@ -116,27 +146,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     p.add_argument("--backends", default="geometric,pillars", help="comma-separated backends to run")
     p.add_argument("--options", default=None, help="JSON of extra pillars backend options (e.g. roi_scale)")
+    p.add_argument("--pointnet-weights", default=None, help="cluster classifier weights (default: the shipped one)")
+    p.add_argument("--street-seeds", type=int, default=0, help="also score this many held-out streets (2000..)")
+    p.add_argument("--street-frames", type=int, default=4, help="frames per held-out street")
     args = p.parse_args(argv)
     sources = default_sources(range(2000, 2000 + args.seeds), args.frames)
     frames: list[FrameSample] = []
     for src in sources:
         frames.extend(load_or_render(src, Path(args.cache_dir) if args.cache_dir else None))
     print(f"{len(frames)} held-out frames from {len(sources)} sources", file=sys.stderr)
+    street: list[FrameSample] = []
+    for seed in range(2000, 2000 + args.street_seeds):
+        street.extend(street_samples(seed, args.street_frames))
+    if street:
+        print(f"{len(street)} held-out street frames from {args.street_seeds} streets", file=sys.stderr)
     results = []
     for name in args.backends.split(","):
-        if name == "pillars":
-            extra = json.loads(args.options) if args.options else {}
-            det = create_detector("pillars", weights=args.weights, threads=args.threads, **extra)
-        else:
-            det = create_detector(name, **with_preset("qt128"))
-        results.append(evaluate(name, functools.partial(run_detector, det), frames, args.min_hits))
-        det.close()
+        for label, data, preset in (("rooms", frames, "qt128"), ("streets", street, "kitti")):
+            if not data or (label == "streets" and name == "pillars"):
+                continue
+            base, _, variant = name.partition(":")
+            true_height = variant == "true-height" or label == "streets"
+            if base == "pillars":
+                extra = json.loads(args.options) if args.options else {}
+                det = create_detector("pillars", weights=args.weights, threads=args.threads, **extra)
+            elif base == "geometric+pointnet":
+                true_height = True  # trained with the sensor at its height
+                score = "network" if variant == "network" else "fused"
+                det = create_detector("geometric+pointnet", geometric=with_preset(preset), score=score,
+                                      weights=args.pointnet_weights, threads=args.threads)  # fmt: skip
+            else:
+                det = create_detector(base, **with_preset(preset))
+            run = functools.partial(run_detector, det, true_height=true_height)
+            res = evaluate(name, run, data, args.min_hits)
+            res["data"] = label
+            results.append(res)
+            det.close()
     for r in results:
         bf = r["best_f1"]
         reid = r["reid"]
         assert isinstance(bf, dict) and isinstance(reid, dict)
         print(
-            f"{r['backend']:>9}: AP@0.5m {r['ap']:.4f}  best F1 {bf['f1']:.3f} at {bf['threshold']:.2f} "
+            f"{r['data']:>7} {r['backend']:>28}: AP@0.5m {r['ap']:.4f}  "
+            f"best F1 {bf['f1']:.3f} at {bf['threshold']:.2f} "
             f"(recall {bf['recall']:.3f}, precision {bf['precision']:.3f}, FP/frame {bf['fp_per_frame']:.2f})  "
             f"re-ID cos same {reid['same_mean']:.3f} diff {reid['different_mean']:.3f} AUC {reid['auc']:.3f}"
         )
