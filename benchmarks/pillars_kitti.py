@@ -6,6 +6,7 @@ backend is configured for KITTI: floor 1.73 m below the sensor, reflectance scal
 from 0 to 40 m ahead and 20 m to each side (the camera's field of view, where the labels are).
 
     .venv/bin/python benchmarks/pillars_kitti.py [--data ../shared/data/kitti_seq0000] [--threads 2] [--json F]
+        [--only ROW,ROW] [--pointnet-weights F] [--speed]
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -22,7 +24,8 @@ import numpy.typing as npt
 from services.detector.eval_cli import detector_callable, evaluate_sequence, file_callable, resolve_data_dir
 from services.detector.presets import backend_options, with_preset
 from services.detector.registry import create_detector
-from shared.kitti.sequence import KittiSequence
+from shared.geometry import Pose
+from shared.kitti.sequence import KittiSequence, read_bin
 
 KITTI_NETWORK_GRID = {"grid_min_m": (0.0, -20.0), "grid_max_m": (40.0, 20.0)}
 F64 = npt.NDArray[np.float64]
@@ -46,6 +49,33 @@ def rescored_by_pillars(geometric: Run, pillars: Run, radius_m: float = 0.5, flo
     return run
 
 
+def speed(seq: KittiSequence, threads: int, step: int = 5, repeats: int = 2) -> int:
+    """Median wall and CPU ms per frame of geometric and geometric+pointnet, run alternately on every ``step``-th
+    frame (so both see the same machine load); prints their CPU ratio."""
+    frames = [read_bin(path) for path in seq.frames[::step]]
+    dets = {
+        "geometric": create_detector("geometric", **with_preset("kitti")),
+        "geometric+pointnet": create_detector(
+            "geometric+pointnet", **backend_options("geometric+pointnet", "kitti", {"threads": threads})
+        ),
+    }
+    wall: dict[str, list[float]] = {k: [] for k in dets}
+    cpu: dict[str, list[float]] = {k: [] for k in dets}
+    for _ in range(repeats):
+        for pts in frames:
+            for name, det in dets.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                det.detect(pts, Pose(), 0)
+                wall[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
+    for name in dets:
+        print(f"{name:>20}: {len(wall[name])} frames, median wall {1e3 * np.median(wall[name]):.1f} ms, "
+              f"CPU {1e3 * np.median(cpu[name]):.1f} ms")  # fmt: skip
+    ratio = np.median(cpu["geometric+pointnet"]) / np.median(cpu["geometric"])
+    print(f"CPU ratio geometric+pointnet / geometric: {ratio:.2f}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Evaluate and print pedestrian figures (BEV centre distance 0.5 m, camera field of view)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -54,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pointnet-weights", default=None, help="cluster classifier weights (default: the shipped one)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--only", default=None, help="comma-separated rows to run (default: all)")
+    p.add_argument("--speed", action="store_true", help="only time geometric vs geometric+pointnet, interleaved")
     p.add_argument("--intensity-gain", type=float, default=255.0, help="KITTI reflectance [0, 1] is multiplied by this")
     p.add_argument("--json", default=None, help="write the figures to this JSON file")
     args = p.parse_args(argv)
@@ -62,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skipped: no KITTI sequence at {data}", file=sys.stderr)
         return 0
     seq = KittiSequence.open(data)
+    if args.speed:
+        return speed(seq, args.threads)
     from services.detector.pillars.backend import PillarsDetector
 
     def pillars() -> Run:
