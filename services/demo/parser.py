@@ -58,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=DEFAULT_DURATION_S, help="length of the scene, seconds")
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="seed of the generated scene")
     p.add_argument("--speed", type=float, default=None, help="replay speed factor (default 1 = real time)")
-    p.add_argument("--backend", default="geometric", help="detector backend (geometric or pillars)")
+    p.add_argument("--backend", default="geometric", help="detector backend (geometric, geometric+pointnet or pillars)")
     p.add_argument(
         "--min-score",
         type=float,

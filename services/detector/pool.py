@@ -15,8 +15,9 @@ import math
 import os
 
 #: Detector CPU per live QT128 sensor at 10 Hz, cores, by backend: geometric 15-18 ms a frame (docs/detector.md),
-#: pillars 122 ms a frame in benchmarks/capacity.py --backend pillars (docs/capacity.md).
-DETECT_CORES_PER_SENSOR: dict[str, float] = {"geometric": 0.18, "pillars": 1.2}
+#: pillars 122 ms a frame in benchmarks/capacity.py --backend pillars (docs/capacity.md), geometric+pointnet 1.68
+#: times the geometric backend's CPU on the same KITTI frames (benchmarks/pillars_kitti.py --speed).
+DETECT_CORES_PER_SENSOR: dict[str, float] = {"geometric": 0.18, "pillars": 1.2, "geometric+pointnet": 0.3}
 #: Used for a backend the table does not list.
 DEFAULT_CORES_PER_SENSOR = 1.2
 
