@@ -63,6 +63,11 @@ def validate_points(points: npt.ArrayLike) -> tuple[F32, int]:
     if arr.ndim != 2 or arr.shape[1] < 4:
         raise ValueError(f"points must have shape (N, 4+) [x, y, z, intensity, ...], got {arr.shape}")
     arr32 = arr.astype(np.float32, copy=False)
+    # Fast path: a finite sum means every value is finite (NaN and inf propagate; an overflow to inf of finite
+    # values only sends the frame down the row-wise check).
+    with np.errstate(over="ignore", invalid="ignore"):
+        if np.isfinite(arr32[:, :4].sum()):
+            return arr32, 0
     finite = np.isfinite(arr32[:, :4]).all(axis=1)
     if finite.all():
         return arr32, 0

@@ -41,8 +41,8 @@ def box_time_offsets_ns(
     Raises:
         ValueError: for arrays of the wrong shape (points and times of different lengths) or ``n_bins`` < 1.
     """
-    pts = np.asarray(points_xyz, dtype=np.float64)
-    t = np.asarray(time_offset_ns, dtype=np.float64).reshape(-1)
+    pts = np.asarray(points_xyz)
+    t = np.asarray(time_offset_ns).reshape(-1)
     boxes = np.asarray(boxes_site, dtype=np.float64)
     if boxes.ndim != 2 or boxes.shape[1] < 3:
         raise ValueError(f"boxes must be (M, >=3), got {boxes.shape}")
@@ -54,19 +54,89 @@ def box_time_offsets_ns(
     if m == 0 or pts.shape[0] == 0:
         return np.zeros(m, dtype=np.uint32)
     width = 2.0 * np.pi / n_bins
-    az = np.arctan2(pts[:, 1], pts[:, 0])
-    bins = np.minimum(((az + np.pi) / width).astype(np.int64), n_bins - 1)
-    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
-    total = np.bincount(bins, weights=t, minlength=n_bins)
-    filled = np.flatnonzero(count > 0)
     # Box centres into the sensor frame (site = R @ sensor + t  =>  sensor = R^T (site - t)).
     local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
     baz = np.arctan2(local[:, 1], local[:, 0])
     bb = np.minimum(((baz + np.pi) / width).astype(np.int64), n_bins - 1)
+    x = pts[:, 0].astype(np.float64)
+    y = pts[:, 1].astype(np.float64)
+    if not np.isfinite(x.sum() + y.sum()):
+        # A point without a finite position has no azimuth: left out (it would make no valid bin).
+        ok = np.isfinite(x) & np.isfinite(y)
+        x, y, t = x[ok], y[ok], t[ok]
+        if len(x) == 0:
+            return np.zeros(m, dtype=np.uint32)
+    # Only the bins of the boxes matter when none is empty: bin exactly (arctan2) only the points that may fall
+    # in them, found with a cheap monotone pseudo-angle and a margin; the sums per bin are the same additions in
+    # the same order, so the result is bit-identical to binning every point.
+    cand = _candidates(x, y, np.unique(bb), n_bins, width)
+    if cand is not None:
+        bins = np.minimum(((np.arctan2(y[cand], x[cand]) + np.pi) / width).astype(np.int64), n_bins - 1)
+        count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+        if (count[bb] > 0).all():
+            total = np.bincount(bins, weights=t[cand].astype(np.float64), minlength=n_bins)
+            return _offsets(total[bb] / count[bb])
+    az = np.arctan2(y, x)
+    bins = np.minimum(((az + np.pi) / width).astype(np.int64), n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+    total = np.bincount(bins, weights=t.astype(np.float64), minlength=n_bins)
+    filled = np.flatnonzero(count > 0)
     # A box in an empty bin takes the nearest filled bin around the circle.
     empty = count[bb] == 0
     if empty.any():
         gap = np.abs(bb[empty, None] - filled[None, :])
         bb[empty] = filled[np.argmin(np.minimum(gap, n_bins - gap), axis=1)]
-    mean = total[bb] / count[bb]
-    return np.clip(np.rint(mean), 0, np.iinfo(np.uint32).max).astype(np.uint32)
+    return _offsets(total[bb] / count[bb])
+
+
+def _offsets(mean_ns: npt.NDArray[np.float64]) -> npt.NDArray[np.uint32]:
+    return np.clip(np.rint(mean_ns), 0, np.iinfo(np.uint32).max).astype(np.uint32)
+
+
+#: Levels of the pseudo-angle table (finer: fewer candidate points, larger table).
+_LEVELS = 8192
+#: Angular margin around a bin within which points are binned exactly, rad (far above the rounding of arctan2).
+_MARGIN_RAD = 1e-7
+
+
+def _pseudo_angle(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """A cheap function of (x, y) increasing with the azimuth over (-pi, pi], in (-2, 2] (NaN at the origin)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        p = x / (np.abs(x) + np.abs(y))
+    return np.where(y < 0, p - 1.0, 1.0 - p)
+
+
+def _level(q: npt.NDArray[np.float64]) -> npt.NDArray[np.int64]:
+    with np.errstate(invalid="ignore"):
+        lv = np.floor((q + 2.0) * (_LEVELS / 4.0))
+    return np.clip(np.nan_to_num(lv, nan=0.0), 0, _LEVELS - 1).astype(np.int64)
+
+
+def _candidates(
+    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], needed: npt.NDArray[np.int64], n_bins: int, width: float
+) -> npt.NDArray[np.int64] | None:
+    """Indices of the points that may lie in the ``needed`` azimuth bins (a superset), or None when that would be
+    most of the points anyway."""
+    if len(needed) * 8 > n_bins:
+        return None
+    lo = -np.pi + needed * width - _MARGIN_RAD
+    hi = -np.pi + (needed + 1) * width + _MARGIN_RAD
+    l_lo = _level(_pseudo_angle(np.cos(lo), np.sin(lo)))
+    l_hi = _level(_pseudo_angle(np.cos(hi), np.sin(hi)))
+    table = np.zeros(_LEVELS + 1, dtype=np.int64)
+    wrap = (lo <= -np.pi) | (hi >= np.pi)
+    for a, b in zip(l_lo[~wrap].tolist(), l_hi[~wrap].tolist(), strict=True):
+        table[a] += 1
+        table[b + 1] -= 1
+    if wrap.any():
+        # The bins at +-pi: mark both ends of the table, up to the level one bin (plus the margin) inside.
+        edge = np.array([-np.pi + width + _MARGIN_RAD, np.pi - width - _MARGIN_RAD])
+        near_lo, near_hi = _level(_pseudo_angle(np.cos(edge), np.sin(edge))).tolist()
+        table[0] += 1
+        table[near_lo + 1] -= 1
+        table[near_hi] += 1
+        table[_LEVELS] -= 1
+    marked = np.cumsum(table[:_LEVELS]) > 0
+    q = _pseudo_angle(x, y)
+    # Points at the origin or not finite (NaN pseudo-angle) are always binned exactly.
+    return np.flatnonzero(marked[_level(q)] | ~np.isfinite(q))

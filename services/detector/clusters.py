@@ -130,18 +130,21 @@ def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
 
 
 def _split_component(
-    sub_hmax: F32, sub_mask: npt.NDArray[np.bool_], config: ClusterConfig
+    sub_hmax: F32,
+    sub_mask: npt.NDArray[np.bool_],
+    config: ClusterConfig,
+    disk: npt.NDArray[np.bool_],
+    ring_disk: npt.NDArray[np.bool_],
 ) -> tuple[npt.NDArray[np.int64], bool] | None:
     """Labels (1..K) for the cells of one oversized component split around head peaks, and whether the peaks explain
-    the whole component (a group of people); None when not split."""
+    the whole component (a group of people); None when not split. ``disk`` and ``ring_disk`` are the footprints of
+    ``seed_radius_m`` and ``prominence_radius_m`` in cells (made once per frame)."""
     c = config.cell_m
     hmax_lo = np.where(sub_mask, sub_hmax, -np.inf)
-    disk = _disk(config.seed_radius_m / c)
     local_max = ndimage.maximum_filter(hmax_lo, footprint=disk, mode="constant", cval=-np.inf)
     # Prominence against a low percentile of the occupied cells around the peak (the shoulders of a person; the
     # same roof or side wall height for a vehicle), robust to the beam-pattern noise of flat surfaces.
     filled = np.where(sub_mask, sub_hmax, np.nan)
-    ring_disk = _disk(config.prominence_radius_m / c)
     ci0, cj0 = np.nonzero(sub_mask & (sub_hmax >= local_max) & (sub_hmax >= config.seed_min_height_m))
     if len(ci0) == 0:
         return None
@@ -247,6 +250,8 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
     max_split_cells = config.max_split_extent_m / c
     next_label = n_comp + 1
     residual_split: list[int] = []
+    disk = _disk(config.seed_radius_m / c)
+    ring_disk = _disk(config.prominence_radius_m / c)
     for comp_id, slc in enumerate(ndimage.find_objects(labels_2d), start=1):
         if slc is None:
             continue
@@ -255,7 +260,7 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
         if max(ext_i, ext_j) <= split_cells or max(ext_i, ext_j) > max_split_cells:
             continue
         sub_mask = labels_2d[slc] == comp_id
-        result = _split_component(hmax_2d[slc], sub_mask, config)
+        result = _split_component(hmax_2d[slc], sub_mask, config, disk, ring_disk)
         if result is None:
             continue
         split, group = result

@@ -60,8 +60,18 @@ def _to_site(points: F32, pose: Pose) -> F32:
     r = pose.rotation.astype(np.float32)
     t = pose.translation_m.astype(np.float32)
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    cols = [x * r[i, 0] + y * r[i, 1] + z * r[i, 2] + t[i] for i in range(3)]
-    return np.stack(cols, axis=1)
+    out = np.empty((len(points), 3), dtype=np.float32)
+    tmp = np.empty(len(points), dtype=np.float32)
+    for i in range(3):
+        # x * r0 + y * r1 + z * r2 + t, in this order, written in place (no temporaries, no stack copy).
+        col = out[:, i]
+        np.multiply(x, r[i, 0], out=col)
+        np.multiply(y, r[i, 1], out=tmp)
+        col += tmp
+        np.multiply(z, r[i, 2], out=tmp)
+        col += tmp
+        col += t[i]
+    return out
 
 
 class GeometricDetector:
@@ -112,7 +122,9 @@ class GeometricDetector:
         cfg = self.config
         pts, n_bad = validate_points(points)
         rng2 = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
-        pts = pts[rng2 <= cfg.max_range_m * cfg.max_range_m]
+        in_range = rng2 <= cfg.max_range_m * cfg.max_range_m
+        if not in_range.all():  # no copy of the cloud when every point is in range
+            pts = pts[in_range]
         xyz = _to_site(pts, pose)
         intensity = pts[:, 3]
         if cfg.exclusion_polygons and len(xyz):

@@ -78,6 +78,8 @@ class GroundModel:
         ix = np.floor((p[:, 0] - self.origin_xy_m[0]) / self.cell_m).astype(np.int64)
         iy = np.floor((p[:, 1] - self.origin_xy_m[1]) / self.cell_m).astype(np.int64)
         inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+        if inside.all():  # the usual case (the points the map was built from): no plane evaluation
+            return self.heights_m.reshape(-1)[ix * ny + iy].astype(np.float32, copy=False)
         a, b, c = self.plane
         out = (a * p[:, 0] + b * p[:, 1] + c).astype(np.float32)
         out[inside] = self.heights_m[ix[inside], iy[inside]]
