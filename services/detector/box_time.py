@@ -58,24 +58,29 @@ def box_time_offsets_ns(
     local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
     baz = np.arctan2(local[:, 1], local[:, 0])
     bb = np.minimum(((baz + np.pi) / width).astype(np.int64), n_bins - 1)
-    x = pts[:, 0].astype(np.float64)
-    y = pts[:, 1].astype(np.float64)
-    if not np.isfinite(x.sum() + y.sum()):
+    if pts.dtype not in (np.float32, np.float64):  # the candidate margin holds for float32 precision or better
+        pts = pts.astype(np.float64)
+    x, y = pts[:, 0], pts[:, 1]
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = bool(np.isfinite(x.sum() + y.sum()))
+    if not finite:
         # A point without a finite position has no azimuth: left out (it would make no valid bin).
         ok = np.isfinite(x) & np.isfinite(y)
         x, y, t = x[ok], y[ok], t[ok]
         if len(x) == 0:
             return np.zeros(m, dtype=np.uint32)
-    # Only the bins of the boxes matter when none is empty: bin exactly (arctan2) only the points that may fall
-    # in them, found with a cheap monotone pseudo-angle and a margin; the sums per bin are the same additions in
-    # the same order, so the result is bit-identical to binning every point.
+    # Only the bins of the boxes matter when none is empty: bin exactly (arctan2 in float64, as below) only the
+    # points that may fall in them, found with a cheap monotone pseudo-angle and a margin; the sums per bin are the
+    # same additions in the same order, so the result is bit-identical to binning every point.
     cand = _candidates(x, y, np.unique(bb), n_bins, width)
     if cand is not None:
-        bins = np.minimum(((np.arctan2(y[cand], x[cand]) + np.pi) / width).astype(np.int64), n_bins - 1)
+        xc, yc = x[cand].astype(np.float64), y[cand].astype(np.float64)
+        bins = np.minimum(((np.arctan2(yc, xc) + np.pi) / width).astype(np.int64), n_bins - 1)
         count = np.bincount(bins, minlength=n_bins).astype(np.float64)
         if (count[bb] > 0).all():
             total = np.bincount(bins, weights=t[cand].astype(np.float64), minlength=n_bins)
             return _offsets(total[bb] / count[bb])
+    x, y = x.astype(np.float64), y.astype(np.float64)
     az = np.arctan2(y, x)
     bins = np.minimum(((az + np.pi) / width).astype(np.int64), n_bins - 1)
     count = np.bincount(bins, minlength=n_bins).astype(np.float64)
@@ -95,29 +100,31 @@ def _offsets(mean_ns: npt.NDArray[np.float64]) -> npt.NDArray[np.uint32]:
 
 #: Levels of the pseudo-angle table (finer: fewer candidate points, larger table).
 _LEVELS = 8192
-#: Angular margin around a bin within which points are binned exactly, rad (far above the rounding of arctan2).
-_MARGIN_RAD = 1e-7
+#: Angular margin around a bin within which points are binned exactly, rad: the pseudo-angle of float32 points is
+#: off by under 1e-6 (in its own units, which move at least 0.5 per radian), the margin moves it by at least 1e-5.
+_MARGIN_RAD = 2e-5
 
 
-def _pseudo_angle(x: npt.NDArray[np.float64], y: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
-    """A cheap function of (x, y) increasing with the azimuth over (-pi, pi], in (-2, 2] (NaN at the origin)."""
+def _pseudo_angle(x: npt.NDArray[np.floating], y: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
+    """A cheap function of (x, y) increasing with the azimuth over (-pi, pi], in [-2, 2] (NaN at the origin)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         p = x / (np.abs(x) + np.abs(y))
     return np.where(y < 0, p - 1.0, 1.0 - p)
 
 
-def _level(q: npt.NDArray[np.float64]) -> npt.NDArray[np.int64]:
+def _level(q: npt.NDArray[np.floating]) -> npt.NDArray[np.int64]:
+    """Table level of pseudo-angles (any level for NaN: those points are candidates anyway)."""
     with np.errstate(invalid="ignore"):
-        lv = np.floor((q + 2.0) * (_LEVELS / 4.0))
-    return np.clip(np.nan_to_num(lv, nan=0.0), 0, _LEVELS - 1).astype(np.int64)
+        lv = ((q + 2.0) * (_LEVELS / 4.0)).astype(np.int64)  # q >= -2: truncation is the floor
+    return np.clip(lv, 0, _LEVELS - 1)
 
 
 def _candidates(
-    x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], needed: npt.NDArray[np.int64], n_bins: int, width: float
+    x: npt.NDArray[np.floating], y: npt.NDArray[np.floating], needed: npt.NDArray[np.int64], n_bins: int, width: float
 ) -> npt.NDArray[np.int64] | None:
     """Indices of the points that may lie in the ``needed`` azimuth bins (a superset), or None when that would be
     most of the points anyway."""
-    if len(needed) * 8 > n_bins:
+    if len(needed) * 2 > n_bins:
         return None
     lo = -np.pi + needed * width - _MARGIN_RAD
     hi = -np.pi + (needed + 1) * width + _MARGIN_RAD
@@ -125,9 +132,8 @@ def _candidates(
     l_hi = _level(_pseudo_angle(np.cos(hi), np.sin(hi)))
     table = np.zeros(_LEVELS + 1, dtype=np.int64)
     wrap = (lo <= -np.pi) | (hi >= np.pi)
-    for a, b in zip(l_lo[~wrap].tolist(), l_hi[~wrap].tolist(), strict=True):
-        table[a] += 1
-        table[b + 1] -= 1
+    np.add.at(table, l_lo[~wrap], 1)
+    np.add.at(table, l_hi[~wrap] + 1, -1)
     if wrap.any():
         # The bins at +-pi: mark both ends of the table, up to the level one bin (plus the margin) inside.
         edge = np.array([-np.pi + width + _MARGIN_RAD, np.pi - width - _MARGIN_RAD])
