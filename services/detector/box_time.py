@@ -103,6 +103,9 @@ _LEVELS = 8192
 #: Angular margin around a bin within which points are binned exactly, rad: the pseudo-angle of float32 points is
 #: off by under 1e-6 (in its own units, which move at least 0.5 per radian), the margin moves it by at least 1e-5.
 _MARGIN_RAD = 2e-5
+#: Above this share of candidate points (estimated on every _SAMPLE_STEP-th point) every point is binned.
+_MAX_CANDIDATE_SHARE = 0.4
+_SAMPLE_STEP = 16
 
 
 def _pseudo_angle(x: npt.NDArray[np.floating], y: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
@@ -143,6 +146,11 @@ def _candidates(
         table[near_hi] += 1
         table[_LEVELS] -= 1
     marked = np.cumsum(table[:_LEVELS]) > 0
+    # Points crowd where the boxes are (a front-facing crop): when a sample says most points are candidates,
+    # binning them all costs less.
+    step = _SAMPLE_STEP if len(x) >= 64 * _SAMPLE_STEP else 1
+    if marked[_level(_pseudo_angle(x[::step], y[::step]))].mean() > _MAX_CANDIDATE_SHARE:
+        return None
     q = _pseudo_angle(x, y)
     # Points at the origin or not finite (NaN pseudo-angle) are always binned exactly.
     return np.flatnonzero(marked[_level(q)] | ~np.isfinite(q))
