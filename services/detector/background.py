@@ -179,17 +179,23 @@ class BackgroundModel:
         flat = np.where(inside, (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2], 0)
         return flat, inside
 
-    def foreground_mask(self, xyz: F32) -> BoolArray:
-        """True for the ``(N, 3)`` site points that are not background (all of them while learning)."""
+    def foreground_mask(self, xyz: F32, index: tuple[npt.NDArray[np.int64], BoolArray] | None = None) -> BoolArray:
+        """True for the ``(N, 3)`` site points that are not background (all of them while learning).
+
+        ``index`` is :meth:`voxel_index` of ``xyz`` when the caller has it already.
+        """
         if not self.learned:
             return np.ones(len(xyz), dtype=np.bool_)
-        flat, inside = self.voxel_index(xyz)
+        flat, inside = self.voxel_index(xyz) if index is None else index
         bg = self._test_mask.reshape(-1)[flat] & inside
         return ~bg
 
-    def observe(self, xyz: F32, stamp_ns: int) -> None:
-        """Count the voxels hit by this frame's ``(N, 3)`` site points (call once per frame, before freezing)."""
-        flat, inside = self.voxel_index(xyz)
+    def observe(self, xyz: F32, stamp_ns: int, index: tuple[npt.NDArray[np.int64], BoolArray] | None = None) -> None:
+        """Count the voxels hit by this frame's ``(N, 3)`` site points (call once per frame, before freezing).
+
+        ``index`` is :meth:`voxel_index` of ``xyz`` when the caller has it already.
+        """
+        flat, inside = self.voxel_index(xyz) if index is None else index
         hits = self._hits.reshape(-1)
         idx = flat[inside]
         if not self.learned:

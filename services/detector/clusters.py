@@ -129,6 +129,19 @@ def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
     return np.asarray((xx * xx + yy * yy) <= radius_cells * radius_cells + 1e-9)
 
 
+def _disk_max(values: F32, disk: npt.NDArray[np.bool_]) -> F32:
+    """Maximum over a symmetric odd-sized footprint, -inf outside the array (the same values as
+    ``ndimage.maximum_filter(..., footprint=disk, mode="constant", cval=-inf)``, as shifted maxima: faster on the
+    small arrays of one component)."""
+    r = disk.shape[0] // 2
+    h, w = values.shape
+    padded = np.pad(values, r, constant_values=-np.inf)
+    out = np.full(values.shape, -np.inf, dtype=values.dtype)
+    for di, dj in zip(*np.nonzero(disk), strict=True):
+        np.maximum(out, padded[di : di + h, dj : dj + w], out=out)
+    return out
+
+
 def _split_component(
     sub_hmax: F32,
     sub_mask: npt.NDArray[np.bool_],
@@ -141,7 +154,7 @@ def _split_component(
     ``seed_radius_m`` and ``prominence_radius_m`` in cells (made once per frame)."""
     c = config.cell_m
     hmax_lo = np.where(sub_mask, sub_hmax, -np.inf)
-    local_max = ndimage.maximum_filter(hmax_lo, footprint=disk, mode="constant", cval=-np.inf)
+    local_max = _disk_max(hmax_lo, disk)
     # Prominence against a low percentile of the occupied cells around the peak (the shoulders of a person; the
     # same roof or side wall height for a vehicle), robust to the beam-pattern noise of flat surfaces.
     filled = np.where(sub_mask, sub_hmax, np.nan)

@@ -59,18 +59,21 @@ def _to_site(points: F32, pose: Pose) -> F32:
         return np.ascontiguousarray(points[:, :3])
     r = pose.rotation.astype(np.float32)
     t = pose.translation_m.astype(np.float32)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    out = np.empty((len(points), 3), dtype=np.float32)
-    tmp = np.empty(len(points), dtype=np.float32)
+    # Contiguous copies of the strided input columns first: the arithmetic on them is about twice as fast.
+    x, y, z = (np.ascontiguousarray(points[:, i]) for i in range(3))
+    n = len(points)
+    out = np.empty((n, 3), dtype=np.float32)
+    col = np.empty(n, dtype=np.float32)
+    tmp = np.empty(n, dtype=np.float32)
     for i in range(3):
-        # x * r0 + y * r1 + z * r2 + t, in this order, written in place (no temporaries, no stack copy).
-        col = out[:, i]
+        # x * r0 + y * r1 + z * r2 + t, in this order (the same float32 roundings), without temporaries.
         np.multiply(x, r[i, 0], out=col)
         np.multiply(y, r[i, 1], out=tmp)
         col += tmp
         np.multiply(z, r[i, 2], out=tmp)
         col += tmp
         col += t[i]
+        out[:, i] = col
     return out
 
 
@@ -142,8 +145,10 @@ class GeometricDetector:
         band = (height >= cfg.cluster.min_height_m) & (height <= top_m)
         bxyz, bh, bint = xyz[band], height[band], intensity[band]
         background = self._background_for(pose)
+        # The voxel of each band point: for the foreground test and for the background's counts (once a frame).
+        vox = background.voxel_index(bxyz) if background is not None else None
         if background is not None:
-            fg = background.foreground_mask(bxyz)
+            fg = background.foreground_mask(bxyz, vox)
             fxyz, fh, fint = bxyz[fg], bh[fg], bint[fg]
         else:
             fxyz, fh, fint = bxyz, bh, bint
@@ -156,7 +161,7 @@ class GeometricDetector:
         clusters = cluster_points(fxyz[:, :2], fh, cfg.cluster)
         extras["clusters"] = float(clusters.count)
         if clusters.count == 0:
-            self._finish_background(background, bxyz, np.zeros((0, 7), np.float32), stamp_ns)
+            self._finish_background(background, bxyz, np.zeros((0, 7), np.float32), stamp_ns, vox)
             extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
             empty = Detections.empty(feature_dim)
             return Detections(empty.boxes, empty.scores, empty.features, extras)
@@ -192,17 +197,23 @@ class GeometricDetector:
         boxes, scores = boxes[keep].astype(np.float32), scores[keep].astype(np.float32)
         if features is not None:
             features = features[keep].astype(np.float32)
-        self._finish_background(background, bxyz, boxes[scores >= cfg.background.protect_score], stamp_ns)
+        self._finish_background(background, bxyz, boxes[scores >= cfg.background.protect_score], stamp_ns, vox)
         extras["candidates"] = float(len(cand))
         extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
         return Detections(boxes, scores, features, extras)
 
     @staticmethod
-    def _finish_background(background: BackgroundModel | None, xyz: F32, confirmed: F32, stamp_ns: int) -> None:
+    def _finish_background(
+        background: BackgroundModel | None,
+        xyz: F32,
+        confirmed: F32,
+        stamp_ns: int,
+        index: tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]] | None,
+    ) -> None:
         if background is None:
             return
         background.freeze_boxes(confirmed)
-        background.observe(xyz, stamp_ns)
+        background.observe(xyz, stamp_ns, index)
 
     def close(self) -> None:
         """Persist the background (if any); idempotent."""

@@ -96,3 +96,19 @@ def test_floor_lookup_on_and_off_the_map() -> None:
     assert got[100] == np.float32(a * np.float32(500.0) + b * np.float32(500.0) + c)
     assert GroundModel.flat(1.5).height_at(np.zeros((3, 2))).tolist() == [1.5, 1.5, 1.5]
     assert (nx, ny) == ground.heights_m.shape
+
+
+def test_disk_maximum_equals_the_footprint_filter() -> None:
+    from scipy import ndimage
+
+    from services.detector.clusters import _disk, _disk_max
+
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        h, w = (int(v) for v in rng.integers(1, 40, 2))
+        values = rng.normal(size=(h, w)).astype(np.float32)
+        values[rng.random((h, w)) < 0.4] = -np.inf
+        disk = _disk(float(rng.uniform(0.5, 5.0)))
+        want = ndimage.maximum_filter(values, footprint=disk, mode="constant", cval=-np.inf)
+        got = _disk_max(values, disk)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
