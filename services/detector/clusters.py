@@ -129,13 +129,21 @@ def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
     return np.asarray((xx * xx + yy * yy) <= radius_cells * radius_cells + 1e-9)
 
 
+def _padded(values: F32, r: int, fill: float) -> F32:
+    """``values`` with ``r`` cells of ``fill`` around (``np.pad`` costs more in its set-up than in the copy here)."""
+    h, w = values.shape
+    out = np.full((h + 2 * r, w + 2 * r), fill, dtype=values.dtype)
+    out[r : r + h, r : r + w] = values
+    return out
+
+
 def _disk_max(values: F32, disk: npt.NDArray[np.bool_]) -> F32:
     """Maximum over a symmetric odd-sized footprint, -inf outside the array (the same values as
     ``ndimage.maximum_filter(..., footprint=disk, mode="constant", cval=-inf)``, as shifted maxima: faster on the
     small arrays of one component)."""
     r = disk.shape[0] // 2
     h, w = values.shape
-    padded = np.pad(values, r, constant_values=-np.inf)
+    padded = _padded(values, r, -np.inf)
     out = np.full(values.shape, -np.inf, dtype=values.dtype)
     for di, dj in zip(*np.nonzero(disk), strict=True):
         np.maximum(out, padded[di : di + h, dj : dj + w], out=out)
@@ -162,7 +170,7 @@ def _split_component(
     if len(ci0) == 0:
         return None
     r = ring_disk.shape[0] // 2
-    padded = np.pad(filled, r, constant_values=np.nan)
+    padded = _padded(filled, r, np.nan)
     di, dj = np.nonzero(ring_disk)
     di, dj = di - r, dj - r
     around = padded[ci0[:, None] + r + di[None, :], cj0[:, None] + r + dj[None, :]]

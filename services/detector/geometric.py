@@ -143,12 +143,13 @@ class GeometricDetector:
         # Up to tall_check_m: the clustering uses the points above the person band to find tall structure.
         top_m = max(cfg.cluster.max_height_m, cfg.cluster.tall_check_m)
         band = (height >= cfg.cluster.min_height_m) & (height <= top_m)
-        bxyz, bh, bint = xyz[band], height[band], intensity[band]
+        band_idx = np.flatnonzero(band)  # one pass over the mask for the three gathers
+        bxyz, bh, bint = xyz[band_idx], height[band_idx], intensity[band_idx]
         background = self._background_for(pose)
         # The voxel of each band point: for the foreground test and for the background's counts (once a frame).
         vox = background.voxel_index(bxyz) if background is not None else None
         if background is not None:
-            fg = background.foreground_mask(bxyz, vox)
+            fg = np.flatnonzero(background.foreground_mask(bxyz, vox))
             fxyz, fh, fint = bxyz[fg], bh[fg], bint[fg]
         else:
             fxyz, fh, fint = bxyz, bh, bint
