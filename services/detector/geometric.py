@@ -59,9 +59,22 @@ def _to_site(points: F32, pose: Pose) -> F32:
         return np.ascontiguousarray(points[:, :3])
     r = pose.rotation.astype(np.float32)
     t = pose.translation_m.astype(np.float32)
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    cols = [x * r[i, 0] + y * r[i, 1] + z * r[i, 2] + t[i] for i in range(3)]
-    return np.stack(cols, axis=1)
+    # Contiguous copies of the strided input columns first: the arithmetic on them is about twice as fast.
+    x, y, z = (np.ascontiguousarray(points[:, i]) for i in range(3))
+    n = len(points)
+    out = np.empty((n, 3), dtype=np.float32)
+    col = np.empty(n, dtype=np.float32)
+    tmp = np.empty(n, dtype=np.float32)
+    for i in range(3):
+        # x * r0 + y * r1 + z * r2 + t, in this order (the same float32 roundings), without temporaries.
+        np.multiply(x, r[i, 0], out=col)
+        np.multiply(y, r[i, 1], out=tmp)
+        col += tmp
+        np.multiply(z, r[i, 2], out=tmp)
+        col += tmp
+        col += t[i]
+        out[:, i] = col
+    return out
 
 
 class GeometricDetector:
@@ -112,7 +125,9 @@ class GeometricDetector:
         cfg = self.config
         pts, n_bad = validate_points(points)
         rng2 = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
-        pts = pts[rng2 <= cfg.max_range_m * cfg.max_range_m]
+        in_range = rng2 <= cfg.max_range_m * cfg.max_range_m
+        if not in_range.all():  # no copy of the cloud when every point is in range
+            pts = pts[in_range]
         xyz = _to_site(pts, pose)
         intensity = pts[:, 3]
         if cfg.exclusion_polygons and len(xyz):
@@ -128,10 +143,13 @@ class GeometricDetector:
         # Up to tall_check_m: the clustering uses the points above the person band to find tall structure.
         top_m = max(cfg.cluster.max_height_m, cfg.cluster.tall_check_m)
         band = (height >= cfg.cluster.min_height_m) & (height <= top_m)
-        bxyz, bh, bint = xyz[band], height[band], intensity[band]
+        band_idx = np.flatnonzero(band)  # one pass over the mask for the three gathers
+        bxyz, bh, bint = xyz[band_idx], height[band_idx], intensity[band_idx]
         background = self._background_for(pose)
+        # The voxel of each band point: for the foreground test and for the background's counts (once a frame).
+        vox = background.voxel_index(bxyz) if background is not None else None
         if background is not None:
-            fg = background.foreground_mask(bxyz)
+            fg = np.flatnonzero(background.foreground_mask(bxyz, vox))
             fxyz, fh, fint = bxyz[fg], bh[fg], bint[fg]
         else:
             fxyz, fh, fint = bxyz, bh, bint
@@ -144,7 +162,7 @@ class GeometricDetector:
         clusters = cluster_points(fxyz[:, :2], fh, cfg.cluster)
         extras["clusters"] = float(clusters.count)
         if clusters.count == 0:
-            self._finish_background(background, bxyz, np.zeros((0, 7), np.float32), stamp_ns)
+            self._finish_background(background, bxyz, np.zeros((0, 7), np.float32), stamp_ns, vox)
             extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
             empty = Detections.empty(feature_dim)
             return Detections(empty.boxes, empty.scores, empty.features, extras)
@@ -180,17 +198,23 @@ class GeometricDetector:
         boxes, scores = boxes[keep].astype(np.float32), scores[keep].astype(np.float32)
         if features is not None:
             features = features[keep].astype(np.float32)
-        self._finish_background(background, bxyz, boxes[scores >= cfg.background.protect_score], stamp_ns)
+        self._finish_background(background, bxyz, boxes[scores >= cfg.background.protect_score], stamp_ns, vox)
         extras["candidates"] = float(len(cand))
         extras["inference_ms"] = (time.perf_counter() - t0) * 1e3
         return Detections(boxes, scores, features, extras)
 
     @staticmethod
-    def _finish_background(background: BackgroundModel | None, xyz: F32, confirmed: F32, stamp_ns: int) -> None:
+    def _finish_background(
+        background: BackgroundModel | None,
+        xyz: F32,
+        confirmed: F32,
+        stamp_ns: int,
+        index: tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]] | None,
+    ) -> None:
         if background is None:
             return
         background.freeze_boxes(confirmed)
-        background.observe(xyz, stamp_ns)
+        background.observe(xyz, stamp_ns, index)
 
     def close(self) -> None:
         """Persist the background (if any); idempotent."""
