@@ -367,6 +367,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             collector = threading.Thread(target=collect, daemon=True)
             collector.start()
             det = {"site": str(site), "backend": args.backend, "background_dir": str(run / "background")}
+            det["input_capacity"] = args.detector_queue
             det_cfg = cfg("detect", det)
             workers = row.workers = resolve_workers(args.workers, k, args.backend)
             for i in range(workers):
@@ -483,6 +484,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-s", type=float, default=20.0, help="start-up before the window, s (default 20)")
     ap.add_argument("--backend", default="geometric", help="detector backend: geometric (default) or pillars")
     ap.add_argument("--workers", default="1", help="detector worker processes: a number or auto (default 1)")
+    ap.add_argument(
+        "--detector-queue", type=int, default=1, help="frames queued per sensor at a detector worker (default 1)"
+    )
     ap.add_argument(
         "--ingest-procs", default="1", help="ingest processes, the sensors dealt among them: a number or auto"
     )
