@@ -120,9 +120,11 @@ class Recording:
     track_latency_ms: list[float] = field(default_factory=list)
 
 
-#: The stamps a lock-step replay may carry: they follow the recording at the detector's pace, so on a loaded machine
-#: they fall behind the host clock by as much as the replay is slower than real time (a minute on an 8 s scene).
-LOCKSTEP_CLOCK: dict[str, float] = {"behind_s": 3600.0}
+#: The stamps a lock-step replay may carry: they follow the recording at the pipeline's pace, so on a loaded machine
+#: they fall behind the host clock by as much as the replay is slower than real time (a minute on an 8 s scene), and
+#: on an idle one they run ahead of it by as much as it is faster (3 s on a 5 s scene once the ingest got cheaper,
+#: when the 2 s default dropped a fifth of the frames as ``clock``).
+LOCKSTEP_CLOCK: dict[str, float] = {"ahead_s": 3600.0, "behind_s": 3600.0}
 
 #: The pipeline's stages in order, by the service name in their Health messages.
 STAGES: dict[str, str] = {"ingest": "ingestor", "detect": "detector", "track": "tracker", "count": "counting"}
