@@ -10,19 +10,28 @@ KITTI labels exist only inside the camera's field of view, so a KITTI run is sco
 with the calibration's ``P2``, the centre in front of the camera); labelled people are every ``Pedestrian``,
 ``Person``, ``Person_sitting`` and ``Cyclist`` row of the frame (a cyclist is a person on a bicycle). A shown track
 left unmatched whose projected centre falls in a ``DontCare`` region (an unlabelled area, KITTI's convention) is
-not scored (neither a match nor a false positive), though it still counts in the number on screen. A generated
-scene (:class:`SceneTruth`) is scored over the whole site, and people with fewer than ``min_points`` returns (out
-of view or hidden) are ignored as in :mod:`services.demo.scene_eval`: a track on one is neither a match nor a false
-positive.
+not scored (neither a match nor a false positive), though it still counts in the number on screen.
+
+The KITTI figures are also split by kind (:data:`KIND_OF`): ``pedestrian`` (``Pedestrian``, ``Person``,
+``Person_sitting``) and ``cyclist``. A sequence may label far more of one kind than the other (KITTI tracking
+sequence 0000: 154 cyclist boxes, 22 pedestrian boxes), so the overall recall alone can hide which kind is found.
+Only recall splits by kind: the matching ignores kinds (a shown track matches the nearest labelled person of
+either kind), and a false positive matches nobody, so it has no kind and precision stays one overall figure.
+
+A generated scene (:class:`SceneTruth`) is scored over the whole site, and people with fewer than ``min_points``
+returns (out of view or hidden) are ignored as in :mod:`services.demo.scene_eval`: a track on one is neither a
+match nor a false positive. Its people have no kinds, so its figures are not split.
 
 Pure: no Zenoh, no processes; the demo feeds it the frames it received.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +47,12 @@ F64 = npt.NDArray[np.float64]
 
 #: KITTI label types that are people.
 PERSON_KINDS: tuple[str, ...] = ("Pedestrian", "Person", "Person_sitting", "Cyclist")
+#: The kinds the KITTI figures are split by, in report order.
+KINDS: tuple[str, ...] = ("pedestrian", "cyclist")
+#: The kind of each KITTI person label type (every type of :data:`PERSON_KINDS`).
+KIND_OF: Mapping[str, str] = MappingProxyType(
+    {"Pedestrian": "pedestrian", "Person": "pedestrian", "Person_sitting": "pedestrian", "Cyclist": "cyclist"}
+)
 #: Image size of KITTI's camera 2 (width, height), pixels: the labelled field of view.
 KITTI_IMAGE_WH: tuple[int, int] = (1242, 375)
 #: A shown track within this BEV centre distance of a labelled KITTI person can match it, metres (real boxes of a
@@ -58,22 +73,36 @@ def shown_people(tracks: Iterable[Track], min_score: float = 0.0) -> list[Track]
     return [t for t in tracks if t.state == TrackState.ACTIVE and t.score >= min_score]
 
 
-def match_shown(truth_xy: npt.ArrayLike, shown_xy: npt.ArrayLike, max_distance_m: float) -> npt.NDArray[np.bool_]:
-    """Which shown centres ``(N, 2)`` match a truth centre ``(M, 2)`` one to one (Hungarian on BEV distance, pairs
-    at most ``max_distance_m`` apart; the most matches, then the smallest total distance)."""
+def match_pairs(
+    truth_xy: npt.ArrayLike, shown_xy: npt.ArrayLike, max_distance_m: float
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """Which truth centres ``(M, 2)`` and which shown centres ``(N, 2)`` are matched one to one (Hungarian on BEV
+    distance, pairs at most ``max_distance_m`` apart; the most matches, then the smallest total distance).
+
+    Returns:
+        ``(M,)`` and ``(N,)`` booleans, with as many True in each.
+    """
     a = np.asarray(truth_xy, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(shown_xy, dtype=np.float64).reshape(-1, 2)
-    out = np.zeros(len(b), dtype=bool)
+    truth_hit = np.zeros(len(a), dtype=bool)
+    shown_hit = np.zeros(len(b), dtype=bool)
     if len(a) == 0 or len(b) == 0:
-        return out
+        return truth_hit, shown_hit
     d = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
     ok = d <= max_distance_m
     if not ok.any():
-        return out
+        return truth_hit, shown_hit
     # A pair beyond the gate costs more than every feasible pair together: the assignment maximises matches first.
     r, c = linear_sum_assignment(np.where(ok, d, 1.0 + float(d[ok].sum())))
-    out[c[ok[r, c]]] = True
-    return out
+    kept = ok[r, c]
+    truth_hit[r[kept]] = True
+    shown_hit[c[kept]] = True
+    return truth_hit, shown_hit
+
+
+def match_shown(truth_xy: npt.ArrayLike, shown_xy: npt.ArrayLike, max_distance_m: float) -> npt.NDArray[np.bool_]:
+    """Which shown centres ``(N, 2)`` match a truth centre ``(M, 2)`` one to one (see :func:`match_pairs`)."""
+    return match_pairs(truth_xy, shown_xy, max_distance_m)[1]
 
 
 def match_count(truth_xy: npt.ArrayLike, shown_xy: npt.ArrayLike, max_distance_m: float) -> int:
@@ -92,6 +121,14 @@ class FrameCount:
         matched: shown people matching a labelled one.
         ignored: people shown but not scored (in a DontCare region, or on a person nobody could see); the count an
             operator sees is ``shown + ignored``.
+        labelled_by_kind: people labelled per kind (:data:`KINDS`), adding up to ``labelled``; empty when the labels
+            have no kinds (a generated scene).
+        matched_by_kind: matches per kind of the labelled person matched, adding up to ``matched``; empty with
+            ``labelled_by_kind``.
+
+    Raises:
+        ValueError: counts that do not add up (a negative count, more matches than people labelled or shown, or
+            per-kind counts that do not sum to the totals).
     """
 
     frame: int
@@ -99,6 +136,24 @@ class FrameCount:
     shown: int
     matched: int
     ignored: int = 0
+    labelled_by_kind: Mapping[str, int] = field(default_factory=dict)
+    matched_by_kind: Mapping[str, int] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if min(self.labelled, self.shown, self.matched, self.ignored) < 0:
+            raise ValueError(f"frame {self.frame}: negative count")
+        if self.matched > min(self.labelled, self.shown):
+            raise ValueError(
+                f"frame {self.frame}: {self.matched} matches of {self.labelled} labelled, {self.shown} shown"
+            )
+        if set(self.labelled_by_kind) != set(self.matched_by_kind):
+            raise ValueError(f"frame {self.frame}: labelled_by_kind and matched_by_kind name different kinds")
+        if self.labelled_by_kind and (
+            sum(self.labelled_by_kind.values()) != self.labelled or sum(self.matched_by_kind.values()) != self.matched
+        ):
+            raise ValueError(f"frame {self.frame}: per-kind counts do not add up to the totals")
+        if any(self.matched_by_kind[k] > n for k, n in self.labelled_by_kind.items()):
+            raise ValueError(f"frame {self.frame}: more matches than people labelled of a kind")
 
     @property
     def in_view(self) -> int:
@@ -142,6 +197,26 @@ class PeopleTally:
         return sum(c.labelled for c in self.frames.values())
 
     @property
+    def kinds(self) -> tuple[str, ...]:
+        """The kinds the frames are split by (those of :data:`KINDS` any frame counts, in that order)."""
+        seen = {k for c in self.frames.values() for k in c.labelled_by_kind}
+        return tuple(k for k in KINDS if k in seen) + tuple(sorted(seen - set(KINDS)))
+
+    def labelled_of(self, kind: str) -> int:
+        """People of ``kind`` labelled over every frame."""
+        return sum(c.labelled_by_kind.get(kind, 0) for c in self.frames.values())
+
+    def matched_of(self, kind: str) -> int:
+        """Labelled people of ``kind`` matched over every frame."""
+        return sum(c.matched_by_kind.get(kind, 0) for c in self.frames.values())
+
+    def recall_of(self, kind: str) -> float | None:
+        """Matches / people labelled, of one kind (None when nobody of that kind was labelled). There is no
+        precision of a kind: a false positive matches no labelled person, so it has no kind."""
+        n = self.labelled_of(kind)
+        return self.matched_of(kind) / n if n else None
+
+    @property
     def precision(self) -> float | None:
         """Matches / people shown (None when nothing was shown)."""
         return self.matched / self.shown if self.shown else None
@@ -165,9 +240,19 @@ class PeopleTally:
             return None
         return float(np.mean([abs(c.in_view - c.labelled) for c in self.frames.values()]))
 
-    def as_dict(self) -> dict[str, float | int | None]:
-        """The totals and rates, for a JSON report."""
-        return {
+    def by_kind(self) -> dict[str, dict[str, float | int | None]]:
+        """Per kind, the people labelled, matched and missed and the recall (empty when the labels have no kinds)."""
+        out: dict[str, dict[str, float | int | None]] = {}
+        for kind in self.kinds:
+            labelled, matched = self.labelled_of(kind), self.matched_of(kind)
+            out[kind] = {"labelled": labelled, "matched": matched, "missed": labelled - matched}
+            out[kind]["recall"] = self.recall_of(kind)
+        return out
+
+    def as_dict(self) -> dict[str, Any]:
+        """The totals and rates, for a JSON report; ``recall_by_kind`` (only recall splits by kind, see
+        :meth:`recall_of`) when the labels have kinds."""
+        doc: dict[str, Any] = {
             "frames": len(self.frames),
             "labelled": self.labelled,
             "shown": self.shown,
@@ -178,6 +263,9 @@ class PeopleTally:
             "within_2_fraction": self.within_fraction(COUNT_TOLERANCE),
             "mean_abs_count_error": self.mean_abs_count_error(),
         }
+        if self.kinds:
+            doc["recall_by_kind"] = self.by_kind()
+        return doc
 
 
 def _fmt(v: float | None) -> str:
@@ -188,6 +276,19 @@ def live_text(tally: PeopleTally, latest: FrameCount | None, what: str) -> str:
     """The live line's part: the latest frame's counts and the precision and recall so far."""
     now = "" if latest is None else f"{latest.in_view} shown / {latest.labelled} labelled, "
     return f"{what}: {now}precision {_fmt(tally.precision)} recall {_fmt(tally.recall)} so far"
+
+
+def _kind_lines(tally: PeopleTally) -> list[str]:
+    if not tally.kinds:
+        return []
+    parts = [
+        f"{kind} {_fmt(tally.recall_of(kind))} ({tally.matched_of(kind)} of {tally.labelled_of(kind)})"
+        for kind in tally.kinds
+    ]
+    return [
+        "  recall by kind: " + ", ".join(parts),
+        "  (precision is not split by kind: a false positive matches no labelled person, so it has no kind)",
+    ]
 
 
 def summary_text(tally: PeopleTally, what: str, min_score: float, match_distance_m: float) -> str:
@@ -201,6 +302,7 @@ def summary_text(tally: PeopleTally, what: str, min_score: float, match_distance
             f"  precision {_fmt(tally.precision)}  recall {_fmt(tally.recall)}  "
             f"({tally.matched} matched, {tally.shown - tally.matched} false, {tally.labelled - tally.matched} missed "
             f"over {len(tally.frames)} frames)",
+            *_kind_lines(tally),
             f"  people shown within {COUNT_TOLERANCE} of the labelled count on "
             f"{'-' if within is None else f'{100 * within:.1f} %'} of frames (mean |shown - labelled| "
             f"{_fmt(err)})",
@@ -241,9 +343,11 @@ def find_kitti_labels(folder: Path) -> KittiLabels | None:
     return None
 
 
-def _parse_labels(path: Path, calib: Calibration) -> tuple[dict[int, F64], dict[int, F64]]:
-    """Per frame, the people's LiDAR boxes (M, 7) and the DontCare image regions (K, 4) of a label file."""
+def _parse_labels(path: Path, calib: Calibration) -> tuple[dict[int, F64], dict[int, tuple[str, ...]], dict[int, F64]]:
+    """Per frame, the people's LiDAR boxes (M, 7), their kinds (M,) and the DontCare image regions (K, 4) of a label
+    file."""
     people: dict[int, list[list[float]]] = {}
+    kinds: dict[int, list[str]] = {}
     dontcare: dict[int, list[list[float]]] = {}
     try:
         text = path.read_text()
@@ -264,9 +368,10 @@ def _parse_labels(path: Path, calib: Calibration) -> tuple[dict[int, F64], dict[
             dontcare.setdefault(frame, []).append(values[0:4])
         elif cols[2] in PERSON_KINDS:
             people.setdefault(frame, []).append(values[4:11])
+            kinds.setdefault(frame, []).append(KIND_OF[cols[2]])
     boxes = {k: camera_box_to_lidar(v, calib) for k, v in people.items()}
     regions = {k: np.asarray(v, dtype=np.float64).reshape(-1, 4) for k, v in dontcare.items()}
-    return boxes, regions
+    return boxes, {k: tuple(v) for k, v in kinds.items()}, regions
 
 
 @dataclass(frozen=True)
@@ -275,6 +380,7 @@ class KittiTruth:
 
     Attributes:
         people: per frame number, the labelled people's LiDAR-frame boxes ``(M, 7)``.
+        kinds: per frame number, the kind (:data:`KINDS`) of each labelled person, in the order of ``people``.
         dontcare: per frame number, DontCare image regions ``(K, 4)`` x1, y1, x2, y2 pixels.
         calib: the sequence calibration.
         frame_numbers: the frame number of each replayed ``.bin`` in replay order (from the file names).
@@ -283,6 +389,7 @@ class KittiTruth:
     """
 
     people: dict[int, F64]
+    kinds: dict[int, tuple[str, ...]]
     dontcare: dict[int, F64]
     calib: Calibration
     frame_numbers: tuple[int, ...]
@@ -300,14 +407,14 @@ class KittiTruth:
             calib = read_calibration(files.calib)
         except (OSError, ValueError) as exc:
             raise LabelError(f"calibration {files.calib}: {exc}") from None
-        people, dontcare = _parse_labels(files.labels, calib)
+        people, kinds, dontcare = _parse_labels(files.labels, calib)
         numbers = []
         for p in sorted(Path(frames_dir).glob("*.bin")):
             try:
                 numbers.append(int(p.stem))
             except ValueError:
                 raise LabelError(f"KITTI frame {p} is not named by its frame number") from None
-        return KittiTruth(people, dontcare, calib, tuple(numbers))
+        return KittiTruth(people=people, kinds=kinds, dontcare=dontcare, calib=calib, frame_numbers=tuple(numbers))
 
     def frame_of_seq(self, seq: int) -> int | None:
         """The frame number of the ``seq``-th replayed frame (a looped replay starts again), None if unknown."""
@@ -334,10 +441,20 @@ class KittiTruth:
         b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
         b = b[self.in_view(b)]
         truth = self.people.get(frame, np.zeros((0, 7)))
-        hit = match_shown(truth[:, :2], b[:, :2], self.match_distance_m)
+        kinds = self.kinds.get(frame, ())
+        found, hit = match_pairs(truth[:, :2], b[:, :2], self.match_distance_m)
+        found_kinds = [kind for kind, f in zip(kinds, found, strict=True) if f]
         ignored = ~hit & self._in_dontcare(frame, b)
         n_ignored = int(ignored.sum())
-        return FrameCount(frame, len(truth), len(b) - n_ignored, int(hit.sum()), n_ignored)
+        return FrameCount(
+            frame,
+            len(truth),
+            len(b) - n_ignored,
+            int(hit.sum()),
+            n_ignored,
+            labelled_by_kind={k: kinds.count(k) for k in KINDS},
+            matched_by_kind={k: found_kinds.count(k) for k in KINDS},
+        )
 
 
 # ---------------------------------------------------------------------------------------------------- scenes

@@ -20,8 +20,11 @@ from services.demo.truth import (
     PeopleTally,
     SceneTruth,
     find_kitti_labels,
+    match_pairs,
     match_shown,
+    score_frames,
     shown_people,
+    summary_text,
 )
 from services.simulator.groundtruth import GroundTruth, GroundTruthFrame
 from shared.messages import Track, TrackFrame, TrackState
@@ -90,6 +93,15 @@ def test_matching_is_one_to_one_within_the_gate_and_maximises_matches() -> None:
     assert match_shown(np.zeros((0, 2)), shown, 1.0).tolist() == [False, False, False]
 
 
+def test_match_pairs_marks_as_many_truths_as_shown() -> None:
+    truth = np.array([[0.0, 0.0], [1.0, 0.0], [9.0, 9.0]])
+    shown = np.array([[0.6, 0.0], [-0.7, 0.0], [5.0, 5.0]])
+    found, hit = match_pairs(truth, shown, 0.8)
+    assert found.tolist() == [True, True, False] and hit.tolist() == [True, True, False]
+    found, hit = match_pairs(truth, np.zeros((0, 2)), 0.8)
+    assert found.tolist() == [False, False, False] and hit.tolist() == []
+
+
 def test_people_in_view_are_confirmed_tracks_at_or_above_the_output_threshold() -> None:
     tracks = [
         _track(1, 5, 0, 0.9),
@@ -140,6 +152,91 @@ def test_kitti_scoring_counts_only_the_camera_field_of_view(tmp_path: Path) -> N
     assert (c.labelled, c.shown, c.matched) == (1, 1, 0)
     c = truth.score(2, [])
     assert (c.labelled, c.shown, c.matched) == (0, 0, 0)
+
+
+def test_kitti_recall_by_kind_on_a_hand_made_label_file(tmp_path: Path) -> None:
+    # Pedestrians (Pedestrian, Person, Person_sitting) and cyclists, every one inside the camera's view.
+    seq = _sequence(
+        tmp_path,
+        [
+            _label_row(0, 1, "Pedestrian", 10.0, 1.0),
+            _label_row(0, 2, "Person_sitting", 12.0, -2.0),
+            _label_row(0, 3, "Cyclist", 15.0, -3.0),
+            _label_row(0, 4, "Car", 20.0, 5.0),
+            _label_row(1, 5, "Person", 8.0, 0.0),
+            _label_row(1, 3, "Cyclist", 15.5, -3.0),
+            _label_row(2, 3, "Cyclist", 20.0, 2.0),
+        ],
+    )
+    truth = _truth(seq)
+    assert truth.kinds == {0: ("pedestrian", "pedestrian", "cyclist"), 1: ("pedestrian", "cyclist"), 2: ("cyclist",)}
+    shown = {
+        0: [_box(10.2, 1.1), _box(15.0, -3.3), _box(25.0, 0.0)],  # the Pedestrian and the cyclist, one false
+        1: [_box(8.1, 0.0)],  # the Person; the cyclist missed
+        2: [_box(23.0, 2.0)],  # 3 m off the cyclist: a false positive and a miss
+    }
+    c = truth.score(0, shown[0])
+    assert (c.labelled, c.shown, c.matched) == (3, 3, 2)
+    assert c.labelled_by_kind == {"pedestrian": 2, "cyclist": 1}
+    assert c.matched_by_kind == {"pedestrian": 1, "cyclist": 1}
+    frames = [
+        TrackFrame(site="kitti", stamp_ns=k, tracks=[_track(i, b[0], b[1]) for i, b in enumerate(boxes, start=1)])
+        for k, boxes in shown.items()
+    ]
+    tally = score_frames(truth, frames, 0.8, lambda tf: tf.stamp_ns)
+    assert (tally.labelled, tally.matched, tally.shown) == (6, 3, 5)
+    assert tally.kinds == ("pedestrian", "cyclist")
+    assert (tally.labelled_of("pedestrian"), tally.matched_of("pedestrian")) == (3, 2)
+    assert (tally.labelled_of("cyclist"), tally.matched_of("cyclist")) == (3, 1)
+    assert tally.recall == pytest.approx(3 / 6) and tally.precision == pytest.approx(3 / 5)
+    assert tally.recall_of("pedestrian") == pytest.approx(2 / 3)
+    assert tally.recall_of("cyclist") == pytest.approx(1 / 3)
+    doc = tally.as_dict()["recall_by_kind"]
+    assert doc["pedestrian"] == {"labelled": 3, "matched": 2, "missed": 1, "recall": pytest.approx(2 / 3)}
+    assert doc["cyclist"] == {"labelled": 3, "matched": 1, "missed": 2, "recall": pytest.approx(1 / 3)}
+    assert set(doc) == {"pedestrian", "cyclist"}  # precision has no split: a false positive has no kind
+    text = summary_text(tally, "KITTI labels", 0.8, 1.0)
+    assert "precision 0.60  recall 0.50" in text
+    assert "recall by kind: pedestrian 0.67 (2 of 3), cyclist 0.33 (1 of 3)" in text
+    assert "precision is not split by kind" in text
+
+
+def test_recall_of_a_kind_nobody_labelled_is_none_and_scenes_have_no_kinds() -> None:
+    tally = PeopleTally()
+    tally.add(
+        FrameCount(
+            0,
+            1,
+            1,
+            1,
+            labelled_by_kind={"pedestrian": 0, "cyclist": 1},
+            matched_by_kind={"pedestrian": 0, "cyclist": 1},
+        )
+    )
+    assert tally.recall_of("pedestrian") is None and tally.recall_of("cyclist") == 1.0
+    scene = PeopleTally()
+    scene.add(SceneTruth(_scene()).score(0, [_box(1.1, 0.0)]))
+    assert scene.kinds == () and "recall_by_kind" not in scene.as_dict()
+    assert "by kind" not in summary_text(scene, "scene", 0.0, 0.5)
+
+
+@pytest.mark.parametrize(
+    ("labelled", "shown", "matched", "labelled_by_kind", "matched_by_kind"),
+    [
+        (1, 1, 2, {}, {}),  # more matches than labelled
+        (2, 1, 2, {}, {}),  # more matches than shown
+        (1, -1, 0, {}, {}),
+        (2, 2, 1, {"pedestrian": 1, "cyclist": 0}, {"pedestrian": 1, "cyclist": 0}),  # kinds miss a labelled person
+        (2, 2, 1, {"pedestrian": 1, "cyclist": 1}, {"pedestrian": 0, "cyclist": 0}),  # kinds miss the match
+        (2, 2, 2, {"pedestrian": 0, "cyclist": 2}, {"pedestrian": 1, "cyclist": 1}),  # a match of nobody labelled
+        (1, 1, 1, {"cyclist": 1}, {"pedestrian": 0, "cyclist": 1}),
+    ],
+)
+def test_frame_counts_that_do_not_add_up_are_refused(
+    labelled: int, shown: int, matched: int, labelled_by_kind: dict[str, int], matched_by_kind: dict[str, int]
+) -> None:
+    with pytest.raises(ValueError, match="frame 3"):
+        FrameCount(3, labelled, shown, matched, 0, labelled_by_kind, matched_by_kind)
 
 
 def test_kitti_dontcare_regions_are_not_false_positives(tmp_path: Path) -> None:
@@ -243,5 +340,11 @@ def test_demo_on_labelled_kitti_frames_prints_precision_and_recall(tmp_path: Pat
     assert doc["min_score"] == 0.8
     assert 0 < doc["frames"] <= 20
     assert doc["frames"] <= doc["labelled"] <= 2 * doc["frames"]  # the cyclist in every frame, Pedestrian 2 early
+    by_kind = doc["recall_by_kind"]
+    assert by_kind["cyclist"]["labelled"] == doc["frames"]  # one cyclist box in each of the first 20 frames
+    assert by_kind["pedestrian"]["labelled"] <= 6  # Pedestrian 2's boxes among them
+    assert sum(k["labelled"] for k in by_kind.values()) == doc["labelled"]
+    assert sum(k["matched"] for k in by_kind.values()) == doc["matched"]
+    assert "recall by kind: pedestrian " in proc.stdout, console[-3000:]
     track_cfg = (tmp_path / "run" / "config" / "track.yaml").read_text()
     assert "tracker_preset: core" in track_cfg
