@@ -6,11 +6,12 @@ It imports no transport, codec or metrics library, so the offline evaluation and
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import BaseModel
 
 from shared.detections import Detections
 from shared.geometry import Pose
@@ -51,6 +52,22 @@ class Relearnable(Protocol):
 
 
 DetectorFactory = Callable[..., Detector]
+
+
+ConfigT = TypeVar("ConfigT", bound=BaseModel)
+
+
+def backend_config(cls: type[ConfigT], config: ConfigT | Mapping[str, Any] | None) -> ConfigT:
+    """A backend's options: ``config`` itself, the defaults for None, or a mapping validated into ``cls``.
+
+    Raises:
+        pydantic.ValidationError: a mapping with unknown or out-of-range options.
+    """
+    if config is None:
+        return cls()
+    if isinstance(config, cls):
+        return config
+    return cls.model_validate(dict(config))
 
 
 def validate_points(points: npt.ArrayLike) -> tuple[F32, int]:

@@ -16,7 +16,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.detector.background import BackgroundConfig, BackgroundModel
-from services.detector.base import Detections, validate_points
+from services.detector.base import Detections, backend_config, validate_points
 from services.detector.clusters import ClusterConfig, cluster_points
 from services.detector.features import FeatureConfig, describe
 from services.detector.ground import GroundConfig, estimate_ground
@@ -88,11 +88,7 @@ class GeometricDetector:
     version = DETECTOR_VERSION
 
     def __init__(self, config: GeometricConfig | dict[str, Any] | None = None) -> None:
-        if config is None:
-            config = GeometricConfig()
-        elif isinstance(config, dict):
-            config = GeometricConfig.model_validate(config)
-        self.config = config
+        self.config = config = backend_config(GeometricConfig, config)
         self._background: BackgroundModel | None = None
         self._background_xy: tuple[float, float] | None = None
         self._closed = False

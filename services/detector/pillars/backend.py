@@ -31,7 +31,7 @@ import numpy.typing as npt
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.detector.base import Detections, validate_points
+from services.detector.base import Detections, backend_config, validate_points
 from services.detector.pillars.config import PillarsConfig
 from services.detector.pillars.infer import Predictor, load_weights
 from shared.boxes import nms_bev
@@ -101,11 +101,7 @@ class PillarsDetector:
     name = DETECTOR_NAME
 
     def __init__(self, config: PillarsBackendConfig | dict[str, Any] | None = None) -> None:
-        if config is None:
-            config = PillarsBackendConfig()
-        elif isinstance(config, dict):
-            config = PillarsBackendConfig.model_validate(config)
-        self.config = config
+        self.config = config = backend_config(PillarsBackendConfig, config)
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         self.device = torch.device(config.device)

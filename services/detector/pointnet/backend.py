@@ -21,7 +21,7 @@ import numpy.typing as npt
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.detector.base import Detections, validate_points
+from services.detector.base import Detections, backend_config, validate_points
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.pointnet.features import neighbourhoods, resample
 from services.detector.pointnet.model import Fusion, load_weights
@@ -72,11 +72,7 @@ class PointNetDetector:
     name = DETECTOR_NAME
 
     def __init__(self, config: PointNetBackendConfig | dict[str, Any] | None = None) -> None:
-        if config is None:
-            config = PointNetBackendConfig()
-        elif isinstance(config, dict):
-            config = PointNetBackendConfig.model_validate(config)
-        self.config = config
+        self.config = config = backend_config(PointNetBackendConfig, config)
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         path = Path(config.weights) if config.weights else shipped_weights_path()
