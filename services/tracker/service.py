@@ -16,7 +16,8 @@ Reliability rules (see docs/site.md, "Tracker service"):
 * **Bounded work per turn.** Each loop turn handles at most ``max_batch`` inputs, then releases the slots that are
   ready, so output keeps its rate under a flood; an input that waited longer than ``max_queue_age_s`` in the queue
   is shed unread (oldest first, reason ``backlog``), and after the loop itself was suspended (SIGSTOP, a stalled
-  host) everything older than ``max_lag_s`` is shed rather than replayed.
+  host; noticed after the wait for input and between any two inputs of a turn) everything older than ``max_lag_s``
+  is shed rather than replayed.
 * **Every drop counted** in ``spb_tracker_dropped_inputs{reason}`` and in health; frames lost before the tracker
   (DetectionFrame ``seq`` gaps) in ``spb_tracker_upstream_lost_frames{sensor}``.
 * **Crash consistency.** After an unclean stop, ``seq`` and ids skip past anything that can have been published since
@@ -419,7 +420,16 @@ class TrackerService:
         """Carry the subscription's own drop count (a full input queue) into the ``queue`` drop counter."""
         self.telemetry.queue_dropped(self._sub.dropped)
 
-    def _resumed(self, timeout_s: float) -> None:
+    def _check_suspended(self, waited_s: float) -> None:
+        """Shed the backlog (:meth:`_resumed`) when more than ``waited_s`` (the time the loop meant to wait) plus
+        ``max_lag_s`` passed since the last check: the process was away (SIGSTOP, a stalled host) at some point of
+        the turn, not only while it waited for input."""
+        mono = time.monotonic()
+        if self._last_turn_mono is not None and mono - self._last_turn_mono > waited_s + self.cfg.max_lag_s:
+            self._resumed()
+        self._last_turn_mono = mono
+
+    def _resumed(self) -> None:
         """Called after the loop was away far longer than it waits: shed what is older than ``max_lag_s``.
 
         The process was suspended (SIGSTOP, a stalled VM) or starved: the inputs that piled up meanwhile are
@@ -441,11 +451,11 @@ class TrackerService:
         max_age_ns = int(self.cfg.max_queue_age_s * 1e9)
         try:
             sample = self._sub.recv(timeout_s)
-            mono = time.monotonic()
-            if self._last_turn_mono is not None and mono - self._last_turn_mono > timeout_s + self.cfg.max_lag_s:
-                self._resumed(timeout_s)
+            self._check_suspended(timeout_s)
             handled = 0
             while sample is not None:
+                # The loop can be stopped between any two inputs of a turn as well: check before each one.
+                self._check_suspended(0.0)
                 self._count_queue_drops()
                 if time.time_ns() - sample.received_ns > max_age_ns:
                     self._shed(sample)
@@ -459,6 +469,7 @@ class TrackerService:
         except ChannelClosed:
             self.ctx.stop.set()
             return
+        self._check_suspended(0.0)
         now = time.time_ns()
         for frames in self.buffer.pop_ready(now, self.expected_sensors(now)):
             try:

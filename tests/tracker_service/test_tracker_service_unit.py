@@ -410,6 +410,51 @@ def test_after_the_loop_was_suspended_the_backlog_is_shed_not_replayed(tmp_path:
         svc.close()
 
 
+def test_a_stop_between_two_inputs_of_one_turn_sheds_the_backlog(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The loop stopped (SIGSTOP) after the first input of a turn, not while it waited for input: the frames sent
+    during the stop are shed all the same, not tracked and published slot by slot. (A fault test of a real SIGSTOP
+    replayed 10 old slots in about one run of four when the stop fell inside a turn.)"""
+    bus = MemoryBus()
+    svc = make(bus, tmp_path, max_lag_s=0.3)
+    out = MemoryTransport(bus)
+    sub = out.subscribe(keys.tracks_key("hq"), "fifo", 1000)
+    try:
+        now_slot = (time.time_ns() // PERIOD_NS) * PERIOD_NS
+        run_slots(svc, out, now_slot - 30 * PERIOD_NS, 3, [(0.0, 0.0)])
+        sub.drain()
+        # Frames of the stopped interval (2.5-1.4 s old), then a live one, all waiting when the loop runs again.
+        pubs = {s: out.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
+        base = now_slot - 25 * PERIOD_NS
+        for k in range(12):
+            for s in ("a", "b"):
+                pubs[s].put(det(s, base + k * PERIOD_NS, [(0.1 * k, 0.0)], seq=10 + k))
+        for s in ("a", "b"):
+            pubs[s].put(det(s, now_slot, [(1.5, 0.0)], seq=30))
+        # The stop: five seconds pass on the monotonic clock right after the turn's first input is handled.
+        away_s = [0.0]
+        real_monotonic = time.monotonic
+        monkeypatch.setattr(time, "monotonic", lambda: real_monotonic() + away_s[0])
+        handle = svc.handle_sample
+
+        def handle_then_stop(sample: Any) -> None:
+            handle(sample)
+            away_s[0] = 5.0
+
+        monkeypatch.setattr(svc, "handle_sample", handle_then_stop)
+        svc.poll(0.05)
+        monkeypatch.setattr(svc, "handle_sample", handle)
+        for _ in range(3):
+            svc.poll(0.05)
+        frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
+        replayed = [f for f in frames if f.stamp_ns < now_slot - 500_000_000]
+        assert len(replayed) <= 1, f"{len(replayed)} slots of the stopped interval replayed"
+        assert svc.drops.get("backlog", 0) + svc.drops.get("late", 0) >= 20
+    finally:
+        svc.close()
+
+
 def test_idle_steps_follow_the_inputs_timeline_when_stamps_lag_the_host_clock(tmp_path: Path) -> None:
     """Sensors whose stamps lag the host clock (a replay fallen behind, a slow sensor clock) by more than the idle
     step: a quiet spell must not release slots ahead of their stamps, or every later input would be late."""
