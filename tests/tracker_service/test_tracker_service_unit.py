@@ -380,6 +380,17 @@ def test_detection_seq_gaps_are_counted_as_frames_lost_upstream(tmp_path: Path) 
         svc.close()
 
 
+def send_stopped_interval(pub_t: MemoryTransport, first_ns: int, live_ns: int, n: int = 12) -> None:
+    """What a stopped tracker finds on resuming: ``n`` slots of both sensors from ``first_ns`` on (sent during the
+    stop), then one live slot at ``live_ns``."""
+    pubs = {s: pub_t.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
+    for k in range(n):
+        for s in ("a", "b"):
+            pubs[s].put(det(s, first_ns + k * PERIOD_NS, [(0.1 * k, 0.0)], seq=10 + k))
+    for s in ("a", "b"):
+        pubs[s].put(det(s, live_ns, [(1.5, 0.0)], seq=30))
+
+
 def test_after_the_loop_was_suspended_the_backlog_is_shed_not_replayed(tmp_path: Path) -> None:
     bus = MemoryBus()
     svc = make(bus, tmp_path, max_lag_s=0.3)
@@ -391,14 +402,8 @@ def test_after_the_loop_was_suspended_the_backlog_is_shed_not_replayed(tmp_path:
         sub.drain()
         time.sleep(1.5)  # the loop is away (SIGSTOP, a stalled host): nothing is handled meanwhile
         # What arrives on resuming: the frames sent during the stop (old stamps), then live ones.
-        pubs = {s: out.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
-        base = now_slot + 1 * PERIOD_NS
-        for k in range(12):
-            for s in ("a", "b"):
-                pubs[s].put(det(s, base + k * PERIOD_NS, [(0.1 * k, 0.0)], seq=10 + k))
         live = (time.time_ns() // PERIOD_NS) * PERIOD_NS
-        for s in ("a", "b"):
-            pubs[s].put(det(s, live, [(1.5, 0.0)], seq=30))
+        send_stopped_interval(out, now_slot + 1 * PERIOD_NS, live)
         for _ in range(5):
             svc.poll(0.05)
         frames = [decode(s.payload, TrackFrame) for s in sub.drain()]
@@ -425,13 +430,7 @@ def test_a_stop_between_two_inputs_of_one_turn_sheds_the_backlog(
         run_slots(svc, out, now_slot - 30 * PERIOD_NS, 3, [(0.0, 0.0)])
         sub.drain()
         # Frames of the stopped interval (2.5-1.4 s old), then a live one, all waiting when the loop runs again.
-        pubs = {s: out.publisher(keys.detections_key("hq", s)) for s in ("a", "b")}
-        base = now_slot - 25 * PERIOD_NS
-        for k in range(12):
-            for s in ("a", "b"):
-                pubs[s].put(det(s, base + k * PERIOD_NS, [(0.1 * k, 0.0)], seq=10 + k))
-        for s in ("a", "b"):
-            pubs[s].put(det(s, now_slot, [(1.5, 0.0)], seq=30))
+        send_stopped_interval(out, now_slot - 25 * PERIOD_NS, now_slot)
         # The stop: five seconds pass on the monotonic clock right after the turn's first input is handled.
         away_s = [0.0]
         real_monotonic = time.monotonic
