@@ -34,6 +34,9 @@ _UNIT_CORNERS = np.array([[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5]], d
 _NEXT8 = (np.arange(8)[:, None] + np.arange(1, 8)[None, :]) % 8
 _PREV8 = (np.arange(8)[:, None] - np.arange(1, 8)[None, :]) % 8
 _SLOT8 = np.arange(8)[None, :]
+# Corner i's successor along the quadrilateral (``np.roll(corners, -1, axis=1)`` as an index).
+_NEXT4 = np.array([1, 2, 3, 0])
+_NEXT24 = np.roll(np.arange(24), -1)
 
 
 def _as_boxes(boxes: npt.ArrayLike, name: str = "boxes") -> FloatArray:
@@ -87,7 +90,7 @@ def _cross2(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _points_in_convex(points: FloatArray, poly: FloatArray) -> npt.NDArray[np.bool_]:
     """(K, P, 2) points inside (or on) the (K, 4, 2) counter-clockwise convex quads: (K, P) booleans."""
-    edges = np.roll(poly, -1, axis=1) - poly  # (K, 4, 2)
+    edges = poly[:, _NEXT4] - poly  # (K, 4, 2)
     rel = points[:, :, None, :] - poly[:, None, :, :]  # (K, P, 4, 2)
     cr = _cross2(edges[:, None, :, :], rel)  # (K, P, 4)
     scale = np.maximum(np.abs(edges).max(axis=(1, 2)), 1.0)[:, None, None]
@@ -116,9 +119,9 @@ def bev_intersection_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) ->
 
     # Edge-edge crossings: edge i of a against edge j of b.
     a0 = pa[:, :, None, :]
-    a1 = np.roll(pa, -1, axis=1)[:, :, None, :]
+    a1 = pa[:, _NEXT4, None, :]
     b0 = pb[:, None, :, :]
-    b1 = np.roll(pb, -1, axis=1)[:, None, :, :]
+    b1 = pb[:, None, _NEXT4, :]
     da = a1 - a0  # (K, 4, 1, 2)
     db = b1 - b0  # (K, 1, 4, 2)
     denom = _cross2(da, db)  # (K, 4, 4)
@@ -140,11 +143,12 @@ def bev_intersection_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) ->
     ang = np.arctan2(rel[:, :, 1], rel[:, :, 0])
     ang = np.where(mask, ang, np.inf)
     order = np.argsort(ang, axis=1)
-    srt = np.take_along_axis(rel, order[:, :, None], axis=1)
-    smask = np.take_along_axis(mask, order, axis=1)
+    rows = np.arange(k)[:, None]
+    srt = rel[rows, order]
+    smask = mask[rows, order]
     # Invalid slots (sorted last) repeat the first valid vertex, so they add zero-area edges.
     srt = np.where(smask[:, :, None], srt, srt[:, :1, :])
-    area = 0.5 * _cross2(srt, np.roll(srt, -1, axis=1)).sum(axis=1)
+    area = 0.5 * _cross2(srt, srt[:, _NEXT24]).sum(axis=1)
     return np.where(count >= 3, np.abs(area), 0.0)
 
 
@@ -291,21 +295,62 @@ def nms_bev(boxes: npt.ArrayLike, scores: npt.ArrayLike, iou_threshold: float) -
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     order = np.argsort(-s, kind="stable")
-    # Only pairs whose centres are close enough can overlap: compute IoU for those only.
+    # Only pairs whose bounding circles touch can overlap: the BEV IoU is computed for those pairs only.
     radius = 0.5 * np.hypot(b[:, 3], b[:, 4])
-    dxy = b[:, None, :2] - b[None, :, :2]
-    near = np.hypot(dxy[..., 0], dxy[..., 1]) <= radius[:, None] + radius[None, :]
-    ii, jj = np.nonzero(np.triu(near, 1))
-    iou = np.zeros((n, n), dtype=np.float64)
-    if ii.size:
-        vals = bev_iou(b[ii], b[jj])
-        iou[ii, jj] = vals
-        iou[jj, ii] = vals
+    ii, jj = _near_pairs(b, radius)
+    if ii.size == 0:
+        return order
+    # bev_iou(b[ii], b[jj]) with the corners made once per box (the same values: corners are per box).
+    corners = bev_corners(b)
+    inter = bev_intersection_area(corners[ii], corners[jj])
+    union = b[ii, 3] * b[ii, 4] + b[jj, 3] * b[jj, 4] - inter
+    vals = np.where(union > _EPS, inter / np.maximum(union, _EPS), 0.0)
+    over = vals > iou_threshold
+    if not over.any():
+        return order
+    # Greedy suppression over the few boxes with an overlapping neighbour; the rest are all kept. A kept box is
+    # never the neighbour of another kept box (it would have been suppressed), so the final mask is the greedy one.
+    src = np.concatenate([ii[over], jj[over]])
+    dst = np.concatenate([jj[over], ii[over]])
+    by_src = np.argsort(src, kind="stable")
+    src, dst = src[by_src], dst[by_src]
+    start = np.searchsorted(src, np.arange(n + 1))
+    involved = start[1:] > start[:-1]
     suppressed = np.zeros(n, dtype=bool)
-    kept: list[int] = []
-    for idx in order:
-        if suppressed[idx]:
-            continue
-        kept.append(int(idx))
-        suppressed |= iou[idx] > iou_threshold
-    return np.asarray(kept, dtype=np.int64)
+    for idx in order[involved[order]].tolist():
+        if not suppressed[idx]:
+            suppressed[dst[start[idx] : start[idx + 1]]] = True
+    return order[~suppressed[order]]
+
+
+def _near_pairs(b: FloatArray, radius: FloatArray) -> tuple[IntArray, IntArray]:
+    """Index pairs ``i < j`` of boxes whose centres lie within the sum of their radii (``hypot(dx, dy) <= r_i + r_j``
+    evaluated as written, for every pair): a sweep along x finds the candidates, the exact test decides."""
+    n = b.shape[0]
+    cols = np.stack([b[:, 0], b[:, 1], radius], axis=1)
+    if not np.isfinite(cols).all():  # non-finite centres or sizes: the plain all-pairs test
+        dxy = b[:, None, :2] - b[None, :, :2]
+        near = np.hypot(dxy[..., 0], dxy[..., 1]) <= radius[:, None] + radius[None, :]
+        ii, jj = np.nonzero(np.triu(near, 1))
+        return ii.astype(np.int64), jj.astype(np.int64)
+    by_x = np.argsort(b[:, 0], kind="stable")
+    xs = b[by_x, 0]
+    # |dx| <= hypot(dx, dy), so a pair with x gap beyond r_i + r_max (a margin over its rounding) is not near.
+    reach = (radius[by_x] + radius.max()) * (1.0 + 1e-9) + 1e-9
+    stop = np.searchsorted(xs, xs + reach, side="right")
+    first = np.arange(1, n + 1)
+    cnt = np.maximum(stop - first, 0)
+    total = int(cnt.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    a = np.repeat(np.arange(n), cnt)
+    offset = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    pa, pb = by_x[a], by_x[a + 1 + offset]
+    ii, jj = np.minimum(pa, pb), np.maximum(pa, pb)
+    dx = b[ii, 0] - b[jj, 0]
+    dy = b[ii, 1] - b[jj, 1]
+    near = np.hypot(dx, dy) <= radius[ii] + radius[jj]
+    ii, jj = ii[near], jj[near]
+    # The row-major order of the all-pairs test (the order of the pairs changes no result; kept for clarity).
+    rm = np.lexsort((jj, ii))
+    return ii[rm].astype(np.int64), jj[rm].astype(np.int64)

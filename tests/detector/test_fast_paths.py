@@ -7,6 +7,7 @@ import numpy as np
 from services.detector.base import validate_points
 from services.detector.box_time import box_time_offsets_ns
 from services.detector.ground import GroundConfig, GroundModel, estimate_ground
+from shared.boxes import bev_iou, nms_bev
 from shared.geometry import Pose
 
 N_BINS = 720
@@ -112,3 +113,43 @@ def test_disk_maximum_equals_the_footprint_filter() -> None:
         want = ndimage.maximum_filter(values, footprint=disk, mode="constant", cval=-np.inf)
         got = _disk_max(values, disk)
         assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
+def plain_nms(boxes: np.ndarray, scores: np.ndarray, thr: float) -> np.ndarray:
+    """Greedy NMS over the IoU of every pair whose bounding circles touch, from a dense matrix."""
+    n = len(boxes)
+    order = np.argsort(-scores, kind="stable")
+    radius = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    dxy = boxes[:, None, :2] - boxes[None, :, :2]
+    near = np.hypot(dxy[..., 0], dxy[..., 1]) <= radius[:, None] + radius[None, :]
+    ii, jj = np.nonzero(np.triu(near, 1))
+    iou = np.zeros((n, n))
+    if ii.size:
+        iou[ii, jj] = iou[jj, ii] = bev_iou(boxes[ii], boxes[jj])
+    suppressed = np.zeros(n, dtype=bool)
+    kept: list[int] = []
+    for idx in order:
+        if not suppressed[idx]:
+            kept.append(int(idx))
+            suppressed |= iou[idx] > thr
+    return np.asarray(kept, dtype=np.int64)
+
+
+def test_nms_sweep_and_sparse_suppression_equal_the_dense_greedy_loop() -> None:
+    rng = np.random.default_rng(12)
+    for case in range(400):
+        n = int(rng.integers(0, 90))
+        boxes = np.zeros((n, 7))
+        boxes[:, :2] = rng.uniform(-3.0, 3.0, (n, 2)) * rng.choice([0.3, 1.0, 6.0])
+        boxes[:, 3:6] = rng.uniform(0.1, 2.0, (n, 3))
+        boxes[:, 6] = rng.uniform(-4.0, 4.0, n)
+        if n > 5 and case % 4 == 0:  # duplicates, shared centres, a box without a position, an endless box
+            boxes[1], boxes[2, :2] = boxes[0], boxes[0, :2]
+            boxes[3, 0] = np.nan
+            boxes[4, 3] = np.inf
+        scores = rng.random(n) if case % 3 else rng.integers(0, 3, n).astype(np.float64)  # ties every third case
+        thr = float(rng.choice([0.0, 0.1, 0.3, 0.7, 1.0]))
+        with np.errstate(invalid="ignore"):
+            want = plain_nms(boxes, scores, thr)
+            got = nms_bev(boxes, scores, thr)
+        assert got.dtype == np.int64 and np.array_equal(got, want), case
