@@ -139,77 +139,141 @@ def _padded(values: F32, r: int, fill: float) -> F32:
     return out
 
 
-def _disk_max(values: F32, disk: npt.NDArray[np.bool_]) -> F32:
-    """Maximum over a symmetric odd-sized footprint, -inf outside the array (the same values as
-    ``ndimage.maximum_filter(..., footprint=disk, mode="constant", cval=-inf)``, as shifted maxima: faster on the
-    small arrays of one component)."""
-    r = disk.shape[0] // 2
-    h, w = values.shape
-    padded = _padded(values, r, -np.inf)
-    out = np.full(values.shape, -np.inf, dtype=values.dtype)
-    for di, dj in zip(*np.nonzero(disk), strict=True):
-        np.maximum(out, padded[di : di + h, dj : dj + w], out=out)
-    return out
+def _split_components(
+    hmax_2d: F32, labels_2d: npt.NDArray[np.int32], n_comp: int, config: ClusterConfig
+) -> tuple[int, list[int]]:
+    """Split every oversized component around its head peaks, all components at once; ``labels_2d`` is relabelled
+    in place. Returns the next free label and the labels of split residuals.
 
-
-def _split_component(
-    sub_hmax: F32,
-    sub_mask: npt.NDArray[np.bool_],
-    config: ClusterConfig,
-    disk: npt.NDArray[np.bool_],
-    ring_disk: npt.NDArray[np.bool_],
-) -> tuple[npt.NDArray[np.int64], bool] | None:
-    """Labels (1..K) for the cells of one oversized component split around head peaks, and whether the peaks explain
-    the whole component (a group of people); None when not split. ``disk`` and ``ring_disk`` are the footprints of
-    ``seed_radius_m`` and ``prominence_radius_m`` in cells (made once per frame)."""
+    Per component (those whose bounding extent lies in ``(split_extent_m, max_split_extent_m]``): head peaks are
+    cells whose height is the maximum of the component's cells within ``seed_radius_m`` and rises
+    ``seed_prominence_m`` above the ``prominence_percentile`` of the component's cells within
+    ``prominence_radius_m``; seeds are taken highest first, at least ``seed_separation_m`` apart (ties in raster
+    order); cells join the nearest seed within ``assign_radius_m``. When that explains ``group_explained_share`` of
+    the cells, the rest join their nearest seed too (a group of people); otherwise the rest form further parts by
+    8-connectivity, numbered in raster order, and all parts are split residuals. Part 1 keeps the component's label,
+    the other parts take fresh labels in component order. A component without a peak is left whole.
+    """
     c = config.cell_m
-    hmax_lo = np.where(sub_mask, sub_hmax, -np.inf)
-    local_max = _disk_max(hmax_lo, disk)
-    # Prominence against a low percentile of the occupied cells around the peak (the shoulders of a person; the
+    next_label = n_comp + 1
+    slices = ndimage.find_objects(labels_2d)
+    ext = np.array([max(s[0].stop - s[0].start, s[1].stop - s[1].start) if s else 0 for s in slices], np.int64)
+    todo = np.zeros(n_comp + 1, dtype=bool)
+    todo[1:] = (ext > config.split_extent_m / c) & (ext <= config.max_split_extent_m / c)
+    if not todo.any():
+        return next_label, []
+    disk = _disk(config.seed_radius_m / c)
+    ring = _disk(config.prominence_radius_m / c)
+    r_disk, r_ring = disk.shape[0] // 2, ring.shape[0] // 2
+    pad = max(r_disk, r_ring)
+    h, w = labels_2d.shape
+    lab_pad = np.zeros((h + 2 * pad, w + 2 * pad), dtype=labels_2d.dtype)
+    lab_pad[pad : pad + h, pad : pad + w] = labels_2d
+    h_pad = _padded(hmax_2d, pad, -np.inf)
+    ci, cj = np.nonzero(todo[labels_2d])  # the cells of the components to split, raster order
+    cl = labels_2d[ci, cj]
+    ch = hmax_2d[ci, cj]
+    # Peaks: the highest of the component's cells within the seed radius, high enough.
+    pk = np.flatnonzero(ch >= config.seed_min_height_m)
+    pi, pj, pl, ph = ci[pk], cj[pk], cl[pk], ch[pk]
+    local_max = np.full(len(pk), -np.inf, dtype=hmax_2d.dtype)
+    for di, dj in zip(*np.nonzero(disk), strict=True):
+        ii, jj = pi + (di - r_disk + pad), pj + (dj - r_disk + pad)
+        np.maximum(local_max, np.where(lab_pad[ii, jj] == pl, h_pad[ii, jj], -np.inf), out=local_max)
+    top = ph >= local_max
+    pi, pj, pl, ph = pi[top], pj[top], pl[top], ph[top]
+    # Prominence against a low percentile of the component's cells around the peak (the shoulders of a person; the
     # same roof or side wall height for a vehicle), robust to the beam-pattern noise of flat surfaces.
-    filled = np.where(sub_mask, sub_hmax, np.nan)
-    ci0, cj0 = np.nonzero(sub_mask & (sub_hmax >= local_max) & (sub_hmax >= config.seed_min_height_m))
-    if len(ci0) == 0:
-        return None
-    r = ring_disk.shape[0] // 2
-    padded = _padded(filled, r, np.nan)
-    di, dj = np.nonzero(ring_disk)
-    di, dj = di - r, dj - r
-    around = padded[ci0[:, None] + r + di[None, :], cj0[:, None] + r + dj[None, :]]
-    ordered = np.sort(around, axis=1)  # NaN (empty cells) sort last
+    ri, rj = np.nonzero(ring)
+    ii = pi[:, None] + (ri - r_ring + pad)[None, :]
+    jj = pj[:, None] + (rj - r_ring + pad)[None, :]
+    around = np.where(lab_pad[ii, jj] == pl[:, None], h_pad[ii, jj], np.nan)
+    ordered = np.sort(around, axis=1)  # NaN (cells of no or another component) sort last
     n_valid = np.isfinite(ordered).sum(axis=1)
     rank = np.floor(config.prominence_percentile / 100.0 * np.maximum(n_valid - 1, 0)).astype(np.int64)
     low = ordered[np.arange(len(ordered)), rank]
-    prominent = sub_hmax[ci0, cj0] - low >= config.seed_prominence_m
-    cand = np.zeros(sub_mask.shape, dtype=bool)
-    cand[ci0[prominent], cj0[prominent]] = True
-    ci, cj = np.nonzero(cand)
-    if len(ci) == 0:
-        return None
-    order = np.argsort(-sub_hmax[ci, cj], kind="stable")
-    seeds: list[tuple[int, int]] = []
+    prominent = ph - low >= config.seed_prominence_m
+    pi, pj, pl, ph = pi[prominent], pj[prominent], pl[prominent], ph[prominent]
+    if len(pi) == 0:
+        return next_label, []
+    # Seeds per component: highest first (stable: raster order among equal heights), kept apart.
     sep2 = (config.seed_separation_m / c) ** 2
-    for k in order:
-        p = (int(ci[k]), int(cj[k]))
-        if all((p[0] - s[0]) ** 2 + (p[1] - s[1]) ** 2 >= sep2 for s in seeds):
-            seeds.append(p)
-    mi, mj = np.nonzero(sub_mask)
-    s = np.asarray(seeds, dtype=np.float64)
-    d2 = (mi[:, None] - s[None, :, 0]) ** 2 + (mj[:, None] - s[None, :, 1]) ** 2
+    seeds: dict[int, list[tuple[int, int]]] = {}
+    for k in np.lexsort((-ph, pl)).tolist():
+        p = (int(pi[k]), int(pj[k]))
+        taken = seeds.setdefault(int(pl[k]), [])
+        if all((p[0] - s[0]) ** 2 + (p[1] - s[1]) ** 2 >= sep2 for s in taken):
+            taken.append(p)
+    comps = np.fromiter(seeds, dtype=np.int64, count=len(seeds))  # ascending: candidates were sorted by label
+    slot = np.full(n_comp + 1, -1, dtype=np.int64)
+    slot[comps] = np.arange(len(comps))
+    n_seeds = np.array([len(seeds[int(k)]) for k in comps], dtype=np.int64)
+    seed_xy = np.full((len(comps), int(n_seeds.max()), 2), np.nan)
+    for row, k in enumerate(comps.tolist()):
+        seed_xy[row, : n_seeds[row]] = seeds[k]
+    # Cells to their nearest seed (squared BEV distance in cells; padding slots never win).
+    cell = np.flatnonzero(slot[cl] >= 0)
+    mi, mj, ms = ci[cell], cj[cell], slot[cl[cell]]
+    s_xy = seed_xy[ms]
+    d2 = (mi[:, None] - s_xy[:, :, 0]) ** 2 + (mj[:, None] - s_xy[:, :, 1]) ** 2
+    d2[np.isnan(d2)] = np.inf
     nearest = np.argmin(d2, axis=1)
     close = d2[np.arange(len(mi)), nearest] <= (config.assign_radius_m / c) ** 2
-    out = np.zeros(sub_mask.shape, dtype=np.int64)
-    out[mi[close], mj[close]] = nearest[close] + 1
-    if close.mean() >= config.group_explained_share:
-        # A group of people: the cells left over are stragglers of the nearest person.
-        out[mi[~close], mj[~close]] = nearest[~close] + 1
-        return out, True
-    rest = np.zeros(sub_mask.shape, dtype=bool)
-    rest[mi[~close], mj[~close]] = True
+    n_cells = np.bincount(ms, minlength=len(comps)).astype(np.float64)
+    share = np.bincount(ms, weights=close, minlength=len(comps)) / n_cells
+    group = share >= config.group_explained_share
+    part = nearest + 1
+    # The unexplained rest of the other components: parts by 8-connectivity (components never touch, so one
+    # labelling of the whole grid gives each component's parts, in raster order of their first cell).
+    rest = ~close & ~group[ms]
+    n_rest = np.zeros(len(comps), dtype=np.int64)
     if rest.any():
-        rest_labels, _n_rest = ndimage.label(rest, structure=_EIGHT)
-        out[rest] = rest_labels[rest] + len(seeds)
-    return out, False
+        rest_2d = np.zeros(labels_2d.shape, dtype=bool)
+        rest_2d[mi[rest], mj[rest]] = True
+        rest_labels, n_all = ndimage.label(rest_2d, structure=_EIGHT)
+        g = rest_labels[mi[rest], mj[rest]]
+        g_comp = np.zeros(n_all + 1, dtype=np.int64)
+        g_comp[g] = ms[rest]
+        g_comp = g_comp[1:]
+        by_comp = np.argsort(g_comp, kind="stable")  # labels of one component stay in raster order
+        n_rest = np.bincount(g_comp, minlength=len(comps))
+        local = np.empty(n_all, dtype=np.int64)
+        local[by_comp] = np.arange(n_all) - np.repeat(np.cumsum(n_rest) - n_rest, n_rest)
+        part[rest] = n_seeds[ms[rest]] + local[g - 1] + 1
+    n_new = n_seeds + n_rest
+    first_new = next_label + np.cumsum(n_new - 1) - (n_new - 1)
+    labels_2d[mi, mj] = np.where(part == 1, comps[ms], first_new[ms] + part - 2)
+    residual: list[int] = []
+    for row in np.flatnonzero(~group).tolist():
+        residual.extend(range(int(first_new[row]), int(first_new[row] + n_new[row] - 1)))
+        residual.append(int(comps[row]))
+    return next_label + int((n_new - 1).sum()), residual
+
+
+def _near_other(labels_2d: npt.NDArray[np.int32], tall_2d: npt.NDArray[np.bool_], margin: int) -> npt.NDArray[np.bool_]:
+    """Labelled cells with a tall cell or a cell of another component within ``margin`` cells (Chebyshev).
+
+    The square window is looked at only around the labelled cells (a few thousand of a grid of 10^4-10^6): the same
+    cells as a maximum and a minimum filter of the label grid over the whole grid, in far less time.
+    """
+    near = np.zeros(labels_2d.shape, dtype=bool)
+    if margin <= 0:
+        return near
+    ci, cj = np.nonzero(labels_2d)
+    if len(ci) == 0:
+        return near
+    # Tall cells get a label no component has (0 stays empty, also outside the grid).
+    other = np.where(tall_2d, -1, labels_2d)
+    padded = np.zeros((other.shape[0] + 2 * margin, other.shape[1] + 2 * margin), dtype=other.dtype)
+    padded[margin : margin + other.shape[0], margin : margin + other.shape[1]] = other
+    own = labels_2d[ci, cj]
+    hit = np.zeros(len(ci), dtype=bool)
+    for di in range(2 * margin + 1):
+        for dj in range(2 * margin + 1):
+            v = padded[ci + di, cj + dj]
+            hit |= (v != 0) & (v != own)
+    near[ci, cj] = hit
+    return near
 
 
 def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
@@ -256,46 +320,8 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
         return empty
     # Cells within tall_margin_m of another component or of tall structure: clutter (vegetation, vehicle and
     # wall fragments) is mostly such cells, a person standing in free space has few.
-    margin = round(config.tall_margin_m / c)
-    if margin:
-        big = np.where(tall_2d, n_comp + 1, labels_2d)
-        size = 2 * margin + 1
-        near_max = ndimage.maximum_filter(big, size=size, mode="constant", cval=0)
-        near_min = ndimage.minimum_filter(
-            np.where(big > 0, big, n_comp + 2), size=size, mode="constant", cval=n_comp + 2
-        )
-        near_tall_2d = (labels_2d > 0) & (
-            (near_max != labels_2d) | ((near_min != labels_2d) & (near_min <= n_comp + 1))
-        )
-    else:
-        near_tall_2d = np.zeros_like(occupied)
-    split_cells = config.split_extent_m / c
-    max_split_cells = config.max_split_extent_m / c
-    next_label = n_comp + 1
-    residual_split: list[int] = []
-    disk = _disk(config.seed_radius_m / c)
-    ring_disk = _disk(config.prominence_radius_m / c)
-    for comp_id, slc in enumerate(ndimage.find_objects(labels_2d), start=1):
-        if slc is None:
-            continue
-        ext_i = slc[0].stop - slc[0].start
-        ext_j = slc[1].stop - slc[1].start
-        if max(ext_i, ext_j) <= split_cells or max(ext_i, ext_j) > max_split_cells:
-            continue
-        sub_mask = labels_2d[slc] == comp_id
-        result = _split_component(hmax_2d[slc], sub_mask, config, disk, ring_disk)
-        if result is None:
-            continue
-        split, group = result
-        sub = labels_2d[slc]
-        n_new = int(split.max())
-        # Part 1 keeps the component id; the others get fresh ids.
-        remap = np.concatenate([[0, comp_id], np.arange(next_label, next_label + n_new - 1)])
-        sub[sub_mask] = remap[split[sub_mask]]
-        if not group:
-            residual_split.extend(range(next_label, next_label + n_new - 1))
-            residual_split.append(comp_id)
-        next_label += n_new - 1
+    near_tall_2d = _near_other(labels_2d, tall_2d, round(config.tall_margin_m / c))
+    next_label, residual_split = _split_components(hmax_2d, labels_2d, n_comp, config)
     point_labels = labels_2d.reshape(-1)[flat]
     keep = point_labels > 0
     idx = band[keep]
