@@ -131,16 +131,32 @@ def _disk(radius_cells: float) -> npt.NDArray[np.bool_]:
     return np.asarray((xx * xx + yy * yy) <= radius_cells * radius_cells + 1e-9)
 
 
-def _padded(values: F32, r: int, fill: float) -> F32:
-    """``values`` with ``r`` cells of ``fill`` around (``np.pad`` costs more in its set-up than in the copy here)."""
-    h, w = values.shape
-    out = np.full((h + 2 * r, w + 2 * r), fill, dtype=values.dtype)
-    out[r : r + h, r : r + w] = values
-    return out
+class _Windows:
+    """Square windows of a grid around given cells, read by flat index from a padded copy of the cells' bounding
+    box (``fill`` outside the grid): far cheaper than padding the whole grid for a few thousand cells."""
+
+    def __init__(self, ci: I64, cj: I64, shape: tuple[int, int], pad: int) -> None:
+        self.i0, self.j0 = int(ci.min()) - pad, int(cj.min()) - pad
+        self.shape = (int(ci.max()) + pad + 1 - self.i0, int(cj.max()) + pad + 1 - self.j0)
+        self.grid_shape = shape
+        self.base = (ci - self.i0) * self.shape[1] + (cj - self.j0)
+
+    def source(self, grid: npt.NDArray[np.generic], fill: float) -> npt.NDArray[np.generic]:
+        """The flattened padded box of ``grid``."""
+        out = np.full(self.shape, fill, dtype=grid.dtype)
+        gi0, gj0 = max(self.i0, 0), max(self.j0, 0)
+        gi1 = min(self.i0 + self.shape[0], self.grid_shape[0])
+        gj1 = min(self.j0 + self.shape[1], self.grid_shape[1])
+        out[gi0 - self.i0 : gi1 - self.i0, gj0 - self.j0 : gj1 - self.j0] = grid[gi0:gi1, gj0:gj1]
+        return out.reshape(-1)
+
+    def offset(self, di: int, dj: int) -> int:
+        """Flat offset of the cell ``(di, dj)`` away."""
+        return di * self.shape[1] + dj
 
 
 def _split_components(
-    hmax_2d: F32, labels_2d: npt.NDArray[np.int32], n_comp: int, config: ClusterConfig
+    hmax_2d: F32, labels_2d: npt.NDArray[np.int32], cells: tuple[I64, I64, I64], n_comp: int, config: ClusterConfig
 ) -> tuple[int, list[int]]:
     """Split every oversized component around its head peaks, all components at once; ``labels_2d`` is relabelled
     in place. Returns the next free label and the labels of split residuals.
@@ -152,7 +168,8 @@ def _split_components(
     order); cells join the nearest seed within ``assign_radius_m``. When that explains ``group_explained_share`` of
     the cells, the rest join their nearest seed too (a group of people); otherwise the rest form further parts by
     8-connectivity, numbered in raster order, and all parts are split residuals. Part 1 keeps the component's label,
-    the other parts take fresh labels in component order. A component without a peak is left whole.
+    the other parts take fresh labels in component order. A component without a peak is left whole. ``cells`` are
+    the labelled cells (rows, columns, labels) in raster order.
     """
     c = config.cell_m
     next_label = n_comp + 1
@@ -166,28 +183,27 @@ def _split_components(
     ring = _disk(config.prominence_radius_m / c)
     r_disk, r_ring = disk.shape[0] // 2, ring.shape[0] // 2
     pad = max(r_disk, r_ring)
-    h, w = labels_2d.shape
-    lab_pad = np.zeros((h + 2 * pad, w + 2 * pad), dtype=labels_2d.dtype)
-    lab_pad[pad : pad + h, pad : pad + w] = labels_2d
-    h_pad = _padded(hmax_2d, pad, -np.inf)
-    ci, cj = np.nonzero(todo[labels_2d])  # the cells of the components to split, raster order
-    cl = labels_2d[ci, cj]
+    sel = np.flatnonzero(todo[cells[2]])  # the cells of the components to split, raster order
+    ci, cj, cl = cells[0][sel], cells[1][sel], cells[2][sel]
     ch = hmax_2d[ci, cj]
     # Peaks: the highest of the component's cells within the seed radius, high enough.
     pk = np.flatnonzero(ch >= config.seed_min_height_m)
+    if len(pk) == 0:
+        return next_label, []
     pi, pj, pl, ph = ci[pk], cj[pk], cl[pk], ch[pk]
+    win = _Windows(pi, pj, labels_2d.shape, pad)
+    lab_src, h_src = win.source(labels_2d, 0), win.source(hmax_2d, -np.inf)
     local_max = np.full(len(pk), -np.inf, dtype=hmax_2d.dtype)
     for di, dj in zip(*np.nonzero(disk), strict=True):
-        ii, jj = pi + (di - r_disk + pad), pj + (dj - r_disk + pad)
-        np.maximum(local_max, np.where(lab_pad[ii, jj] == pl, h_pad[ii, jj], -np.inf), out=local_max)
+        at = win.base + win.offset(int(di) - r_disk, int(dj) - r_disk)
+        np.maximum(local_max, np.where(lab_src[at] == pl, h_src[at], -np.inf), out=local_max)
     top = ph >= local_max
-    pi, pj, pl, ph = pi[top], pj[top], pl[top], ph[top]
+    pi, pj, pl, ph, base = pi[top], pj[top], pl[top], ph[top], win.base[top]
     # Prominence against a low percentile of the component's cells around the peak (the shoulders of a person; the
     # same roof or side wall height for a vehicle), robust to the beam-pattern noise of flat surfaces.
     ri, rj = np.nonzero(ring)
-    ii = pi[:, None] + (ri - r_ring + pad)[None, :]
-    jj = pj[:, None] + (rj - r_ring + pad)[None, :]
-    around = np.where(lab_pad[ii, jj] == pl[:, None], h_pad[ii, jj], np.nan)
+    at = base[:, None] + ((ri - r_ring) * win.shape[1] + (rj - r_ring))[None, :]
+    around = np.where(lab_src[at] == pl[:, None], h_src[at], np.nan)
     ordered = np.sort(around, axis=1)  # NaN (cells of no or another component) sort last
     n_valid = np.isfinite(ordered).sum(axis=1)
     rank = np.floor(config.prominence_percentile / 100.0 * np.maximum(n_valid - 1, 0)).astype(np.int64)
@@ -228,10 +244,12 @@ def _split_components(
     rest = ~close & ~group[ms]
     n_rest = np.zeros(len(comps), dtype=np.int64)
     if rest.any():
-        rest_2d = np.zeros(labels_2d.shape, dtype=bool)
-        rest_2d[mi[rest], mj[rest]] = True
+        # On the bounding box of the rest cells (raster order within a box is raster order on the grid).
+        ri, rj = mi[rest] - mi[rest].min(), mj[rest] - mj[rest].min()
+        rest_2d = np.zeros((int(ri.max()) + 1, int(rj.max()) + 1), dtype=bool)
+        rest_2d[ri, rj] = True
         rest_labels, n_all = ndimage.label(rest_2d, structure=_EIGHT)
-        g = rest_labels[mi[rest], mj[rest]]
+        g = rest_labels[ri, rj]
         g_comp = np.zeros(n_all + 1, dtype=np.int64)
         g_comp[g] = ms[rest]
         g_comp = g_comp[1:]
@@ -250,27 +268,25 @@ def _split_components(
     return next_label + int((n_new - 1).sum()), residual
 
 
-def _near_other(labels_2d: npt.NDArray[np.int32], tall_2d: npt.NDArray[np.bool_], margin: int) -> npt.NDArray[np.bool_]:
+def _near_other(
+    labels_2d: npt.NDArray[np.int32], tall_2d: npt.NDArray[np.bool_], cells: tuple[I64, I64, I64], margin: int
+) -> npt.NDArray[np.bool_]:
     """Labelled cells with a tall cell or a cell of another component within ``margin`` cells (Chebyshev).
 
-    The square window is looked at only around the labelled cells (a few thousand of a grid of 10^4-10^6): the same
-    cells as a maximum and a minimum filter of the label grid over the whole grid, in far less time.
+    The square window is looked at only around the labelled ``cells`` (rows, columns, labels; a few thousand of a
+    grid of 10^4-10^6): the same cells as a maximum and a minimum filter of the label grid over the whole grid.
     """
     near = np.zeros(labels_2d.shape, dtype=bool)
-    if margin <= 0:
+    ci, cj, own = cells
+    if margin <= 0 or len(ci) == 0:
         return near
-    ci, cj = np.nonzero(labels_2d)
-    if len(ci) == 0:
-        return near
+    win = _Windows(ci, cj, labels_2d.shape, margin)
     # Tall cells get a label no component has (0 stays empty, also outside the grid).
-    other = np.where(tall_2d, -1, labels_2d)
-    padded = np.zeros((other.shape[0] + 2 * margin, other.shape[1] + 2 * margin), dtype=other.dtype)
-    padded[margin : margin + other.shape[0], margin : margin + other.shape[1]] = other
-    own = labels_2d[ci, cj]
+    other = np.where(win.source(tall_2d, False), -1, win.source(labels_2d, 0))
     hit = np.zeros(len(ci), dtype=bool)
-    for di in range(2 * margin + 1):
-        for dj in range(2 * margin + 1):
-            v = padded[ci + di, cj + dj]
+    for di in range(-margin, margin + 1):
+        for dj in range(-margin, margin + 1):
+            v = other[win.base + win.offset(di, dj)]
             hit |= (v != 0) & (v != own)
     near[ci, cj] = hit
     return near
@@ -320,8 +336,10 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
         return empty
     # Cells within tall_margin_m of another component or of tall structure: clutter (vegetation, vehicle and
     # wall fragments) is mostly such cells, a person standing in free space has few.
-    near_tall_2d = _near_other(labels_2d, tall_2d, round(config.tall_margin_m / c))
-    next_label, residual_split = _split_components(hmax_2d, labels_2d, n_comp, config)
+    ci, cj = np.nonzero(labels_2d)
+    cells = (ci, cj, labels_2d[ci, cj].astype(np.int64))
+    near_tall_2d = _near_other(labels_2d, tall_2d, cells, round(config.tall_margin_m / c))
+    next_label, residual_split = _split_components(hmax_2d, labels_2d, cells, n_comp, config)
     point_labels = labels_2d.reshape(-1)[flat]
     keep = point_labels > 0
     idx = band[keep]
