@@ -21,8 +21,6 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 
-from services.detector.grouped import group_extrema
-
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
 
@@ -320,8 +318,8 @@ def cluster_points(xy: F32, height_m: F32, config: ClusterConfig) -> Clusters:
             return empty
         nx, ny = int(ix.max()) + 1, int(iy.max()) + 1
     flat = ix * ny + iy
-    _, hmax = group_extrema(bh.astype(np.float32, copy=False), flat, nx * ny, want_min=False)
-    assert hmax is not None
+    hmax = np.full(nx * ny, -np.inf, dtype=np.float32)
+    np.maximum.at(hmax, flat, bh)
     hmax_2d = hmax.reshape(nx, ny)
     tall = np.zeros(nx * ny, dtype=bool)
     if high.any():

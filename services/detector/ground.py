@@ -15,8 +15,6 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 from scipy import ndimage
 
-from services.detector.grouped import group_extrema
-
 F32 = npt.NDArray[np.float32]
 
 
@@ -150,8 +148,8 @@ def estimate_ground(xyz: F32, config: GroundConfig) -> GroundModel:
     iy = ((xyz[:, 1] - y0) / cell).astype(np.int64)
     nx, ny = int(ix.max()) + 1, int(iy.max()) + 1
     flat_idx = ix * ny + iy
-    zmin, _ = group_extrema(xyz[:, 2].astype(np.float32, copy=False), flat_idx, nx * ny, want_max=False)
-    assert zmin is not None
+    zmin = np.full(nx * ny, np.inf, dtype=np.float32)
+    np.minimum.at(zmin, flat_idx, xyz[:, 2])
     occupied = np.isfinite(zmin)
     occ_idx = np.flatnonzero(occupied)
     if len(occ_idx) < config.min_cells:

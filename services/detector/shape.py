@@ -21,8 +21,6 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.detector.grouped import group_extrema
-
 F32 = npt.NDArray[np.float32]
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -176,9 +174,10 @@ class ClusterShapes:
 
 
 def _group_minmax(values: F32, labels: I64, k: int) -> tuple[F32, F32]:
-    """Per-cluster minimum and maximum (``np.minimum.at`` / ``np.maximum.at`` from +-inf; see ``grouped``)."""
-    lo, hi = group_extrema(values.astype(np.float32, copy=False), labels, k)
-    assert lo is not None and hi is not None
+    lo = np.full(k, np.inf, dtype=np.float32)
+    hi = np.full(k, -np.inf, dtype=np.float32)
+    np.minimum.at(lo, labels, values)
+    np.maximum.at(hi, labels, values)
     return lo, hi
 
 

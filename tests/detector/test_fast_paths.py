@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from scipy import ndimage
 
 from services.detector.base import validate_points
 from services.detector.box_time import box_time_offsets_ns
 from services.detector.clusters import ClusterConfig, _disk, cluster_points
 from services.detector.ground import GroundConfig, GroundModel, estimate_ground
-from services.detector.grouped import group_extrema
 from shared.boxes import bev_iou, nms_bev
 from shared.geometry import Pose
 
@@ -304,27 +302,3 @@ def test_nms_sweep_and_sparse_suppression_equal_the_dense_greedy_loop() -> None:
             want = plain_nms(boxes, scores, thr)
             got = nms_bev(boxes, scores, thr)
         assert got.dtype == np.int64 and np.array_equal(got, want), case
-
-
-def test_grouped_extrema_equal_the_sequential_updates_bit_for_bit() -> None:
-    rng = np.random.default_rng(13)
-    signed = np.array([0.0, -0.0, 1.0, -1.0, 2.5])
-    for case in range(600):
-        n = int(rng.integers(0, 400))
-        size = int(rng.integers(1, 12))
-        dtype = np.float32 if case % 2 else np.float64
-        # Zeros of both signs tied with each other every other case; scan-like runs of one group every third.
-        values = (signed[rng.integers(0, 5, n)] if case % 4 < 2 else rng.normal(size=n)).astype(dtype)
-        index = rng.integers(0, size, n)
-        if case % 3 == 0:
-            index = np.repeat(index, rng.integers(1, 6, n))[:n]
-        lo_want = np.full(size, np.inf, dtype=dtype)
-        hi_want = np.full(size, -np.inf, dtype=dtype)
-        np.minimum.at(lo_want, index, values)
-        np.maximum.at(hi_want, index, values)
-        lo, hi = group_extrema(values, index, size)
-        assert lo is not None and hi is not None
-        assert lo.dtype == dtype and lo.tobytes() == lo_want.tobytes(), case
-        assert hi.dtype == dtype and hi.tobytes() == hi_want.tobytes(), case
-    with pytest.raises(ValueError, match="group indices"):
-        group_extrema(np.zeros(3), np.array([0, 1, 5]), 3)
