@@ -241,13 +241,17 @@ class FrameAssembler:
         rows, chans, start = self._crossings(batch, i0, i1)
         lo, hi = np.searchsorted(batch.packet, [i0, i1])
         ring = batch.ring[lo:hi]
-        uniform = not rows.size and int(start.min()) == int(start.max())
+        start_uniform = int(start.min()) == int(start.max())
+        if start_uniform and rows.size == C and int(np.bincount(chans, minlength=C).min()) == 1:
+            return self._push_one_crossing(
+                batch, (i0, i1, int(lo), int(hi)), rows + i0 * G, chans, int(start[0]), done_before
+            )
+        uniform = not rows.size and start_uniform
         # common case: no channel crosses and all are in one scan, so every point goes there
         if uniform:
             s_lo = s_hi = int(start[0])
             sid: npt.NDArray[np.int64] | None = None
         else:
-            start_uniform = int(start.min()) == int(start.max())
             sid = None if start_uniform else start.take(ring)
             if rows.size:
                 per_chan = np.bincount(chans, minlength=C)
@@ -292,6 +296,86 @@ class FrameAssembler:
             pend.last_recv_ns = int(recv[pk[-1]])
             pend.n_packets += int(np.count_nonzero(pk[1:] != pk[:-1])) + 1
             pend.chunks.append(chunk)
+        return self._close_done(done_before, recv, stamps, i0, i1)
+
+    def _push_one_crossing(
+        self,
+        batch: DecodedBatch,
+        span: tuple[int, int, int, int],
+        cross_rows: npt.NDArray[np.int64],
+        chans: npt.NDArray[np.int64],
+        s: int,
+        done_before: int,
+    ) -> list[AssembledFrame]:
+        """The common segment: every channel crosses the cut once, so scan ``s`` ends and ``s + 1`` begins here.
+
+        Points are sorted by firing row (packet x groups + group), so the rows before the first crossing all stay
+        in ``s`` and those from the last crossing on all move to ``s + 1``: those two runs stay index ranges (one
+        contiguous copy each at emission); only the points between the first and the last crossing row are told
+        apart one by one. ``span`` is (first packet, packet past the end, first point, point past the end).
+        """
+        i0, i1, lo, hi = span
+        G = batch.n_groups
+        pk_pt = batch.packet[lo:hi]
+        r_first, r_last = int(cross_rows.min()), int(cross_rows.max())
+        # first point of the first crossing row and of the last one (rows of packets i0..i1 only)
+        a, b = (int(x) for x in self._row_search(batch, lo, hi, (r_first, r_last)))
+        stay: list[_Chunk] = [_Chunk(batch, lo, a)] if a > lo else []
+        move: list[_Chunk] = []
+        if b > a:
+            cross_row = np.empty(self.n_channels, np.int64)
+            cross_row[chans] = cross_rows
+            pk_mid = pk_pt[a - lo : b - lo]
+            row = pk_mid if G == 1 else pk_mid.astype(np.int64) * G + batch.group[a:b]
+            moved = row >= cross_row.take(batch.ring[a:b])
+            kept = np.flatnonzero(~moved)
+            gone = np.flatnonzero(moved)
+            if kept.size:
+                stay.append(_Chunk(batch, a, b, kept + a))
+            if gone.size:
+                move.append(_Chunk(batch, a, b, gone + a))
+        if hi > b:
+            move.append(_Chunk(batch, b, hi))
+        recv = batch.packets.recv_ns
+        stamps = batch.packets.stamp_ns
+        for scan, chunks in ((s, stay), (s + 1, move)):
+            if not chunks:
+                continue
+            packets = [batch.packet[c.lo : c.hi] if c.picked is None else batch.packet.take(c.picked) for c in chunks]
+            pend = self._pending.get(scan)
+            if pend is None:
+                pend = _Pending(starts_at_cut=scan > self._seg_first_scan)
+                pend.first_recv_ns = int(recv[packets[0][0]])
+                pend.first_stamp_ns = int(stamps[packets[0][0]])
+                self._pending[scan] = pend
+            pend.last_recv_ns = int(recv[packets[-1][-1]])
+            pend.n_packets += _distinct_runs(packets)
+            pend.chunks.extend(chunks)
+        return self._close_done(done_before, recv, stamps, i0, i1)
+
+    @staticmethod
+    def _row_search(batch: DecodedBatch, lo: int, hi: int, rows: tuple[int, int]) -> npt.NDArray[np.intp]:
+        """Index of the first point at or after each firing row (flat packet x groups + group), in ``[lo, hi)``."""
+        G = batch.n_groups
+        pk = batch.packet[lo:hi]
+        if G == 1:
+            return np.searchsorted(pk, np.asarray(rows, pk.dtype)) + lo
+        out = np.empty(2, np.intp)
+        for k, r in enumerate(rows):
+            p, g = divmod(r, G)
+            p_lo, p_hi = (int(x) for x in np.searchsorted(pk, [p, p + 1]))
+            out[k] = p_lo + int(np.searchsorted(batch.group[lo + p_lo : lo + p_hi], g)) + lo
+        return out
+
+    def _close_done(
+        self,
+        done_before: int,
+        recv: npt.NDArray[np.int64],
+        stamps: npt.NDArray[np.int64],
+        i0: int,
+        i1: int,
+    ) -> list[AssembledFrame]:
+        """Emit the scans every channel has left, then the oldest ones beyond ``max_pending_frames``."""
         out: list[AssembledFrame] = []
         done_below = int(self._chan_scan.min())
         for s in range(min(done_before, *self._pending) if self._pending else done_before, done_below):
@@ -327,6 +411,17 @@ class FrameAssembler:
         )
         self._frames_out += 1
         return frame
+
+
+def _distinct_runs(packets: list[npt.NDArray[Any]]) -> int:
+    """Distinct packets in a sorted sequence of packet indices given in consecutive pieces."""
+    n, last = 0, None
+    for pk in packets:
+        if pk.size == 0:
+            continue
+        n += int(np.count_nonzero(pk[1:] != pk[:-1])) + (0 if last == int(pk[0]) else 1)
+        last = int(pk[-1])
+    return n
 
 
 def _gather(chunks: list[_Chunk]) -> tuple[npt.NDArray[Any], ...]:
