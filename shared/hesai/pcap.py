@@ -23,6 +23,9 @@ from pathlib import Path
 from types import TracebackType
 from typing import BinaryIO
 
+import numpy as np
+import numpy.typing as npt
+
 LINKTYPE_NULL = 0
 LINKTYPE_ETHERNET = 1
 LINKTYPE_RAW = 101
@@ -36,6 +39,8 @@ _MAGICS: dict[bytes, tuple[str, int]] = {
 _PCAPNG_MAGIC = b"\x0a\x0d\x0d\x0a"
 _MAX_RECORD = 262_144
 _FIRST_BLOCK_BYTES = 1 << 16  # the first read: a replay's first datagrams, a file's first record time, come at once
+_MIN_RUN = 16  # records of one length taken together by the vectorised scan (fewer: the record loop)
+_RUN_RETRY = 64  # records the loop parses one by one after a failed run before it looks for a run again
 _BLOCK_BYTES = 1 << 18  # later reads: about 220 QT128 records, whose payloads stay in cache until read (measured
 # 2.0 us a datagram against 2.5-3.7 with 1-4 MiB); a record straddling two reads is joined (it is at most 256 KiB)
 
@@ -162,7 +167,17 @@ class PcapReader:
         pos = 0
         records = 0
         corrupt = False
+        runs = ethernet and addrs is None  # a sensor recording: records of one length, one after the other
+        retry = 0
         while pos + 16 <= n:
+            if runs and retry <= 0:
+                taken, pos_after = self._scan_run(buf, pos, stamps, payloads)
+                if taken:
+                    records += taken
+                    pos = pos_after
+                    continue
+                retry = _RUN_RETRY
+            retry -= 1
             ts_s, ts_frac, incl_len, _orig_len = unpack(buf, pos)
             if incl_len > _MAX_RECORD:
                 skipped["truncated"] += 1  # corrupt length: nothing after it can be trusted
@@ -218,6 +233,66 @@ class PcapReader:
                     addrs.append((rec.src, rec.dst))
         self.records += records
         return pos, corrupt
+
+    def _scan_run(self, buf: bytes, pos: int, stamps: list[int], payloads: list[bytes]) -> tuple[int, int]:
+        """The records from ``pos`` on that share the first one's length and are plain Ethernet / IPv4 / UDP, at
+        once with numpy: the same datagrams, times and skip counts as the record loop gives them one by one.
+
+        Returns (records taken, offset after them); (0, pos) when fewer than ``_MIN_RUN`` qualify.
+        """
+        incl = self._rec_hdr.unpack_from(buf, pos)[2]
+        size = 16 + incl
+        k = (len(buf) - pos) // size
+        if k < _MIN_RUN or incl < 42 or incl > _MAX_RECORD:
+            return 0, pos
+        rec = np.frombuffer(buf, np.uint8, count=k * size, offset=pos).reshape(k, size)
+        hdr = np.ascontiguousarray(rec[:, :16]).view(self._endian + "u4").astype(np.int64)
+        ip = 16 + 14  # the IPv4 header in a record (after the record header and the Ethernet header)
+        plain = (
+            (hdr[:, 2] == incl)
+            & (rec[:, 16 + 12] == 0x08)
+            & (rec[:, 16 + 13] == 0x00)
+            & (rec[:, ip] == 0x45)
+            & (rec[:, ip + 9] == 17)
+            & ((rec[:, ip + 6] & 0x3F) == 0)
+            & (rec[:, ip + 7] == 0)
+        )
+        if not plain.all():  # the run ends at the first other record; the loop takes that one
+            k = int(np.argmin(plain))
+            if k < _MIN_RUN:
+                return 0, pos
+            rec, hdr = rec[:k], hdr[:k]
+        udp = ip + 20
+
+        def u16(col: int) -> npt.NDArray[np.int64]:  # a big-endian 16-bit field of every record
+            return (rec[:, col].astype(np.int64) << 8) | rec[:, col + 1]
+
+        total = u16(ip + 2)
+        end = np.where(total >= 20, np.minimum(16 + incl, ip + total), 16 + incl)  # offsets within a record
+        keep = end >= udp + 8
+        counts = {"short_udp": k - int(np.count_nonzero(keep))}
+        if self.udp_port is not None:
+            to_port = u16(udp + 2) == self.udp_port
+            counts["port_filtered"] = int(np.count_nonzero(keep & ~to_port))
+            keep &= to_port
+        if self._src_packed is not None:
+            from_src = (rec[:, ip + 12 : ip + 16] == np.frombuffer(self._src_packed, np.uint8)).all(axis=1)
+            counts["source_filtered"] = int(np.count_nonzero(keep & ~from_src))
+            keep &= from_src
+        length = u16(udp + 4)
+        room = end - udp
+        counts["udp_truncated"] = int(np.count_nonzero(keep & (length > room)))
+        for reason, count in counts.items():
+            if count:  # a reason appears only once it happened, as with the loop
+                self.skipped[reason] += count
+        stop = np.where((length >= 8) & (length <= room), udp + length, end)
+        rows = np.flatnonzero(keep)
+        base = pos + rows * size
+        starts = (base + udp + 8).tolist()
+        stops = (base + stop[rows]).tolist()
+        stamps.extend((hdr[rows, 0] * 1_000_000_000 + hdr[rows, 1] * self._ts_scale).tolist())
+        payloads.extend([buf[a:b] for a, b in zip(starts, stops, strict=True)])
+        return k, pos + k * size
 
     def _parse_frame(self, data: bytes, ts_ns: int) -> UdpRecord | None:
         off = 0
