@@ -211,6 +211,24 @@ class DatagramBurst:
     end_of_pass: bool = False
 
 
+SHORT_PAUSE_S = 0.05
+"""A replay's wait up to this long is a plain sleep with the stop flag checked after it; a longer one (a gap in the
+recording, a looped pass's start) waits on the flag, so a stop ends it at once. A wait on a ``threading.Event``
+costs about 50 us of CPU against 27 us for a sleep (2 ms waits, measured on the development machine), at one wait
+per burst: 500 a second per replayed sensor."""
+
+
+def _pause(delay_s: float, stop: threading.Event | None, sleep: Callable[[float], None]) -> bool:
+    """Wait ``delay_s``; True when ``stop`` was set (before, during a long wait, or by the end of a short one)."""
+    if stop is None:
+        sleep(delay_s)
+        return False
+    if delay_s > SHORT_PAUSE_S:
+        return stop.wait(delay_s)
+    sleep(delay_s)
+    return stop.is_set()
+
+
 REPLAY_MAX_BURST = 128
 """Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
 
@@ -257,12 +275,8 @@ def replay_pcap_bursts(
                     now = time.monotonic_ns()
                     delay = (dues[i] - now) / 1e9
                     if delay > 0:
-                        delay += REPLAY_BURST_S
-                        if stop is not None:
-                            if stop.wait(delay):
-                                return
-                        else:
-                            sleep(delay)
+                        if _pause(delay + REPLAY_BURST_S, stop, sleep):
+                            return
                         now = time.monotonic_ns()
                     j = i + 1
                     while j < limit and dues[j] <= now:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.sources import replay_pcap, replay_pcap_bursts
+from services.ingestor.sources import SHORT_PAUSE_S, _pause, replay_pcap, replay_pcap_bursts
 from shared.hesai.pcap import read_udp_payloads
 
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
@@ -78,3 +79,16 @@ def test_due_times_of_a_block_are_those_of_one_record_at_a_time(speed: float) ->
     assert due == [5_000_000_000 + int(max(0, ts - origin) / speed) for ts in stamps]
     assert [clock.due_monotonic_ns(0, ts) for ts in stamps[:50]] == due[:50]
     assert ReplayClock(0.0).due_many(0, stamps) is None
+
+
+def test_short_pauses_sleep_and_long_ones_wait_on_the_stop_flag() -> None:
+    slept: list[float] = []
+    stop = threading.Event()
+    assert _pause(0.002, None, slept.append) is False
+    assert _pause(0.002, stop, slept.append) is False
+    assert slept == [0.002, 0.002]
+    stop.set()
+    assert _pause(0.002, stop, slept.append) is True  # a stop during a short sleep is seen at its end
+    t0 = time.monotonic()
+    assert _pause(SHORT_PAUSE_S * 100, stop, slept.append) is True  # a long wait ends at once on the flag
+    assert time.monotonic() - t0 < SHORT_PAUSE_S * 100 and len(slept) == 3
