@@ -5,12 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services.ingestor.frames import AssemblerConfig, FrameAssembler
-from shared.hesai.decoder import HesaiDecoder
+from shared.hesai.decoder import DecodedBatch, HesaiDecoder
 from shared.hesai.pcap import read_udp_payloads
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "hesai"
@@ -20,6 +21,11 @@ DECODER = HesaiDecoder()
 
 def _reference_scan_sizes(keep: list[int], cut_deg: float) -> list[int]:
     """Points per scan from the full grid: a channel's scan id counts the wraps of its shifted azimuth."""
+    return np.bincount(_reference_scan_ids(keep, cut_deg)[1]).tolist()
+
+
+def _reference_scan_ids(keep: list[int], cut_deg: float) -> tuple[DecodedBatch, npt.NDArray[np.int64]]:
+    """The whole capture decoded at once, and each point's scan id (as in ``_reference_scan_sizes``)."""
     batch = DECODER.decode([PAYLOADS[i] for i in keep], [STAMPS[i] for i in keep])
     az = batch.firing_azimuth_deg.reshape(-1, 128) - cut_deg
     az[az <= 0] += 360.0
@@ -31,7 +37,30 @@ def _reference_scan_sizes(keep: list[int], cut_deg: float) -> list[int]:
         start = (first <= 180).astype(np.int64)
     scan = start + np.cumsum(crossed, axis=0)
     sid = scan[batch.packet.astype(np.int64) * batch.n_groups + batch.group, batch.ring]
-    return np.bincount(sid).tolist()
+    return batch, sid
+
+
+@pytest.mark.parametrize("batch", [1, 7, 128, 970, 1800])
+@pytest.mark.parametrize("cut", [0.0, 200.5])
+def test_channel_cut_frames_hold_the_reference_points_in_order(cut: float, batch: int) -> None:
+    """Point for point, whichever way a batch is split (a run of whole rows or point by point)."""
+    keep = list(range(len(PAYLOADS)))
+    whole, sid = _reference_scan_ids(keep, cut)
+    asm = FrameAssembler(128, AssemblerConfig(cut="channel", cut_angle_deg=cut))
+    frames = []
+    for k in range(0, len(keep), batch):
+        part = keep[k : k + batch]
+        frames += asm.push(DECODER.decode([PAYLOADS[i] for i in part], [STAMPS[i] for i in part]))
+    frames += asm.flush()
+    got = [f for f in frames if f.n_points]
+    expected = [s for s in range(int(sid.max()) + 1) if (sid == s).any()]
+    assert len(got) == len(expected)
+    for frame, s in zip(got, expected, strict=True):
+        pick = sid == s
+        assert np.array_equal(frame.points, whole.points[pick])
+        assert np.array_equal(frame.ring, whole.ring[pick])
+        assert np.array_equal(frame.time_ns, whole.time_ns[pick])
+        assert np.array_equal(frame.return_index, whole.return_index[pick])
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
