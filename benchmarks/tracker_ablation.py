@@ -1,7 +1,7 @@
 """Ablations of the tracker on the KITTI val split (PointRCNN, 3D IoU 0.25) at 10 Hz and 5 Hz.
 
 Usage: .venv/bin/python benchmarks/tracker_ablation.py [--data DIR] [--seqs ...] [--hota] [--only TEXT ...]
-                                                       [--order-bound] [--misses]
+                                                       [--order-bound] [--misses] [--miss-offsets]
 Prints one markdown table row per variant (each a single change from the default config).
 
 ``--order-bound`` instead prints what the score ordering alone can give the default config's output: the same boxes
@@ -14,6 +14,11 @@ inside the camera view does or does not cover it (3D IoU >= 0.25 with some activ
 part of recall that a tracker change could still add (a live track there that is not active, an unused detection) and
 the part it cannot (no detection and no track near; split by whether the person was covered earlier, which only long
 coasting could reach, or never yet, which no online tracker can).
+
+``--miss-offsets`` describes the boxes of the "no detection, a live track within 1 m" class: how far the nearest live
+track's box is off (centre distance, offset along and across its velocity, height and size differences), split by
+whether that track was updated in the frame or is coasting, and how often it covers another person at the same time
+(a neighbour's track, not a box of this person that a better box estimate could fix).
 """
 
 from __future__ import annotations
@@ -161,6 +166,75 @@ def misses(data: Path, seqs: list[str], hz: int, config: TrackerConfig) -> dict[
     return counts
 
 
+def _pct(values: np.ndarray, percent: float) -> float:
+    """The ``percent`` percentile of ``values`` (NaN when empty)."""
+    return float(np.percentile(values, percent)) if values.size else float("nan")
+
+
+def miss_offsets(data: Path, seqs: list[str], hz: int, config: TrackerConfig) -> dict[str, dict[str, float]]:
+    """Offsets of the nearest live track for the ground-truth boxes with no detection but a track within 1 m.
+
+    Returns, for "coasting" and "updated" nearest tracks: the count, medians and quartiles of the centre distance,
+    the offset along the track's velocity (tracks faster than 0.3 m/s), |z| difference, l / w / h differences
+    (track minus ground truth), the median 3D IoU, and the share of those tracks that cover another person.
+    """
+    rows: dict[str, list[list[float]]] = {"coasting": [], "updated": []}
+    for name in seqs:
+        seq = load_sequence(data, name, hz)
+        tracker = Tracker(config)
+        order = np.argsort(seq.det_frame, kind="stable")
+        det_frame, det_boxes, det_scores = seq.det_frame[order], seq.det_boxes[order], seq.det_scores[order]
+        bounds = np.searchsorted(det_frame, np.arange(seq.n_frames + 1))
+        gt_boxes = camera_to_boxes(seq.gt_cam, seq.calib)
+        person = np.array([t == "Pedestrian" for t in seq.gt_types], dtype=bool) & (seq.gt_ids != -1)
+        person &= ~seq.gt_ignored
+        for f in range(seq.n_frames):
+            b, s = det_boxes[bounds[f] : bounds[f + 1]], det_scores[bounds[f] : bounds[f + 1]]
+            outs = tracker.step(f * seq.frame_period_ns, Detections.of(b, s))
+            gi = np.nonzero((seq.gt_frame == f) & person)[0]
+            if gi.size == 0 or not outs:
+                continue
+            tb = np.array([o.box for o in outs], dtype=np.float64).reshape(-1, 7)
+            g = gt_boxes[gi]
+            iou_t = iou3d_matrix(g, tb)
+            iou_d = iou3d_matrix(g, b) if b.shape[0] else np.zeros((gi.size, 0))
+            for k in range(gi.size):
+                if np.any(iou_t[k] >= 0.25) or np.any(iou_d[k] >= 0.25):
+                    continue
+                dist = np.hypot(*(tb[:, :2] - g[k, :2]).T)
+                i = int(np.argmin(dist))
+                if dist[i] >= 1.0:
+                    continue
+                o = outs[i]
+                vel = np.asarray(o.velocity_mps)
+                speed = float(np.hypot(*vel))
+                along = float((tb[i, :2] - g[k, :2]) @ vel / speed) if speed > 0.3 else float("nan")
+                other = float(np.any(np.delete(iou_t[:, i], k) >= 0.25))
+                d = tb[i] - g[k]
+                key = "coasting" if o.since_update_s > 1e-9 else "updated"
+                rows[key].append([float(dist[i]), along, abs(d[2]), d[3], d[4], d[5], float(iou_t[k, i]), other])
+    out: dict[str, dict[str, float]] = {}
+    for key, r in rows.items():
+        a = np.array(r, dtype=np.float64).reshape(-1, 8)
+        al = a[:, 1][~np.isnan(a[:, 1])]
+        out[key] = {
+            "n": float(a.shape[0]),
+            "dist_p25_m": _pct(a[:, 0], 25),
+            "dist_p50_m": _pct(a[:, 0], 50),
+            "dist_p75_m": _pct(a[:, 0], 75),
+            "along_p25_m": _pct(al, 25),
+            "along_p50_m": _pct(al, 50),
+            "along_p75_m": _pct(al, 75),
+            "abs_dz_p50_m": _pct(a[:, 2], 50),
+            "dl_p50_m": _pct(a[:, 3], 50),
+            "dw_p50_m": _pct(a[:, 4], 50),
+            "dh_p50_m": _pct(a[:, 5], 50),
+            "iou_p50": _pct(a[:, 6], 50),
+            "covers_other_share": float(a[:, 7].mean()) if a.shape[0] else float("nan"),
+        }
+    return out
+
+
 def main() -> None:
     """Run every variant at both rates and print a markdown table."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -172,9 +246,18 @@ def main() -> None:
     )
     ap.add_argument("--order-bound", action="store_true", help="print the score-ordering bound of the default")
     ap.add_argument("--misses", action="store_true", help="print why ground-truth boxes are not covered")
+    ap.add_argument("--miss-offsets", action="store_true", help="print how far the near-miss tracks' boxes are off")
     args = ap.parse_args()
     data = args.data or default_data_dir()
     seqs = args.seqs or list_sequences(data)
+    if args.miss_offsets:
+        print("| rate | nearest track | figure | value |")
+        print("|---|---|---|---|")
+        for hz in (10, 5):
+            for key, figs in miss_offsets(data, seqs, hz, TrackerConfig()).items():
+                for fig, v in figs.items():
+                    print(f"| {hz} Hz | {key} | {fig} | {v:.2f} |", flush=True)
+        return
     if args.misses:
         print("| ground-truth box | 10 Hz | 5 Hz |")
         print("|---|---|---|")
