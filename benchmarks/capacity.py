@@ -8,7 +8,8 @@ simulated office scenes (dual return, 10 Hz), one distinct recording per sensor:
 ``i % 2`` of the scene generated with seed ``SEED0 + i // 2``; scenes are generated once into a cache folder
 (``$SPBTRACK_CACHE_DIR/capacity`` or ``~/.cache/spbtrack/capacity``), never into the repository.
 
-After ``--warmup-s`` (start-up, background learning) it measures for ``--duration-s``:
+After ``--warmup-s`` (start-up and the detectors' background learning, 30 s from a sensor's first frame, so the
+window sees the steady state an installed sensor runs in) it measures for ``--duration-s``:
 
 * CPU per stage: user + system time of each process from ``/proc/<pid>/stat`` over the window, in percent of
   one core (so 200 % is the whole of a 2-core box), and the total per sensor;
@@ -481,7 +482,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--k", default="1,2,4,6,8", help="sensor counts to run, comma-separated (default 1,2,4,6,8)")
     ap.add_argument("--duration-s", type=float, default=60.0, help="measured window per K, s (default 60)")
-    ap.add_argument("--warmup-s", type=float, default=20.0, help="start-up before the window, s (default 20)")
+    ap.add_argument(
+        "--warmup-s",
+        type=float,
+        default=40.0,
+        help="start-up and background learning before the window, s (default 40)",
+    )
     ap.add_argument("--backend", default="geometric", help="detector backend: geometric (default) or pillars")
     ap.add_argument("--workers", default="1", help="detector worker processes: a number or auto (default 1)")
     ap.add_argument(
