@@ -4,10 +4,17 @@ No learned weights. Per frame: points to the site frame with the sensor pose; dr
 beyond ``max_range_m``; estimate the floor; for a static sensor, drop background voxels; cluster the rest in BEV
 (splitting groups of people and people beside walls); fit a person box and score every cluster; compute a
 descriptor per box; BEV NMS. Every box is returned with its score (no score cut).
+
+The organised path (:mod:`services.detector.range_image`): for a static sensor whose frames carry the channel of
+each point (``ring``), a background range per (channel, azimuth bin) is learned once with the floor; afterwards the
+returns at or beyond their cell's background are dropped first, so the site transform, the voxel background and
+the clustering see only the few returns nearer than the static scene, and the floor is the learned one. Frames
+without channels, moving sensors and the learning period take the unorganised path above.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -19,12 +26,15 @@ from services.detector.background import BackgroundConfig, BackgroundModel
 from services.detector.base import Detections, backend_config, validate_points
 from services.detector.clusters import ClusterConfig, cluster_points
 from services.detector.features import FeatureConfig, describe
-from services.detector.ground import GroundConfig, estimate_ground
+from services.detector.ground import GroundConfig, GroundModel, estimate_ground
+from services.detector.range_image import RangeImageBackground, RangeImageConfig, range2_m2, state_path_for
 from services.detector.shape import BoxConfig, ScoreConfig, cluster_shapes, person_score
 from shared.boxes import nms_bev
 from shared.geometry import Pose, points_in_polygon
 
 F32 = npt.NDArray[np.float32]
+
+LOG = logging.getLogger(__name__)
 
 DETECTOR_NAME = "geometric"
 DETECTOR_VERSION = "1.0.0"
@@ -46,6 +56,10 @@ class GeometricConfig(BaseModel):
     max_boxes: int = Field(256, ge=1, le=10000, description="Most boxes per frame (highest scores kept).")
     ground: GroundConfig = Field(default_factory=GroundConfig, description="Floor estimation.")
     background: BackgroundConfig = Field(default_factory=BackgroundConfig, description="Static background model.")
+    range_image: RangeImageConfig = Field(
+        default_factory=RangeImageConfig,
+        description="Range-image background of a static sensor (frames with a channel per point).",
+    )
     cluster: ClusterConfig = Field(default_factory=ClusterConfig, description="BEV clustering.")
     box: BoxConfig = Field(default_factory=BoxConfig, description="Person box fit.")
     score: ScoreConfig = Field(default_factory=ScoreConfig, description="Person score.")
@@ -86,11 +100,14 @@ class GeometricDetector:
 
     name = DETECTOR_NAME
     version = DETECTOR_VERSION
+    #: ``detect`` takes the channel of each point (``ring=``); see :class:`services.detector.sensor.SensorDetector`.
+    accepts_ring = True
 
     def __init__(self, config: GeometricConfig | dict[str, Any] | None = None) -> None:
         self.config = config = backend_config(GeometricConfig, config)
         self._background: BackgroundModel | None = None
         self._background_xy: tuple[float, float] | None = None
+        self._range: RangeImageBackground | None = None
         self._closed = False
 
     @property
@@ -98,10 +115,17 @@ class GeometricDetector:
         """The background model (created at the first frame of a static sensor), or None."""
         return self._background
 
+    @property
+    def range_image(self) -> RangeImageBackground | None:
+        """The range-image background (created at the first frame with channels of a static sensor), or None."""
+        return self._range
+
     def relearn_background(self) -> None:
         """Start a new background learning period (no-op without a background model)."""
         if self._background is not None:
             self._background.relearn()
+        if self._range is not None:
+            self._range.relearn()
 
     def _background_for(self, pose: Pose) -> BackgroundModel | None:
         cfg = self.config
@@ -115,12 +139,53 @@ class GeometricDetector:
             self._background_xy = xy
         return self._background
 
-    def detect(self, points: F32, pose: Pose, stamp_ns: int) -> Detections:
-        """Detect people in one frame (see the module notes)."""
+    def _range_for(self, pose: Pose) -> RangeImageBackground | None:
+        cfg = self.config
+        if not (cfg.static_sensor and cfg.background.enabled and cfg.range_image.enabled):
+            return None
+        key = (*(float(v) for v in pose.translation_m), *(float(v) for v in np.asarray(pose.rotation).reshape(-1)))
+        rim = self._range
+        if rim is None or rim.pose_key != tuple(round(v, 6) for v in key):  # the sensor moved: start over
+            if rim is not None:
+                LOG.info("sensor pose changed: the range-image background relearns")
+                rim.close()
+            ri = cfg.range_image
+            if ri.path is None and cfg.background.path is not None:
+                ri = ri.model_copy(update={"path": state_path_for(cfg.background.path)})
+            rim = RangeImageBackground(ri, key, cfg.background.learning_s, cfg.background.learn_min_fraction)
+            self._range = rim
+        return rim
+
+    def detect(self, points: F32, pose: Pose, stamp_ns: int, ring: npt.NDArray[np.integer] | None = None) -> Detections:
+        """Detect people in one frame (see the module notes).
+
+        ``ring`` (N,) is the channel of each point when the frame has one: it enables the organised path of a
+        static sensor. A ``ring`` of another length than ``points`` is ignored (the unorganised path).
+        """
         t0 = time.perf_counter()
         cfg = self.config
-        pts, n_bad = validate_points(points)
-        rng2 = np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
+        arr = np.asarray(points)
+        pts, n_bad = validate_points(arr)
+        rim: RangeImageBackground | None = None
+        if ring is not None:
+            ring_arr = np.asarray(ring).reshape(-1)
+            if len(ring_arr) == len(arr) and np.issubdtype(ring_arr.dtype, np.integer):
+                rim = self._range_for(pose)
+            if rim is not None and n_bad:
+                ring_arr = ring_arr[np.isfinite(arr[:, :4]).all(axis=1)]
+        # The organised path's squared ranges column-wise (cheaper; the unorganised path keeps its einsum).
+        rng2 = range2_m2(pts) if rim is not None else np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
+        background = self._background_for(pose)
+        cell: npt.NDArray[np.int64] | None = None
+        known_ground: GroundModel | None = None
+        n_range_fg = len(pts)
+        if rim is not None:
+            cell = rim.cells(pts, ring_arr)
+            if rim.learned and rim.ground is not None and background is not None and background.learned:
+                rim.observe(rng2, cell, stamp_ns, None)
+                fg = rim.foreground(rng2, cell)
+                pts, rng2, known_ground = pts[fg], rng2[fg], rim.ground
+                n_range_fg = len(fg)
         in_range = rng2 <= cfg.max_range_m * cfg.max_range_m
         if not in_range.all():  # no copy of the cloud when every point is in range
             pts = pts[in_range]
@@ -133,7 +198,9 @@ class GeometricDetector:
             xyz, intensity = xyz[keep], intensity[keep]
         sensor_xy = (float(pose.position_m[0]), float(pose.position_m[1]))
         feature_dim = cfg.features.dim if cfg.features.enabled else None
-        ground = estimate_ground(xyz, cfg.ground)
+        ground = known_ground if known_ground is not None else estimate_ground(xyz, cfg.ground)
+        if rim is not None and known_ground is None and cell is not None:  # learning (or the voxel model is)
+            rim.observe(rng2, cell, stamp_ns, ground)
         floor = ground.height_at(xyz[:, :2])
         height = xyz[:, 2] - floor
         # Up to tall_check_m: the clustering uses the points above the person band to find tall structure.
@@ -141,7 +208,6 @@ class GeometricDetector:
         band = (height >= cfg.cluster.min_height_m) & (height <= top_m)
         band_idx = np.flatnonzero(band)  # one pass over the mask for the three gathers
         bxyz, bh, bint = xyz[band_idx], height[band_idx], intensity[band_idx]
-        background = self._background_for(pose)
         # The voxel of each band point: for the foreground test and for the background's counts (once a frame).
         vox = background.voxel_index(bxyz) if background is not None else None
         if background is not None:
@@ -154,6 +220,8 @@ class GeometricDetector:
             "points_dropped_nonfinite": float(n_bad),
             "points_band": float(len(bxyz)),
             "points_foreground": float(len(fxyz)),
+            "organised": float(known_ground is not None),
+            "points_range_foreground": float(n_range_fg),
         }
         clusters = cluster_points(fxyz[:, :2], fh, cfg.cluster)
         extras["clusters"] = float(clusters.count)
@@ -219,6 +287,8 @@ class GeometricDetector:
         self._closed = True
         if self._background is not None:
             self._background.close()
+        if self._range is not None:
+            self._range.close()
 
 
 def create(**options: Any) -> GeometricDetector:

@@ -51,6 +51,9 @@ class SensorDetector:
         self.options = backend_options(backend, sensor.model, dict(options or {}), state_path)
         self.pose = sensor.pose.to_pose()
         self.detector: Detector = create_detector(backend, **self.options)
+        # A backend that uses the channel of each point (the geometric one's organised path) says so with
+        # ``accepts_ring = True`` and takes it as ``detect(..., ring=...)``; the Detector protocol is unchanged.
+        self._accepts_ring = getattr(self.detector, "accepts_ring", False) is True
 
     @property
     def name(self) -> str:
@@ -63,15 +66,22 @@ class SensorDetector:
         return self.detector.version
 
     def detect(
-        self, points: npt.NDArray[np.float32], stamp_ns: int, time_offset_ns: npt.ArrayLike | None = None
+        self,
+        points: npt.NDArray[np.float32],
+        stamp_ns: int,
+        time_offset_ns: npt.ArrayLike | None = None,
+        ring: npt.NDArray[np.integer] | None = None,
     ) -> Detections:
         """The boxes of one frame (site frame), with ``offsets_ns`` (when each box was seen) when the points'
-        time offsets are given.
+        time offsets are given. ``ring`` (the channel of each point) goes to a backend that uses it.
 
         Raises:
             ValueError: bad points (the backend refused them).
         """
-        det = self.detector.detect(points, self.pose, stamp_ns)
+        if ring is not None and self._accepts_ring:
+            det = self.detector.detect(points, self.pose, stamp_ns, ring=ring)  # type: ignore[call-arg]
+        else:
+            det = self.detector.detect(points, self.pose, stamp_ns)
         if time_offset_ns is None:
             return det
         return det.with_(offsets_ns=box_time_offsets_ns(points, time_offset_ns, det.boxes, self.pose))
@@ -83,7 +93,7 @@ class SensorDetector:
             ValueError: bad points (the backend refused them).
         """
         t0 = time.perf_counter()
-        det = self.detect(frame.points, frame.stamp_ns, frame.time_offset_ns)
+        det = self.detect(frame.points, frame.stamp_ns, frame.time_offset_ns, frame.ring)
         ms = (time.perf_counter() - t0) * 1e3
         return DetectionFrame(
             site=frame.site,
