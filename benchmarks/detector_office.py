@@ -5,7 +5,10 @@ scene's walkers for ``--seconds``. Every frame goes through the detector (static
 matched to the ground-truth people by BEV centre distance 0.5 m. People with fewer than ``--min-hits`` returns are
 not counted as ground truth (fully occluded), and detections on them are ignored. Prints recall, precision and
 false positives per frame at several score thresholds, and AP.
-``.venv/bin/python benchmarks/detector_office.py --scene office --people 20 --seconds 30``
+``--rings`` gives the detector the channel of each point, as the QT128 ingestor does (the organised range-image
+path of a static sensor); without it the detector gets the points alone (the unorganised path). The renders are
+seeded, so two runs with and without ``--rings`` see the same frames.
+``.venv/bin/python benchmarks/detector_office.py --scene office --people 20 --seconds 30 [--rings]``
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--min-hits", type=int, default=10)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--sensor", type=int, default=0)
+    ap.add_argument("--rings", action="store_true", help="pass the channel of each point (organised path)")
     args = ap.parse_args(argv)
 
     scene = build_scene(args.scene)
@@ -51,17 +55,21 @@ def main(argv: list[str] | None = None) -> int:
     det = GeometricDetector(GeometricConfig.model_validate(opts))
     dirs = schedule.directions
 
-    def points_of(rendered_range: np.ndarray, inten: np.ndarray) -> np.ndarray:
+    channel = schedule.ray_channel.astype(np.uint16)
+
+    def points_of(rendered_range: np.ndarray, inten: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         r = rendered_range[-1]
         ok = r > 0
         xyz = dirs[ok] * r[ok, None]
-        return np.concatenate([xyz, inten[-1][ok, None].astype(np.float64)], axis=1).astype(np.float32)
+        pts = np.concatenate([xyz, inten[-1][ok, None].astype(np.float64)], axis=1).astype(np.float32)
+        return pts, (channel[ok] if args.rings else None)
 
     period_ns = schedule.period_ns
     n_learn = int(args.learn_s * 10) + 1
     for k in range(n_learn):
         out = renderer.render([], rng)
-        det.detect(points_of(out.range_m, out.intensity), pose, k * period_ns)
+        pts, ring = points_of(out.range_m, out.intensity)
+        det.detect(pts, pose, k * period_ns, ring=ring)
     acc = Accumulator()
     reid: list[tuple[int, int, np.ndarray]] = []
     times = []
@@ -89,8 +97,9 @@ def main(argv: list[str] | None = None) -> int:
         hits = out.person_hits(len(traj.ids))[present] if len(present) else np.zeros(0, np.int64)
         gt = posed_boxes(posed, state[2]) if len(present) else np.zeros((0, 7))
         visible = hits >= args.min_hits
+        pts, ring = points_of(out.range_m, out.intensity)
         t0 = time.perf_counter()
-        d = det.detect(points_of(out.range_m, out.intensity), pose, (n_learn + k) * period_ns)
+        d = det.detect(pts, pose, (n_learn + k) * period_ns, ring=ring)
         times.append((time.perf_counter() - t0) * 1e3)
         boxes, scores = d.boxes.astype(np.float64), d.scores.astype(np.float64)
         tp, ign = match_frame(boxes, scores, gt[visible], gt[~visible], CENTRE_05)
@@ -105,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     res = summarise(acc, CENTRE_05, (0.1, 0.3, 0.5, 0.7, 0.8, 0.9))
     print(
         f"{args.scene}, sensor {spec.id}, {args.people} people, {n_frames} frames: {res.n_gt} visible person boxes "
-        f"(>= {args.min_hits} returns) of {n_gt_total}; detector median {np.median(times):.1f} ms"
+        f"(>= {args.min_hits} returns) of {n_gt_total}; detector median {np.median(times):.1f} ms; "
+        f"{'organised (rings)' if args.rings else 'unorganised'} path"
     )
     b = res.best_f1
     print(

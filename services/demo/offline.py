@@ -201,7 +201,8 @@ def detect_sensor(
                 return SensorDetections.load(path, sensor.id)
         out = SensorDetections(sensor.id)
         for fr in ingest_frames(sensor):
-            out.append(fr.stamp_ns, sd.detect(fr.points, fr.stamp_ns, fr.time_offset_ns), int(fr.points.shape[0]))
+            det = sd.detect(fr.points, fr.stamp_ns, fr.time_offset_ns, fr.ring)
+            out.append(fr.stamp_ns, det, int(fr.points.shape[0]))
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             out.save(path)
