@@ -1,14 +1,15 @@
 """The organised (range-image) path of the geometric detector against the unorganised one, in the same run.
 
 A simulated capacity recording (``benchmarks/capacity.py`` generates them into ``~/.cache/spbtrack/capacity``) is
-decoded by the real ingestor into PointFrames, then replayed ``--loops`` times (stamps moved on by the recording's
-length each loop, so time runs forward) through two :class:`~services.detector.sensor.SensorDetector` of the same
-sensor: one with the organised path (the default), one with it off. The first ``--learn-s`` of the replay are the
-background learning period (the people walk through it, as in a building); the frames after it are measured. Both
-detectors run every frame back to back, so the CPU figures (thread time per frame, detector plus box time offsets,
-as a worker runs it) share the machine's load; read the ratio. Recall, precision and false positives per frame at
-score 0.5 and AP against the recording's ground truth (people with at least ``--min-hits`` returns on this sensor,
-boxes matched by BEV centre distance 0.5 m; detections on the others ignored).
+decoded by the real ingestor into frames (sensor time, as the ground truth), then replayed ``--loops`` times (stamps
+moved on by the recording's length each loop, so time runs forward) through two
+:class:`~services.detector.sensor.SensorDetector` of the same sensor: one with the organised path (the default), one
+with it off. The first ``--learn-s`` of the replay are the background learning period (the people walk through it,
+as in a building); the frames after it are measured. Both detectors run every frame back to back, so their CPU
+figures (thread time per frame of the backend, and with the box time offsets, as a worker runs them) share the
+machine's load; read the ratio. Recall, precision and false positives per frame at score 0.5 and AP against the
+recording's ground truth (people with at least ``--min-hits`` returns on this sensor, boxes matched by BEV centre
+distance 0.5 m; detections on the others ignored).
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/detector_organised.py --recording ~/.cache/spbtrack/capacity/\
 office-dual-p12-d20-s11-g5 --sensor qt_west
@@ -24,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from services.demo.offline import ingest_frames
+from services.detector.box_time import box_time_offsets_ns
 from services.detector.sensor import SensorDetector
 from services.simulator.groundtruth import load_ground_truth
 from shared.config import load_site
@@ -55,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         "unorganised": SensorDetector(sensor, "geometric", {**bg, "range_image": {"enabled": False}}),
     }
     cpu = {k: 0.0 for k in paths}
+    cpu_box = {k: 0.0 for k in paths}
     acc = {k: Accumulator() for k in paths}
     fg_points = {k: [] for k in paths}  # type: dict[str, list[float]]
     organised_frames = 0
@@ -66,12 +69,16 @@ def main(argv: list[str] | None = None) -> int:
             truth = gt.frame_at(fr.stamp_ns)
             measured = stamp >= learn_end_ns and truth is not None
             for name, det in paths.items():
+                # SensorDetector.detect's two steps, timed apart: the backend, then the box time offsets.
                 t0 = time.thread_time()
-                d = det.detect(fr.points, stamp, fr.time_offset_ns, fr.ring)
-                dt = time.thread_time() - t0
+                d = det.detector.detect(fr.points, det.pose, stamp, ring=fr.ring)  # type: ignore[call-arg]
+                t1 = time.thread_time()
+                box_time_offsets_ns(fr.points, fr.time_offset_ns, d.boxes, det.pose)
+                t2 = time.thread_time()
                 if not measured or truth is None:
                     continue
-                cpu[name] += dt
+                cpu[name] += t1 - t0
+                cpu_box[name] += t2 - t1
                 fg_points[name].append(d.extras.get("points_foreground", float("nan")))
                 if name == "organised":
                     organised_frames += int(d.extras.get("organised", 0.0) == 1.0)
@@ -86,15 +93,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.recording.name} {sensor.id}: {len(frames)} frames x {args.loops} loops, learning {args.learn_s:.0f} s, "
         f"{n_measured} frames measured ({organised_frames} on the organised path)"
     )
-    print("  path         cpu ms/frame  fg points  AP     recall@0.5  precision@0.5  FP/frame@0.5")
+    print("  path         detector ms  +box times ms  fg points  AP     recall@0.5  precision@0.5  FP/frame@0.5")
     for name in paths:
         res = summarise(acc[name], CENTRE_05, (0.5,))
         p = res.points[0]
         print(
-            f"  {name:11s}  {cpu[name] / n_measured * 1e3:12.2f}  {np.mean(fg_points[name]):9.0f}  {res.ap:.3f}  "
+            f"  {name:11s}  {cpu[name] / n_measured * 1e3:11.2f}  "
+            f"{(cpu[name] + cpu_box[name]) / n_measured * 1e3:13.2f}  "
+            f"{np.mean(fg_points[name]):9.0f}  {res.ap:.3f}  "
             f"{p.recall:10.3f}  {p.precision:13.3f}  {p.fp_per_frame:12.3f}"
         )
-    print(f"  CPU ratio organised / unorganised: {cpu['organised'] / max(cpu['unorganised'], 1e-12):.3f}")
+    tot = {k: cpu[k] + cpu_box[k] for k in paths}
+    print(
+        f"  CPU ratio organised / unorganised: detector {cpu['organised'] / max(cpu['unorganised'], 1e-12):.3f}, "
+        f"with box times {tot['organised'] / max(tot['unorganised'], 1e-12):.3f}"
+    )
     for det in paths.values():
         det.close()
     return 0
