@@ -167,21 +167,25 @@ class RangeImageBackground:
         x, y = points[:, 0], points[:, 1]
         den = np.abs(x)
         den += np.abs(y)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            q = np.divide(x, den)  # [-1, 1]; NaN at the axis (no azimuth: bin 0 below)
+        den += np.float32(1e-30)  # a point on the axis (x = y = 0) gets q = 0, not NaN
+        q = np.divide(x, den)  # [-1, 1]
         lower = y < 0
         # y >= 0: 3 - q in [2, 4]; y < 0: q + 1 in [0, 2]; times bins / 4.
         np.subtract(np.float32(3.0), q, out=q, where=~lower)
         np.add(q, np.float32(1.0), out=q, where=lower)
         q *= np.float32(self.config.azimuth_bins / 4.0)
-        np.nan_to_num(q, copy=False, nan=0.0)
-        b = q.astype(np.int64)  # q >= 0 here
+        with np.errstate(invalid="ignore"):
+            b = q.astype(np.int32)  # a non-finite point (the detector drops them first) bins anywhere valid
         np.minimum(b, self.config.azimuth_bins - 1, out=b)
-        ch = ring.astype(np.int64)
-        cell = ch * self.config.azimuth_bins
+        np.maximum(b, 0, out=b)
+        cell = ring.astype(np.int64)
+        big = len(cell) > 0 and int(cell.max()) >= self.config.channels
+        if big:
+            beyond = cell >= self.config.channels
+        cell *= self.config.azimuth_bins
         cell += b
-        if len(ch) and int(ch.max()) >= self.config.channels:
-            cell[ch >= self.config.channels] = self.n_cells
+        if big:
+            cell[beyond] = self.n_cells
         return cell
 
     def foreground(self, range2_m2: F32, cell: I64) -> npt.NDArray[np.int64]:
