@@ -235,3 +235,42 @@ def test_channels_beyond_the_model_are_kept() -> None:
     cell = model.cells(pts, np.array([0, 9, 3], np.uint16))
     assert cell[1] == model.n_cells
     assert 0 <= cell[0] < model.n_cells and 0 <= cell[2] < model.n_cells
+
+
+def test_sensor_detector_passes_the_frames_rings_and_keeps_state_beside_the_background(tmp_path: Path) -> None:
+    from services.detector.sensor import SensorDetector
+    from shared.config import PcapSource, PoseConfig, SensorConfig
+    from shared.messages import PointFrame
+
+    scene, _, _, _ = _office()
+    spec = scene.sensors[0]
+    sensor = SensorConfig(
+        id="qt_a",
+        model="qt128",
+        source=PcapSource(path=tmp_path / "unused.pcap"),
+        pose=PoseConfig(position_m=tuple(spec.position_m), rotation_deg=tuple(spec.rotation_deg)),
+    )
+    sd = SensorDetector(sensor, "geometric", {"background": {"learning_s": LEARN_S}}, tmp_path / "bg-qt_a.npz")
+    learn, busy = _frames()
+    frames = [*learn, *busy]
+    for k, (pts, ring) in enumerate(frames):
+        n = len(pts)
+        frame = PointFrame(
+            site="s",
+            sensor="qt_a",
+            seq=k,
+            stamp_ns=1_000_000_000 + k * PERIOD_NS,
+            received_ns=0,
+            model="qt128",
+            points=pts,
+            time_offset_ns=np.zeros(n, np.uint32),
+            ring=ring,
+        )
+        out = sd.detect_frame(frame, 0)
+        assert out.time_offset_ns is not None and len(out.time_offset_ns) == len(out.boxes)
+    detector = sd.detector
+    assert isinstance(detector, GeometricDetector) and detector.range_image is not None
+    assert detector.range_image.learned
+    assert _found(out.boxes, out.scores) >= 3
+    sd.close()
+    assert (tmp_path / "bg-qt_a.range.npz").is_file() and (tmp_path / "bg-qt_a.npz").is_file()
