@@ -82,7 +82,10 @@ class RangeImageConfig(BaseModel):
         None, gt=0.0, le=86400.0, description="Length of the learning period, seconds (None: the voxel background's)."
     )
     learn_samples: int = Field(
-        48, ge=2, le=1000, description="Frames sampled over the learning period (memory: channels x bins each)."
+        48,
+        ge=2,
+        le=1000,
+        description="Frames sampled over the learning period (memory: 2 bytes x channels x bins each).",
     )
     learn_fraction: float | None = Field(
         None,
@@ -141,7 +144,7 @@ class RangeImageBackground:
         self._moved = np.zeros(self.n_cells, dtype=np.float32)
         # The squared range under which a return is foreground, per cell (+1 cell for channels out of range).
         self._limit2 = np.full(self.n_cells + 1, np.inf, dtype=np.float32)
-        self._samples: list[F32] = []
+        self._samples: list[npt.NDArray[np.float16]] = []
         self._learn_start_ns: int | None = None
         self._next_sample_ns: int | None = None
         self._next_update_ns: int | None = None
@@ -208,7 +211,8 @@ class RangeImageBackground:
             step_ns = int(self.learning_s * 1e9 / cfg.learn_samples)
             assert self._next_sample_ns is not None
             if stamp_ns >= self._next_sample_ns and len(self._samples) < cfg.learn_samples:
-                self._samples.append(self._nearest_m(range2_m2, cell))
+                # float16: half the memory (6 MB for 48 QT128 samples), a few cm at 60 m against a 0.25 m margin.
+                self._samples.append(self._nearest_m(range2_m2, cell).astype(np.float16))
                 self._next_sample_ns = stamp_ns + step_ns
             if ground is not None:
                 self.ground = ground
@@ -230,7 +234,7 @@ class RangeImageBackground:
         return np.sqrt(near2[: self.n_cells])
 
     def _finish_learning(self, stamp_ns: int) -> None:
-        stack = np.stack(self._samples)  # (S, cells)
+        stack = np.stack(self._samples).astype(np.float32)  # (S, cells)
         self.background_m = np.quantile(stack, self.learn_fraction, axis=0, method="higher").astype(np.float32)
         self._samples = []
         self._moved[:] = 0.0
