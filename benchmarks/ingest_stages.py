@@ -13,6 +13,11 @@ machine inflates it as little as possible), best of ``--passes``:
   without the Zenoh hop (``benchmarks/transport_bench.py`` measures that);
 * ``paced``: the same at real time (speed 1, pacing included, one pass): what a replayed sensor costs live.
 
+With ``--sensors N`` it measures instead N recordings replayed at real time by one ingest service (the first
+``--seconds`` of N distinct capacity recordings, one pass, in-memory transport): the process's CPU per frame
+published and the CPU of the replay threads, with the pcap sensors on one thread (``replay_threads: one``) and on a
+thread each (``per_sensor``), alternately for ``--rounds`` rounds, so both see the same load.
+
 Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
 ``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
 this checkout, alternately, and prints the medians and the ratio this / ref of every stage, so both are measured
@@ -20,6 +25,7 @@ under the same load.
 
     PYTHONPATH=$PWD .venv/bin/python benchmarks/ingest_stages.py [--pcap FILE] [--seconds 4] [--passes 3]
     ... benchmarks/ingest_stages.py --compare-ref /path/to/other/checkout --rounds 3
+    ... benchmarks/ingest_stages.py --sensors 4 --seconds 10 --rounds 3
 """
 
 from __future__ import annotations
@@ -189,6 +195,99 @@ def measure(pcap: Path, passes: int, default_malloc: bool = False) -> dict[str, 
     return out
 
 
+def sensor_pcaps(n: int) -> list[Path]:
+    """N distinct recordings of the capacity benchmark's office scenes (each scene's sensors, scene by scene)."""
+    cache = Path(os.environ.get("SPBTRACK_CACHE_DIR", Path.home() / ".cache" / "spbtrack"))
+    found = [
+        p for scene in sorted((cache / "capacity").glob("office-dual-*")) for p in sorted(scene.glob("pcap/*.pcap"))
+    ]
+    if len(found) < n:
+        raise SystemExit(f"{n} sensors asked, {len(found)} capacity recordings found (run benchmarks/capacity.py)")
+    return found[:n]
+
+
+def _thread_cpu_s(tid: int) -> float | None:
+    """CPU time (user + system) of one thread of this process from /proc, s; None once it has gone."""
+    try:
+        fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
+    """One ingest service replaying every file of ``pcaps`` at real time, one pass, with ``replay_threads`` ``mode``:
+    the process CPU and the replay threads' CPU, ms per frame published."""
+    from services.ingestor.service import IngestService, IngestServiceConfig
+    from shared.config import MetricsConfig, PcapSource, SensorConfig, SiteConfig
+    from shared.transport_memory import MemoryBus, MemoryTransport
+
+    sensors = [SensorConfig(id=f"qt{k}", model="qt128", clock="sensor", source=PcapSource(path=p, speed=1.0))
+               for k, p in enumerate(pcaps)]  # fmt: skip
+    site = SiteConfig(site="bench", sensors=sensors)
+    scfg = IngestServiceConfig(
+        metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True, replay_threads=mode
+    )
+    bus = MemoryBus()
+    with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
+        subs = [sub_t.subscribe(f"spb/bench/{s.id}/points", "ring", 4) for s in sensors]
+        service = IngestService(scfg, site, pub_t)
+        t0 = time.process_time()
+        service.start()
+        threads_cpu: dict[int, float] = {}
+        stop = service.ctx.stop
+        while not stop.wait(0.2):
+            for t in service._threads:
+                if t.native_id is not None and (c := _thread_cpu_s(t.native_id)) is not None:
+                    threads_cpu[t.native_id] = c
+            if all(st.ended for st in service.states.values()):
+                stop.set()
+        service.join()
+        spent = time.process_time() - t0
+        published = sum(st.frames for st in service.states.values())
+        n_threads = len(service._threads)
+        service.close()
+        for sub in subs:
+            sub.close()
+    n = max(published, 1)
+    return {"process": spent * 1e3 / n, "replay_threads": sum(threads_cpu.values()) * 1e3 / n,
+            "frames": float(published), "threads": float(n_threads)}  # fmt: skip
+
+
+def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
+    """``--sensors N``: both thread layouts in turn (see the module docstring)."""
+    heads = []
+    for k, src in enumerate(sensor_pcaps(args.sensors)):
+        head = tmp / f"head{k}.pcap"
+        if args.seconds > 0:
+            head_of_capture(src, args.seconds, head)
+        else:
+            head = src
+        heads.append(head)
+    measure(heads[0], 1)  # warm the decoder and imports outside the timed runs
+    modes = ("per_sensor", "one")
+    runs: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+    loads = [_load()]
+    for _ in range(args.rounds):
+        for m in modes:
+            runs[m].append(measure_sensors(heads, m))
+        loads.append(_load())
+    print(f"{args.sensors} recordings x {args.seconds:g} s at real time in one ingest process; CPU ms per frame "
+          f"published, {args.rounds} alternating rounds")  # fmt: skip
+    print(f"  load average before and after each round: {' | '.join(loads)}")
+    for key in ("process", "replay_threads"):
+        print(f"  {key}:")
+        for m in modes:
+            vals = [r[key] for r in runs[m]]
+            print(f"    {m:10s} median {statistics.median(vals):6.2f}   runs {' '.join(f'{v:.2f}' for v in vals)}"
+                  f"   (threads {runs[m][0]['threads']:.0f}, frames {runs[m][0]['frames']:.0f})")  # fmt: skip
+        ratios = [o[key] / p[key] for p, o in zip(runs["per_sensor"], runs["one"], strict=True)]
+        print(f"    one / per_sensor per round: {' '.join(f'{x:.2f}' for x in ratios)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"runs": runs, "load": loads}, indent=2) + "\n")
+    return 0
+
+
 def _run_child(code_dir: Path, args: argparse.Namespace, pcap: Path) -> dict[str, float]:
     env = {**os.environ, "PYTHONPATH": str(code_dir)}
     cmd = [sys.executable, str(Path(__file__).resolve()), "--pcap", str(pcap), "--seconds", "0",
@@ -214,10 +313,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also run the code of DIR, in turn")
     p.add_argument("--rounds", type=int, default=3, help="with --compare-ref: runs of each checkout")
+    p.add_argument("--sensors", type=int, default=0, help="N recordings at real time in one process (see above)")
     p.add_argument("--json", default=None, help="write the figures to this file ('-': print them as JSON)")
     args = p.parse_args(argv)
     src = args.pcap or default_pcap()
     with tempfile.TemporaryDirectory(prefix="spbtrack-ingest-stages-") as tmp:
+        if args.sensors > 0:
+            return main_sensors(args, Path(tmp))
         pcap = src
         if args.seconds > 0:
             pcap = Path(tmp) / "head.pcap"

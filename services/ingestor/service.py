@@ -29,12 +29,15 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.sources import (
+    DatagramBurst,
     KittiFrame,
+    PcapReplay,
     UdpReceiver,
     check_recording,
     first_record_ns,
     replay_kitti,
     replay_pcap_bursts,
+    replay_pcap_merged,
 )
 from shared import keys
 from shared.clock import StampGuard
@@ -119,6 +122,12 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
+    replay_threads: Literal["one", "per_sensor"] = Field(
+        "one",
+        description="one: the pcap sensors of the process (without flow control) are replayed by one thread, their "
+        "bursts in due order, so a wake-up serves all of them; per_sensor: a thread each (the sensors' threads then "
+        "take the interpreter lock from each other at every wake-up)",
+    )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
         description="Hold replayed frames until the detector has caught up (off by default; see docs/ingestor.md)",
@@ -146,6 +155,15 @@ def ingestor_config(sensor: SensorConfig, opts: PipelineOptions) -> IngestorConf
         batch_packets=opts.batch_packets,
         batch_max_delay_s=opts.batch_max_delay_s,
     )
+
+
+@dataclass
+class _PcapRun:
+    """Where a sensor's pcap replay is: the pass being fed, the last poll and health sync (monotonic s)."""
+
+    current: int = 0
+    last_poll: float = field(default_factory=time.monotonic)
+    next_sync: float = field(default_factory=time.monotonic)
 
 
 @dataclass
@@ -572,28 +590,75 @@ class IngestService:
     def _run_pcap(self, st: _SensorState, src: PcapSource, stop: threading.Event) -> None:
         assert st.ingestor is not None
         log.info("sensor %s: replaying %s at speed %s%s", st.sensor.id, src.path, src.speed, " (loop)" * src.loop)
-        current = 0
-        last_poll = next_sync = time.monotonic()
+        run = _PcapRun()
         clock = self.replay_clocks.get(st.sensor.id)
         bursts = replay_pcap_bursts(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock)
         for burst in bursts:
-            frames: list[IngestFrame] = []
-            if burst.loop != current:
-                frames += st.ingestor.restart()
-                current = burst.loop
-            frames += self._timed_feed_many(st, burst.payloads, [burst.recv_ns] * len(burst.payloads))
-            if burst.end_of_pass and src.loop:  # the pass's last scan goes out now, not when the next pass begins
-                frames += st.ingestor.end_pass()
-            now = time.monotonic()
-            if now - last_poll > 0.01:
-                frames += st.ingestor.poll(burst.recv_ns)
-                last_poll = now
-            if frames or now >= next_sync:
-                self._emit(st, frames)
-                next_sync = now + 0.5
+            self._pcap_burst(st, src, run, burst)
         if not stop.is_set():
-            self._emit(st, st.ingestor.flush())
-            log.info("sensor %s: end of %s", st.sensor.id, src.path)
+            self._pcap_end(st, src)
+
+    def _pcap_burst(self, st: _SensorState, src: PcapSource, run: _PcapRun, burst: DatagramBurst) -> None:
+        """Feed one replayed burst to the sensor's pipeline and publish the frames it completes."""
+        assert st.ingestor is not None
+        frames: list[IngestFrame] = []
+        if burst.loop != run.current:
+            frames += st.ingestor.restart()
+            run.current = burst.loop
+        frames += self._timed_feed_many(st, burst.payloads, [burst.recv_ns] * len(burst.payloads))
+        if burst.end_of_pass and src.loop:  # the pass's last scan goes out now, not when the next pass begins
+            frames += st.ingestor.end_pass()
+        now = time.monotonic()
+        if now - run.last_poll > 0.01:
+            frames += st.ingestor.poll(burst.recv_ns)
+            run.last_poll = now
+        if frames or now >= run.next_sync:
+            self._emit(st, frames)
+            run.next_sync = now + 0.5
+
+    def _pcap_end(self, st: _SensorState, src: PcapSource) -> None:
+        """A replay's end: its last frame goes out."""
+        assert st.ingestor is not None
+        self._emit(st, st.ingestor.flush())
+        log.info("sensor %s: end of %s", st.sensor.id, src.path)
+
+    def _source_failed(self, group: list[_SensorState], exc: Exception) -> None:
+        """A broken source ends its sensors only, and shows in health."""
+        for st in group:
+            st.error = f"{type(exc).__name__}: {exc}"
+        self.ctx.errors.labels("source").inc()
+        log.error("sensors %s stopped", ", ".join(st.sensor.id for st in group), exc_info=exc)
+
+    def _run_pcap_merged(self, group: list[_SensorState], stop: threading.Event) -> None:
+        """Replay several pcap sensors in this one thread, their bursts in due order (one wake-up for all of them
+        instead of one per sensor). A sensor whose file or pipeline fails, or whose replay ends, stops alone."""
+        replays: list[PcapReplay] = []
+        runs: list[_PcapRun] = []
+        for st in group:
+            src = st.sensor.source
+            assert isinstance(src, PcapSource) and st.ingestor is not None
+            log.info("sensor %s: replaying %s at speed %s%s (one thread with %d others)", st.sensor.id, src.path,
+                     src.speed, " (loop)" * src.loop, len(group) - 1)  # fmt: skip
+            clock = self.replay_clocks.get(st.sensor.id)
+            replays.append(PcapReplay(src.path, src.udp_port, src.source_ip, src.speed, src.loop, clock=clock))
+            runs.append(_PcapRun())
+        for k, burst, error in replay_pcap_merged(replays, stop):
+            st = group[k]
+            src = st.sensor.source
+            assert isinstance(src, PcapSource)
+            try:
+                if error is not None:
+                    raise error
+                if burst is not None:
+                    self._pcap_burst(st, src, runs[k], burst)
+                    continue
+                if not stop.is_set():
+                    self._pcap_end(st, src)
+            except Exception as exc:  # this sensor stops; the others go on
+                replays[k].abandon()
+                self._source_failed([st], exc)
+            st.ended = True
+            self._sync_metrics(st)
 
     def _run_kitti(self, st: _SensorState, src: KittiSource, stop: threading.Event) -> None:
         log.info("sensor %s: KITTI frames from %s at %.1f Hz", st.sensor.id, src.path, src.rate_hz)
@@ -603,21 +668,21 @@ class IngestService:
             self._publish_kitti(st, kf)
 
     def _run_sensors(self, group: list[_SensorState]) -> None:
-        """Thread body: one UDP port (one or more sensors) or one replayed sensor."""
+        """Thread body: one UDP port (one or more sensors), the pcap sensors replayed together, or one replayed
+        sensor."""
         stop = self.ctx.stop
         src = group[0].sensor.source
         try:
             if isinstance(src, UdpSource):
                 self._run_udp(group, stop)
+            elif isinstance(src, PcapSource) and len(group) > 1:
+                self._run_pcap_merged(group, stop)
             elif isinstance(src, PcapSource):
                 self._run_pcap(group[0], src, stop)
             else:
                 self._run_kitti(group[0], src, stop)
         except Exception as exc:  # a broken source ends its sensors only, and shows in health
-            for st in group:
-                st.error = f"{type(exc).__name__}: {exc}"
-            self.ctx.errors.labels("source").inc()
-            log.exception("sensors %s stopped", ", ".join(st.sensor.id for st in group))
+            self._source_failed(group, exc)
         finally:
             for st in group:
                 st.ended = True
@@ -707,9 +772,15 @@ class IngestService:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
-        """Start one thread per UDP port and one per replayed sensor."""
+        """Start one thread per UDP port, one for the pcap sensors (``replay_threads: one``; flow-controlled ones
+        keep a thread each, as they wait for their detections) and one per other replayed sensor."""
         groups: list[list[_SensorState]] = [[self.states[i] for i in ids] for ids in self._udp_groups]
         grouped = {i for ids in self._udp_groups for i in ids}
+        if self.cfg.replay_threads == "one":
+            merged = [st for st in self.states.values() if isinstance(st.sensor.source, PcapSource) and st.gate is None]
+            if len(merged) > 1:
+                groups.append(merged)
+                grouped |= {st.sensor.id for st in merged}
         groups += [[st] for sid, st in self.states.items() if sid not in grouped]
         for group in groups:
             name = "ingest-" + "+".join(st.sensor.id for st in group)

@@ -233,6 +233,97 @@ REPLAY_MAX_BURST = 128
 """Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
 
 
+class PcapReplay:
+    """A paced pcap replay that never sleeps: it tells when its next record is due and hands out what is due by a
+    given time, so one thread can interleave several of them (:func:`replay_pcap_merged`) or pace one
+    (:func:`replay_pcap_bursts`). Arguments as :func:`replay_pcap_bursts`.
+
+    Raises:
+        ValueError: ``max_burst`` below 1.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        udp_port: int | None = None,
+        source_ip: str | None = None,
+        speed: float = 1.0,
+        loop: bool = False,
+        max_loops: int | None = None,
+        clock: ReplayClock | None = None,
+        max_burst: int = REPLAY_MAX_BURST,
+    ) -> None:
+        if max_burst < 1:
+            raise ValueError(f"max_burst must be >= 1, got {max_burst}")
+        self._args = (path, udp_port, source_ip)
+        self._loop = loop
+        self._max_loops = max_loops
+        self._pacer = clock or ReplayClock(speed)
+        self._max_burst = max_burst
+        self.passes = 0
+        """The current pass (0 = the first)."""
+        self.over = False
+        """No record left (the last pass ended, or :meth:`abandon` was called)."""
+        self._blocks: Iterator[tuple[list[int], list[bytes], object]] | None = None
+        self._ahead: tuple[list[int], list[bytes], object] | None = None
+        self._seen = False
+        self._payloads: list[bytes] = []
+        self._dues: list[int] | None = None
+        self._i = 0
+
+    def abandon(self) -> None:
+        """Hand out nothing more."""
+        self.over = True
+        self._blocks = None
+
+    def _ready(self) -> bool:
+        """Make sure a block with records left is current (reading on, a pass after another); False when over."""
+        while not self.over and self._i >= len(self._payloads):
+            if self._blocks is None:
+                self._blocks = iter(PcapReader(*self._args).blocks())  # never an empty block
+                self._seen = False
+                self._ahead = next(self._blocks, None)
+            block = self._ahead
+            if block is None:  # end of the pass
+                self._blocks = None
+                self.passes += 1
+                if not self._loop or not self._seen or (self._max_loops is not None and self.passes >= self._max_loops):
+                    self.over = True
+                continue
+            self._ahead = next(self._blocks, None)  # one block ahead: the pass's last burst says so
+            self._seen = True
+            stamps, self._payloads, _ = block
+            self._dues = self._pacer.due_many(self.passes, stamps)
+            self._i = 0
+        return not self.over
+
+    def next_due_ns(self) -> int | None:
+        """Monotonic time the next record is due, ns; None when it is due at once (no pacing) or :attr:`over`.
+
+        Raises:
+            PcapError, OSError: the recording cannot be read (on).
+        """
+        if not self._ready() or self._dues is None:
+            return None
+        return self._dues[self._i]
+
+    def take(self, now_ns: int) -> DatagramBurst:
+        """The next record and those after it due by monotonic ``now_ns`` (at most ``max_burst``); call only while
+        not :attr:`over`, after :meth:`next_due_ns`."""
+        if not self._ready():
+            raise RuntimeError("the replay is over")
+        i, n, dues = self._i, len(self._payloads), self._dues
+        limit = min(n, i + self._max_burst)
+        j = limit
+        if dues is not None:
+            j = i + 1
+            while j < limit and dues[j] <= now_ns:
+                j += 1
+        self._i = j
+        end = self._ahead is None and j == n
+        return DatagramBurst(self._payloads[i:j], time.time_ns(), self.passes, end_of_pass=end)
+
+
 def replay_pcap_bursts(
     path: str | Path,
     udp_port: int | None = None,
@@ -250,42 +341,70 @@ def replay_pcap_bursts(
     records are read from the file in blocks (:meth:`~shared.hesai.pcap.PcapReader.blocks`), so a datagram costs
     no Python object of its own until it reaches the consumer. Arguments as :func:`replay_pcap`.
     """
-    if max_burst < 1:
-        raise ValueError(f"max_burst must be >= 1, got {max_burst}")
-    pacer = clock or ReplayClock(speed)
-    passes = 0
+    replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst)
     while True:
-        seen = False
-        blocks = PcapReader(path, udp_port, source_ip).blocks()  # never an empty block
-        block = next(blocks, None)
-        while block is not None:
-            stamps, payloads, _ = block
-            block = next(blocks, None)  # one block ahead: the pass's last burst says so
-            seen = True
-            dues = pacer.due_many(passes, stamps)
-            n = len(payloads)
-            i = 0
-            while i < n:
-                if stop is not None and stop.is_set():
-                    return
-                limit = min(n, i + max_burst)
-                if dues is None:
-                    j = limit
-                else:
-                    now = time.monotonic_ns()
-                    delay = (dues[i] - now) / 1e9
-                    if delay > 0:
-                        if _pause(delay + REPLAY_BURST_S, stop, sleep):
-                            return
-                        now = time.monotonic_ns()
-                    j = i + 1
-                    while j < limit and dues[j] <= now:
-                        j += 1
-                yield DatagramBurst(payloads[i:j], time.time_ns(), passes, end_of_pass=block is None and j == n)
-                i = j
-        passes += 1
-        if not loop or not seen or (max_loops is not None and passes >= max_loops):
+        if stop is not None and stop.is_set():
             return
+        due = replay.next_due_ns()
+        if replay.over:
+            return
+        now = time.monotonic_ns()
+        if due is not None and due > now:
+            if _pause((due - now) / 1e9 + REPLAY_BURST_S, stop, sleep):
+                return
+            now = time.monotonic_ns()
+        yield replay.take(now)
+
+
+ReplayEvent = tuple[int, DatagramBurst | None, Exception | None]
+"""(index of the replay, its burst or None, the error that ended it or None); (k, None, None): replay k is over."""
+
+
+def replay_pcap_merged(
+    replays: list[PcapReplay],
+    stop: threading.Event | None = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> Iterator[ReplayEvent]:
+    """Several replays paced by one thread: one sleep until the earliest record due (plus :data:`REPLAY_BURST_S`),
+    then a burst of every replay that has records due, earliest first. A replay that cannot be read on is reported
+    once with its error and left out, as is one that ends (``(k, None, None)``); the others go on. A replay
+    :meth:`~PcapReplay.abandon`-ed by the consumer is left out silently. Ends when every replay is over.
+    """
+    live = list(range(len(replays)))
+    while live:
+        if stop is not None and stop.is_set():
+            return
+        due: list[tuple[int, int]] = []
+        for k in list(live):
+            r = replays[k]
+            gone = r.over
+            try:
+                d = r.next_due_ns()
+            except Exception as exc:  # the file cannot be read on: this replay ends, the others go on
+                r.abandon()
+                live.remove(k)
+                yield k, None, exc
+                continue
+            if r.over:
+                live.remove(k)
+                if not gone:
+                    yield k, None, None
+                continue
+            due.append((-1 if d is None else d, k))
+        if not due:
+            continue
+        due.sort()
+        now = time.monotonic_ns()
+        if due[0][0] > now and _pause((due[0][0] - now) / 1e9 + REPLAY_BURST_S, stop, sleep):
+            return
+        for d, k in due:
+            now = time.monotonic_ns()
+            if d > now:
+                break
+            r = replays[k]
+            if r.over:  # abandoned while the others' bursts were handled
+                continue
+            yield k, r.take(now), None
 
 
 def replay_pcap(
