@@ -15,8 +15,9 @@ machine inflates it as little as possible), best of ``--passes``:
 
 With ``--sensors N`` it measures instead N recordings replayed at real time by one ingest service (the first
 ``--seconds`` of N distinct capacity recordings, one pass, in-memory transport): the process's CPU per frame
-published and the CPU of the replay threads, with the pcap sensors on one thread (``replay_threads: one``) and on a
-thread each (``per_sensor``), alternately for ``--rounds`` rounds, so both see the same load.
+published, and the CPU and context switches (voluntary + involuntary, from /proc) of the replay threads per frame,
+with the pcap sensors on one thread (``replay_threads: one``) and on a thread each (``per_sensor``), alternately
+for ``--rounds`` rounds, so both see the same load.
 
 Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
 ``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
@@ -206,13 +207,18 @@ def sensor_pcaps(n: int) -> list[Path]:
     return found[:n]
 
 
-def _thread_cpu_s(tid: int) -> float | None:
-    """CPU time (user + system) of one thread of this process from /proc, s; None once it has gone."""
+def _thread_stats(tid: int) -> tuple[float, int] | None:
+    """CPU time (user + system, s) and context switches (voluntary + not) of one thread of this process from /proc;
+    None once it has gone."""
     try:
         fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        status = Path(f"/proc/self/task/{tid}/status").read_text().splitlines()
     except OSError:
         return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    switches = sum(
+        int(line.split()[1]) for line in status if line.endswith(tuple("0123456789")) and "ctxt_switches" in line
+    )
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), switches
 
 
 def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
@@ -234,11 +240,11 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
         service = IngestService(scfg, site, pub_t)
         t0 = time.process_time()
         service.start()
-        threads_cpu: dict[int, float] = {}
+        threads_cpu: dict[int, tuple[float, int]] = {}
         stop = service.ctx.stop
         while not stop.wait(0.2):
             for t in service._threads:
-                if t.native_id is not None and (c := _thread_cpu_s(t.native_id)) is not None:
+                if t.native_id is not None and (c := _thread_stats(t.native_id)) is not None:
                     threads_cpu[t.native_id] = c
             if all(st.ended for st in service.states.values()):
                 stop.set()
@@ -250,8 +256,9 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
         for sub in subs:
             sub.close()
     n = max(published, 1)
-    return {"process": spent * 1e3 / n, "replay_threads": sum(threads_cpu.values()) * 1e3 / n,
-            "frames": float(published), "threads": float(n_threads)}  # fmt: skip
+    return {"process": spent * 1e3 / n, "replay_threads": sum(c for c, _ in threads_cpu.values()) * 1e3 / n,
+            "switches": sum(w for _, w in threads_cpu.values()) / n, "frames": float(published),
+            "threads": float(n_threads)}  # fmt: skip
 
 
 def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
@@ -275,7 +282,7 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
     print(f"{args.sensors} recordings x {args.seconds:g} s at real time in one ingest process; CPU ms per frame "
           f"published, {args.rounds} alternating rounds")  # fmt: skip
     print(f"  load average before and after each round: {' | '.join(loads)}")
-    for key in ("process", "replay_threads"):
+    for key in ("process", "replay_threads", "switches"):
         print(f"  {key}:")
         for m in modes:
             vals = [r[key] for r in runs[m]]
