@@ -17,7 +17,8 @@ With ``--sensors N`` it measures instead N recordings replayed at real time by o
 ``--seconds`` of N distinct capacity recordings, one pass, in-memory transport): the process's CPU per frame
 published, and the CPU and context switches (voluntary + involuntary, from /proc) of the replay threads per frame,
 with the pcap sensors on one thread (``replay_threads: one``) and on a thread each (``per_sensor``), alternately
-for ``--rounds`` rounds, so both see the same load.
+for ``--rounds`` rounds, so both see the same load; ``wall_s`` is how long the replay took (the recording's span
+when the service keeps up).
 
 Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
 ``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
@@ -239,6 +240,7 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
         subs = [sub_t.subscribe(f"spb/bench/{s.id}/points", "ring", 4) for s in sensors]
         service = IngestService(scfg, site, pub_t)
         t0 = time.process_time()
+        wall0 = time.monotonic()
         service.start()
         threads_cpu: dict[int, tuple[float, int]] = {}
         stop = service.ctx.stop
@@ -250,6 +252,7 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
                 stop.set()
         service.join()
         spent = time.process_time() - t0
+        wall_s = time.monotonic() - wall0
         published = sum(st.frames for st in service.states.values())
         n_threads = len(service._threads)
         service.close()
@@ -257,7 +260,7 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
             sub.close()
     n = max(published, 1)
     return {"process": spent * 1e3 / n, "replay_threads": sum(c for c, _ in threads_cpu.values()) * 1e3 / n,
-            "switches": sum(w for _, w in threads_cpu.values()) / n, "frames": float(published),
+            "switches": sum(w for _, w in threads_cpu.values()) / n, "wall_s": wall_s, "frames": float(published),
             "threads": float(n_threads)}  # fmt: skip
 
 
@@ -282,7 +285,7 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
     print(f"{args.sensors} recordings x {args.seconds:g} s at real time in one ingest process; CPU ms per frame "
           f"published, {args.rounds} alternating rounds")  # fmt: skip
     print(f"  load average before and after each round: {' | '.join(loads)}")
-    for key in ("process", "replay_threads", "switches"):
+    for key in ("process", "replay_threads", "switches", "wall_s"):
         print(f"  {key}:")
         for m in modes:
             vals = [r[key] for r in runs[m]]
