@@ -123,10 +123,11 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
     replay_threads: Literal["one", "per_sensor"] = Field(
-        "one",
-        description="one: the pcap sensors of the process (without flow control) are replayed by one thread, their "
-        "bursts in due order, so a wake-up serves all of them; per_sensor: a thread each (the sensors' threads then "
-        "take the interpreter lock from each other at every wake-up)",
+        "per_sensor",
+        description="per_sensor: a thread per replayed sensor (their wake-ups take the interpreter lock from each "
+        "other); one: the pcap sensors of the process (without flow control) are replayed by one thread, their "
+        "bursts in due order: 19-39 % less CPU a frame on a quiet machine, but that thread gets one thread's share "
+        "of an oversubscribed machine and falls behind the recording where a thread each keeps up (docs/ingestor.md)",
     )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
@@ -772,8 +773,8 @@ class IngestService:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
-        """Start one thread per UDP port, one for the pcap sensors (``replay_threads: one``; flow-controlled ones
-        keep a thread each, as they wait for their detections) and one per other replayed sensor."""
+        """Start one thread per UDP port, one for the pcap sensors with ``replay_threads: one`` (flow-controlled
+        ones keep a thread each, as they wait for their detections) and one per other replayed sensor."""
         groups: list[list[_SensorState]] = [[self.states[i] for i in ids] for ids in self._udp_groups]
         grouped = {i for ids in self._udp_groups for i in ids}
         if self.cfg.replay_threads == "one":
