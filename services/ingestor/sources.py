@@ -165,13 +165,15 @@ def _pace(
     stop: threading.Event | None,
     sleep: Callable[[float], None],
     max_late_ns: int | None = None,
+    clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> Callable[[int, int], bool]:
     """A function (first_ts_ns, ts_ns) -> keep going, that sleeps until the record's turn.
 
     With ``max_late_ns``, a record due more than that long ago moves the schedule instead of bursting out the
-    backlog (a held-up consumer gets the next records at the recorded rate again).
+    backlog (a held-up consumer gets the next records at the recorded rate again). ``clock_ns`` is the monotonic
+    clock the schedule is kept on (a test passes its own with a matching ``sleep``).
     """
-    start = time.monotonic_ns()
+    start = clock_ns()
 
     def wait(first_ts_ns: int, ts_ns: int) -> bool:
         nonlocal start
@@ -179,7 +181,7 @@ def _pace(
             return False
         if speed <= 0:
             return True
-        now = time.monotonic_ns()
+        now = clock_ns()
         target = start + max(0, ts_ns - first_ts_ns) / speed
         if max_late_ns is not None and now - target > max_late_ns:
             start += int(now - target)
@@ -481,11 +483,13 @@ def replay_kitti(
     max_loops: int | None = None,
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    clock_ns: Callable[[], int] = time.monotonic_ns,
 ) -> Iterator[KittiFrame]:
     """Frames of a KITTI folder at ``rate_hz`` (times ``speed``; 0 = as fast as possible), stamped now.
 
     A consumer held up for more than a frame period (a stopped process) gets the next frames at the frame rate
-    again, not the backlog in one burst.
+    again, not the backlog in one burst. ``sleep`` and ``clock_ns`` (monotonic, ns) pace the replay; without
+    ``stop`` the pacing uses only them.
 
     Files that cannot be read are skipped (the error is raised only if no file is readable in a pass).
     """
@@ -495,7 +499,7 @@ def replay_kitti(
     index = 0
     while True:
         # frames are stamped when handed out: a burst of a held-up backlog would stamp them all at once
-        wait = _pace(speed, stop, sleep, max_late_ns=int(period_ns / speed) if speed > 0 else None)
+        wait = _pace(speed, stop, sleep, int(period_ns / speed) if speed > 0 else None, clock_ns)
         good = 0
         last_error: Exception | None = None
         for k, path in enumerate(files):

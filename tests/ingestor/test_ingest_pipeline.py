@@ -326,17 +326,27 @@ def test_packet_cut_start_angle(capture: tuple[list[bytes], list[int]]) -> None:
 
 
 def test_a_paced_kitti_replay_held_up_does_not_burst_its_backlog(tmp_path: Path) -> None:
-    """A consumer that stalls (a stopped process) gets the next frames at the frame rate, not all at once."""
+    """A consumer that stalls (a stopped process) gets the next frames at the frame rate, not all at once.
+
+    The replay runs on a simulated clock (its sleeps advance it, the stall jumps it), so the figures do not
+    depend on how busy the machine is."""
     for k in range(40):
         np.zeros((10, 4), np.float32).tofile(tmp_path / f"{k:06d}.bin")
-    stamps = []
-    for f in replay_kitti(tmp_path, rate_hz=20.0, speed=1.0):
-        stamps.append(f.stamp_ns)
+    now_ns = [0]
+
+    def sleep(s: float) -> None:
+        now_ns[0] += int(s * 1e9)
+
+    out_ns = []
+    for f in replay_kitti(tmp_path, rate_hz=20.0, speed=1.0, sleep=sleep, clock_ns=lambda: now_ns[0]):
+        out_ns.append(now_ns[0])
         if f.index == 2:
-            time.sleep(1.0)  # 20 frame periods
-    after = np.diff(np.asarray(stamps[3:], dtype=np.int64)) / 1e9
-    assert len(stamps) == 40  # every frame still comes out
-    assert (after < 0.025).sum() <= 1, f"{(after < 0.025).sum()} frames burst out after the stall"
+            now_ns[0] += 1_000_000_000  # held up for 20 frame periods
+    gaps_s = np.diff(np.asarray(out_ns, dtype=np.int64)) / 1e9
+    assert len(out_ns) == 40  # every frame still comes out
+    assert gaps_s[2] >= 1.0  # the stall itself
+    np.testing.assert_allclose(gaps_s[3:], 0.05, atol=1e-6)  # then the frame rate again, no burst
+    np.testing.assert_allclose(gaps_s[:2], 0.05, atol=1e-6)
 
 
 def test_replay_pacing_sleeps_once_per_burst_not_once_per_datagram() -> None:
