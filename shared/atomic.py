@@ -7,11 +7,13 @@ The data goes to a temporary file in the same folder, is flushed to disk, then r
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
@@ -39,6 +41,19 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> None:
             os.fsync(dir_fd)
         finally:
             os.close(dir_fd)
+
+
+def atomic_savez(path: Path | str, **arrays: Any) -> None:
+    """Write numpy arrays as a compressed ``.npz`` to ``path`` atomically (see :func:`atomic_write_bytes`).
+
+    Raises:
+        OSError: when the folder cannot be written.
+    """
+    import numpy as np  # here, so the module stays importable for its byte writers without numpy loaded
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def build_dir_atomically(target: Path, build: Callable[[Path], object]) -> Path:

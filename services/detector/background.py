@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
+
+from shared.atomic import atomic_savez
 
 F32 = npt.NDArray[np.float32]
 BoolArray = npt.NDArray[np.bool_]
@@ -339,19 +339,12 @@ class BackgroundModel:
             return
         path = Path(self.config.path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp.npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez_compressed(
-                tmp,
-                meta=np.array(json.dumps(self._meta())),
-                ema=self.ema.astype(np.float16),
-                background=np.packbits(self.background.reshape(-1)),
-            )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_savez(
+            path,
+            meta=np.array(json.dumps(self._meta())),
+            ema=self.ema.astype(np.float16),
+            background=np.packbits(self.background.reshape(-1)),
+        )
 
     def _load(self, path: Path) -> None:
         if not path.exists():

@@ -31,8 +31,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +38,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.detector.ground import GroundModel
+from shared.atomic import atomic_savez
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
@@ -298,21 +297,14 @@ class RangeImageBackground:
         path = Path(self.config.path)
         path.parent.mkdir(parents=True, exist_ok=True)
         g = self.ground if self.ground is not None else GroundModel.flat()
-        fd, tmp = tempfile.mkstemp(prefix=path.name, suffix=".tmp.npz", dir=path.parent)
-        os.close(fd)
-        try:
-            np.savez_compressed(
-                tmp,
-                meta=np.array(json.dumps(self._meta())),
-                background_m=self.background_m,
-                moved=self._moved.astype(np.float16),
-                ground_heights_m=g.heights_m,
-                ground_geometry=np.array([g.origin_xy_m[0], g.origin_xy_m[1], g.cell_m, *g.plane], np.float64),
-            )
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        atomic_savez(
+            path,
+            meta=np.array(json.dumps(self._meta())),
+            background_m=self.background_m,
+            moved=self._moved.astype(np.float16),
+            ground_heights_m=g.heights_m,
+            ground_geometry=np.array([g.origin_xy_m[0], g.origin_xy_m[1], g.cell_m, *g.plane], np.float64),
+        )
 
     def _load(self, path: Path) -> None:
         if not path.exists():
