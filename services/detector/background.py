@@ -37,6 +37,32 @@ _STATE_VERSION = 1
 _EMA_FLOOR = 1e-3  # long-term occupancy below this is zero (keeps the update sparse)
 
 
+class SaveSchedule:
+    """When a learned state is written: at once when forced (the end of learning), otherwise every ``interval_s``
+    of frame time, counted from the first frame offered (which is not saved).
+
+    Args:
+        interval_s: the saving period, seconds.
+    """
+
+    def __init__(self, interval_s: float) -> None:
+        self.interval_s = interval_s
+        self._last_ns: int | None = None
+
+    def due(self, stamp_ns: int, force: bool = False) -> bool:
+        """True when the state should be written now (then call :meth:`saved`)."""
+        if force:
+            return True
+        if self._last_ns is None:
+            self._last_ns = stamp_ns
+            return False
+        return (stamp_ns - self._last_ns) * 1e-9 >= self.interval_s
+
+    def saved(self, stamp_ns: int) -> None:
+        """The state was written at frame time ``stamp_ns``."""
+        self._last_ns = stamp_ns
+
+
 class BackgroundConfig(BaseModel):
     """Options of the static-sensor background model."""
 
@@ -140,7 +166,7 @@ class BackgroundModel:
         self._col_bin = (np.floor((azimuth + np.pi) / self._bin_rad).astype(np.int64)) % n_bins
         self._shadow_start = np.zeros(n_bins, dtype=np.float32)
         self._reset()
-        self._last_save_ns: int | None = None
+        self._saves = SaveSchedule(self.config.save_interval_s)
         if config.path is not None:
             self._load(Path(config.path))
 
@@ -319,26 +345,15 @@ class BackgroundModel:
         }
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
-        if self.config.path is None or not self.learned:
-            return
-        if (
-            not force
-            and self._last_save_ns is not None
-            and (stamp_ns - self._last_save_ns) * 1e-9 < self.config.save_interval_s
-        ):
-            return
-        if self._last_save_ns is None and not force:
-            self._last_save_ns = stamp_ns
-            return
-        self.save()
-        self._last_save_ns = stamp_ns
+        if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
+            self.save()
+            self._saves.saved(stamp_ns)
 
     def save(self) -> None:
         """Write the learned state to ``config.path`` atomically (no-op without a path or before learning)."""
         if self.config.path is None or not self.learned:
             return
         path = Path(self.config.path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         atomic_savez(
             path,
             meta=np.array(json.dumps(self._meta())),

@@ -37,6 +37,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.detector.background import SaveSchedule
 from services.detector.ground import GroundModel
 from shared.atomic import atomic_savez
 
@@ -131,7 +132,7 @@ class RangeImageBackground:
         self.pose_key = tuple(round(float(v), 6) for v in pose_key)
         self.n_cells = config.channels * config.azimuth_bins
         self._reset()
-        self._last_save_ns: int | None = None
+        self._saves = SaveSchedule(config.save_interval_s)
         if config.path is not None:
             self._load(Path(config.path))
 
@@ -243,11 +244,14 @@ class RangeImageBackground:
         LOG.info("range-image background learned: %d of %d cells", self.background_cells, self.n_cells)
         self._maybe_save(stamp_ns, force=True)
 
+    def _margin_m(self, bg: F32) -> F32:
+        """How much nearer than its background ``bg`` (metres) a return must be to count, metres."""
+        return np.maximum(self.config.margin_m, self.config.margin_fraction * bg)
+
     def _refresh_limits(self) -> None:
-        cfg = self.config
         bg = self.background_m
         with np.errstate(invalid="ignore"):
-            limit = bg - np.maximum(cfg.margin_m, cfg.margin_fraction * bg)
+            limit = bg - self._margin_m(bg)
         limit = np.where(np.isfinite(bg), np.maximum(limit, 0.0), np.inf).astype(np.float32)
         self._limit2[: self.n_cells] = limit * limit
 
@@ -257,7 +261,7 @@ class RangeImageBackground:
         bg = self.background_m
         finite = np.isfinite(bg)
         with np.errstate(invalid="ignore"):
-            beyond = finite & np.isfinite(near) & (near > bg + np.maximum(cfg.margin_m, cfg.margin_fraction * bg))
+            beyond = finite & np.isfinite(near) & (near > bg + self._margin_m(bg))
         gain = np.float32(min(1.0, cfg.update_interval_s / cfg.update_tau_s))
         self._moved += (beyond.astype(np.float32) - self._moved) * gain
         gone = finite & (self._moved >= cfg.moved_threshold)
@@ -276,26 +280,15 @@ class RangeImageBackground:
         }
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
-        if self.config.path is None or not self.learned:
-            return
-        if not force and self._last_save_ns is None:
-            self._last_save_ns = stamp_ns
-            return
-        if (
-            not force
-            and self._last_save_ns is not None
-            and (stamp_ns - self._last_save_ns) * 1e-9 < self.config.save_interval_s
-        ):
-            return
-        self.save()
-        self._last_save_ns = stamp_ns
+        if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
+            self.save()
+            self._saves.saved(stamp_ns)
 
     def save(self) -> None:
         """Write the learned state to ``config.path`` atomically (no-op without a path or before learning)."""
         if self.config.path is None or not self.learned:
             return
         path = Path(self.config.path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         g = self.ground if self.ground is not None else GroundModel.flat()
         atomic_savez(
             path,
