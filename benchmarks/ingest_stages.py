@@ -28,6 +28,9 @@ under the same load.
     PYTHONPATH=$PWD .venv/bin/python benchmarks/ingest_stages.py [--pcap FILE] [--seconds 4] [--passes 3]
     ... benchmarks/ingest_stages.py --compare-ref /path/to/other/checkout --rounds 3
     ... benchmarks/ingest_stages.py --sensors 4 --seconds 10 --rounds 3
+    ... benchmarks/ingest_stages.py --sensors 4 --seconds 10 --rounds 3 --wake-ms 2,5,10
+
+With ``--wake-ms`` the variants are the service's ``wake_interval_ms`` values instead of the thread layouts.
 """
 
 from __future__ import annotations
@@ -222,9 +225,10 @@ def _thread_stats(tid: int) -> tuple[float, int] | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), switches
 
 
-def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
-    """One ingest service replaying every file of ``pcaps`` at real time, one pass, with ``replay_threads`` ``mode``:
-    the process CPU and the replay threads' CPU, ms per frame published."""
+def measure_sensors(pcaps: list[Path], mode: str, wake_ms: float | None = None) -> dict[str, float]:
+    """One ingest service replaying every file of ``pcaps`` at real time, one pass, with ``replay_threads`` ``mode``
+    (and ``wake_interval_ms``, the service default when None): the process CPU and the replay threads' CPU, ms per
+    frame published."""
     from services.ingestor.service import IngestService, IngestServiceConfig
     from shared.config import MetricsConfig, PcapSource, SensorConfig, SiteConfig
     from shared.transport_memory import MemoryBus, MemoryTransport
@@ -232,8 +236,9 @@ def measure_sensors(pcaps: list[Path], mode: str) -> dict[str, float]:
     sensors = [SensorConfig(id=f"qt{k}", model="qt128", clock="sensor", source=PcapSource(path=p, speed=1.0))
                for k, p in enumerate(pcaps)]  # fmt: skip
     site = SiteConfig(site="bench", sensors=sensors)
+    wake = {} if wake_ms is None else {"wake_interval_ms": wake_ms}
     scfg = IngestServiceConfig(
-        metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True, replay_threads=mode
+        metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True, replay_threads=mode, **wake
     )
     bus = MemoryBus()
     with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
@@ -275,24 +280,28 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
             head = src
         heads.append(head)
     measure(heads[0], 1)  # warm the decoder and imports outside the timed runs
-    modes = ("per_sensor", "one")
-    runs: dict[str, list[dict[str, float]]] = {m: [] for m in modes}
+    variants: dict[str, tuple[str, float | None]] = {"per_sensor": ("per_sensor", None), "one": ("one", None)}
+    if args.wake_ms:
+        variants = {f"wake {w:g} ms": ("per_sensor", w) for w in (float(x) for x in args.wake_ms.split(","))}
+    names = list(variants)
+    runs: dict[str, list[dict[str, float]]] = {m: [] for m in names}
     loads = [_load()]
     for _ in range(args.rounds):
-        for m in modes:
-            runs[m].append(measure_sensors(heads, m))
+        for m in names:
+            runs[m].append(measure_sensors(heads, *variants[m]))
         loads.append(_load())
     print(f"{args.sensors} recordings x {args.seconds:g} s at real time in one ingest process; CPU ms per frame "
           f"published, {args.rounds} alternating rounds")  # fmt: skip
     print(f"  load average before and after each round: {' | '.join(loads)}")
     for key in ("process", "replay_threads", "switches", "wall_s"):
         print(f"  {key}:")
-        for m in modes:
+        for m in names:
             vals = [r[key] for r in runs[m]]
-            print(f"    {m:10s} median {statistics.median(vals):6.2f}   runs {' '.join(f'{v:.2f}' for v in vals)}"
+            print(f"    {m:12s} median {statistics.median(vals):6.2f}   runs {' '.join(f'{v:.2f}' for v in vals)}"
                   f"   (threads {runs[m][0]['threads']:.0f}, frames {runs[m][0]['frames']:.0f})")  # fmt: skip
-        ratios = [o[key] / p[key] for p, o in zip(runs["per_sensor"], runs["one"], strict=True)]
-        print(f"    one / per_sensor per round: {' '.join(f'{x:.2f}' for x in ratios)}")
+        for m in names[1:]:
+            ratios = [o[key] / p[key] for p, o in zip(runs[names[0]], runs[m], strict=True)]
+            print(f"    {m} / {names[0]} per round: {' '.join(f'{x:.2f}' for x in ratios)}")
     if args.json:
         Path(args.json).write_text(json.dumps({"runs": runs, "load": loads}, indent=2) + "\n")
     return 0
@@ -324,6 +333,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also run the code of DIR, in turn")
     p.add_argument("--rounds", type=int, default=3, help="with --compare-ref: runs of each checkout")
     p.add_argument("--sensors", type=int, default=0, help="N recordings at real time in one process (see above)")
+    p.add_argument(
+        "--wake-ms",
+        default=None,
+        metavar="LIST",
+        help="with --sensors: compare these wake intervals (ms, comma-separated) instead of the thread layouts",
+    )
     p.add_argument("--json", default=None, help="write the figures to this file ('-': print them as JSON)")
     args = p.parse_args(argv)
     src = args.pcap or default_pcap()

@@ -29,6 +29,7 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.sources import (
+    WAKE_INTERVAL_S,
     DatagramBurst,
     KittiFrame,
     PcapReplay,
@@ -89,6 +90,10 @@ class PipelineOptions(BaseModel):
     )
 
 
+UDP_MAX_DRAIN = 2048
+"""Most datagrams one wake-up of a UDP receiver takes from its socket; a full take is read on at once (no wait)."""
+
+
 class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     """Config of ``spbtrack ingest``."""
 
@@ -128,6 +133,14 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         "other); one: the pcap sensors of the process (without flow control) are replayed by one thread, their "
         "bursts in due order: 19-39 % less CPU a frame on a quiet machine, but that thread gets one thread's share "
         "of an oversubscribed machine and falls behind the recording where a thread each keeps up (docs/ingestor.md)",
+    )
+    wake_interval_ms: float = Field(
+        WAKE_INTERVAL_S * 1e3,
+        ge=0.0,
+        le=100.0,
+        description="A sensor's thread wakes at most this often to take the datagrams that arrived (live: the kernel "
+        "holds them, with their arrival times) or fell due (replay), ms. A QT128 sends 9,000 datagrams a second: a "
+        "wake-up every 2 ms cost 3-6 ms of CPU a frame; a frame comes out at most this much later (docs/ingestor.md)",
     )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
@@ -568,9 +581,12 @@ class IngestService:
             ids = ", ".join(st.sensor.id for st in group)
             log.info("sensors %s: UDP %s:%d (buffer %d B)", ids, first.bind_host, rx.port, rx.buffer_bytes)
             next_sync = time.monotonic() + 0.5
+            wake_s = self.cfg.wake_interval_ms / 1e3
             while not stop.is_set():
+                woke = time.monotonic()
                 got: dict[str, tuple[list[bytes], list[int]]] = {st.sensor.id: ([], []) for st in group}
-                for d in rx.receive(0.05):
+                batch = rx.receive(0.05, UDP_MAX_DRAIN)
+                for d in batch:
                     st = by_source.get(d.source) if shared else group[0]
                     if st is None:
                         self.udp_unknown_source += 1
@@ -587,13 +603,20 @@ class IngestService:
                         self._emit(st, out)
                 if now >= next_sync:
                     next_sync = now + 0.5
+                if batch and len(batch) < UDP_MAX_DRAIN:  # drained: let the kernel gather the next datagrams
+                    rest_s = woke + wake_s - time.monotonic()
+                    if rest_s > 0:
+                        time.sleep(rest_s)
 
     def _run_pcap(self, st: _SensorState, src: PcapSource, stop: threading.Event) -> None:
         assert st.ingestor is not None
         log.info("sensor %s: replaying %s at speed %s%s", st.sensor.id, src.path, src.speed, " (loop)" * src.loop)
         run = _PcapRun()
         clock = self.replay_clocks.get(st.sensor.id)
-        bursts = replay_pcap_bursts(src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock)
+        wake_s = self.cfg.wake_interval_ms / 1e3
+        bursts = replay_pcap_bursts(
+            src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock, wake_interval_s=wake_s
+        )
         for burst in bursts:
             self._pcap_burst(st, src, run, burst)
         if not stop.is_set():
@@ -606,7 +629,7 @@ class IngestService:
         if burst.loop != run.current:
             frames += st.ingestor.restart()
             run.current = burst.loop
-        frames += self._timed_feed_many(st, burst.payloads, [burst.recv_ns] * len(burst.payloads))
+        frames += self._timed_feed_many(st, burst.payloads, burst.arrivals())
         if burst.end_of_pass and src.loop:  # the pass's last scan goes out now, not when the next pass begins
             frames += st.ingestor.end_pass()
         now = time.monotonic()
@@ -643,7 +666,7 @@ class IngestService:
             clock = self.replay_clocks.get(st.sensor.id)
             replays.append(PcapReplay(src.path, src.udp_port, src.source_ip, src.speed, src.loop, clock=clock))
             runs.append(_PcapRun())
-        for k, burst, error in replay_pcap_merged(replays, stop):
+        for k, burst, error in replay_pcap_merged(replays, stop, wake_interval_s=self.cfg.wake_interval_ms / 1e3):
             st = group[k]
             src = st.sensor.source
             assert isinstance(src, PcapSource)

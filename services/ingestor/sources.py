@@ -16,6 +16,8 @@ from __future__ import annotations
 import ipaddress
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -87,8 +89,27 @@ class Datagram:
     end_of_pass: bool = False
 
 
+#: ``SO_TIMESTAMPNS`` (and its control message type) on Linux, where Python does not name it: the kernel stamps
+#: each datagram with its arrival time (nanoseconds, the real-time clock), so a receiver that wakes only now and
+#: then still knows when each datagram came.
+_SO_TIMESTAMPNS = 35 if sys.platform.startswith("linux") else None
+_TIMESPEC = struct.Struct("@qq")
+
+
+def _arrival_ns(ancillary: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's arrival time in a datagram's control messages, ns since the epoch; now without one."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return time.time_ns()
+
+
 class UdpReceiver:
     """A bound UDP socket with a large receive buffer and an optional source-address filter.
+
+    Receive times are the kernel's arrival times where the platform gives them (``SO_TIMESTAMPNS`` on Linux,
+    ``kernel_timestamps`` tells), else the moment each datagram is read.
 
     Args:
         bind_host: local address to bind ("0.0.0.0" for all interfaces).
@@ -112,6 +133,14 @@ class UdpReceiver:
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
         self._sock.bind((bind_host, port))
         self._sock.setblocking(False)
+        self.kernel_timestamps = False
+        """Receive times come from the kernel (the datagram's arrival), not from the read."""
+        if _SO_TIMESTAMPNS is not None:
+            try:
+                self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.kernel_timestamps = True
+            except OSError:
+                pass
         self.buffer_bytes = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
         self.port: int = self._sock.getsockname()[1]
         self.source_ip = str(ipaddress.ip_address(source_ip)) if source_ip else None
@@ -125,14 +154,15 @@ class UdpReceiver:
         ready, _, _ = select.select([self._sock], [], [], max(timeout_s, 0.0))
         if not ready:
             return out
+        space = socket.CMSG_SPACE(_TIMESPEC.size) if self.kernel_timestamps else 0
         while len(out) < max_datagrams:
             try:
-                data, addr = self._sock.recvfrom(self._max)
+                data, ancillary, _flags, addr = self._sock.recvmsg(self._max, space)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break  # e.g. an ICMP error surfaced on the socket: nothing to read now
-            now = time.time_ns()
+            now = _arrival_ns(ancillary)
             if self.source_ip is not None and addr[0] != self.source_ip:
                 self.filtered += 1
                 continue
@@ -153,11 +183,13 @@ class UdpReceiver:
         self.close()
 
 
-REPLAY_BURST_S = 0.002
-"""A paced replay that has to wait sleeps until this long after the record's due time, so the records that fall
-due meanwhile come out together: one sleep per burst instead of one per datagram (a QT128 sends about 9,000
-datagrams a second; a sleep and wake-up per datagram cost a fifth of a core per sensor). A record is never released
-before its due time and at most this much after it, about what a live sensor's datagrams wait in a socket buffer."""
+WAKE_INTERVAL_S = 0.01
+"""How long a paced replay lets records fall due before it wakes to hand them out, s (the default of the ingest's
+``wake_interval_ms``): a replay that has to wait sleeps until this long after the next record's due time, so the
+records that fall due meanwhile come out together, one wake-up per burst instead of one per datagram. A QT128 sends
+about 9,000 datagrams a second: a wake-up per datagram cost a fifth of a core per sensor, one each 2 ms still 3-6 ms
+of CPU a frame (docs/ingestor.md). A record is never released before its due time and at most this much after it,
+as a live socket drained at the same interval holds its datagrams in the kernel's buffer."""
 
 
 def _pace(
@@ -202,15 +234,23 @@ class DatagramBurst:
 
     Attributes:
         payloads: the UDP payloads, in recorded order.
-        recv_ns: host time the burst was handed out, ns since the epoch (the receive time of each of them).
+        recv_ns: host time the burst was handed out, ns since the epoch.
         loop: replay pass.
         end_of_pass: the burst ends with the pass's last datagram (of every pass, looped or not).
+        arrival_ns: host time each datagram "arrived", ns since the epoch: its due time when the replay is paced
+            and on schedule (as a socket's kernel receive time, not the later moment it was read), else ``recv_ns``
+            (see :meth:`arrivals`).
     """
 
     payloads: list[bytes]
     recv_ns: int
     loop: int = 0
     end_of_pass: bool = False
+    arrival_ns: list[int] | None = None
+
+    def arrivals(self) -> list[int]:
+        """The arrival time of each datagram, ns since the epoch (``recv_ns`` for each without ``arrival_ns``)."""
+        return [self.recv_ns] * len(self.payloads) if self.arrival_ns is None else self.arrival_ns
 
 
 SHORT_PAUSE_S = 0.05
@@ -233,6 +273,12 @@ def _pause(delay_s: float, stop: threading.Event | None, sleep: Callable[[float]
 
 REPLAY_MAX_BURST = 128
 """Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
+
+
+ON_SCHEDULE_NS = 100_000_000
+"""A paced burst whose first record is due at most this long before it is handed out carries each record's due
+time as its arrival time (:attr:`DatagramBurst.arrival_ns`); a replay further behind its schedule gives the hand-out
+time instead, so a backlog is never stamped as older than it looks to the rest of the service."""
 
 
 class PcapReplay:
@@ -323,7 +369,12 @@ class PcapReplay:
                 j += 1
         self._i = j
         end = self._ahead is None and j == n
-        return DatagramBurst(self._payloads[i:j], time.time_ns(), self.passes, end_of_pass=end)
+        wall_ns = time.time_ns()
+        arrival: list[int] | None = None
+        if dues is not None and now_ns - dues[i] <= ON_SCHEDULE_NS:
+            shift = wall_ns - time.monotonic_ns()
+            arrival = [d + shift for d in dues[i:j]]
+        return DatagramBurst(self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival)
 
 
 def replay_pcap_bursts(
@@ -337,12 +388,19 @@ def replay_pcap_bursts(
     sleep: Callable[[float], None] = time.sleep,
     clock: ReplayClock | None = None,
     max_burst: int = REPLAY_MAX_BURST,
+    wake_interval_s: float = WAKE_INTERVAL_S,
 ) -> Iterator[DatagramBurst]:
     """Replay a capture's UDP payloads with pacing, in bursts: each burst holds the records due by the time it is
-    handed out (at most ``max_burst``; see :data:`REPLAY_BURST_S`). No record comes before its due time. The
-    records are read from the file in blocks (:meth:`~shared.hesai.pcap.PcapReader.blocks`), so a datagram costs
-    no Python object of its own until it reaches the consumer. Arguments as :func:`replay_pcap`.
+    handed out (at most ``max_burst``; a wait lasts until ``wake_interval_s`` after the next record's due time, see
+    :data:`WAKE_INTERVAL_S`). No record comes before its due time. The records are read from the file in blocks
+    (:meth:`~shared.hesai.pcap.PcapReader.blocks`), so a datagram costs no Python object of its own until it
+    reaches the consumer. Arguments as :func:`replay_pcap`.
+
+    Raises:
+        ValueError: ``max_burst`` below 1 or a negative ``wake_interval_s``.
     """
+    if wake_interval_s < 0:
+        raise ValueError(f"wake_interval_s must be >= 0, got {wake_interval_s}")
     replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst)
     while True:
         if stop is not None and stop.is_set():
@@ -352,7 +410,7 @@ def replay_pcap_bursts(
             return
         now = time.monotonic_ns()
         if due is not None and due > now:
-            if _pause((due - now) / 1e9 + REPLAY_BURST_S, stop, sleep):
+            if _pause((due - now) / 1e9 + wake_interval_s, stop, sleep):
                 return
             now = time.monotonic_ns()
         yield replay.take(now)
@@ -366,8 +424,9 @@ def replay_pcap_merged(
     replays: list[PcapReplay],
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
+    wake_interval_s: float = WAKE_INTERVAL_S,
 ) -> Iterator[ReplayEvent]:
-    """Several replays paced by one thread: one sleep until the earliest record due (plus :data:`REPLAY_BURST_S`),
+    """Several replays paced by one thread: one sleep until the earliest record due (plus ``wake_interval_s``),
     then a burst of every replay that has records due, earliest first. A replay that cannot be read on is reported
     once with its error and left out, as is one that ends (``(k, None, None)``); the others go on. A replay
     :meth:`~PcapReplay.abandon`-ed by the consumer is left out silently. Ends when every replay is over.
@@ -397,7 +456,7 @@ def replay_pcap_merged(
             continue
         due.sort()
         now = time.monotonic_ns()
-        if due[0][0] > now and _pause((due[0][0] - now) / 1e9 + REPLAY_BURST_S, stop, sleep):
+        if due[0][0] > now and _pause((due[0][0] - now) / 1e9 + wake_interval_s, stop, sleep):
             return
         for d, k in due:
             now = time.monotonic_ns()
@@ -419,6 +478,7 @@ def replay_pcap(
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
     clock: ReplayClock | None = None,
+    wake_interval_s: float = WAKE_INTERVAL_S,
 ) -> Iterator[Datagram]:
     """Replay a capture's UDP payloads with pacing, one datagram at a time (see the module docstring).
 
@@ -432,8 +492,12 @@ def replay_pcap(
         stop: set to end the replay early.
         sleep: the sleep function (tests may pass a fake).
         clock: the pacing shared with other files replayed alongside; a private one of ``speed`` when None.
+        wake_interval_s: how late a record may come out so that those due with it come in one wake-up, s.
     """
-    for burst in replay_pcap_bursts(path, udp_port, source_ip, speed, loop, max_loops, stop, sleep, clock):
+    bursts = replay_pcap_bursts(
+        path, udp_port, source_ip, speed, loop, max_loops, stop, sleep, clock, wake_interval_s=wake_interval_s
+    )
+    for burst in bursts:
         last = len(burst.payloads) - 1
         for k, payload in enumerate(burst.payloads):
             if stop is not None and stop.is_set():

@@ -14,7 +14,7 @@ import pytest
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.sources import REPLAY_BURST_S, UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
+from services.ingestor.sources import WAKE_INTERVAL_S, UdpReceiver, read_kitti_bin, replay_kitti, replay_pcap
 from shared.hesai.crc import crc32_mpeg2, crc32_mpeg2_rows
 from shared.hesai.decoder import DecoderConfig, HesaiDecoder, ReturnKind
 from shared.hesai.pcap import PcapReader, read_udp_payloads
@@ -71,6 +71,24 @@ def test_live_udp_gives_the_same_frames_as_the_file(capture: tuple[list[bytes], 
         assert a.sensor_stamp_ns == b.sensor_stamp_ns
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.time_offset_ns, b.time_offset_ns)
+
+
+def test_live_udp_receive_time_is_the_arrival_not_the_read() -> None:
+    """Where the kernel stamps datagrams (Linux), a datagram read late keeps the time it arrived: a receiver that
+    wakes only every few milliseconds stamps frames as one that reads at once."""
+    with UdpReceiver("127.0.0.1", 0, source_ip="127.0.0.1") as rx:
+        if not rx.kernel_timestamps:
+            pytest.skip("this platform gives no kernel receive times")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            before_send = time.time_ns()
+            tx.sendto(b"a" * 20, ("127.0.0.1", rx.port))
+            tx.sendto(b"b" * 20, ("127.0.0.1", rx.port))
+            time.sleep(0.05)
+            before_read = time.time_ns()
+            got = rx.receive(1.0)
+    assert [d.payload[:1] for d in got] == [b"a", b"b"]
+    assert all(before_send - 1_000_000 <= d.recv_ns < before_read for d in got)
+    assert got[0].recv_ns <= got[1].recv_ns
 
 
 def test_udp_source_filter_counts_other_senders() -> None:
@@ -363,5 +381,5 @@ def test_replay_pacing_sleeps_once_per_burst_not_once_per_datagram() -> None:
     assert len(out_ns) == len(stamps) == 1800
     due_ns = [clock.due_monotonic_ns(0, ts) for ts in stamps]
     assert all(o >= d for o, d in zip(out_ns, due_ns, strict=True) if d is not None)  # never early
-    # 1800 datagrams over 0.2 s: one sleep per datagram would be ~1800; bursts of REPLAY_BURST_S make it ~100.
-    assert 0 < len(sleeps) <= 0.2 / REPLAY_BURST_S * 2 + 10, len(sleeps)
+    # 1800 datagrams over 0.2 s: one sleep per datagram would be ~1800, one per WAKE_INTERVAL_S burst far fewer.
+    assert 0 < len(sleeps) <= 0.2 / WAKE_INTERVAL_S * 2 + 10, len(sleeps)

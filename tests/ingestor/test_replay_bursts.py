@@ -11,7 +11,14 @@ import pytest
 
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.sources import SHORT_PAUSE_S, _pause, replay_pcap, replay_pcap_bursts
+from services.ingestor.sources import (
+    ON_SCHEDULE_NS,
+    SHORT_PAUSE_S,
+    PcapReplay,
+    _pause,
+    replay_pcap,
+    replay_pcap_bursts,
+)
 from shared.hesai.pcap import read_udp_payloads
 
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
@@ -92,3 +99,38 @@ def test_short_pauses_sleep_and_long_ones_wait_on_the_stop_flag() -> None:
     t0 = time.monotonic()
     assert _pause(SHORT_PAUSE_S * 100, stop, slept.append) is True  # a long wait ends at once on the flag
     assert time.monotonic() - t0 < SHORT_PAUSE_S * 100 and len(slept) == 3
+
+
+def test_paced_burst_carries_each_record_due_time_as_its_arrival() -> None:
+    """A burst handed out on schedule gives every datagram its own due time (as the kernel stamps a datagram when it
+    arrives, not when the receiver wakes); a burst far behind its schedule gives the hand-out time to all."""
+    clock = ReplayClock(1.0)
+    replay = PcapReplay(QT128, clock=clock)
+    due = replay.next_due_ns()
+    assert due is not None
+    wall_minus_mono = time.time_ns() - time.monotonic_ns()
+    burst = replay.take(due + 20_000_000)  # 20 ms after the first record was due: the records due by then
+    _, stamps = read_udp_payloads(QT128)
+    dues = clock.due_many(0, stamps[: len(burst.payloads)])
+    assert dues is not None and len(burst.payloads) > 1
+    assert burst.arrival_ns is not None
+    got = np.array(burst.arrivals()) - np.array(dues)
+    assert np.all(np.abs(got - wall_minus_mono) < 5_000_000)  # the two clocks' offset, read at two moments
+    assert burst.arrivals() == sorted(burst.arrivals())
+    late = replay.take(due + 10 * ON_SCHEDULE_NS)
+    assert late.arrival_ns is None and late.arrivals() == [late.recv_ns] * len(late.payloads)
+    unpaced = PcapReplay(QT128, speed=0.0)
+    assert unpaced.next_due_ns() is None
+    assert unpaced.take(0).arrival_ns is None
+
+
+def test_wake_interval_sets_the_bursts_and_is_checked() -> None:
+    """A longer wake interval hands out fewer, larger bursts of the same records; a negative one is refused."""
+    sizes = {}
+    for wake_s in (0.002, 0.02):
+        bursts = list(replay_pcap_bursts(QT128, clock=ReplayClock(2.0), wake_interval_s=wake_s))
+        assert sum(len(b.payloads) for b in bursts) == 1800
+        sizes[wake_s] = len(bursts)
+    assert sizes[0.02] < sizes[0.002]
+    with pytest.raises(ValueError, match="wake_interval_s"):
+        next(replay_pcap_bursts(QT128, wake_interval_s=-1.0))
