@@ -95,9 +95,18 @@ class Subscription:
         self.key_expr = key_expr
         self.channel: Channel[Sample] = Channel(kind, capacity)
         self._undeclare: Callable[[], None] | None = None
+        self._wake: threading.Event | None = None
 
     def _deliver(self, sample: Sample) -> None:
         self.channel.put(sample)
+        wake = self._wake
+        if wake is not None:
+            wake.set()
+
+    def wake_on_arrival(self, event: threading.Event | None) -> None:
+        """Set ``event`` whenever a sample arrives (after it is queued), so one thread can wait on many
+        subscriptions at once instead of polling them; None stops it."""
+        self._wake = event
 
     def recv(self, timeout_s: float | None = None) -> Sample | None:
         """Next sample, None on timeout. Raises :class:`ChannelClosed` once closed and empty."""
@@ -141,6 +150,7 @@ class LivelinessWatch:
         self._cond = threading.Condition()
         self.version = 0
         self._undeclare: Callable[[], None] | None = None
+        self._wake: threading.Event | None = None
 
     def _update(self, key: str, alive: bool) -> None:
         with self._cond:
@@ -149,9 +159,17 @@ class LivelinessWatch:
                 self._alive.add(key)
             else:
                 self._alive.discard(key)
-            if before != alive:
+            changed = before != alive
+            if changed:
                 self.version += 1
                 self._cond.notify_all()
+        wake = self._wake
+        if changed and wake is not None:
+            wake.set()
+
+    def wake_on_change(self, event: threading.Event | None) -> None:
+        """Set ``event`` whenever the set of live tokens changes (after ``version`` moved); None stops it."""
+        self._wake = event
 
     def alive(self) -> set[str]:
         """Keys of the tokens that are alive now."""

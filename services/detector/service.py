@@ -20,6 +20,7 @@ drop reason ``clock``); every drop is a Prometheus counter by reason and is in h
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,11 @@ class DetectorServiceConfig(ServiceSettings, env_prefix="SPB_DETECT__"):
         1.0, gt=0.0, le=60.0, description="Period of checking for relearn requests (marker files), seconds"
     )
     idle_sleep_s: float = Field(
-        0.002, gt=0.0, le=0.1, description="Sleep when no owned sensor has a frame waiting, seconds"
+        0.05,
+        gt=0.0,
+        le=0.1,
+        description="Longest wait when no owned sensor has a frame waiting, seconds (a frame or a change of the "
+        "live workers ends it at once; it bounds how late the stall and relearn checks run on an idle worker)",
     )
     stall_s: float | None = Field(
         None,
@@ -144,7 +149,10 @@ class DetectorService:
             )
         self.ctx = ServiceContext(transport, site.site, SERVICE, cfg.instance, cfg.metrics, collect_health=self._health)
         self.instance = self.ctx.instance
+        self._wake = threading.Event()
+        """Set when a frame arrives on an owned sensor or the live workers change: the idle loop waits on it."""
         self._watch = transport.liveliness_watch(keys.liveliness_pattern(site.site, SERVICE))
+        self._watch.wake_on_change(self._wake)
         self._watch_version = -1
         self._subs: dict[str, Subscription] = {}
         self._pubs: dict[str, Publisher] = {}
@@ -205,6 +213,7 @@ class DetectorService:
             self._subs[sensor] = self.transport.subscribe(
                 keys.points_key(self.site.site, sensor), "ring", self.cfg.input_capacity
             )
+            self._subs[sensor].wake_on_arrival(self._wake)
             self._dropped_base[sensor] = 0
             if sensor not in self._pubs:
                 self._pubs[sensor] = self.transport.publisher(keys.detections_key(self.site.site, sensor), "drop")
@@ -376,8 +385,9 @@ class DetectorService:
         log.info("detector worker %s serving site %s (%d sensors)", self.instance, self.site.site, len(self.sensors))
         self._mark = (time.monotonic(), time.thread_time())
         while not self.ctx.stop.is_set():
+            self._wake.clear()  # before the step: a frame that arrives during it sets the event again
             if self.step() == 0:
-                self._watch.wait_change(self._watch_version, self.cfg.idle_sleep_s)
+                self._wake.wait(self.cfg.idle_sleep_s)
 
     def _health(self) -> dict[str, Any]:
         """The health document (runs on the health thread; see :meth:`DetectorTelemetry.health`)."""

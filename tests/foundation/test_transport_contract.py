@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 
@@ -74,6 +75,41 @@ def test_fifo_channel_keeps_oldest_and_counts_drops(transport_factory: Callable[
         time.sleep(0.02)
     assert sub.dropped == 3
     assert [s.payload for s in sub.drain()] == [bytes([0]), bytes([1]), bytes([2])]
+
+
+def test_one_event_wakes_on_any_of_several_subscriptions(transport_factory: Callable[[], Transport]) -> None:
+    """A thread can wait on many subscriptions at once: the event is set after a sample of any of them is queued."""
+    a, b = transport_factory(), transport_factory()
+    wake = threading.Event()
+    subs = [b.subscribe(f"spb/hq/s{i}/points", channel="ring", capacity=1) for i in range(3)]
+    for sub in subs:
+        sub.wake_on_arrival(wake)
+    settle(_is_zenoh(a))
+    assert not wake.is_set()
+    a.publisher("spb/hq/s2/points").put(b"x")
+    assert wake.wait(2.0)
+    assert subs[2].try_recv() is not None and subs[0].try_recv() is None  # set after the sample was queued
+    wake.clear()
+    subs[1].wake_on_arrival(None)
+    a.publisher("spb/hq/s1/points").put(b"y")
+    s = subs[1].recv(timeout_s=2.0)
+    assert s is not None and s.payload == b"y"
+    assert not wake.is_set()
+
+
+def test_liveliness_change_sets_the_watch_event(transport_factory: Callable[[], Transport]) -> None:
+    watcher, w1 = transport_factory(), transport_factory()
+    watch = watcher.liveliness_watch("spb/@live/hq/detector/*")
+    wake = threading.Event()
+    watch.wake_on_change(wake)
+    version = watch.version
+    token = w1.liveliness_token("spb/@live/hq/detector/w1")
+    assert wake.wait(3.0)
+    assert watch.version != version
+    wake.clear()
+    token.close()
+    assert wake.wait(3.0)
+    assert watch.alive() == set()
 
 
 def test_liveliness_join_and_leave(transport_factory: Callable[[], Transport]) -> None:
