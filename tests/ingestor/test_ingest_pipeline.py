@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import socket
 import struct
 import threading
@@ -79,15 +80,16 @@ def test_live_udp_receive_time_is_the_arrival_not_the_read() -> None:
     with UdpReceiver("127.0.0.1", 0, source_ip="127.0.0.1") as rx:
         if not rx.kernel_timestamps:
             pytest.skip("this platform gives no kernel receive times")
+        mine = [os.urandom(16), os.urandom(16)]  # a stray datagram of another test to a reused port is left out
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
             before_send = time.time_ns()
-            tx.sendto(b"a" * 20, ("127.0.0.1", rx.port))
-            tx.sendto(b"b" * 20, ("127.0.0.1", rx.port))
+            for payload in mine:
+                tx.sendto(payload, ("127.0.0.1", rx.port))
             time.sleep(0.05)
             before_read = time.time_ns()
-            got = rx.receive(1.0)
-    assert [d.payload[:1] for d in got] == [b"a", b"b"]
-    assert all(before_send - 1_000_000 <= d.recv_ns < before_read for d in got)
+            got = [d for d in rx.receive(1.0) if d.payload in mine]
+    assert [d.payload for d in got] == mine
+    assert all(before_send - 1_000_000 <= d.recv_ns < before_read for d in got), (before_send, before_read, got)
     assert got[0].recv_ns <= got[1].recv_ns
 
 
