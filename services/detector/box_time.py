@@ -6,6 +6,12 @@ different times, and a tracker that puts every box at the frame stamp sees them 
 (about 0.25 m at 5 Hz). The time of a box is the mean time of the points at its azimuth: the points of the frame are
 binned by azimuth around the sensor, each bin holds the mean time offset of its points, and a box takes the bin of its
 centre (seen from the sensor). This works for any detector backend, since it needs only the box centres.
+
+A backend that knows which points its boxes can be made of (the geometric backend's organised path: the few hundred
+returns nearer than the learned background) lets the box times be taken over those only
+(:func:`subset_box_time_offsets_ns`): the cost follows the foreground instead of the ~85k points of a frame. The
+bin of a box's centre then holds the foreground's points of that azimuth, not the background behind them; those
+share the azimuth, hence nearly the time (a 0.5 degree bin spans 0.14 ms at 10 Hz).
 """
 
 from __future__ import annotations
@@ -54,10 +60,7 @@ def box_time_offsets_ns(
     if m == 0 or pts.shape[0] == 0:
         return np.zeros(m, dtype=np.uint32)
     width = 2.0 * np.pi / n_bins
-    # Box centres into the sensor frame (site = R @ sensor + t  =>  sensor = R^T (site - t)).
-    local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
-    baz = np.arctan2(local[:, 1], local[:, 0])
-    bb = np.minimum(((baz + np.pi) / width).astype(np.int64), n_bins - 1)
+    bb = _box_bins(boxes, pose, n_bins)
     if pts.dtype not in (np.float32, np.float64):  # the candidate margin holds for float32 precision or better
         pts = pts.astype(np.float64)
     x, y = pts[:, 0], pts[:, 1]
@@ -92,6 +95,76 @@ def box_time_offsets_ns(
         gap = np.abs(bb[empty, None] - filled[None, :])
         bb[empty] = filled[np.argmin(np.minimum(gap, n_bins - gap), axis=1)]
     return _offsets(total[bb] / count[bb])
+
+
+def subset_box_time_offsets_ns(
+    points_xyz: npt.ArrayLike,
+    time_offset_ns: npt.ArrayLike,
+    subset: npt.ArrayLike,
+    boxes_site: npt.ArrayLike,
+    pose: Pose,
+    n_bins: int = N_AZIMUTH_BINS,
+) -> npt.NDArray[np.uint32] | None:
+    """The box time offsets of :func:`box_time_offsets_ns` over a subset of the points only, ns; None when the
+    centre bin of a box holds none of them (the caller then takes every point).
+
+    The subset's points are binned exactly as :func:`box_time_offsets_ns` bins them (float64 ``arctan2``), so when
+    the subset holds every point of each box's bin, in ascending index order, the result is bit-identical to it.
+
+    Args:
+        points_xyz: (N, >=2) points in the sensor frame (x forward, y left), metres.
+        time_offset_ns: (N,) point time minus the frame stamp, ns.
+        subset: (K,) indices into the points (the points the boxes can be made of); ascending for the bit-identity.
+        boxes_site: (M, >=3) boxes, centre (x, y, z) first, in the site frame.
+        pose: the sensor's pose in the site frame (sensor -> site).
+        n_bins: azimuth bins per rotation.
+
+    Returns:
+        (M,) uint32 offsets, or None.
+
+    Raises:
+        ValueError: for arrays of the wrong shape, ``subset`` not integer indices within the points, or ``n_bins`` < 1.
+    """
+    pts = np.asarray(points_xyz)
+    t = np.asarray(time_offset_ns).reshape(-1)
+    idx = np.asarray(subset)
+    boxes = np.asarray(boxes_site, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] < 3:
+        raise ValueError(f"boxes must be (M, >=3), got {boxes.shape}")
+    if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] != t.shape[0]:
+        raise ValueError(f"points ({pts.shape}) and time offsets ({t.shape}) disagree")
+    if n_bins < 1:
+        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    if idx.ndim != 1 or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
+        raise ValueError(f"subset must be (K,) integer indices, got {idx.shape} {idx.dtype}")
+    idx = idx.astype(np.int64, copy=False)
+    if idx.size and (int(idx.min()) < 0 or int(idx.max()) >= pts.shape[0]):
+        raise ValueError(f"subset indices must be within [0, {pts.shape[0]})")
+    m = boxes.shape[0]
+    if m == 0:
+        return np.zeros(0, dtype=np.uint32)
+    if idx.size == 0:
+        return None
+    width = 2.0 * np.pi / n_bins
+    bb = _box_bins(boxes, pose, n_bins)
+    x, y, ts = pts[idx, 0].astype(np.float64), pts[idx, 1].astype(np.float64), t[idx]
+    ok = np.isfinite(x) & np.isfinite(y)
+    if not ok.all():  # a point without a finite position has no azimuth (left out, as in the full binning)
+        x, y, ts = x[ok], y[ok], ts[ok]
+    bins = np.minimum(((np.arctan2(y, x) + np.pi) / width).astype(np.int64), n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+    if not (count[bb] > 0).all():
+        return None
+    total = np.bincount(bins, weights=ts.astype(np.float64), minlength=n_bins)
+    return _offsets(total[bb] / count[bb])
+
+
+def _box_bins(boxes: npt.NDArray[np.float64], pose: Pose, n_bins: int) -> npt.NDArray[np.int64]:
+    """The azimuth bin (around the sensor) of each box centre."""
+    # Box centres into the sensor frame (site = R @ sensor + t  =>  sensor = R^T (site - t)).
+    local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
+    baz = np.arctan2(local[:, 1], local[:, 0])
+    return np.minimum(((baz + np.pi) / (2.0 * np.pi / n_bins)).astype(np.int64), n_bins - 1)
 
 
 def _offsets(mean_ns: npt.NDArray[np.float64]) -> npt.NDArray[np.uint32]:

@@ -1,11 +1,11 @@
-"""Per-box time offsets from the points' time offsets."""
+"""Per-box time offsets from the points' time offsets, over every point or over the points a backend kept."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from services.detector.box_time import box_time_offsets_ns
+from services.detector.box_time import N_AZIMUTH_BINS, box_time_offsets_ns, subset_box_time_offsets_ns
 from shared.geometry import Pose
 
 PERIOD_NS = 100_000_000
@@ -53,3 +53,60 @@ def test_empty_bins_take_the_nearest_filled_one_and_edge_cases() -> None:
         box_time_offsets_ns(pts, t, np.zeros(7), pose)
     with pytest.raises(ValueError, match="n_bins"):
         box_time_offsets_ns(pts, t, box, pose, n_bins=0)
+
+
+def _bins(xy: np.ndarray) -> np.ndarray:
+    """The 0.5-degree azimuth bin of sensor-frame points (as the box times bin them)."""
+    width = 2.0 * np.pi / N_AZIMUTH_BINS
+    az = np.arctan2(xy[:, 1].astype(np.float64), xy[:, 0].astype(np.float64))
+    return np.minimum(((az + np.pi) / width).astype(np.int64), N_AZIMUTH_BINS - 1)
+
+
+def _people_boxes(pose: Pose, local_xy: np.ndarray) -> np.ndarray:
+    local = np.c_[local_xy, np.full(len(local_xy), -1.8)]
+    site = local @ pose.rotation.T + pose.translation_m
+    return np.c_[site, np.tile([0.5, 0.6, 1.7, 0.0], (len(local), 1))].astype(np.float32)
+
+
+POSE = Pose(position_m=(5.0, 2.0, 2.7), rotation_deg=(0.0, 10.0, 90.0))
+PEOPLE_LOCAL = np.array([[3.0, 0.5], [0.2, -4.0], [-2.0, -2.0], [6.0, 6.0], [-5.0, 0.01]])
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_subset_holding_the_points_of_the_box_bins_gives_the_all_points_answer(dtype: type) -> None:
+    pts, t = sweep(60_000, seed=3)
+    pts = pts.astype(dtype)
+    boxes = _people_boxes(POSE, PEOPLE_LOCAL)
+    centre_local = (boxes[:, :3].astype(np.float64) - POSE.translation_m) @ POSE.rotation
+    in_box_bins = np.isin(_bins(pts), _bins(centre_local))
+    others = np.random.default_rng(1).random(len(pts)) < 0.01  # the rest of a foreground: elsewhere, any bin
+    subset = np.flatnonzero(in_box_bins | others)
+    assert len(subset) < 0.05 * len(pts)
+    got = subset_box_time_offsets_ns(pts, t, subset, boxes, POSE)
+    assert got is not None
+    np.testing.assert_array_equal(got, box_time_offsets_ns(pts, t, boxes, POSE))
+
+
+def test_the_subset_answer_is_none_when_a_box_bin_holds_none_of_its_points() -> None:
+    pts, t = sweep(20_000, seed=4)
+    boxes = _people_boxes(POSE, PEOPLE_LOCAL)
+    centre_bins = _bins((boxes[:, :3].astype(np.float64) - POSE.translation_m) @ POSE.rotation)
+    bins = _bins(pts)
+    without_last = np.flatnonzero(np.isin(bins, centre_bins[:-1]))
+    assert subset_box_time_offsets_ns(pts, t, without_last, boxes, POSE) is None
+    assert subset_box_time_offsets_ns(pts, t, np.zeros(0, np.int64), boxes, POSE) is None
+    # Points without a finite position are left out: a bin holding only such points is empty.
+    bad = pts.copy()
+    last = np.flatnonzero(bins == centre_bins[-1])
+    bad[last, 0] = np.nan
+    every = np.flatnonzero(np.isin(bins, centre_bins))
+    assert subset_box_time_offsets_ns(bad, t, every, boxes, POSE) is None
+    assert subset_box_time_offsets_ns(pts, t, every, np.zeros((0, 7)), POSE).shape == (0,)
+    with pytest.raises(ValueError, match="within"):
+        subset_box_time_offsets_ns(pts, t, np.array([0, len(pts)]), boxes, POSE)
+    with pytest.raises(ValueError, match="within"):
+        subset_box_time_offsets_ns(pts, t, np.array([-1]), boxes, POSE)
+    with pytest.raises(ValueError, match="integer"):
+        subset_box_time_offsets_ns(pts, t, np.array([0.5]), boxes, POSE)
+    with pytest.raises(ValueError, match="disagree"):
+        subset_box_time_offsets_ns(pts, t[:-1], every, boxes, POSE)
