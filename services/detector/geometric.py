@@ -102,12 +102,15 @@ class GeometricDetector:
     version = DETECTOR_VERSION
     #: ``detect`` takes the channel of each point (``ring=``); see :class:`services.detector.sensor.SensorDetector`.
     accepts_ring = True
+    #: ``last_kept_index`` tells which points the last frame's boxes can be made of (for the box times).
+    reports_kept_points = True
 
     def __init__(self, config: GeometricConfig | dict[str, Any] | None = None) -> None:
         self.config = config = backend_config(GeometricConfig, config)
         self._background: BackgroundModel | None = None
         self._background_xy: tuple[float, float] | None = None
         self._range: RangeImageBackground | None = None
+        self._kept: npt.NDArray[np.int64] | None = None
         self._closed = False
 
     @property
@@ -119,6 +122,13 @@ class GeometricDetector:
     def range_image(self) -> RangeImageBackground | None:
         """The range-image background (created at the first frame with channels of a static sensor), or None."""
         return self._range
+
+    @property
+    def last_kept_index(self) -> npt.NDArray[np.int64] | None:
+        """Ascending indices into the last frame's ``points`` of every point its boxes can be made of (the range
+        foreground of the organised path), or None when that is all of them (the unorganised path, a refused frame).
+        """
+        return self._kept
 
     def relearn_background(self) -> None:
         """Start a new background learning period (no-op without a background model)."""
@@ -164,15 +174,18 @@ class GeometricDetector:
         """
         t0 = time.perf_counter()
         cfg = self.config
+        self._kept = None
         arr = np.asarray(points)
         pts, n_bad = validate_points(arr)
         rim: RangeImageBackground | None = None
+        finite_rows: npt.NDArray[np.int64] | None = None
         if ring is not None:
             ring_arr = np.asarray(ring).reshape(-1)
             if len(ring_arr) == len(arr) and np.issubdtype(ring_arr.dtype, np.integer):
                 rim = self._range_for(pose)
             if rim is not None and n_bad:
-                ring_arr = ring_arr[np.isfinite(arr[:, :4]).all(axis=1)]
+                finite_rows = np.flatnonzero(np.isfinite(arr[:, :4]).all(axis=1))
+                ring_arr = ring_arr[finite_rows]
         # The organised path's squared ranges column-wise (cheaper; the unorganised path keeps its einsum).
         rng2 = range2_m2(pts) if rim is not None else np.einsum("ij,ij->i", pts[:, :3], pts[:, :3])
         background = self._background_for(pose)
@@ -186,6 +199,7 @@ class GeometricDetector:
                 fg = rim.foreground(rng2, cell)
                 pts, rng2, known_ground = pts[fg], rng2[fg], rim.ground
                 n_range_fg = len(fg)
+                self._kept = fg if finite_rows is None else finite_rows[fg]
         in_range = rng2 <= cfg.max_range_m * cfg.max_range_m
         if not in_range.all():  # no copy of the cloud when every point is in range
             pts = pts[in_range]

@@ -3,8 +3,9 @@
 :class:`SensorDetector` is what the live detector worker (:mod:`services.detector.service`, one per owned sensor)
 and the offline runs (``spbtrack eval scene --offline``, ``spbtrack validate``) execute: the backend built from the
 registry with the options the backend derives for the sensor's model (:func:`~services.detector.presets.
-backend_options`), the sensor's site pose, and the time each box was seen (:mod:`services.detector.box_time`). It
-imports no transport, codec or metrics library.
+backend_options`), the sensor's site pose, and the time each box was seen (:mod:`services.detector.box_time`;
+over the points the backend kept for its boxes when it reports them). It imports no transport, codec or metrics
+library.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from services.detector.base import Detector, Relearnable
-from services.detector.box_time import box_time_offsets_ns
+from services.detector.box_time import box_time_offsets_ns, subset_box_time_offsets_ns
 from services.detector.presets import backend_options
 from services.detector.registry import create_detector
 from shared.config import SensorConfig
@@ -54,6 +55,9 @@ class SensorDetector:
         # A backend that uses the channel of each point (the geometric one's organised path) says so with
         # ``accepts_ring = True`` and takes it as ``detect(..., ring=...)``; the Detector protocol is unchanged.
         self._accepts_ring = getattr(self.detector, "accepts_ring", False) is True
+        # A backend that knows which points its boxes can be made of says so with ``reports_kept_points = True``
+        # and gives their indices as ``last_kept_index`` (None: all of them); the box times then cost only those.
+        self._reports_kept = getattr(self.detector, "reports_kept_points", False) is True
 
     @property
     def name(self) -> str:
@@ -84,7 +88,24 @@ class SensorDetector:
             det = self.detector.detect(points, self.pose, stamp_ns)
         if time_offset_ns is None:
             return det
-        return det.with_(offsets_ns=box_time_offsets_ns(points, time_offset_ns, det.boxes, self.pose))
+        return det.with_(offsets_ns=self.box_times(points, time_offset_ns, det.boxes))
+
+    def box_times(
+        self, points: npt.NDArray[np.float32], time_offset_ns: npt.ArrayLike, boxes: npt.NDArray[np.float32]
+    ) -> npt.NDArray[np.uint32]:
+        """When each box was seen (:mod:`services.detector.box_time`), for the boxes the backend just found in
+        ``points``: over the points it kept for them when it reports those (``last_kept_index``) and every box's
+        centre bin holds some of them, otherwise over every point of the frame.
+
+        Raises:
+            ValueError: points and time offsets of different lengths, or kept indices outside the points.
+        """
+        kept = getattr(self.detector, "last_kept_index", None) if self._reports_kept else None
+        if kept is not None:
+            offsets = subset_box_time_offsets_ns(points, time_offset_ns, kept, boxes, self.pose)
+            if offsets is not None:
+                return offsets
+        return box_time_offsets_ns(points, time_offset_ns, boxes, self.pose)
 
     def detect_frame(self, frame: PointFrame, received_ns: int) -> DetectionFrame:
         """The DetectionFrame of one PointFrame of this sensor (``inference_ms`` = the detection's run time).

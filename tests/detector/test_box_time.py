@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import numpy as np
+import numpy.typing as npt
 import pytest
 
+import services.detector.sensor as sensor_module
 from services.detector.box_time import N_AZIMUTH_BINS, box_time_offsets_ns, subset_box_time_offsets_ns
+from services.detector.sensor import SensorDetector
+from shared.config import PcapSource, PoseConfig, SensorConfig
+from shared.detections import Detections
 from shared.geometry import Pose
 
 PERIOD_NS = 100_000_000
@@ -68,7 +76,7 @@ def _people_boxes(pose: Pose, local_xy: np.ndarray) -> np.ndarray:
     return np.c_[site, np.tile([0.5, 0.6, 1.7, 0.0], (len(local), 1))].astype(np.float32)
 
 
-POSE = Pose(position_m=(5.0, 2.0, 2.7), rotation_deg=(0.0, 10.0, 90.0))
+POSE = Pose(position_m=(5.0, 2.0, 2.7), rotation_deg=(0.0, 10.0, 90.0))  # the sensor's of _sensor_detector
 PEOPLE_LOCAL = np.array([[3.0, 0.5], [0.2, -4.0], [-2.0, -2.0], [6.0, 6.0], [-5.0, 0.01]])
 
 
@@ -110,3 +118,65 @@ def test_the_subset_answer_is_none_when_a_box_bin_holds_none_of_its_points() -> 
         subset_box_time_offsets_ns(pts, t, np.array([0.5]), boxes, POSE)
     with pytest.raises(ValueError, match="disagree"):
         subset_box_time_offsets_ns(pts, t[:-1], every, boxes, POSE)
+
+
+class _FixedBoxes:
+    """A backend that finds the same boxes in every frame; it reports kept points when given some."""
+
+    name = "fixed"
+    version = "0"
+
+    def __init__(self, boxes: np.ndarray, kept: npt.NDArray[np.int64] | None, reports: bool) -> None:
+        self.boxes = boxes
+        self.last_kept_index = kept
+        if reports:
+            self.reports_kept_points = True
+
+    def detect(self, points: np.ndarray, pose: Pose, stamp_ns: int) -> Detections:
+        return Detections(self.boxes, np.full(len(self.boxes), 0.9, np.float32))
+
+    def close(self) -> None:
+        pass
+
+
+def _sensor_detector(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, backend: _FixedBoxes) -> SensorDetector:
+    def create(name: str, **options: Any) -> _FixedBoxes:
+        return backend
+
+    monkeypatch.setattr(sensor_module, "create_detector", create)
+    sensor = SensorConfig(
+        id="qt_a",
+        model="qt128",
+        source=PcapSource(path=tmp_path / "unused.pcap"),
+        pose=PoseConfig(position_m=(5.0, 2.0, 2.7), rotation_deg=(0.0, 10.0, 90.0)),
+    )
+    return SensorDetector(sensor, "pillars")
+
+
+def test_sensor_detector_takes_the_kept_points_when_they_fill_the_bins_and_falls_back_otherwise(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    pts, t = sweep(30_000, seed=5)
+    boxes = _people_boxes(POSE, PEOPLE_LOCAL)
+    centre_bins = _bins((boxes[:, :3].astype(np.float64) - POSE.translation_m) @ POSE.rotation)
+    bins = _bins(pts)
+    # Half the points of each box bin: the subset's means differ from the all-points ones.
+    half = np.flatnonzero(np.isin(bins, centre_bins))[::2]
+    every = box_time_offsets_ns(pts, t, boxes, POSE)
+    over_half = subset_box_time_offsets_ns(pts, t, half, boxes, POSE)
+    assert over_half is not None and not np.array_equal(over_half, every)
+    # Within a bin the sweep's times are within 0.14 ms: the subset stays in the bin's span.
+    assert np.abs(over_half.astype(np.int64) - every.astype(np.int64)).max() < 0.14e6
+
+    sd = _sensor_detector(monkeypatch, tmp_path, _FixedBoxes(boxes, half, reports=True))
+    np.testing.assert_array_equal(sd.detect(pts, 0, t).offsets_ns, over_half)
+    # A box bin without kept points: every point is binned.
+    missing = half[bins[half] != centre_bins[0]]
+    sd = _sensor_detector(monkeypatch, tmp_path, _FixedBoxes(boxes, missing, reports=True))
+    np.testing.assert_array_equal(sd.detect(pts, 0, t).offsets_ns, every)
+    # The backend kept every point (None) or reports nothing: every point.
+    sd = _sensor_detector(monkeypatch, tmp_path, _FixedBoxes(boxes, None, reports=True))
+    np.testing.assert_array_equal(sd.detect(pts, 0, t).offsets_ns, every)
+    sd = _sensor_detector(monkeypatch, tmp_path, _FixedBoxes(boxes, half, reports=False))
+    np.testing.assert_array_equal(sd.detect(pts, 0, t).offsets_ns, every)
+    assert sd.detect(pts, 0, None).offsets_ns is None
