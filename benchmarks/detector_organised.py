@@ -126,8 +126,10 @@ def main(argv: list[str] | None = None) -> int:
                         fallback_frames += int(sub is None)
                         own = own_point_times_ns(fr.points, fr.time_offset_ns, kept, d.boxes, det.pose)
                         has = np.isfinite(own)
-                        own_err_ms["all points"].extend((np.abs(old[has] - own[has]) * 1e-6).tolist())
-                        own_err_ms["now"].extend((np.abs(new[has] - own[has]) * 1e-6).tolist())
+                        for way, got in (("all points", old), ("now", new)):
+                            err = np.abs(got[has] - own[has])
+                            err = np.minimum(err, gt.period_ns - err)  # around the frame's cut
+                            own_err_ms[way].extend((err * 1e-6).tolist())
                 fg_points[name].append(d.extras.get("points_foreground", float("nan")))
                 if name == "organised":
                     organised_frames += int(d.extras.get("organised", 0.0) == 1.0)
