@@ -18,7 +18,9 @@ window sees the steady state an installed sensor runs in) it measures for ``--du
   and upstream losses; counting drops);
 * frames: PointFrames published by the ingest and TrackFrames published by the tracker over the window;
 * latency: this process subscribes to the site's tracks key and takes, for every TrackFrame received, the host
-  time of receipt minus the frame's stamp (the scan start of the frame's slot): p50 and p99.
+  time of receipt minus the frame's stamp (the scan start of the frame's slot): p50 and p99; and the same for
+  every sensor's DetectionFrames (its scan start), printed after it, so a slow track stage and a slow
+  ingest-detect path tell apart.
 
 The largest K with zero drops over the window is printed at the end. The machine may be shared: the load
 average is printed with every row, and ``--compare-ref DIR`` runs the same K with the code of another checkout
@@ -247,6 +249,8 @@ class Row:
     frames_out: float = 0.0
     p50_ms: float | None = None
     p99_ms: float | None = None
+    det_p50_ms: float | None = None
+    det_p99_ms: float | None = None
     load: tuple[float, float] = (0.0, 0.0)
     error: str = ""
 
@@ -287,6 +291,8 @@ class Row:
             f"{s} {sum(self.drops.get(s, {}).values()):.0f}" for s in ("ingest", "detect", "track", "count")
         )
         lat = "-" if self.p50_ms is None else f"{self.p50_ms:.0f}/{self.p99_ms:.0f}"
+        if self.det_p50_ms is not None:
+            lat += f" (detections {self.det_p50_ms:.0f}/{self.det_p99_ms:.0f})"
         return (
             f"{self.label:<6} K={self.k:<2} w={self.workers} i={self.ingest_procs} cpu% {cpu}"
             f" | total {total:5.1f} per-sensor {total / self.k:5.1f}"
@@ -312,7 +318,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
     from shared import keys
     from shared.codec import CodecError, decode
     from shared.config import TransportConfig
-    from shared.messages import TrackFrame
+    from shared.messages import DetectionFrame, TrackFrame
     from shared.transport import open_transport
 
     row = Row(label=label, k=k)
@@ -335,6 +341,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
 
     services: list[Service] = []
     latencies: list[float] = []
+    det_latencies: list[float] = []
     measuring = threading.Event()
     done = threading.Event()
     try:
@@ -365,8 +372,26 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                         continue
                     latencies.append((now_ns - tf.stamp_ns) / 1e6)
 
+            det_sub = t.subscribe(keys.detections_key("cap", "*"), capacity=10_000)
+
+            def collect_detections() -> None:
+                while not done.is_set():
+                    s = det_sub.recv(timeout_s=0.2)
+                    if s is None:
+                        continue
+                    now_ns = time.time_ns()
+                    if not measuring.is_set():
+                        continue
+                    try:
+                        df = decode(s.payload, DetectionFrame)
+                    except CodecError:
+                        continue
+                    det_latencies.append((now_ns - df.stamp_ns) / 1e6)
+
             collector = threading.Thread(target=collect, daemon=True)
             collector.start()
+            det_collector = threading.Thread(target=collect_detections, daemon=True)
+            det_collector.start()
             det = {"site": str(site), "backend": args.backend, "background_dir": str(run / "background")}
             det["input_capacity"] = args.detector_queue
             det_cfg = cfg("detect", det)
@@ -375,7 +400,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 services.append(
                     Service(f"detector-{i}", ["detect", "--config", det_cfg, "--instance", f"d{i}"], run, env)
                 )
-            track = {"site": str(site), "checkpoint_path": str(run / "ckpt.msgpack")}
+            track: dict[str, Any] = {"site": str(site), "checkpoint_path": str(run / "ckpt.msgpack")}
             track.update(reorder_window_ms=args.reorder_window_ms, idle_step_s=1.5)
             services.append(Service("tracker", ["track", "--config", cfg("track", track)], run, env))
             count = {"sites": [str(site)], "state_path": str(run / "count.json"), "history_path": str(run / "h.db")}
@@ -441,8 +466,12 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             if latencies:
                 row.p50_ms = float(np.percentile(latencies, 50))
                 row.p99_ms = float(np.percentile(latencies, 99))
+            if det_latencies:
+                row.det_p50_ms = float(np.percentile(det_latencies, 50))
+                row.det_p99_ms = float(np.percentile(det_latencies, 99))
             done.set()
             collector.join(timeout=5)
+            det_collector.join(timeout=5)
             watch.close()
     except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
         row.error = str(exc)
