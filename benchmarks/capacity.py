@@ -372,7 +372,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                         continue
                     latencies.append((now_ns - tf.stamp_ns) / 1e6)
 
-            det_sub = t.subscribe(keys.detections_key("cap", "*"), capacity=10_000)
+            det_sub = t.subscribe(keys.all_sensors_key("cap", "detections"), capacity=10_000)
 
             def collect_detections() -> None:
                 while not done.is_set():
