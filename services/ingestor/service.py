@@ -93,6 +93,18 @@ class PipelineOptions(BaseModel):
 UDP_MAX_DRAIN = 2048
 """Most datagrams one wake-up of a UDP receiver takes from its socket; a full take is read on at once (no wait)."""
 
+UDP_BUFFER_FILL_BYTES_PER_S = 24_000_000
+"""Receive-buffer memory one sensor fills per second, as the kernel accounts it, at the most: a dual-return QT128
+sends 9,000 datagrams a second of about 1.1 kB, each charged to the buffer at about 2.3-2.6 kB with its overhead."""
+
+
+def udp_wake_interval_s(wake_interval_s: float, buffer_bytes: int, sensors: int) -> float:
+    """How long a UDP receiver may sleep after draining its socket, s: ``wake_interval_s``, shortened so that the
+    ``sensors`` sending to it fill at most a quarter of the granted receive buffer meanwhile (a kernel that caps
+    SO_RCVBUF low, e.g. the common 208 KiB ``net.core.rmem_max``, must not lose datagrams to the wait)."""
+    fill_s = buffer_bytes / (max(sensors, 1) * UDP_BUFFER_FILL_BYTES_PER_S)
+    return max(0.0, min(wake_interval_s, fill_s / 4.0))
+
 
 class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
     """Config of ``spbtrack ingest``."""
@@ -581,7 +593,10 @@ class IngestService:
             ids = ", ".join(st.sensor.id for st in group)
             log.info("sensors %s: UDP %s:%d (buffer %d B)", ids, first.bind_host, rx.port, rx.buffer_bytes)
             next_sync = time.monotonic() + 0.5
-            wake_s = self.cfg.wake_interval_ms / 1e3
+            wake_s = udp_wake_interval_s(self.cfg.wake_interval_ms / 1e3, rx.buffer_bytes, len(group))
+            if wake_s < self.cfg.wake_interval_ms / 1e3:
+                msg = "sensors %s: a %d B receive buffer holds little; waking every %.1f ms (raise net.core.rmem_max)"
+                log.warning(msg, ids, rx.buffer_bytes, wake_s * 1e3)
             while not stop.is_set():
                 woke = time.monotonic()
                 got: dict[str, tuple[list[bytes], list[int]]] = {st.sensor.id: ([], []) for st in group}

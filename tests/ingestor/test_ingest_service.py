@@ -17,11 +17,13 @@ import yaml
 
 from services.ingestor.pipeline import Ingestor
 from services.ingestor.service import (
+    UDP_BUFFER_FILL_BYTES_PER_S,
     IngestService,
     IngestServiceConfig,
     PipelineOptions,
     ingestor_config,
     udp_groups,
+    udp_wake_interval_s,
 )
 from shared import keys
 from shared.codec import decode
@@ -274,3 +276,14 @@ def test_kitti_model_needs_a_kitti_source(router: str) -> None:
     cfg = IngestServiceConfig(transport=client_config(router), metrics=MetricsConfig(enabled=False))
     with open_transport(cfg.transport) as t, pytest.raises(ValueError, match="kitti"):
         IngestService(cfg, site, t)
+
+
+def test_udp_wake_interval_leaves_room_in_a_small_receive_buffer() -> None:
+    """A receiver sleeps the configured interval where its buffer holds far more than that of its sensors' data,
+    and shorter where the kernel granted little (the common 208 KiB rmem_max doubles to 425,984 B)."""
+    assert udp_wake_interval_s(0.01, 8 * 1024 * 1024, 1) == 0.01
+    small = udp_wake_interval_s(0.01, 425_984, 1)
+    assert 0 < small < 0.01
+    assert small * UDP_BUFFER_FILL_BYTES_PER_S <= 425_984 / 4  # a quarter of the buffer at the heaviest rate
+    assert udp_wake_interval_s(0.01, 425_984, 2) == pytest.approx(small / 2)  # two sensors on one socket
+    assert udp_wake_interval_s(0.0, 8 * 1024 * 1024, 1) == 0.0
