@@ -319,7 +319,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
     from shared.codec import CodecError, decode
     from shared.config import TransportConfig
     from shared.messages import DetectionFrame, TrackFrame
-    from shared.transport import open_transport
+    from shared.transport import Subscription, open_transport
 
     row = Row(label=label, k=k)
     run = Path(tempfile.mkdtemp(prefix=f"spbtrack-cap-{label}-k{k}-"))
@@ -358,40 +358,28 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             sub = t.subscribe(keys.tracks_key("cap"), capacity=10_000)
             watch = t.liveliness_watch(keys.liveliness_pattern("cap"))
 
-            def collect() -> None:
-                while not done.is_set():
-                    s = sub.recv(timeout_s=0.2)
-                    if s is None:
-                        continue
-                    now_ns = time.time_ns()
-                    if not measuring.is_set():
-                        continue
-                    try:
-                        tf = decode(s.payload, TrackFrame)
-                    except CodecError:
-                        continue
-                    latencies.append((now_ns - tf.stamp_ns) / 1e6)
-
             det_sub = t.subscribe(keys.all_sensors_key("cap", "detections"), capacity=10_000)
 
-            def collect_detections() -> None:
+            def collect(source: Subscription, model: type[TrackFrame] | type[DetectionFrame], out: list[float]) -> None:
                 while not done.is_set():
-                    s = det_sub.recv(timeout_s=0.2)
+                    s = source.recv(timeout_s=0.2)
                     if s is None:
                         continue
                     now_ns = time.time_ns()
                     if not measuring.is_set():
                         continue
                     try:
-                        df = decode(s.payload, DetectionFrame)
+                        frame = decode(s.payload, model)
                     except CodecError:
                         continue
-                    det_latencies.append((now_ns - df.stamp_ns) / 1e6)
+                    out.append((now_ns - frame.stamp_ns) / 1e6)
 
-            collector = threading.Thread(target=collect, daemon=True)
-            collector.start()
-            det_collector = threading.Thread(target=collect_detections, daemon=True)
-            det_collector.start()
+            collectors = [
+                threading.Thread(target=collect, args=(sub, TrackFrame, latencies), daemon=True),
+                threading.Thread(target=collect, args=(det_sub, DetectionFrame, det_latencies), daemon=True),
+            ]
+            for c in collectors:
+                c.start()
             det = {"site": str(site), "backend": args.backend, "background_dir": str(run / "background")}
             det["input_capacity"] = args.detector_queue
             det_cfg = cfg("detect", det)
@@ -470,8 +458,8 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 row.det_p50_ms = float(np.percentile(det_latencies, 50))
                 row.det_p99_ms = float(np.percentile(det_latencies, 99))
             done.set()
-            collector.join(timeout=5)
-            det_collector.join(timeout=5)
+            for c in collectors:
+                c.join(timeout=5)
             watch.close()
     except (RuntimeError, OSError, subprocess.SubprocessError) as exc:
         row.error = str(exc)

@@ -49,13 +49,7 @@ def box_time_offsets_ns(
     """
     pts = np.asarray(points_xyz)
     t = np.asarray(time_offset_ns).reshape(-1)
-    boxes = np.asarray(boxes_site, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] < 3:
-        raise ValueError(f"boxes must be (M, >=3), got {boxes.shape}")
-    if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] != t.shape[0]:
-        raise ValueError(f"points ({pts.shape}) and time offsets ({t.shape}) disagree")
-    if n_bins < 1:
-        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    boxes = _checked(pts, t, boxes_site, n_bins)
     m = boxes.shape[0]
     if m == 0 or pts.shape[0] == 0:
         return np.zeros(m, dtype=np.uint32)
@@ -128,13 +122,7 @@ def subset_box_time_offsets_ns(
     pts = np.asarray(points_xyz)
     t = np.asarray(time_offset_ns).reshape(-1)
     idx = np.asarray(subset)
-    boxes = np.asarray(boxes_site, dtype=np.float64)
-    if boxes.ndim != 2 or boxes.shape[1] < 3:
-        raise ValueError(f"boxes must be (M, >=3), got {boxes.shape}")
-    if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] != t.shape[0]:
-        raise ValueError(f"points ({pts.shape}) and time offsets ({t.shape}) disagree")
-    if n_bins < 1:
-        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    boxes = _checked(pts, t, boxes_site, n_bins)
     if idx.ndim != 1 or not (np.issubdtype(idx.dtype, np.integer) or idx.size == 0):
         raise ValueError(f"subset must be (K,) integer indices, got {idx.shape} {idx.dtype}")
     idx = idx.astype(np.int64, copy=False)
@@ -165,6 +153,20 @@ def _box_bins(boxes: npt.NDArray[np.float64], pose: Pose, n_bins: int) -> npt.ND
     local = (boxes[:, :3] - pose.translation_m) @ pose.rotation
     baz = np.arctan2(local[:, 1], local[:, 0])
     return np.minimum(((baz + np.pi) / (2.0 * np.pi / n_bins)).astype(np.int64), n_bins - 1)
+
+
+def _checked(
+    pts: npt.NDArray[np.generic], t: npt.NDArray[np.generic], boxes_site: npt.ArrayLike, n_bins: int
+) -> npt.NDArray[np.float64]:
+    """The boxes as float64, after checking the shapes of points, time offsets and boxes and the bin count."""
+    boxes = np.asarray(boxes_site, dtype=np.float64)
+    if boxes.ndim != 2 or boxes.shape[1] < 3:
+        raise ValueError(f"boxes must be (M, >=3), got {boxes.shape}")
+    if pts.ndim != 2 or pts.shape[1] < 2 or pts.shape[0] != t.shape[0]:
+        raise ValueError(f"points ({pts.shape}) and time offsets ({t.shape}) disagree")
+    if n_bins < 1:
+        raise ValueError(f"n_bins must be >= 1, got {n_bins}")
+    return boxes
 
 
 def _offsets(mean_ns: npt.NDArray[np.float64]) -> npt.NDArray[np.uint32]:
