@@ -35,6 +35,7 @@ Rules (see ``docs/site.md``):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any, Literal
@@ -69,6 +70,14 @@ class CountingOptions(BaseModel):
     )
     forget_s: float = Field(
         30.0, gt=0.0, le=86_400.0, description="Per-track memory is dropped after this long unseen, seconds"
+    )
+    candidate_forget_s: float = Field(
+        3.0,
+        gt=0.0,
+        le=86_400.0,
+        description="Per-track memory of a track that never became active is dropped this long after the tracker "
+        "last published it (never less than line_handover_s), seconds: the tracker deletes such a track for good "
+        "and never reuses its id, so only a handover could still read it",
     )
     max_tracks: int = Field(
         20_000, ge=1, le=1_000_000, description="Cap of remembered tracks per site (oldest forgotten first)"
@@ -461,6 +470,9 @@ class SiteCounter:
         events = []
         absent_ns = int(self.options.absent_exit_s * 1e9)
         forget_ns = int(self.options.forget_s * 1e9)
+        # A track that never became active and is no longer published was deleted by the tracker (only tracks
+        # that were active are parked in its memory, published as lost): nothing but a handover reads it again.
+        never_active_ns = int(max(self.options.candidate_forget_s, self.options.line_handover_s) * 1e9)
         zones = {z.id: z for z in self.zones}
         for t_id in list(self._tracks):
             mem = self._tracks[t_id]
@@ -471,7 +483,10 @@ class SiteCounter:
                         events.append(self._exit_event(zones[zone_id], t_id, stamp, "was lost in"))
                     else:
                         mem.zones.pop(zone_id)
-            if stamp - mem.last_seen_ns > forget_ns and not mem.zones:
+            unseen_ns = stamp - mem.last_seen_ns
+            if not mem.zones and (
+                unseen_ns > forget_ns or (mem.last_active_ns is None and unseen_ns > never_active_ns)
+            ):
                 del self._tracks[t_id]
         if len(self._tracks) > self.options.max_tracks:
             oldest = sorted(self._tracks, key=lambda k: self._tracks[k].last_seen_ns)
@@ -512,9 +527,14 @@ class SiteCounter:
         return self._over_limit.get(zone_id, False)
 
     # ----------------------------------------------------------------------------------------------- state
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue after a restart, as JSON-able values."""
-        return {
+    def state_dict(self, tracks: bool = True) -> dict[str, Any]:
+        """Everything needed to continue after a restart, as JSON-able values.
+
+        With ``tracks=False`` only the totals, the clock and the limit flags (a few hundred bytes, whatever the
+        crowd): the part that must be committed with every event. The per-track memory (:meth:`tracks_dict`) can
+        be saved less often and brought up to date with :meth:`replay`.
+        """
+        state: dict[str, Any] = {
             "version": STATE_VERSION,
             "site": self.site,
             "period": self.period,
@@ -523,29 +543,36 @@ class SiteCounter:
             "lines": {k: [v.n_in, v.n_out] for k, v in self.line_totals.items()},
             "zones": {k: [v.enters, v.exits, v.dwell_total_s, v.max_occupancy] for k, v in self.zone_totals.items()},
             "over_limit": dict(self._over_limit),
-            "tracks": {
-                str(t_id): {
-                    "seen": m.last_seen_ns,
-                    "active": m.last_active_ns,
-                    "lines": {
-                        k: [
-                            v.side,
-                            v.last_d,
-                            v.last_t,
-                            v.cross_t,
-                            v.pending,
-                            [v.born_in_band, v.born_ns, v.born_d, v.born_t, v.handed_over],
-                        ]
-                        for k, v in m.lines.items()
-                    },
-                    "zones": {k: v.enter_ns for k, v in m.zones.items()},
-                }
-                for t_id, m in self._tracks.items()
-            },
+        }
+        if tracks:
+            state["tracks"] = self.tracks_dict()
+        return state
+
+    def tracks_dict(self) -> dict[str, Any]:
+        """The per-track memory (committed sides, crossings under way, zone entries), as JSON-able values."""
+        return {
+            str(t_id): {
+                "seen": m.last_seen_ns,
+                "active": m.last_active_ns,
+                "lines": {
+                    k: [
+                        v.side,
+                        v.last_d,
+                        v.last_t,
+                        v.cross_t,
+                        v.pending,
+                        [v.born_in_band, v.born_ns, v.born_d, v.born_t, v.handed_over],
+                    ]
+                    for k, v in m.lines.items()
+                },
+                "zones": {k: v.enter_ns for k, v in m.zones.items()},
+            }
+            for t_id, m in self._tracks.items()
         }
 
     def load_state(self, state: dict[str, Any], now_ns: int | None = None, ahead_s: float = 2.0) -> None:
-        """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored.
+        """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored; a state
+        without ``tracks`` restores no per-track memory.
 
         With the host time ``now_ns``, a state whose time lies more than ``ahead_s`` ahead of it (saved after a
         frame from the future) is restored without that time: the totals come back, the stamp and the per-track
@@ -581,7 +608,7 @@ class SiteCounter:
             lines = set(self.line_totals)
             zones = set(self.zone_totals)
             self._tracks = {}
-            for t_key, m in state["tracks"].items():
+            for t_key, m in state.get("tracks", {}).items():
                 if from_future:
                     break
                 self._tracks[int(t_key)] = _TrackMemory(
@@ -592,6 +619,47 @@ class SiteCounter:
                 )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed counter state: {exc}") from exc
+
+    def replay(self, events: Sequence[Event]) -> int:
+        """Bring restored per-track memory up to date with events counted after it was saved; returns how many
+        applied.
+
+        A ``line_cross`` commits its track to the side it crossed to (``in``: left), with no crossing under way;
+        a ``zone_enter`` puts the track in the zone from the event's stamp; a ``zone_exit`` takes it out. So a
+        crossing or entry counted after the memory was saved is never counted again after a restart. Events of
+        other sites, lines or zones no longer configured are skipped. Totals are not touched: they were committed
+        with the events.
+        """
+        lines = set(self.line_totals)
+        zones = set(self.zone_totals)
+        applied = 0
+        for e in events:
+            if e.site != self.site or e.track_id is None:
+                continue
+            target_known = (e.kind == EventKind.LINE_CROSS and e.line in lines) or (
+                e.kind in (EventKind.ZONE_ENTER, EventKind.ZONE_EXIT) and e.zone in zones
+            )
+            if not target_known:
+                continue
+            mem = self._tracks.get(e.track_id)
+            if mem is None:
+                mem = self._tracks[e.track_id] = _TrackMemory(last_seen_ns=e.stamp_ns)
+            mem.last_seen_ns = max(mem.last_seen_ns, e.stamp_ns)
+            mem.last_active_ns = max(mem.last_active_ns or e.stamp_ns, e.stamp_ns)
+            if e.kind == EventKind.LINE_CROSS and e.line is not None:
+                line_mem = mem.lines.get(e.line)
+                if line_mem is None:
+                    line_mem = mem.lines[e.line] = _LineMemory(born_ns=e.stamp_ns)
+                line_mem.side = 1 if e.direction == "in" else -1
+                # Where the track was is not known any more: the next frame sets it, a crossing needs another.
+                line_mem.last_d = line_mem.last_t = line_mem.cross_t = None
+                line_mem.pending = None
+            elif e.kind == EventKind.ZONE_ENTER and e.zone is not None:
+                mem.zones[e.zone] = _ZoneMemory(enter_ns=e.stamp_ns)
+            elif e.zone is not None:
+                mem.zones.pop(e.zone, None)
+            applied += 1
+        return applied
 
 
 def _line_memory(values: list[Any]) -> _LineMemory:

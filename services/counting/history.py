@@ -7,10 +7,12 @@ Aggregates are kept per ``(site, kind, target, bucket)``: ``kind`` is ``line`` (
 ``zone`` (``n_enter``, ``n_exit``, ``occupancy_max``); ``bucket_s`` is the bucket's start in Unix seconds (UTC
 minute or hour boundary). They are updated in the same transaction as the raw events, so they always agree.
 
-The store also keeps the counting service's live state (its totals and per-track memory, an opaque JSON text): a
-batch of events and the state that produced them are committed in ONE transaction (:meth:`HistoryStore.record_events`
+The store also keeps the counting service's live state, as opaque JSON texts in two parts: the *totals* (small)
+are committed in ONE transaction with the batch of events that produced them (:meth:`HistoryStore.record_events`
 with ``state``), so after a crash at any moment the restored totals equal the stored events and no running count
-(``Event.count``) is handed out twice.
+(``Event.count``) is handed out twice; the *per-track memory* (large: every remembered track) is saved less often
+(:meth:`HistoryStore.save_state` with ``tracks``) with a mark of the last event stored before it, and
+:meth:`HistoryStore.events_after` gives the events stored since, which the service replays into that memory.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from shared.messages import Event, EventKind
 
@@ -75,12 +77,23 @@ class HistoryStore(ABC):
         """Store events and fold them into the aggregates; with ``state``, save it too; all in one transaction."""
 
     @abstractmethod
-    def save_state(self, state: str) -> None:
-        """Replace the saved live state (JSON text) on its own."""
+    def save_state(self, state: str, tracks: str | None = None) -> None:
+        """Replace the saved totals (JSON text) and, with ``tracks``, the per-track memory, in one transaction.
+
+        The per-track memory is marked with the last event stored so far (see :meth:`events_after`).
+        """
 
     @abstractmethod
     def load_state(self) -> str | None:
-        """The saved live state, or None when none was saved."""
+        """The saved totals, or None when none were saved."""
+
+    @abstractmethod
+    def load_tracks(self) -> tuple[str, int] | None:
+        """The saved per-track memory and its mark, or None when none was saved."""
+
+    @abstractmethod
+    def events_after(self, mark: int, limit: int = 1_000_000) -> list[Event]:
+        """Events stored after the per-track memory of ``mark`` was saved, in the order they were stored."""
 
     @abstractmethod
     def record_occupancy(self, site: str, zone: str, stamp_ns: int, count: int) -> None:
@@ -104,7 +117,8 @@ class HistoryStore(ABC):
 
     @abstractmethod
     def prune(self, before_ns: int) -> int:
-        """Delete raw events older than ``before_ns`` (aggregates stay); returns how many."""
+        """Delete raw events older than ``before_ns`` (aggregates stay; the newest event is always kept, so that
+        the marks of :meth:`events_after` never repeat); returns how many."""
 
     @abstractmethod
     def close(self) -> None:
@@ -128,6 +142,16 @@ CREATE TABLE IF NOT EXISTS aggregates (
 CREATE TABLE IF NOT EXISTS live_state (
     id INTEGER PRIMARY KEY CHECK (id = 1), saved_ns INTEGER NOT NULL, state TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS live_tracks (
+    id INTEGER PRIMARY KEY CHECK (id = 1), saved_ns INTEGER NOT NULL, mark INTEGER NOT NULL, state TEXT NOT NULL
+);
+"""
+
+# The mark of a per-track memory is the rowid of the last event stored before it. SQLite hands out rowid
+# max(rowid) + 1, so rowids only grow while the newest row is kept: prune never deletes it.
+_SAVE_TRACKS = """
+INSERT INTO live_tracks (id, saved_ns, mark, state) VALUES (1, ?, (SELECT COALESCE(MAX(rowid), 0) FROM events), ?)
+ON CONFLICT (id) DO UPDATE SET saved_ns = excluded.saved_ns, mark = excluded.mark, state = excluded.state
 """
 
 _SAVE_STATE = """
@@ -224,14 +248,39 @@ class SqliteHistory(HistoryStore):
                 self._db.execute("ROLLBACK")
                 raise
 
-    def save_state(self, state: str) -> None:
+    def save_state(self, state: str, tracks: str | None = None) -> None:
+        now = time.time_ns()
         with self._lock:
-            self._db.execute(_SAVE_STATE, (time.time_ns(), state))
+            if tracks is None:
+                self._db.execute(_SAVE_STATE, (now, state))
+                return
+            self._db.execute("BEGIN")
+            try:
+                self._db.execute(_SAVE_STATE, (now, state))
+                self._db.execute(_SAVE_TRACKS, (now, tracks))
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
 
     def load_state(self) -> str | None:
         with self._lock:
             row = self._db.execute("SELECT state FROM live_state WHERE id = 1").fetchone()
         return None if row is None else str(row[0])
+
+    def load_tracks(self) -> tuple[str, int] | None:
+        with self._lock:
+            row = self._db.execute("SELECT state, mark FROM live_tracks WHERE id = 1").fetchone()
+        return None if row is None else (str(row[0]), int(row[1]))
+
+    def events_after(self, mark: int, limit: int = 1_000_000) -> list[Event]:
+        sql = (
+            "SELECT site, stamp_ns, kind, zone, line, track_id, direction, count, dwell_s, detail FROM events "
+            "WHERE rowid > ? ORDER BY rowid LIMIT ?"
+        )
+        with self._lock:
+            rows = self._db.execute(sql, (int(mark), int(limit))).fetchall()
+        return [_event_of(r) for r in rows]
 
     def record_occupancy(self, site: str, zone: str, stamp_ns: int, count: int) -> None:
         rows = self._agg_rows(site, "zone", zone, stamp_ns, (0, 0, 0, 0, int(count)))
@@ -282,27 +331,31 @@ class SqliteHistory(HistoryStore):
         params.append(int(limit))
         with self._lock:
             rows = self._db.execute(sql, params).fetchall()
-        return [
-            Event(
-                site=r[0],
-                stamp_ns=r[1],
-                kind=EventKind(r[2]),
-                zone=r[3],
-                line=r[4],
-                track_id=r[5],
-                direction=r[6],
-                count=r[7],
-                dwell_s=r[8],
-                detail=r[9],
-            )
-            for r in rows
-        ]
+        return [_event_of(r) for r in rows]
 
     def prune(self, before_ns: int) -> int:
         with self._lock:
-            cur = self._db.execute("DELETE FROM events WHERE stamp_ns < ?", (int(before_ns),))
+            cur = self._db.execute(
+                "DELETE FROM events WHERE stamp_ns < ? AND rowid < (SELECT MAX(rowid) FROM events)", (int(before_ns),)
+            )
             return int(cur.rowcount)
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
+
+
+def _event_of(r: tuple[Any, ...]) -> Event:
+    """The Event of one ``events`` row (columns in their table order)."""
+    return Event(
+        site=r[0],
+        stamp_ns=r[1],
+        kind=EventKind(r[2]),
+        zone=r[3],
+        line=r[4],
+        track_id=r[5],
+        direction=r[6],
+        count=r[7],
+        dwell_s=r[8],
+        detail=r[9],
+    )

@@ -11,8 +11,10 @@ Reliability (see ``docs/site.md``):
 * Each TrackFrame's stamp is checked against its receive time (:class:`~shared.clock.StampGuard`, window ``clock``);
   outside it the frame is dropped as ``clock`` and never moves counting's clock. Day roll-over follows the host
   clock in the site's time zone. A state saved with a time ahead of the host clock is restored without that time.
-* The live state (totals and per-track memory) is committed with the events it produced in one SQLite transaction
-  (in the history file), so a crash at any moment leaves totals equal to the history and no count is reused.
+* The live state's totals are committed with the events they include in one SQLite transaction (in the history
+  file), so a crash at any moment leaves totals equal to the history and no count is reused; the per-track memory
+  is saved every ``state_save_s`` and, after a crash, brought up to date with the events stored since, so no
+  crossing or zone entry is counted twice.
 * Occupancy and events are published with ``drop`` congestion: a stopped subscriber never stalls counting (the
   history and ``/api/v1/counts`` are the durable record; ``Event.count`` makes a missed live event visible).
 * Every drop is a Prometheus counter ``spb_counting_drops_total{reason}`` (clock, decode, unknown_site, stale,
@@ -323,24 +325,33 @@ class CountingService:
 
     # ------------------------------------------------------------------------------------------ state
     def _load_state(self) -> None:
-        """Restore the live state: from the history (committed with the events) or, without one, the state file."""
+        """Restore the live state: from the history (totals committed with the events, per-track memory saved
+        every ``state_save_s`` and brought up to date with the events stored since) or, without one, the state
+        file."""
         text: str | None = None
+        tracks_text: str | None = None
+        mark: int | None = None
         where = ""
         try:
             if self.history is not None:
                 text, where = self.history.load_state(), "the history"
+                saved = self.history.load_tracks() if text is not None else None
+                if saved is not None:
+                    tracks_text, mark = saved
             if text is None and self.cfg.state_path.exists():
                 # No history, or a history written before the state moved into it.
                 text, where = self.cfg.state_path.read_text(encoding="utf-8"), str(self.cfg.state_path)
             if text is None:
                 return
-            data = json.loads(text)
-            if not isinstance(data, dict) or data.get("version") != STATE_FILE_VERSION:
-                raise ValueError(f"state version {data.get('version') if isinstance(data, dict) else data!r}")
+            data = _state_doc(text)
+            tracks = _state_doc(tracks_text)["sites"] if tracks_text is not None else {}
+            replay = self.history.events_after(mark) if self.history is not None and mark is not None else []
             now_ns = time.time_ns()
             for site, state in data.get("sites", {}).items():
                 if site in self.counters:
                     counter = self.counters[site]
+                    if site in tracks:
+                        state = {**state, "tracks": tracks[site].get("tracks", {})}
                     counter.load_state(state, now_ns=now_ns, ahead_s=self.cfg.clock.ahead_s)
                     if state.get("last_stamp_ns") is not None and counter.last_stamp_ns is None:
                         log.warning(
@@ -348,30 +359,51 @@ class CountingService:
                             "and per-track memory are dropped, its totals kept",
                             site,
                         )
+                    elif replay:
+                        n = counter.replay(replay)
+                        if n:
+                            log.info("%d events of %s stored after its per-track memory replayed into it", n, site)
                     counter.check_reset(now_ns)
             log.info("counter state restored from %s", where)
-        except (OSError, ValueError, AttributeError, sqlite3.Error) as exc:
+        except (OSError, ValueError, AttributeError, TypeError, sqlite3.Error) as exc:
             log.error("counter state %s not restored, starting from zero: %s", where, exc)
             self.ctx.errors.labels("state_restore").inc()
 
-    def _state_text(self) -> str:
-        """Every site's counter state as JSON text; the caller holds ``self.lock``."""
+    def _state_text(self, tracks: bool = True) -> str:
+        """Every site's counter state as JSON text (``tracks=False``: totals only); the caller holds the lock."""
         data = {
             "version": STATE_FILE_VERSION,
             "saved_ns": time.time_ns(),
-            "sites": {site: c.state_dict() for site, c in self.counters.items()},
+            "sites": {site: c.state_dict(tracks=tracks) for site, c in self.counters.items()},
         }
         return json.dumps(data)
 
-    def _persist(self, events: list[Event]) -> None:
-        """Commit ``events`` and the state that produced them together; the caller holds ``self.lock``.
+    def _tracks_text(self) -> str:
+        """Every site's per-track memory as JSON text; the caller holds ``self.lock``."""
+        data = {
+            "version": STATE_FILE_VERSION,
+            "saved_ns": time.time_ns(),
+            "sites": {site: {"tracks": c.tracks_dict()} for site, c in self.counters.items()},
+        }
+        return json.dumps(data, separators=(",", ":"))
 
-        With a history both go into one SQLite transaction; without one the state file is rewritten (atomically)
-        whenever a frame caused events, so a running count never goes back after a crash.
+    def _persist(self, events: list[Event], tracks: bool = False) -> None:
+        """Commit ``events`` and the totals that include them together; the caller holds ``self.lock``.
+
+        With a history both go into one SQLite transaction, and the per-track memory only with ``tracks`` (the
+        periodic save): after a crash the memory saved last is brought up to date with the events stored after
+        it (:meth:`SiteCounter.replay`), so no crossing or zone entry is counted twice. Without a history the
+        state file (totals and memory) is rewritten atomically whenever a frame caused events. Either way a
+        running count never goes back after a crash.
         """
         try:
             if self.history is not None:
-                self.history.record_events(events, state=self._state_text())
+                if events:
+                    self.history.record_events(events, state=self._state_text(tracks=False))
+                if tracks or not events:
+                    self.history.save_state(
+                        self._state_text(tracks=False), tracks=self._tracks_text() if tracks else None
+                    )
             else:
                 atomic_write_bytes(self.cfg.state_path, self._state_text().encode())
             self._history_failing = False
@@ -381,9 +413,9 @@ class CountingService:
             self._history_failing = True
 
     def save_state(self) -> None:
-        """Save every site's counter state (into the history, or to ``state_path`` without one)."""
+        """Save every site's counter state, per-track memory included (into the history, or to ``state_path``)."""
         with self.lock:
-            self._persist([])
+            self._persist([], tracks=True)
 
     # ------------------------------------------------------------------------------------------ loop
     def handle_frame(self, payload: bytes, received_ns: int | None = None) -> list[Event]:
@@ -566,6 +598,20 @@ class CountingService:
         self.ctx.close()
         if self.history is not None:
             self.history.close()
+
+
+def _state_doc(text: str) -> dict[str, Any]:
+    """A saved state document (totals or per-track memory) of this version.
+
+    Raises:
+        ValueError: not JSON, not a document, or of another version.
+    """
+    data = json.loads(text)
+    if not isinstance(data, dict) or data.get("version") != STATE_FILE_VERSION:
+        raise ValueError(f"state version {data.get('version') if isinstance(data, dict) else data!r}")
+    if not isinstance(data.get("sites", {}), dict):
+        raise ValueError("state sites are not a mapping")
+    return data
 
 
 def load_sites(paths: list[Path]) -> list[SiteConfig]:
