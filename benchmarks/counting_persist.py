@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+if "--feed" not in sys.argv:  # a feeding child runs the code of the checkout on its PYTHONPATH
+    sys.path.insert(0, str(REPO))
 
 #: Returns on a person (best sensor) from which the stream has a detection of it.
 MIN_HITS = 10
