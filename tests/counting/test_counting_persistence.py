@@ -1,0 +1,225 @@
+"""What counting saves when: totals with every event, per-track memory every ``state_save_s``, and a crash between
+two memory saves (a real process SIGKILLed) that neither counts a crossing or a zone entry twice nor loses a total.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from services.counting.core import CountingOptions, SiteCounter
+from services.counting.history import SqliteHistory
+from services.counting.service import CountingService, CountingServiceConfig
+from shared.codec import encode
+from shared.config import MetricsConfig, SiteConfig
+from shared.messages import Event, EventKind, Track, TrackFrame, TrackState
+from shared.transport_memory import MemoryBus, MemoryTransport
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DT_NS = 100_000_000
+SITE_DOC = {
+    "site": "hq",
+    "timezone": "Europe/Berlin",
+    # Walking from +x to -x across the door is "in"; the hall is the room behind it.
+    "lines": [{"id": "door", "a": [0.0, -2.0], "b": [0.0, 2.0]}],
+    "zones": [{"id": "hall", "polygon": [[-6.0, -3.0], [-1.0, -3.0], [-1.0, 3.0], [-6.0, 3.0]]}],
+}
+SITE = SiteConfig.model_validate(SITE_DOC)
+
+
+def track(tid: int, x: float, y: float = 0.0, state: TrackState = TrackState.ACTIVE) -> Track:
+    return Track(
+        id=tid,
+        state=state,
+        box=(x, y, 0.85, 0.5, 0.5, 1.7, 0.0),
+        velocity_mps=(0.0, 0.0),
+        acceleration_mps2=(0.0, 0.0),
+        score=0.9,
+        age_s=1.0,
+        hits=5,
+        since_update_s=0.0,
+    )
+
+
+def walk(x0: float, x1: float, steps: int = 12) -> list[float]:
+    return [x0 + (x1 - x0) * k / (steps - 1) for k in range(steps)]
+
+
+def service(folder: Path) -> CountingService:
+    cfg = CountingServiceConfig.model_validate(
+        {
+            "sites": [],
+            "state_path": str(folder / "state.json"),
+            "history_path": str(folder / "history.sqlite"),
+            "state_save_s": 3600.0,  # no periodic save during the test: the crash falls between two
+            "metrics": MetricsConfig(enabled=False),
+            "api": {"enabled": False},
+        }
+    )
+    return CountingService(cfg, [SITE], MemoryTransport(MemoryBus()))
+
+
+# The process that crashes: it saves its memory once, then two people cross the door and enter the hall (events
+# committed), and it waits to be killed. Frames are numbered from the base stamp given on the command line.
+CHILD = """
+import sys, time
+from pathlib import Path
+from shared.codec import encode
+from shared.messages import TrackFrame
+from tests.counting.test_counting_persistence import service, track, walk, DT_NS
+
+folder, base = Path(sys.argv[1]), int(sys.argv[2])
+svc = service(folder)
+n = 0
+def send(tracks):
+    global n
+    n += 1
+    svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=base + n * DT_NS, seq=n, tracks=tracks)))
+for _ in range(5):
+    send([track(1, 3.0)])
+svc.save_state()  # the last save of the per-track memory before the crash: person 1 right of the door
+for x in walk(3.0, -3.0):
+    send([track(1, x)])
+for x in walk(3.0, -3.0):  # person 2 appears after that save and crosses too
+    send([track(1, -3.0), track(2, x, 1.0)])
+print(n, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_sigkill_between_memory_saves_counts_no_crossing_or_entry_twice(tmp_path: Path) -> None:
+    base = time.time_ns() - 20_000_000_000
+    child = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path), str(base)],
+        env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert child.stdout is not None
+        line = child.stdout.readline()
+        assert line.strip(), child.stderr.read() if child.stderr else ""
+        n = int(line)
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait(30)
+    assert child.returncode == -signal.SIGKILL
+    svc = service(tmp_path)
+    events: list[Event] = []
+
+    def send(tracks: list[Track]) -> None:
+        nonlocal n
+        n += 1
+        frame = TrackFrame(site="hq", stamp_ns=base + n * DT_NS, seq=n, tracks=tracks)
+        events.extend(svc.handle_frame(encode(frame), received_ns=frame.stamp_ns + 10_000_000))
+
+    try:
+        counts = svc.counts()["sites"]["hq"]
+        assert counts["lines"]["door"] == {"in": 2, "out": 0}
+        assert counts["zones"]["hall"]["occupancy"] == 2 and counts["zones"]["hall"]["enters"] == 2
+        # Both stand in the hall: restored memory from before the crossings would count both again.
+        for _ in range(5):
+            send([track(1, -3.0), track(2, -3.0, 1.0)])
+        assert events == []
+        # Person 1 walks back out: the memory after the replay knows the side, the exit counts once.
+        for x in walk(-3.0, 3.0):
+            send([track(1, x), track(2, -3.0, 1.0)])
+        kinds = sorted((e.kind.value, e.direction or "") for e in events)
+        assert kinds == [("line_cross", "out"), ("zone_exit", "")], kinds
+        counts = svc.counts()["sites"]["hq"]
+        assert counts["lines"]["door"] == {"in": 2, "out": 1}
+        assert counts["zones"]["hall"]["enters"] == 2 and counts["zones"]["hall"]["occupancy"] == 1
+        assert svc.history is not None
+        stored = [e for e in svc.history.events("hq", 0, 2**62) if e.kind == EventKind.LINE_CROSS]
+        assert [(e.direction, e.count) for e in stored] == [("in", 1), ("in", 2), ("out", 1)]
+    finally:
+        svc.close()
+
+
+def test_each_event_commits_the_totals_and_the_memory_only_on_the_periodic_save(tmp_path: Path) -> None:
+    svc = service(tmp_path)
+    try:
+        now = time.time_ns() - 5_000_000_000
+        for k, x in enumerate(walk(3.0, -3.0)):
+            svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=now + k * DT_NS, seq=k + 1, tracks=[track(1, x)])))
+        assert svc.history is not None
+        head = json.loads(svc.history.load_state() or "{}")
+        assert head["sites"]["hq"]["lines"]["door"] == [1, 0] and "tracks" not in head["sites"]["hq"]
+        before = svc.history.load_tracks()
+        svc.save_state()
+        saved = svc.history.load_tracks()
+        assert saved is not None and saved != before
+        text, mark = saved
+        assert "1" in json.loads(text)["sites"]["hq"]["tracks"]
+        assert svc.history.events_after(mark) == []  # the memory includes every stored event
+    finally:
+        svc.close()
+
+
+def test_replayed_memory_equals_the_memory_of_a_counter_that_never_stopped() -> None:
+    """Any save point: the saved memory plus the events counted after it gives every track's sides and zones."""
+    t0 = 1_700_000_000_000_000_000
+    paths = {
+        1: walk(3.0, -3.0, 30),
+        2: walk(-3.0, 3.0, 30),
+        3: [3.0] * 10 + walk(3.0, -3.0, 20),
+        4: walk(-4.0, 4.0, 15) + walk(4.0, -4.0, 15),
+    }
+    for save_at in range(0, 30, 3):
+        live = SiteCounter(SITE)
+        saved: dict[str, object] | None = None
+        after: list[Event] = []
+        for i in range(30):
+            if i == save_at:
+                saved = live.state_dict()
+            tracks = [track(tid, p[i], 0.3 * tid) for tid, p in paths.items()]
+            got = live.process(TrackFrame(site="hq", stamp_ns=t0 + i * DT_NS, seq=i + 1, tracks=tracks))
+            if saved is not None:
+                after += got
+        assert saved is not None
+        restored = SiteCounter(SITE)
+        restored.load_state({**live.state_dict(tracks=False), "tracks": saved["tracks"]})
+        restored.replay(after)
+        for tid in paths:
+            want, got_mem = live._tracks[tid], restored._tracks[tid]
+            assert {k: v.side for k, v in got_mem.lines.items()} == {k: v.side for k, v in want.lines.items()}
+            assert set(got_mem.zones) == set(want.zones)
+            assert {k: v.enter_ns for k, v in got_mem.zones.items()} == {k: v.enter_ns for k, v in want.zones.items()}
+
+
+def test_memory_of_a_track_that_never_became_active_is_dropped_soon_after_it_vanished() -> None:
+    c = SiteCounter(SITE, CountingOptions(candidate_forget_s=3.0, forget_s=30.0))
+    t0 = 1_700_000_000_000_000_000
+    for i in range(3):
+        tracks = [track(1, 3.0), track(2, 4.0, state=TrackState.CANDIDATE)]
+        c.process(TrackFrame(site="hq", stamp_ns=t0 + i * DT_NS, seq=i + 1, tracks=tracks))
+    assert set(c._tracks) == {1, 2}
+    # Both vanish: the candidate is gone for good after candidate_forget_s, the active one is kept for forget_s.
+    for i in range(3, 40):
+        c.process(TrackFrame(site="hq", stamp_ns=t0 + i * DT_NS, seq=i + 1, tracks=[]))
+    assert set(c._tracks) == {1}
+
+
+def test_prune_keeps_the_newest_event_so_marks_never_repeat(tmp_path: Path) -> None:
+    store = SqliteHistory(tmp_path / "h.sqlite")
+    try:
+        old = [
+            Event(site="hq", stamp_ns=1_000 + k, kind=EventKind.LINE_CROSS, line="door", direction="in", count=k + 1)
+            for k in range(3)
+        ]
+        store.record_events(old)
+        store.save_state("{}", tracks="{}")
+        saved = store.load_tracks()
+        assert saved is not None and saved[1] == 3
+        assert store.prune(2**62) == 2  # everything is old, the newest row stays
+        new = Event(site="hq", stamp_ns=5_000, kind=EventKind.LINE_CROSS, line="door", direction="in", count=4)
+        store.record_events([new])
+        assert store.events_after(saved[1]) == [new]
+    finally:
+        store.close()
