@@ -9,8 +9,9 @@ on average ``--clutter`` false boxes a frame at random places in the room), whic
 (``services.tracker.core.Tracker``, the tracker service's ``indoor`` preset) turns into the site's TrackFrames. The
 frames are encoded once, written to a file, and fed by a child process per checkout through the real
 ``CountingService.handle_frame`` (decode, clock check, counting, persistence) with a real SQLite history (WAL)
-in a fresh folder, plus ``tick()`` every frame (the periodic state save every ``state_save_s``); stamps are near
-the host clock, one frame per 100 ms of stamp, fed as fast as the service takes them.
+in a fresh folder, plus ``tick()`` every frame and ``save_state()`` every ``--state-save-s`` of stamps (the
+periodic save, which the fast feed would otherwise skip); stamps are near the host clock, one frame per 100 ms of
+stamp, fed as fast as the service takes them.
 
 Printed per checkout and round: CPU ms per frame (``time.process_time`` over the whole stream, so it includes the
 periodic saves), ms per frame that produced events, the history's size, the line totals (equal between checkouts
@@ -92,7 +93,7 @@ def build_stream(k: int, people: int, scene_s: float, loops: int, clutter: float
     return site_path
 
 
-def feed(stream: Path, site_path: Path, work: Path) -> dict[str, Any]:
+def feed(stream: Path, site_path: Path, work: Path, state_save_s: float) -> dict[str, Any]:
     """Feed the stream through this interpreter's ``CountingService`` (the child side); returns its figures."""
     import msgpack
 
@@ -109,9 +110,12 @@ def feed(stream: Path, site_path: Path, work: Path) -> dict[str, Any]:
             "history_path": str(work / "history.sqlite"),
             "metrics": MetricsConfig(enabled=False),
             "api": {"enabled": False},
+            "state_save_s": state_save_s,
         }
     )
     svc = CountingService(cfg, [site], MemoryTransport(MemoryBus()))
+    # The stream is fed faster than real time: the periodic save is made every state_save_s of stamps here.
+    save_every = max(1, round(state_save_s * 1e9 / FRAME_NS))
     from shared.codec import decode, encode
     from shared.messages import TrackFrame
 
@@ -123,10 +127,12 @@ def feed(stream: Path, site_path: Path, work: Path) -> dict[str, Any]:
     event_frames = 0
     events = 0
     c0 = time.process_time()
-    for payload, received_ns in zip(shifted, received, strict=True):
+    for i, (payload, received_ns) in enumerate(zip(shifted, received, strict=True)):
         e0 = time.process_time()
         got = svc.handle_frame(payload, received_ns=received_ns)
         svc.tick()
+        if (i + 1) % save_every == 0:
+            svc.save_state()
         if got:
             event_cpu += time.process_time() - e0
             event_frames += 1
@@ -156,11 +162,12 @@ def feed(stream: Path, site_path: Path, work: Path) -> dict[str, Any]:
     }
 
 
-def run_child(code: Path, stream: Path, site_path: Path) -> dict[str, Any]:
+def run_child(code: Path, stream: Path, site_path: Path, state_save_s: float) -> dict[str, Any]:
     """Run :func:`feed` in a child process with the code of ``code``."""
     with tempfile.TemporaryDirectory(prefix="spb-countbench-") as tmp:
         env = {**os.environ, "PYTHONPATH": str(code)}
         cmd = [sys.executable, str(Path(__file__).resolve()), "--feed", str(stream), str(site_path), tmp]
+        cmd += ["--state-save-s", f"{state_save_s:g}"]
         out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True, cwd=code)
         result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
         return result
@@ -174,12 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loops", type=int, default=3, help="times each recording is looped (default 3)")
     ap.add_argument("--clutter", type=float, default=1.0, help="false detections per frame, mean (default 1)")
     ap.add_argument("--seed", type=int, default=5, help="seed of the detection noise (default 5)")
+    ap.add_argument(
+        "--state-save-s", type=float, default=5.0, help="periodic state save, s of stamps (default 5, the config's)"
+    )
     ap.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also feed through DIR's code")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of each checkout (default 3)")
     ap.add_argument("--feed", nargs=3, metavar=("STREAM", "SITE", "WORK"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.feed:
-        print(json.dumps(feed(Path(args.feed[0]), Path(args.feed[1]), Path(args.feed[2]))))
+        print(json.dumps(feed(Path(args.feed[0]), Path(args.feed[1]), Path(args.feed[2]), args.state_save_s)))
         return 0
     with tempfile.TemporaryDirectory(prefix="spb-countstream-") as tmp:
         stream = Path(tmp) / "frames.msgpack"
@@ -192,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         results: dict[str, list[dict[str, Any]]] = {name: [] for name, _ in checkouts}
         for r in range(args.rounds):
             for name, code in checkouts:
-                res = run_child(code, stream, site_path)
+                res = run_child(code, stream, site_path, args.state_save_s)
                 results[name].append(res)
                 print(
                     f"round {r + 1} {name:>4}: {res['cpu_ms_per_frame']:.3f} ms/frame, "

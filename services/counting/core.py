@@ -194,18 +194,17 @@ class _Zone:
         self.id = cfg.id
         self.polygon = np.asarray(cfg.polygon, dtype=np.float64)
         self.limit = cfg.limit
+        self._ab = np.roll(self.polygon, -1, axis=0) - self.polygon  # (K, 2) edges
+        self._ab2 = np.maximum((self._ab * self._ab).sum(axis=1), 1e-12)
 
     def inside(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         return points_in_polygon(xy, self.polygon)
 
     def distance_m(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Distance of each point to the polygon's boundary, metres."""
-        a = self.polygon
-        b = np.roll(a, -1, axis=0)
-        ab = b - a  # (K, 2)
+        a, ab = self.polygon, self._ab
         rel = xy[:, None, :] - a[None, :, :]  # (N, K, 2)
-        denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
-        t = np.clip((rel * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)
+        t = np.clip((rel * ab[None]).sum(axis=2) / self._ab2[None], 0.0, 1.0)
         closest = a[None] + t[..., None] * ab[None]
         dist: npt.NDArray[np.float64] = np.linalg.norm(xy[:, None, :] - closest, axis=2).min(axis=1)
         return dist
@@ -416,9 +415,12 @@ class SiteCounter:
     def _update_zone(self, zone: _Zone, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
         inside = zone.inside(xy)
         outside_far = ~inside
-        if self.options.zone_exit_margin_m > 0.0 and (~inside).any():
-            dist = zone.distance_m(xy)
-            outside_far = (~inside) & (dist > self.options.zone_exit_margin_m)
+        if self.options.zone_exit_margin_m > 0.0:
+            # Only a track outside the polygon that is in the zone can leave it: the others need no distance.
+            leaving = np.array([zone.id in self._tracks[t].zones for t in ids], dtype=bool) & ~inside
+            outside_far = np.zeros_like(inside)
+            if leaving.any():
+                outside_far[leaving] = zone.distance_m(xy[leaving]) > self.options.zone_exit_margin_m
         events = []
         for t_id, is_in, is_far in zip(ids, inside.tolist(), outside_far.tolist(), strict=True):
             mem = self._tracks[t_id]
