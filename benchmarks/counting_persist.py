@@ -14,10 +14,10 @@ periodic save, which the fast feed would otherwise skip); stamps are near the ho
 stamp, fed as fast as the service takes them.
 
 Printed per checkout and round: CPU ms per frame (``time.process_time`` over the whole stream, so it includes the
-periodic saves), ms per frame that produced events, the history's size, the line totals (equal between checkouts
-when both count the same). With ``--compare-ref DIR`` the same stream is fed through the code of DIR
-(``PYTHONPATH=DIR``) in turn with this checkout, ``--rounds`` times, so both see the same machine load. Also
-printed: what the per-track memory holds at the end of the stream (tracks kept, how many are still published,
+periodic saves), ms per frame that produced events, ms per periodic save, the history's size, the line totals
+(equal between checkouts when both count the same). With ``--compare-ref DIR`` the same stream is fed through the
+code of DIR (``PYTHONPATH=DIR``) in turn with this checkout, ``--rounds`` times, so both see the same machine
+load. Also printed: what the per-track memory holds at the end of the stream (tracks kept, how many are still published,
 how many never became active, JSON size of the state).
 
     PYTHONPATH=$PWD SPBTRACK_KIT_DIR=../shared .venv/bin/python benchmarks/counting_persist.py --k 8
@@ -123,7 +123,8 @@ def feed(stream: Path, site_path: Path, work: Path, state_save_s: float) -> dict
     shift = time.time_ns() - (frames[0].stamp_ns + len(frames) * FRAME_NS)  # the stream lies in the recent past
     shifted = [encode(f.model_copy(update={"stamp_ns": f.stamp_ns + shift})) for f in frames]
     received = [f.stamp_ns + shift + 30_000_000 for f in frames]
-    event_cpu = 0.0
+    event_cpu = save_cpu = 0.0
+    saves = 0
     event_frames = 0
     events = 0
     c0 = time.process_time()
@@ -132,7 +133,10 @@ def feed(stream: Path, site_path: Path, work: Path, state_save_s: float) -> dict
         got = svc.handle_frame(payload, received_ns=received_ns)
         svc.tick()
         if (i + 1) % save_every == 0:
+            s0 = time.process_time()
             svc.save_state()
+            save_cpu += time.process_time() - s0
+            saves += 1
         if got:
             event_cpu += time.process_time() - e0
             event_frames += 1
@@ -153,6 +157,7 @@ def feed(stream: Path, site_path: Path, work: Path, state_save_s: float) -> dict
         "event_frames": event_frames,
         "events": events,
         "ms_per_event_frame": 1000.0 * event_cpu / max(1, event_frames),
+        "ms_per_save": 1000.0 * save_cpu / max(1, saves),
         "tracks_kept": len(tracks),
         "tracks_published": len(published & {int(t) for t in tracks}),
         "tracks_never_active": never_active,
@@ -182,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clutter", type=float, default=1.0, help="false detections per frame, mean (default 1)")
     ap.add_argument("--seed", type=int, default=5, help="seed of the detection noise (default 5)")
     ap.add_argument(
-        "--state-save-s", type=float, default=5.0, help="periodic state save, s of stamps (default 5, the config's)"
+        "--state-save-s", type=float, default=1.0, help="periodic state save, s of stamps (default 1, the config's)"
     )
     ap.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also feed through DIR's code")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of each checkout (default 3)")
@@ -207,7 +212,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"round {r + 1} {name:>4}: {res['cpu_ms_per_frame']:.3f} ms/frame, "
                     f"{res['ms_per_event_frame']:.3f} ms/event frame ({res['event_frames']} of {res['frames']} "
-                    f"frames, {res['events']} events), history {res['history_b'] / 1e3:.0f} kB, "
+                    f"frames, {res['events']} events), {res['ms_per_save']:.2f} ms/periodic save, "
+                    f"history {res['history_b'] / 1e3:.0f} kB, "
                     f"lines {json.dumps(res['lines'], sort_keys=True)}  load {os.getloadavg()[0]:.2f}",
                     flush=True,
                 )

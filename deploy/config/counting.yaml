@@ -11,7 +11,7 @@ reset:
   period: daily               # at local midnight in the site's time zone
   at: "00:00"
 state_path: /var/lib/spbtrack/counting-state.json
-state_save_s: 5.0
+state_save_s: 1.0           # per-track memory; totals are committed with every event
 history_path: /var/lib/spbtrack/count-history.sqlite
 history_retention_days: 90
 api:

@@ -108,7 +108,11 @@ class CountingServiceConfig(ServiceSettings, env_prefix="SPB_COUNT__"):
         "history file (committed with its events) and this file is only read once, to migrate",
     )
     state_save_s: float = Field(
-        5.0, gt=0.0, le=3600.0, description="Counter state save period (besides every frame with events), seconds"
+        1.0,
+        gt=0.0,
+        le=3600.0,
+        description="Save period of the per-track memory, seconds (the totals are committed with every event): a "
+        "crash can lose the crossings of tracks first seen within this long before it (docs/site.md)",
     )
     history_path: Path | None = Field(
         Path("var/count-history.sqlite"), description="SQLite history file; unset keeps no history"
