@@ -239,6 +239,9 @@ class SiteCounter:
         self.frames = 0
         self.stale = 0
         self.tracker_restarts = 0
+        #: Set when the per-track memory changed in a way its events do not tell (:meth:`replay` cannot redo it:
+        #: a handover marks the vanished track); the service then saves the memory with the events, and clears it.
+        self.memory_save_due = False
 
     # ----------------------------------------------------------------------------------------------- queries
     def occupancy_ids(self, zone_id: str) -> list[int]:
@@ -410,6 +413,7 @@ class SiteCounter:
         if best is None:
             return False
         best[1].handed_over = True
+        self.memory_save_due = True
         return True
 
     def _update_zone(self, zone: _Zone, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:

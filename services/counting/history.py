@@ -73,8 +73,9 @@ class HistoryStore(ABC):
     """Where count history lives."""
 
     @abstractmethod
-    def record_events(self, events: Sequence[Event], state: str | None = None) -> None:
-        """Store events and fold them into the aggregates; with ``state``, save it too; all in one transaction."""
+    def record_events(self, events: Sequence[Event], state: str | None = None, tracks: str | None = None) -> None:
+        """Store events and fold them into the aggregates; with ``state`` (the totals) and ``tracks`` (the
+        per-track memory, marked as including these events), save them too; all in one transaction."""
 
     @abstractmethod
     def save_state(self, state: str, tracks: str | None = None) -> None:
@@ -203,10 +204,10 @@ class SqliteHistory(HistoryStore):
             out.append((site, kind, target, res, bucket, *values))
         return out
 
-    def record_events(self, events: Sequence[Event], state: str | None = None) -> None:
+    def record_events(self, events: Sequence[Event], state: str | None = None, tracks: str | None = None) -> None:
         if not events:
             if state is not None:
-                self.save_state(state)
+                self.save_state(state, tracks)
             return
         ev_rows = []
         agg_rows: list[tuple[object, ...]] = []
@@ -243,6 +244,8 @@ class SqliteHistory(HistoryStore):
                 self._db.executemany(_UPSERT, agg_rows)
                 if state is not None:
                     self._db.execute(_SAVE_STATE, (time.time_ns(), state))
+                if tracks is not None:
+                    self._db.execute(_SAVE_TRACKS, (time.time_ns(), tracks))
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")

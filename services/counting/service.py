@@ -395,19 +395,22 @@ class CountingService:
         """Commit ``events`` and the totals that include them together; the caller holds ``self.lock``.
 
         With a history both go into one SQLite transaction, and the per-track memory only with ``tracks`` (the
-        periodic save): after a crash the memory saved last is brought up to date with the events stored after
-        it (:meth:`SiteCounter.replay`), so no crossing or zone entry is counted twice. Without a history the
+        periodic save) or after a change that the events do not tell (a handover): after a crash the memory saved
+        last is brought up to date with the events stored after it (:meth:`SiteCounter.replay`), so no crossing or
+        zone entry is counted twice. Without a history the
         state file (totals and memory) is rewritten atomically whenever a frame caused events. Either way a
         running count never goes back after a crash.
         """
         try:
             if self.history is not None:
-                if events:
-                    self.history.record_events(events, state=self._state_text(tracks=False))
-                if tracks or not events:
-                    self.history.save_state(
-                        self._state_text(tracks=False), tracks=self._tracks_text() if tracks else None
-                    )
+                # A change of the memory that replaying the events cannot redo (a handover) is saved with them.
+                tracks = tracks or any(c.memory_save_due for c in self.counters.values())
+                self.history.record_events(
+                    events, state=self._state_text(tracks=False), tracks=self._tracks_text() if tracks else None
+                )
+                if tracks:
+                    for c in self.counters.values():
+                        c.memory_save_due = False
             else:
                 atomic_write_bytes(self.cfg.state_path, self._state_text().encode())
             self._history_failing = False

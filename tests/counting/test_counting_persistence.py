@@ -223,3 +223,29 @@ def test_prune_keeps_the_newest_event_so_marks_never_repeat(tmp_path: Path) -> N
         assert store.events_after(saved[1]) == [new]
     finally:
         store.close()
+
+
+def test_a_handover_saves_the_memory_with_its_event(tmp_path: Path) -> None:
+    """Replaying a crossing cannot tell that a vanished track gave its side away: that memory is saved at once."""
+    svc = service(tmp_path)
+    try:
+        now = time.time_ns() - 10_000_000_000
+        paths: list[list[Track]] = [[track(1, x)] for x in walk(3.0, 0.1, 15)]  # lost inside the band
+        paths += [[track(9, 5.0, 5.0)]] * 5
+        paths += [[track(2, x)] for x in walk(0.0, -3.0, 15)]  # its successor, born in the band
+        crossed = []
+        for k, tracks in enumerate(paths):
+            got = svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=now + k * DT_NS, seq=k + 1, tracks=tracks)))
+            crossed += [e for e in got if e.kind == EventKind.LINE_CROSS]
+            if crossed:
+                break
+        assert [(e.track_id, e.direction) for e in crossed] == [(2, "in")]
+        assert svc.history is not None
+        saved = svc.history.load_tracks()
+        assert saved is not None
+        text, mark = saved
+        assert svc.history.events_after(mark) == []  # saved in the transaction of the handover's crossing
+        handed_over = json.loads(text)["sites"]["hq"]["tracks"]["1"]["lines"]["door"][5][4]
+        assert handed_over is True
+    finally:
+        svc.close()
