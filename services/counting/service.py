@@ -369,6 +369,11 @@ class CountingService:
                             log.info("%d events of %s stored after its per-track memory replayed into it", n, site)
                     counter.check_reset(now_ns)
             log.info("counter state restored from %s", where)
+            if self.history is not None and mark is None:
+                # A state file, or a history of a build that kept the memory with the totals: from now on the
+                # totals are committed without the memory, so the memory gets its own save at once.
+                with self.lock:
+                    self._persist([], tracks=True)
         except (OSError, ValueError, AttributeError, TypeError, sqlite3.Error) as exc:
             log.error("counter state %s not restored, starting from zero: %s", where, exc)
             self.ctx.errors.labels("state_restore").inc()

@@ -249,3 +249,28 @@ def test_a_handover_saves_the_memory_with_its_event(tmp_path: Path) -> None:
         assert handed_over is True
     finally:
         svc.close()
+
+
+def test_a_history_of_the_build_before_keeps_its_memory_across_the_first_crash(tmp_path: Path) -> None:
+    """The build before kept the memory inside the totals' row: it is saved on its own at the first start."""
+    now = time.time_ns() - 5_000_000_000
+    old = SiteCounter(SITE)
+    events = []
+    for k in range(5):
+        events += old.process(TrackFrame(site="hq", stamp_ns=now + k * DT_NS, seq=k + 1, tracks=[track(1, -3.0)]))
+    store = SqliteHistory(tmp_path / "history.sqlite")
+    store.record_events(events, state=json.dumps({"version": 1, "saved_ns": now, "sites": {"hq": old.state_dict()}}))
+    store.close()
+    first = service(tmp_path)  # restores, then dies without a save of its own (a crash)
+    assert first.history is not None and first.history.load_tracks() is not None
+    first.history = None
+    first.ctx.close()
+    second = service(tmp_path)
+    try:
+        assert second.counts()["sites"]["hq"]["zones"]["hall"]["occupancy"] == 1
+        got = second.handle_frame(
+            encode(TrackFrame(site="hq", stamp_ns=now + DT_NS * 6, seq=7, tracks=[track(1, -3.0)]))
+        )
+        assert got == []  # still in the hall: no second entry
+    finally:
+        second.close()
