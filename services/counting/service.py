@@ -402,9 +402,8 @@ class CountingService:
         With a history both go into one SQLite transaction, and the per-track memory only with ``tracks`` (the
         periodic save) or after a change that the events do not tell (a handover): after a crash the memory saved
         last is brought up to date with the events stored after it (:meth:`SiteCounter.replay`), so no crossing or
-        zone entry is counted twice. Without a history the
-        state file (totals and memory) is rewritten atomically whenever a frame caused events. Either way a
-        running count never goes back after a crash.
+        zone entry is counted twice. Without a history the state file (totals and memory) is rewritten atomically
+        whenever a frame caused events. Either way a running count never goes back after a crash.
         """
         try:
             if self.history is not None:
