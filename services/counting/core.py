@@ -242,6 +242,9 @@ class SiteCounter:
         #: Set when the per-track memory changed in a way its events do not tell (:meth:`replay` cannot redo it:
         #: a handover marks the vanished track); the service then saves the memory with the events, and clears it.
         self.memory_save_due = False
+        # Tracks born, or whose committed side changed, since the memory was last saved in full (see state_dict).
+        self._fresh: set[int] = set()
+        self._restored_fresh: set[int] = set()
 
     # ----------------------------------------------------------------------------------------------- queries
     def occupancy_ids(self, zone_id: str) -> list[int]:
@@ -308,6 +311,7 @@ class SiteCounter:
             mem = self._tracks.get(t.id)
             if mem is None:
                 mem = self._tracks[t.id] = _TrackMemory(last_seen_ns=stamp)
+                self._fresh.add(t.id)
             mem.last_seen_ns = stamp
         movers = list(active)
         if self.options.line_sides_from_candidates:
@@ -388,6 +392,7 @@ class SiteCounter:
                     mem.pending = None if mem.pending is not None and mem.pending != direction else direction
             if side != mem.side:
                 mem.cross_t = None
+                self._fresh.add(t_id)  # a side change without a count is not in the events: see state_dict
             mem.side = side
         return events
 
@@ -536,9 +541,12 @@ class SiteCounter:
     def state_dict(self, tracks: bool = True) -> dict[str, Any]:
         """Everything needed to continue after a restart, as JSON-able values.
 
-        With ``tracks=False`` only the totals, the clock and the limit flags (a few hundred bytes, whatever the
-        crowd): the part that must be committed with every event. The per-track memory (:meth:`tracks_dict`) can
-        be saved less often and brought up to date with :meth:`replay`.
+        With ``tracks=False``: the totals, the clock, the limit flags and, under ``fresh``, the memory of the tracks
+        born or moved to another side since the memory was last saved in full (:meth:`memory_saved`): the part to
+        commit with every event, small whatever the crowd. The rest of the memory (:meth:`tracks_dict`) can be
+        saved less often and brought up to date with :meth:`replay`; a new track's memory is thus as new as the
+        totals from its first event on, so a crossing it makes while the process is down or in the frame the
+        process dies with is judged from where it was, as for every track before.
         """
         state: dict[str, Any] = {
             "version": STATE_VERSION,
@@ -552,10 +560,18 @@ class SiteCounter:
         }
         if tracks:
             state["tracks"] = self.tracks_dict()
+        else:
+            state["fresh"] = self.tracks_dict(self._fresh)
         return state
 
-    def tracks_dict(self) -> dict[str, Any]:
-        """The per-track memory (committed sides, crossings under way, zone entries), as JSON-able values."""
+    def memory_saved(self) -> None:
+        """The whole per-track memory was saved: tracks born or moved from now on are ``fresh`` again."""
+        self._fresh.clear()
+
+    def tracks_dict(self, only: set[int] | None = None) -> dict[str, Any]:
+        """The per-track memory (committed sides, crossings under way, zone entries), as JSON-able values; with
+        ``only``, of those tracks."""
+        tracks = self._tracks if only is None else {t: self._tracks[t] for t in only if t in self._tracks}
         return {
             str(t_id): {
                 "seen": m.last_seen_ns,
@@ -573,12 +589,13 @@ class SiteCounter:
                 },
                 "zones": {k: v.enter_ns for k, v in m.zones.items()},
             }
-            for t_id, m in self._tracks.items()
+            for t_id, m in tracks.items()
         }
 
     def load_state(self, state: dict[str, Any], now_ns: int | None = None, ahead_s: float = 2.0) -> None:
         """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored; a state
-        without ``tracks`` restores no per-track memory.
+        without ``tracks`` restores no per-track memory but its ``fresh`` tracks (which replace older memory of
+        the same tracks, and which :meth:`replay` leaves alone: they are as new as the totals).
 
         With the host time ``now_ns``, a state whose time lies more than ``ahead_s`` ahead of it (saved after a
         frame from the future) is restored without that time: the totals come back, the stamp and the per-track
@@ -614,7 +631,9 @@ class SiteCounter:
             lines = set(self.line_totals)
             zones = set(self.zone_totals)
             self._tracks = {}
-            for t_key, m in state.get("tracks", {}).items():
+            fresh = state.get("fresh", {})
+            self._restored_fresh = set() if from_future else {int(t) for t in fresh}
+            for t_key, m in [*state.get("tracks", {}).items(), *fresh.items()]:
                 if from_future:
                     break
                 self._tracks[int(t_key)] = _TrackMemory(
@@ -633,14 +652,14 @@ class SiteCounter:
         A ``line_cross`` commits its track to the side it crossed to (``in``: left), with no crossing under way;
         a ``zone_enter`` puts the track in the zone from the event's stamp; a ``zone_exit`` takes it out. So a
         crossing or entry counted after the memory was saved is never counted again after a restart. Events of
-        other sites, lines or zones no longer configured are skipped. Totals are not touched: they were committed
-        with the events.
+        other sites, lines or zones no longer configured, and of tracks restored from ``fresh`` (as new as the
+        totals), are skipped. Totals are not touched: they were committed with the events.
         """
         lines = set(self.line_totals)
         zones = set(self.zone_totals)
         applied = 0
         for e in events:
-            if e.site != self.site or e.track_id is None:
+            if e.site != self.site or e.track_id is None or e.track_id in self._restored_fresh:
                 continue
             target_known = (e.kind == EventKind.LINE_CROSS and e.line in lines) or (
                 e.kind in (EventKind.ZONE_ENTER, EventKind.ZONE_EXIT) and e.zone in zones

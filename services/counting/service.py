@@ -415,6 +415,7 @@ class CountingService:
                 if tracks:
                     for c in self.counters.values():
                         c.memory_save_due = False
+                        c.memory_saved()
             else:
                 atomic_write_bytes(self.cfg.state_path, self._state_text().encode())
             self._history_failing = False

@@ -64,8 +64,10 @@ def service(folder: Path) -> CountingService:
     return CountingService(cfg, [SITE], MemoryTransport(MemoryBus()))
 
 
-# The process that crashes: it saves its memory once, then two people cross the door and enter the hall (events
-# committed), and it waits to be killed. Frames are numbered from the base stamp given on the command line.
+# The process that crashes. It saves its whole memory once (person 1 right of the door, person 3 left of it and
+# outside the hall); after that, 1 and 2 cross the door into the hall (2 appears after the save), 3 steps into
+# the hall (no side change: only the replay of its entry knows it), and 4 appears and walks up to the door; 3's
+# entry is the last event, committed with 4's memory. Then it waits to be killed.
 CHILD = """
 import sys, time
 from pathlib import Path
@@ -81,18 +83,20 @@ def send(tracks):
     n += 1
     svc.handle_frame(encode(TrackFrame(site="hq", stamp_ns=base + n * DT_NS, seq=n, tracks=tracks)))
 for _ in range(5):
-    send([track(1, 3.0)])
-svc.save_state()  # the last save of the per-track memory before the crash: person 1 right of the door
+    send([track(1, 3.0), track(3, -0.5, -1.5)])
+svc.save_state()  # the last save of the whole memory before the crash
 for x in walk(3.0, -3.0):
-    send([track(1, x)])
-for x in walk(3.0, -3.0):  # person 2 appears after that save and crosses too
-    send([track(1, -3.0), track(2, x, 1.0)])
+    send([track(1, x), track(3, -0.5, -1.5)])
+for x in walk(3.0, -3.0):
+    send([track(1, -3.0), track(2, x, 1.0), track(3, -0.5, -1.5)])
+for x3, x4 in zip(walk(-0.5, -1.2, 8), walk(3.0, 0.77, 7) + [0.77]):
+    send([track(1, -3.0), track(2, -3.0, 1.0), track(3, x3, -1.5), track(4, x4, -1.0)])
 print(n, flush=True)
 time.sleep(600)
 """
 
 
-def test_a_sigkill_between_memory_saves_counts_no_crossing_or_entry_twice(tmp_path: Path) -> None:
+def test_a_sigkill_between_memory_saves_counts_no_crossing_or_entry_twice_and_misses_none(tmp_path: Path) -> None:
     base = time.time_ns() - 20_000_000_000
     child = subprocess.Popen(
         [sys.executable, "-c", CHILD, str(tmp_path), str(base)],
@@ -122,22 +126,27 @@ def test_a_sigkill_between_memory_saves_counts_no_crossing_or_entry_twice(tmp_pa
     try:
         counts = svc.counts()["sites"]["hq"]
         assert counts["lines"]["door"] == {"in": 2, "out": 0}
-        assert counts["zones"]["hall"]["occupancy"] == 2 and counts["zones"]["hall"]["enters"] == 2
-        # Both stand in the hall: restored memory from before the crossings would count both again.
+        assert counts["zones"]["hall"]["occupancy"] == 3 and counts["zones"]["hall"]["enters"] == 3
+        # 1, 2 and 3 stand in the hall: memory from before their crossings or entry would count them again. 4 is
+        # seen past the door (its crossing frame died with the process): its memory from the last event knows
+        # where it was, so it counts, once.
         for _ in range(5):
-            send([track(1, -3.0), track(2, -3.0, 1.0)])
-        assert events == []
-        # Person 1 walks back out: the memory after the replay knows the side, the exit counts once.
+            send([track(1, -3.0), track(2, -3.0, 1.0), track(3, -1.2, -1.5), track(4, -0.6, -1.0)])
+        assert [(e.kind, e.track_id, e.direction, e.count) for e in events] == [(EventKind.LINE_CROSS, 4, "in", 3)], (
+            events
+        )
+        events.clear()
+        # Person 1 walks back out: the memory after the replay knows its side, the exit counts once.
         for x in walk(-3.0, 3.0):
-            send([track(1, x), track(2, -3.0, 1.0)])
+            send([track(1, x), track(2, -3.0, 1.0), track(3, -1.2, -1.5), track(4, -0.6, -1.0)])
         kinds = sorted((e.kind.value, e.direction or "") for e in events)
         assert kinds == [("line_cross", "out"), ("zone_exit", "")], kinds
         counts = svc.counts()["sites"]["hq"]
-        assert counts["lines"]["door"] == {"in": 2, "out": 1}
-        assert counts["zones"]["hall"]["enters"] == 2 and counts["zones"]["hall"]["occupancy"] == 1
+        assert counts["lines"]["door"] == {"in": 3, "out": 1}
+        assert counts["zones"]["hall"]["enters"] == 3 and counts["zones"]["hall"]["occupancy"] == 2
         assert svc.history is not None
         stored = [e for e in svc.history.events("hq", 0, 2**62) if e.kind == EventKind.LINE_CROSS]
-        assert [(e.direction, e.count) for e in stored] == [("in", 1), ("in", 2), ("out", 1)]
+        assert [(e.direction, e.count) for e in stored] == [("in", 1), ("in", 2), ("in", 3), ("out", 1)]
     finally:
         svc.close()
 
