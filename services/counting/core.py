@@ -499,6 +499,7 @@ class SiteCounter:
                 unseen_ns > forget_ns or (mem.last_active_ns is None and unseen_ns > never_active_ns)
             ):
                 del self._tracks[t_id]
+                self._fresh.discard(t_id)
         if len(self._tracks) > self.options.max_tracks:
             oldest = sorted(self._tracks, key=lambda k: self._tracks[k].last_seen_ns)
             for t_id in oldest[: len(self._tracks) - self.options.max_tracks]:
@@ -507,6 +508,7 @@ class SiteCounter:
                     if zone_id in zones:
                         events.append(self._exit_event(zones[zone_id], t_id, stamp, "was forgotten in"))
                 del self._tracks[t_id]
+                self._fresh.discard(t_id)
         return events
 
     def _check_limits(self, stamp: int) -> list[Event]:
