@@ -35,6 +35,7 @@ Rules (see ``docs/site.md``):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Any, Literal
@@ -69,6 +70,14 @@ class CountingOptions(BaseModel):
     )
     forget_s: float = Field(
         30.0, gt=0.0, le=86_400.0, description="Per-track memory is dropped after this long unseen, seconds"
+    )
+    candidate_forget_s: float = Field(
+        3.0,
+        gt=0.0,
+        le=86_400.0,
+        description="Per-track memory of a track that never became active is dropped this long after the tracker "
+        "last published it (never less than line_handover_s), seconds: the tracker deletes such a track for good "
+        "and never reuses its id, so only a handover could still read it",
     )
     max_tracks: int = Field(
         20_000, ge=1, le=1_000_000, description="Cap of remembered tracks per site (oldest forgotten first)"
@@ -185,18 +194,17 @@ class _Zone:
         self.id = cfg.id
         self.polygon = np.asarray(cfg.polygon, dtype=np.float64)
         self.limit = cfg.limit
+        self._ab = np.roll(self.polygon, -1, axis=0) - self.polygon  # (K, 2) edges
+        self._ab2 = np.maximum((self._ab * self._ab).sum(axis=1), 1e-12)
 
     def inside(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         return points_in_polygon(xy, self.polygon)
 
     def distance_m(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
         """Distance of each point to the polygon's boundary, metres."""
-        a = self.polygon
-        b = np.roll(a, -1, axis=0)
-        ab = b - a  # (K, 2)
+        a, ab = self.polygon, self._ab
         rel = xy[:, None, :] - a[None, :, :]  # (N, K, 2)
-        denom = np.maximum((ab * ab).sum(axis=1), 1e-12)
-        t = np.clip((rel * ab[None]).sum(axis=2) / denom[None], 0.0, 1.0)
+        t = np.clip((rel * ab[None]).sum(axis=2) / self._ab2[None], 0.0, 1.0)
         closest = a[None] + t[..., None] * ab[None]
         dist: npt.NDArray[np.float64] = np.linalg.norm(xy[:, None, :] - closest, axis=2).min(axis=1)
         return dist
@@ -231,6 +239,12 @@ class SiteCounter:
         self.frames = 0
         self.stale = 0
         self.tracker_restarts = 0
+        #: Set when the per-track memory changed in a way its events do not tell (:meth:`replay` cannot redo it:
+        #: a handover marks the vanished track); the service then saves the memory with the events, and clears it.
+        self.memory_save_due = False
+        # Tracks born, or whose committed side changed, since the memory was last saved in full (see state_dict).
+        self._fresh: set[int] = set()
+        self._restored_fresh: set[int] = set()
 
     # ----------------------------------------------------------------------------------------------- queries
     def occupancy_ids(self, zone_id: str) -> list[int]:
@@ -297,6 +311,7 @@ class SiteCounter:
             mem = self._tracks.get(t.id)
             if mem is None:
                 mem = self._tracks[t.id] = _TrackMemory(last_seen_ns=stamp)
+                self._fresh.add(t.id)
             mem.last_seen_ns = stamp
         movers = list(active)
         if self.options.line_sides_from_candidates:
@@ -377,6 +392,7 @@ class SiteCounter:
                     mem.pending = None if mem.pending is not None and mem.pending != direction else direction
             if side != mem.side:
                 mem.cross_t = None
+                self._fresh.add(t_id)  # a side change without a count is not in the events: see state_dict
             mem.side = side
         return events
 
@@ -402,14 +418,18 @@ class SiteCounter:
         if best is None:
             return False
         best[1].handed_over = True
+        self.memory_save_due = True
         return True
 
     def _update_zone(self, zone: _Zone, ids: list[int], xy: npt.NDArray[np.float64], stamp: int) -> list[Event]:
         inside = zone.inside(xy)
         outside_far = ~inside
-        if self.options.zone_exit_margin_m > 0.0 and (~inside).any():
-            dist = zone.distance_m(xy)
-            outside_far = (~inside) & (dist > self.options.zone_exit_margin_m)
+        if self.options.zone_exit_margin_m > 0.0:
+            # Only a track outside the polygon that is in the zone can leave it: the others need no distance.
+            leaving = np.array([zone.id in self._tracks[t].zones for t in ids], dtype=bool) & ~inside
+            outside_far = np.zeros_like(inside)
+            if leaving.any():
+                outside_far[leaving] = zone.distance_m(xy[leaving]) > self.options.zone_exit_margin_m
         events = []
         for t_id, is_in, is_far in zip(ids, inside.tolist(), outside_far.tolist(), strict=True):
             mem = self._tracks[t_id]
@@ -461,6 +481,9 @@ class SiteCounter:
         events = []
         absent_ns = int(self.options.absent_exit_s * 1e9)
         forget_ns = int(self.options.forget_s * 1e9)
+        # A track that never became active and is no longer published was deleted by the tracker (only tracks
+        # that were active are parked in its memory, published as lost): nothing but a handover reads it again.
+        never_active_ns = int(max(self.options.candidate_forget_s, self.options.line_handover_s) * 1e9)
         zones = {z.id: z for z in self.zones}
         for t_id in list(self._tracks):
             mem = self._tracks[t_id]
@@ -471,8 +494,12 @@ class SiteCounter:
                         events.append(self._exit_event(zones[zone_id], t_id, stamp, "was lost in"))
                     else:
                         mem.zones.pop(zone_id)
-            if stamp - mem.last_seen_ns > forget_ns and not mem.zones:
+            unseen_ns = stamp - mem.last_seen_ns
+            if not mem.zones and (
+                unseen_ns > forget_ns or (mem.last_active_ns is None and unseen_ns > never_active_ns)
+            ):
                 del self._tracks[t_id]
+                self._fresh.discard(t_id)
         if len(self._tracks) > self.options.max_tracks:
             oldest = sorted(self._tracks, key=lambda k: self._tracks[k].last_seen_ns)
             for t_id in oldest[: len(self._tracks) - self.options.max_tracks]:
@@ -481,6 +508,7 @@ class SiteCounter:
                     if zone_id in zones:
                         events.append(self._exit_event(zones[zone_id], t_id, stamp, "was forgotten in"))
                 del self._tracks[t_id]
+                self._fresh.discard(t_id)
         return events
 
     def _check_limits(self, stamp: int) -> list[Event]:
@@ -512,9 +540,17 @@ class SiteCounter:
         return self._over_limit.get(zone_id, False)
 
     # ----------------------------------------------------------------------------------------------- state
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue after a restart, as JSON-able values."""
-        return {
+    def state_dict(self, tracks: bool = True) -> dict[str, Any]:
+        """Everything needed to continue after a restart, as JSON-able values.
+
+        With ``tracks=False``: the totals, the clock, the limit flags and, under ``fresh``, the memory of the tracks
+        born or moved to another side since the memory was last saved in full (:meth:`memory_saved`): the part to
+        commit with every event, small whatever the crowd. The rest of the memory (:meth:`tracks_dict`) can be
+        saved less often and brought up to date with :meth:`replay`; a new track's memory is thus as new as the
+        totals from its first event on, so a crossing it makes while the process is down or in the frame the
+        process dies with is judged from where it was, as for every track before.
+        """
+        state: dict[str, Any] = {
             "version": STATE_VERSION,
             "site": self.site,
             "period": self.period,
@@ -523,29 +559,45 @@ class SiteCounter:
             "lines": {k: [v.n_in, v.n_out] for k, v in self.line_totals.items()},
             "zones": {k: [v.enters, v.exits, v.dwell_total_s, v.max_occupancy] for k, v in self.zone_totals.items()},
             "over_limit": dict(self._over_limit),
-            "tracks": {
-                str(t_id): {
-                    "seen": m.last_seen_ns,
-                    "active": m.last_active_ns,
-                    "lines": {
-                        k: [
-                            v.side,
-                            v.last_d,
-                            v.last_t,
-                            v.cross_t,
-                            v.pending,
-                            [v.born_in_band, v.born_ns, v.born_d, v.born_t, v.handed_over],
-                        ]
-                        for k, v in m.lines.items()
-                    },
-                    "zones": {k: v.enter_ns for k, v in m.zones.items()},
-                }
-                for t_id, m in self._tracks.items()
-            },
+        }
+        if tracks:
+            state["tracks"] = self.tracks_dict()
+        else:
+            state["fresh"] = self.tracks_dict(self._fresh)
+        return state
+
+    def memory_saved(self) -> None:
+        """The whole per-track memory was saved: tracks born or moved from now on are ``fresh`` again."""
+        self._fresh.clear()
+
+    def tracks_dict(self, only: set[int] | None = None) -> dict[str, Any]:
+        """The per-track memory (committed sides, crossings under way, zone entries), as JSON-able values; with
+        ``only``, of those tracks."""
+        tracks = self._tracks if only is None else {t: self._tracks[t] for t in only if t in self._tracks}
+        return {
+            str(t_id): {
+                "seen": m.last_seen_ns,
+                "active": m.last_active_ns,
+                "lines": {
+                    k: [
+                        v.side,
+                        v.last_d,
+                        v.last_t,
+                        v.cross_t,
+                        v.pending,
+                        [v.born_in_band, v.born_ns, v.born_d, v.born_t, v.handed_over],
+                    ]
+                    for k, v in m.lines.items()
+                },
+                "zones": {k: v.enter_ns for k, v in m.zones.items()},
+            }
+            for t_id, m in tracks.items()
         }
 
     def load_state(self, state: dict[str, Any], now_ns: int | None = None, ahead_s: float = 2.0) -> None:
-        """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored.
+        """Continue from :meth:`state_dict` output. Lines and zones no longer configured are ignored; a state
+        without ``tracks`` restores no per-track memory but its ``fresh`` tracks (which replace older memory of
+        the same tracks, and which :meth:`replay` leaves alone: they are as new as the totals).
 
         With the host time ``now_ns``, a state whose time lies more than ``ahead_s`` ahead of it (saved after a
         frame from the future) is restored without that time: the totals come back, the stamp and the per-track
@@ -581,7 +633,9 @@ class SiteCounter:
             lines = set(self.line_totals)
             zones = set(self.zone_totals)
             self._tracks = {}
-            for t_key, m in state["tracks"].items():
+            fresh = state.get("fresh", {})
+            self._restored_fresh = set() if from_future else {int(t) for t in fresh}
+            for t_key, m in [*state.get("tracks", {}).items(), *fresh.items()]:
                 if from_future:
                     break
                 self._tracks[int(t_key)] = _TrackMemory(
@@ -592,6 +646,47 @@ class SiteCounter:
                 )
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"malformed counter state: {exc}") from exc
+
+    def replay(self, events: Sequence[Event]) -> int:
+        """Bring restored per-track memory up to date with events counted after it was saved; returns how many
+        applied.
+
+        A ``line_cross`` commits its track to the side it crossed to (``in``: left), with no crossing under way;
+        a ``zone_enter`` puts the track in the zone from the event's stamp; a ``zone_exit`` takes it out. So a
+        crossing or entry counted after the memory was saved is never counted again after a restart. Events of
+        other sites, lines or zones no longer configured, and of tracks restored from ``fresh`` (as new as the
+        totals), are skipped. Totals are not touched: they were committed with the events.
+        """
+        lines = set(self.line_totals)
+        zones = set(self.zone_totals)
+        applied = 0
+        for e in events:
+            if e.site != self.site or e.track_id is None or e.track_id in self._restored_fresh:
+                continue
+            target_known = (e.kind == EventKind.LINE_CROSS and e.line in lines) or (
+                e.kind in (EventKind.ZONE_ENTER, EventKind.ZONE_EXIT) and e.zone in zones
+            )
+            if not target_known:
+                continue
+            mem = self._tracks.get(e.track_id)
+            if mem is None:
+                mem = self._tracks[e.track_id] = _TrackMemory(last_seen_ns=e.stamp_ns)
+            mem.last_seen_ns = max(mem.last_seen_ns, e.stamp_ns)
+            mem.last_active_ns = max(mem.last_active_ns or e.stamp_ns, e.stamp_ns)
+            if e.kind == EventKind.LINE_CROSS and e.line is not None:
+                line_mem = mem.lines.get(e.line)
+                if line_mem is None:
+                    line_mem = mem.lines[e.line] = _LineMemory(born_ns=e.stamp_ns)
+                line_mem.side = 1 if e.direction == "in" else -1
+                # Where the track was is not known any more: the next frame sets it, a crossing needs another.
+                line_mem.last_d = line_mem.last_t = line_mem.cross_t = None
+                line_mem.pending = None
+            elif e.kind == EventKind.ZONE_ENTER and e.zone is not None:
+                mem.zones[e.zone] = _ZoneMemory(enter_ns=e.stamp_ns)
+            elif e.zone is not None:
+                mem.zones.pop(e.zone, None)
+            applied += 1
+        return applied
 
 
 def _line_memory(values: list[Any]) -> _LineMemory:
