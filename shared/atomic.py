@@ -8,12 +8,17 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import shutil
 import tempfile
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+LOG = logging.getLogger(__name__)
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
@@ -54,6 +59,68 @@ def atomic_savez(path: Path | str, **arrays: Any) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
+
+
+class StateWriter:
+    """Writes ``.npz`` states (:func:`atomic_savez`) on a thread of its own, so a frame loop that saves a learned
+    state does not wait for the compression and the disk: a QT128's voxel background costs about 40 ms of CPU to
+    compress plus an fsync, a frame about 10 ms. The newest state per path wins (one submitted while an older one of
+    the same path still waits replaces it). :meth:`flush` waits until everything submitted is on disk. A failed
+    write is logged and counted in ``failures``; the next save of that path tries again.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._pending: dict[str, dict[str, Any]] = {}
+        self._busy = False
+        self._thread: threading.Thread | None = None
+        self.writes = 0
+        """States written so far."""
+        self.failures = 0
+        """Writes that failed so far."""
+
+    def submit(self, path: Path | str, **arrays: Any) -> None:
+        """Queue a state for ``path``; the caller must not change the arrays afterwards (pass copies)."""
+        with self._cond:
+            self._pending[str(path)] = arrays
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until every state submitted so far is written (or failed); False when ``timeout_s`` ran out."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._cond:
+            while self._pending or self._busy:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+        return True
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending:
+                    self._cond.wait()
+                path = next(iter(self._pending))
+                arrays = self._pending.pop(path)
+                self._busy = True
+            try:
+                atomic_savez(path, **arrays)
+                self.writes += 1
+            except Exception as exc:  # a full or read-only disk must not stop the caller's loop
+                self.failures += 1
+                LOG.error("state %s not written: %s", path, exc)
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()
+
+
+STATE_WRITER = StateWriter()
+"""The process's writer of learned states (one thread for every sensor's background)."""
 
 
 def build_dir_atomically(target: Path, build: Callable[[Path], object]) -> Path:

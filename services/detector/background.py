@@ -11,8 +11,10 @@ Life cycle:
    average falls below ``remove_threshold``. Voxels inside confirmed foreground clusters (a person, even one standing
    still for many minutes) and the voxels in their shadow (seen from the sensor) are frozen: they are not updated at
    all while the person is there, so a person is never absorbed and the wall behind them is never forgotten.
-3. **Persistence**: the state is saved to an ``.npz`` file (atomically) every ``save_interval_s`` and on close, and
-   loaded at start when its geometry matches, so a restart does not relearn.
+3. **Persistence**: the state is saved to an ``.npz`` file (atomically) at the end of learning and every
+   ``save_interval_s`` by the process's state writer thread (:data:`shared.atomic.STATE_WRITER`; the frame loop does
+   not wait for the compression and the disk), and on close (waiting for it), and loaded at start when its
+   geometry matches, so a restart does not relearn.
 
 The voxel grid is dense and bounded: a square of ``2 * range_m`` around the sensor, from ``z_min_m`` to ``z_max_m``.
 """
@@ -27,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from shared.atomic import atomic_savez
+from shared.atomic import STATE_WRITER
 
 F32 = npt.NDArray[np.float32]
 BoolArray = npt.NDArray[np.bool_]
@@ -346,20 +348,24 @@ class BackgroundModel:
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
         if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
-            self.save()
+            self._submit()  # written by the state writer's thread: the frame loop does not wait for it
             self._saves.saved(stamp_ns)
 
-    def save(self) -> None:
-        """Write the learned state to ``config.path`` atomically (no-op without a path or before learning)."""
+    def _submit(self) -> None:
         if self.config.path is None or not self.learned:
             return
-        path = Path(self.config.path)
-        atomic_savez(
-            path,
+        STATE_WRITER.submit(
+            Path(self.config.path),
             meta=np.array(json.dumps(self._meta())),
             ema=self.ema.astype(np.float16),
             background=np.packbits(self.background.reshape(-1)),
         )
+
+    def save(self) -> None:
+        """Write the learned state to ``config.path`` atomically and wait until it is on disk (no-op without a
+        path or before learning; a failed write is logged, see :class:`~shared.atomic.StateWriter`)."""
+        self._submit()
+        STATE_WRITER.flush()
 
     def _load(self, path: Path) -> None:
         if not path.exists():

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from services.detector.background import SaveSchedule
 from services.detector.ground import GroundModel
-from shared.atomic import atomic_savez
+from shared.atomic import STATE_WRITER
 
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
@@ -105,6 +105,17 @@ class RangeImageConfig(BaseModel):
         None, description="State file (.npz); None: beside the voxel background's file (in memory without one)."
     )
     save_interval_s: float = Field(60.0, gt=0.0, description="Period of saving the state to `path`, seconds.")
+
+
+def higher_quantile(samples: list[npt.NDArray[np.floating]], q: float) -> F32:
+    """Per cell, the ``q`` quantile of the samples (one array of cells each) by numpy's ``higher`` method (the
+    ``ceil((n - 1) q)``-th smallest), float32; equal to ``np.quantile(np.stack(samples), q, axis=0,
+    method="higher")``, at a third of its cost: the samples of a cell are laid side by side, so the selection runs
+    along contiguous rows (95 -> 28 ms for 48 samples of a QT128's 65,536 cells)."""
+    n = len(samples)
+    k = min(max(int(np.ceil((n - 1) * q)), 0), n - 1)
+    by_cell = np.stack(samples, axis=1).astype(np.float32)  # (cells, S), C order
+    return np.partition(by_cell, k, axis=1)[:, k].copy()
 
 
 class RangeImageBackground:
@@ -234,8 +245,7 @@ class RangeImageBackground:
         return np.sqrt(near2[: self.n_cells])
 
     def _finish_learning(self, stamp_ns: int) -> None:
-        stack = np.stack(self._samples).astype(np.float32)  # (S, cells)
-        self.background_m = np.quantile(stack, self.learn_fraction, axis=0, method="higher").astype(np.float32)
+        self.background_m = higher_quantile(self._samples, self.learn_fraction)
         self._samples = []
         self._moved[:] = 0.0
         self._refresh_limits()
@@ -281,23 +291,27 @@ class RangeImageBackground:
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
         if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
-            self.save()
+            self._submit()  # written by the state writer's thread: the frame loop does not wait for it
             self._saves.saved(stamp_ns)
 
-    def save(self) -> None:
-        """Write the learned state to ``config.path`` atomically (no-op without a path or before learning)."""
+    def _submit(self) -> None:
         if self.config.path is None or not self.learned:
             return
-        path = Path(self.config.path)
         g = self.ground if self.ground is not None else GroundModel.flat()
-        atomic_savez(
-            path,
+        STATE_WRITER.submit(
+            Path(self.config.path),
             meta=np.array(json.dumps(self._meta())),
-            background_m=self.background_m,
+            background_m=self.background_m.copy(),  # copies: the writer's thread reads them later
             moved=self._moved.astype(np.float16),
-            ground_heights_m=g.heights_m,
+            ground_heights_m=np.array(g.heights_m, copy=True),
             ground_geometry=np.array([g.origin_xy_m[0], g.origin_xy_m[1], g.cell_m, *g.plane], np.float64),
         )
+
+    def save(self) -> None:
+        """Write the learned state to ``config.path`` atomically and wait until it is on disk (no-op without a
+        path or before learning; a failed write is logged, see :class:`~shared.atomic.StateWriter`)."""
+        self._submit()
+        STATE_WRITER.flush()
 
     def _load(self, path: Path) -> None:
         if not path.exists():

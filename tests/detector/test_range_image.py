@@ -11,7 +11,13 @@ import pytest
 
 from services.detector.geometric import GeometricConfig, GeometricDetector
 from services.detector.presets import with_preset
-from services.detector.range_image import RangeImageBackground, RangeImageConfig, range2_m2, state_path_for
+from services.detector.range_image import (
+    RangeImageBackground,
+    RangeImageConfig,
+    higher_quantile,
+    range2_m2,
+    state_path_for,
+)
 from shared.geometry import Pose
 from shared.sim.beams import Qt128Calibration, RotationSchedule, rotation_schedule
 from shared.sim.people import BodyParams, body_primitives
@@ -274,3 +280,15 @@ def test_sensor_detector_passes_the_frames_rings_and_keeps_state_beside_the_back
     assert _found(out.boxes, out.scores) >= 3
     sd.close()
     assert (tmp_path / "bg-qt_a.range.npz").is_file() and (tmp_path / "bg-qt_a.npz").is_file()
+
+
+def test_higher_quantile_equals_numpys_for_every_sample_count() -> None:
+    """The learned background's selection is numpy's ``higher`` quantile, value for value, with empty cells (inf)."""
+    rng = np.random.default_rng(3)
+    for n in range(1, 49):
+        samples = [np.where(rng.random(500) < 0.2, np.inf, rng.random(500) * 30).astype(np.float16) for _ in range(n)]
+        for q in (0.0, 0.1, 0.5, 0.65, 0.9, 1.0):
+            want = np.quantile(np.stack(samples).astype(np.float32), q, axis=0, method="higher")
+            got = higher_quantile(samples, q)
+            assert got.dtype == np.float32
+            np.testing.assert_array_equal(got, want)
