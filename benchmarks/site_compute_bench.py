@@ -1,86 +1,217 @@
 """Tracker service compute per slot, in one process (no network, no scheduling of other processes in the path).
 
 Feeds the service's own ``process_slot`` (fuse -> Tracker.step -> TrackFrame -> publish on the in-memory transport)
-with 4 sensors x N people and prints per-slot wall and CPU time p50/p99/max. Complements
-``site_tracker_bench.py``, whose figures include the transport and the machine's other load.
+with K sensors x N people and prints per-slot wall and CPU time p50/p99/mean. Complements ``site_tracker_bench.py``,
+whose figures include the transport and the machine's other load.
 
-    .venv/bin/python benchmarks/site_compute_bench.py [--people 50] [--slots 600]
+The default scene is the fused case the capacity target is about: 8 overlapping sensors around a 20 m x 20 m hall,
+20 people, each box with a re-ID descriptor (27 values, as the geometric detector's) and the time the sensor's sweep
+passed it (``time_offset_ns``), so every stage of the live path runs (fusion with box times, stage 1 with the
+feature term, stage 2).
+
+``--compare-ref DIR`` measures another checkout of the repository (e.g. ``git worktree add ../ref main``) in the same
+run: the two trees alternate ``--rounds`` times, each in its own process, so that a change of the machine's load hits
+both; it prints both figures, their ratio, and whether the two published TrackFrame streams are byte-identical
+(sha256 over every payload, the ``published_ns`` wall-clock field zeroed).
+
+    .venv/bin/python benchmarks/site_compute_bench.py [--sensors 8] [--people 20] [--slots 600]
+        [--compare-ref DIR] [--rounds 3]
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
-import time
-from pathlib import Path
+import os
 
-import numpy as np
+# The tracker multiplies many tiny matrices: BLAS worker threads only add contention on a shared machine.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import hashlib  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+# The tree under test: this checkout, or the one a --compare-ref run points its worker process at.
+TREE = Path(os.environ.get("SPB_BENCH_TREE", str(REPO)))
+sys.path.insert(0, str(TREE))
 
-from services.tracker.fusion import SensorFrame  # noqa: E402
-from services.tracker.service import TrackerService, TrackerServiceConfig  # noqa: E402
-from shared.config import MetricsConfig, SiteConfig  # noqa: E402
-from shared.detections import Detections  # noqa: E402
-from shared.transport_memory import MemoryBus, MemoryTransport  # noqa: E402
-from tests.synthetic import Scene, SimSensor, crowd  # noqa: E402
-
-SENSOR_XY = [(0.0, 0.0), (20.0, 0.0), (0.0, 20.0), (20.0, 20.0)]
+FEATURE_DIM = 27  # the geometric detector's descriptor length with its default options
+PUBLISHED_FIELD = b"\xacpublished_ns"  # msgpack fixstr key of TrackFrame.published_ns
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--people", type=int, default=50)
-    ap.add_argument("--slots", type=int, default=600, help="slots of 100 ms (the first 50 are warm-up)")
-    args = ap.parse_args()
-    sensors = [SimSensor(f"lidar{i}", xy, 16.0, 0.04, 0.05) for i, xy in enumerate(SENSOR_XY)]
-    scene = Scene("bench", crowd(args.people, (1.0, 1.0, 19.0, 19.0), seed=7), sensors, seed=11)
+def sensor_positions(n: int, size_m: float) -> list[tuple[float, float]]:
+    """``n`` sensors on a ring around the centre of a ``size_m`` square hall (and one in the middle from 5 on)."""
+    c = size_m / 2
+    ring = n - 1 if n >= 5 else n
+    out = [
+        (c + 0.4 * size_m * math.cos(2 * math.pi * i / ring), c + 0.4 * size_m * math.sin(2 * math.pi * i / ring))
+        for i in range(ring)
+    ]
+    return out + [(c, c)] * (n - ring)
+
+
+def zero_published_ns(payload: bytes) -> bytes:
+    """The payload with the value of ``published_ns`` (the host clock at publication) zeroed."""
+    i = payload.find(PUBLISHED_FIELD)
+    if i < 0:
+        return payload
+    j = i + len(PUBLISHED_FIELD)
+    head = payload[j]
+    width = {0xCF: 8, 0xD3: 8, 0xCE: 4, 0xD2: 4, 0xCD: 2, 0xD1: 2, 0xCC: 1, 0xD0: 1}.get(head, 0)
+    return payload[:j] + b"\x00" + payload[j + 1 + width :]
+
+
+def measure(n_sensors: int, n_people: int, slots: int, warmup: int, seed: int) -> dict[str, Any]:
+    """Run ``slots`` slots through the service of the tree under test; per-slot figures and the output hash."""
+    from services.tracker.fusion import SensorFrame
+    from services.tracker.service import TrackerService, TrackerServiceConfig
+    from shared import keys
+    from shared.config import MetricsConfig, SiteConfig
+    from shared.detections import Detections
+    from shared.transport_memory import MemoryBus, MemoryTransport
+    from tests.synthetic import crowd
+
+    size_m = 20.0
+    xy = sensor_positions(n_sensors, size_m)
+    walkers = crowd(n_people, (1.0, 1.0, size_m - 1.0, size_m - 1.0), seed=7)
+    rng = np.random.default_rng(seed)
+    looks = rng.normal(size=(n_people, FEATURE_DIM))
+    looks /= np.linalg.norm(looks, axis=1, keepdims=True)
     site = SiteConfig.model_validate(
         {
             "site": "bench",
             "sensors": [
                 {
-                    "id": s.id,
+                    "id": f"lidar{i}",
                     "model": "qt128",
                     "source": {"kind": "udp", "port": 2368 + i},
-                    "pose": {"position_m": [s.xy[0], s.xy[1], 3.0]},
+                    "pose": {"position_m": [p[0], p[1], 3.0]},
                 }
-                for i, s in enumerate(sensors)
+                for i, p in enumerate(xy)
             ],
         }
     )
+    bus = MemoryBus()
+    transport = MemoryTransport(bus)
     svc = TrackerService(
-        TrackerServiceConfig(checkpoint_path=None, metrics=MetricsConfig(enabled=False)),
-        site,
-        MemoryTransport(MemoryBus()),
+        TrackerServiceConfig(checkpoint_path=None, metrics=MetricsConfig(enabled=False)), site, transport
     ).start()
+    sub = transport.subscribe(keys.tracks_key("bench"), "fifo", 100_000)
+    digest = hashlib.sha256()
     wall, cpu, dets = [], [], []
-    epoch = time.time_ns() // 10**8 * 10**8
+    period_ns = 100_000_000
+    epoch = 1_700_000_000_000_000_000
     try:
-        for k in range(args.slots):
+        for k in range(slots):
+            t_s = k * 0.1
             frames = []
-            for s in sensors:
-                boxes, scores = scene.boxes(s, k * 0.1)
-                dets_k = Detections.of(boxes, scores)
-                frames.append(SensorFrame(s.id, k, epoch + k * 100_000_000, time.time_ns(), dets_k))
+            for i, (sx, sy) in enumerate(xy):
+                rows, feats, offs = [], [], []
+                for w in walkers:
+                    p = w.position(t_s)
+                    if p is None or math.hypot(p[0] - sx, p[1] - sy) > 16.0 or rng.random() < 0.05:
+                        continue
+                    nx, ny = rng.normal(0.0, 0.04, 2)
+                    rows.append([p[0] + nx, p[1] + ny, 0.85, 0.5, 0.6, 1.7, w.heading_rad()])
+                    feats.append(looks[w.pid] + rng.normal(0.0, 0.1, FEATURE_DIM))
+                    # A spinning sensor passes a person at its azimuth: up to one rotation after the stamp.
+                    az = math.atan2(p[1] - sy, p[0] - sx) % (2 * math.pi)
+                    offs.append(int(az / (2 * math.pi) * period_ns))
+                m = len(rows)
+                det = Detections(
+                    np.array(rows, dtype=np.float32).reshape(m, 7),
+                    np.clip(rng.normal(0.85, 0.05, m), 0.3, 1.0).astype(np.float32),
+                    np.array(feats, dtype=np.float32).reshape(m, FEATURE_DIM),
+                    offsets_ns=np.array(offs, dtype=np.int64),
+                )
+                frames.append(SensorFrame(f"lidar{i}", k, epoch + k * period_ns, epoch + k * period_ns, det))
             dets.append(sum(len(f.detections) for f in frames))
             w0, c0 = time.perf_counter(), time.process_time()
             svc.process_slot(frames)
             w1, c1 = time.perf_counter(), time.process_time()
-            if k >= 50:
+            if k >= warmup:
                 wall.append((w1 - w0) * 1e3)
                 cpu.append((c1 - c0) * 1e3)
+            for smp in sub.drain():
+                digest.update(zero_published_ns(bytes(smp.payload)))
         active = svc.m_tracks.labels("bench", "active")._value.get()
     finally:
         svc.close()
-    w, c = np.array(wall), np.array(cpu)
-    print(
-        f"process_slot, 4 sensors x {args.people} people ({np.mean(dets):.0f} boxes per slot before merging), "
-        f"{len(w)} slots, {active:.0f} active tracks at the end"
+    return {
+        "wall_ms": wall,
+        "cpu_ms": cpu,
+        "boxes": float(np.mean(dets)),
+        "active": float(active),
+        "sha256": digest.hexdigest(),
+    }
+
+
+def _summary(cpu: np.ndarray, wall: np.ndarray) -> str:
+    return (
+        f"CPU ms p50 {np.percentile(cpu, 50):.3f} p99 {np.percentile(cpu, 99):.3f} mean {cpu.mean():.3f}; "
+        f"wall ms p50 {np.percentile(wall, 50):.3f} p99 {np.percentile(wall, 99):.3f}"
     )
-    print(f"  wall ms: p50 {np.percentile(w, 50):.2f}  p99 {np.percentile(w, 99):.2f}  max {w.max():.2f}")
-    print(f"  CPU ms:  p50 {np.percentile(c, 50):.2f}  p99 {np.percentile(c, 99):.2f}  mean {c.mean():.2f}")
+
+
+def _run_worker(tree: Path, args: argparse.Namespace) -> dict[str, Any]:
+    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker"]
+    cmd += ["--sensors", str(args.sensors), "--people", str(args.people), "--slots", str(args.slots)]
+    cmd += ["--warmup", str(args.warmup), "--seed", str(args.seed)]
+    env = {**os.environ, "SPB_BENCH_TREE": str(tree), "PYTHONPATH": str(tree)}
+    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+    result: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
+    return result
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sensors", type=int, default=8)
+    ap.add_argument("--people", type=int, default=20)
+    ap.add_argument("--slots", type=int, default=600, help="slots of 100 ms")
+    ap.add_argument("--warmup", type=int, default=50, help="first slots left out of the figures")
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--compare-ref", type=Path, default=None, help="another checkout to measure in the same run")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating runs per tree with --compare-ref")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print(json.dumps(measure(args.sensors, args.people, args.slots, args.warmup, args.seed)))
+        return 0
+    trees = {"this tree": REPO}
+    if args.compare_ref is not None:
+        trees = {"reference": args.compare_ref.resolve(), "this tree": REPO}
+    rounds = args.rounds if args.compare_ref is not None else 1
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            runs[name].append(_run_worker(tree, args))
+    first = runs["this tree"][0]
+    print(
+        f"process_slot, {args.sensors} sensors x {args.people} people ({first['boxes']:.0f} boxes per slot before "
+        f"merging), {args.slots - args.warmup} slots x {rounds} round(s), {first['active']:.0f} active tracks at "
+        f"the end, load average {os.getloadavg()[0]:.1f}"
+    )
+    means = {}
+    for name, rs in runs.items():
+        cpu = np.concatenate([r["cpu_ms"] for r in rs])
+        wall = np.concatenate([r["wall_ms"] for r in rs])
+        means[name] = float(np.mean([np.mean(r["cpu_ms"]) for r in rs]))
+        per_round = ", ".join(f"{np.mean(r['cpu_ms']):.3f}" for r in rs)
+        print(f"  {name:9s}: {_summary(cpu, wall)}; CPU mean per round {per_round}")
+    if args.compare_ref is not None:
+        hashes = {r["sha256"] for rs in runs.values() for r in rs}
+        print(
+            f"  CPU per slot this tree / reference: {means['this tree'] / means['reference']:.3f}; "
+            f"TrackFrames byte-identical: {'yes' if len(hashes) == 1 else 'NO'} ({sorted(hashes)[0][:16]})"
+        )
     return 0
 
 

@@ -14,6 +14,7 @@ detection per person and keeps one identity across the overlap.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -126,9 +127,16 @@ def fuse(
     at_stamp = np.zeros((0, 2))  # positions moved to the slot stamp, for the distance test only
     sensors: list[list[str]] = []
     merged = 0
-    for f in frames:
+    # The velocity is asked for once per slot: it is pointwise (the nearest track of each point).
+    points = [np.asarray(f.detections.boxes, dtype=np.float64) for f in frames]
+    vel: list[FloatArray | None] = [None] * len(frames)
+    n_points = sum(b.shape[0] for b in points)
+    if velocity_at is not None and n_points:
+        v_all = np.asarray(velocity_at(np.concatenate([b[:, :2] for b in points])), dtype=np.float64).reshape(-1, 2)
+        ends = np.cumsum([b.shape[0] for b in points])
+        vel = list(np.split(v_all, ends[:-1]))
+    for f, b, v in zip(frames, points, vel, strict=True):
         det = f.detections
-        b = np.asarray(det.boxes, dtype=np.float64)
         s = np.asarray(det.scores, dtype=np.float64)
         fe = np.asarray(det.features, dtype=np.float64) if use_features and det.features is not None else None
         fe = fe if fe is not None else np.zeros((b.shape[0], dim))
@@ -137,8 +145,8 @@ def fuse(
             tb += np.asarray(det.offsets_ns, dtype=np.float64)
         taken = np.zeros(b.shape[0], dtype=bool)
         b_at = b[:, :2].copy()
-        if velocity_at is not None and b.shape[0]:
-            b_at -= np.asarray(velocity_at(b[:, :2]), dtype=np.float64).reshape(-1, 2) * ((tb - stamp) * 1e-9)[:, None]
+        if v is not None and b.shape[0]:
+            b_at -= v * ((tb - stamp) * 1e-9)[:, None]
         if len(boxes) and b.shape[0] and merge_distance_m > 0:
             d = np.hypot(at_stamp[:, None, 0] - b_at[None, :, 0], at_stamp[:, None, 1] - b_at[None, :, 1])
             has_sensor = np.array([f.sensor in ss for ss in sensors])
@@ -146,23 +154,32 @@ def fuse(
             big = 1e6
             cost = np.where(d <= merge_distance_m, d, big)
             rows, cols = linear_sum_assignment(cost)
-            for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
-                if cost[r, c] >= big:
-                    continue
-                w0, w1 = max(scores[r], 1e-6), max(s[c], 1e-6)
-                centre = (boxes[r, :3] * w0 + b[c, :3] * w1) / (w0 + w1)
-                if s[c] > scores[r]:
-                    boxes[r, 3:] = b[c, 3:]
+            ok = cost[rows, cols] < big
+            r, c = rows[ok], cols[ok]
+            if r.size:
+                # Every fused detection takes at most one box of this sensor and every box goes to at most one
+                # detection, so the pairs merge independently, all at once (each formula as for one pair; the
+                # comparisons written as Python's max() of two floats).
+                s_r, s_c = scores[r], s[c]
+                w0 = np.where(s_r < 1e-6, 1e-6, s_r)[:, None]
+                w1 = np.where(s_c < 1e-6, 1e-6, s_c)[:, None]
+                wsum = w0 + w1
+                centre = (boxes[r, :3] * w0 + b[c, :3] * w1) / wsum
+                better = s_c > s_r
+                boxes[r[better], 3:] = b[c[better], 3:]
                 boxes[r, :3] = centre
-                at_stamp[r] = (at_stamp[r] * w0 + b_at[c] * w1) / (w0 + w1)
-                times[r] = (times[r] * w0 + tb[c] * w1) / (w0 + w1)
-                scores[r] = max(scores[r], s[c])
+                at_stamp[r] = (at_stamp[r] * w0 + b_at[c] * w1) / wsum
+                times[r] = (times[r] * w0[:, 0] + tb[c] * w1[:, 0]) / wsum[:, 0]
+                scores[r] = np.where(better, s_c, s_r)
                 if use_features:
                     mix = feats[r] * w0 + fe[c] * w1
-                    feats[r] = mix / max(float(np.linalg.norm(mix)), 1e-12)
-                sensors[r] = sorted({*sensors[r], f.sensor})
+                    # The norm as np.linalg.norm of one vector computes it (sqrt of its dot product).
+                    norm = np.array([math.sqrt(row.dot(row)) for row in mix]).reshape(-1, 1)
+                    feats[r] = mix / np.where(norm < 1e-12, 1e-12, norm)
+                for i in r.tolist():
+                    sensors[i] = sorted({*sensors[i], f.sensor})
                 taken[c] = True
-                merged += 1
+                merged += int(r.size)
         keep = ~taken
         boxes = np.concatenate([boxes, b[keep]])
         scores = np.concatenate([scores, s[keep]])
