@@ -120,23 +120,28 @@ def fuse(
     dims = {f.detections.feature_dim for f in frames}
     use_features = bool(frames) and None not in dims and len(dims) == 1
     dim = int(dims.pop() or 0) if use_features else 0
-    boxes = np.zeros((0, 7))
-    scores = np.zeros(0)
-    feats = np.zeros((0, dim))
-    times = np.zeros(0, dtype=np.float64)
-    at_stamp = np.zeros((0, 2))  # positions moved to the slot stamp, for the distance test only
-    sensors: list[list[str]] = []
-    merged = 0
     # The velocity is asked for once per slot: it is pointwise (the nearest track of each point).
     points = [np.asarray(f.detections.boxes, dtype=np.float64) for f in frames]
+    counts = [b.shape[0] for b in points]
+    total = sum(counts)
     vel: list[FloatArray | None] = [None] * len(frames)
-    n_points = sum(b.shape[0] for b in points)
-    if velocity_at is not None and n_points:
+    if velocity_at is not None and total:
         v_all = np.asarray(velocity_at(np.concatenate([b[:, :2] for b in points])), dtype=np.float64).reshape(-1, 2)
-        ends = np.cumsum([b.shape[0] for b in points])
-        vel = list(np.split(v_all, ends[:-1]))
+        vel = [part for part in np.split(v_all, np.cumsum(counts)[:-1])]
+    # The fused set so far is the first n rows of buffers sized for every box of the slot.
+    boxes = np.empty((total, 7))
+    scores = np.empty(total)
+    feats = np.empty((total, dim))
+    times = np.empty(total)
+    at_stamp = np.empty((total, 2))  # positions moved to the slot stamp, for the distance test only
+    sensor_index = {name: i for i, name in enumerate(sorted({f.sensor for f in frames}))}
+    seen_by = np.zeros((total, len(sensor_index)), dtype=bool)  # fused detection x sensor
+    sensors: list[list[str]] = []
+    n = 0
+    merged = 0
     for f, b, v in zip(frames, points, vel, strict=True):
         det = f.detections
+        si = sensor_index[f.sensor]
         s = np.asarray(det.scores, dtype=np.float64)
         fe = np.asarray(det.features, dtype=np.float64) if use_features and det.features is not None else None
         fe = fe if fe is not None else np.zeros((b.shape[0], dim))
@@ -147,10 +152,9 @@ def fuse(
         b_at = b[:, :2].copy()
         if v is not None and b.shape[0]:
             b_at -= v * ((tb - stamp) * 1e-9)[:, None]
-        if len(boxes) and b.shape[0] and merge_distance_m > 0:
-            d = np.hypot(at_stamp[:, None, 0] - b_at[None, :, 0], at_stamp[:, None, 1] - b_at[None, :, 1])
-            has_sensor = np.array([f.sensor in ss for ss in sensors])
-            d[has_sensor, :] = np.inf
+        if n and b.shape[0] and merge_distance_m > 0:
+            d = np.hypot(at_stamp[:n, None, 0] - b_at[None, :, 0], at_stamp[:n, None, 1] - b_at[None, :, 1])
+            d[seen_by[:n, si], :] = np.inf
             big = 1e6
             cost = np.where(d <= merge_distance_m, d, big)
             rows, cols = linear_sum_assignment(cost)
@@ -178,17 +182,22 @@ def fuse(
                     feats[r] = mix / np.where(norm < 1e-12, 1e-12, norm)
                 for i in r.tolist():
                     sensors[i] = sorted({*sensors[i], f.sensor})
+                seen_by[r, si] = True
                 taken[c] = True
                 merged += int(r.size)
         keep = ~taken
-        boxes = np.concatenate([boxes, b[keep]])
-        scores = np.concatenate([scores, s[keep]])
-        times = np.concatenate([times, tb[keep]])
-        at_stamp = np.concatenate([at_stamp, b_at[keep]])
+        m = int(keep.sum())
+        boxes[n : n + m] = b[keep]
+        scores[n : n + m] = s[keep]
+        times[n : n + m] = tb[keep]
+        at_stamp[n : n + m] = b_at[keep]
         if use_features:
             fk = fe[keep]
-            feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])
-        sensors.extend([[f.sensor] for _ in range(int(keep.sum()))])
+            feats[n : n + m] = fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)
+        seen_by[n : n + m, si] = True
+        sensors.extend([[f.sensor] for _ in range(m)])
+        n += m
+    boxes, scores, feats, times = boxes[:n], scores[:n], feats[:n], times[:n]
     fused = Detections(
         boxes,
         scores,
