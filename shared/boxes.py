@@ -37,6 +37,8 @@ _SLOT8 = np.arange(8)[None, :]
 # Corner i's successor along the quadrilateral (``np.roll(corners, -1, axis=1)`` as an index).
 _NEXT4 = np.array([1, 2, 3, 0])
 _NEXT24 = np.roll(np.arange(24), -1)
+# Pairs (i, j) with j < i among 8 hull candidates.
+_LOWER8 = np.tril(np.ones((8, 8), dtype=bool), -1)[None]
 
 
 def _as_boxes(boxes: npt.ArrayLike, name: str = "boxes") -> FloatArray:
@@ -114,8 +116,9 @@ def bev_intersection_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) ->
     k = pa.shape[0]
     if k == 0:
         return np.zeros(0, dtype=np.float64)
-    a_in_b = _points_in_convex(pa, pb)  # (K, 4)
-    b_in_a = _points_in_convex(pb, pa)  # (K, 4)
+    # Corners of a in b and of b in a in one call (each row is tested on its own, as in two calls).
+    inside = _points_in_convex(np.concatenate([pa, pb]), np.concatenate([pb, pa]))  # (2K, 4)
+    a_in_b, b_in_a = inside[:k], inside[k:]
 
     # Edge-edge crossings: edge i of a against edge j of b.
     a0 = pa[:, :, None, :]
@@ -175,13 +178,14 @@ def bev_hull_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatAr
     scale2 = np.maximum((pts * pts).sum(axis=2).max(axis=1), 1e-12)[:, None]
     # Repeated positions (identical boxes) keep only their first index.
     d2 = ((pts[:, :, None, :] - pts[:, None, :, :]) ** 2).sum(axis=3)
-    dup = np.any((d2 <= 1e-18 * scale2[:, :, None]) & np.tril(np.ones((8, 8), dtype=bool), -1)[None], axis=2)
+    dup = np.any((d2 <= 1e-18 * scale2[:, :, None]) & _LOWER8, axis=2)
     # Order by angle about the mean: a star-shaped polygon. A vertex that does not turn left between its live
     # neighbours lies in the triangle (mean, prev, next), so it is not on the hull: drop all such vertices at
     # once and repeat until none is left (at most 8 passes); what remains is the hull in order.
     order = np.argsort(np.arctan2(pts[:, :, 1], pts[:, :, 0]), axis=1)
     p = np.take_along_axis(pts, order[:, :, None], axis=1)
     alive = ~np.take_along_axis(dup, order, axis=1)
+    changed = True
     for _ in range(8):
         nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
         prv = _PREV8[_SLOT8, np.argmax(alive[:, _PREV8], axis=2)]
@@ -189,10 +193,12 @@ def bev_hull_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatAr
         turn = (p[..., 0] - pp[..., 0]) * (pn[..., 1] - p[..., 1]) - (p[..., 1] - pp[..., 1]) * (pn[..., 0] - p[..., 0])
         reflex = alive & (turn <= 1e-12 * scale2) & (alive.sum(axis=1, keepdims=True) > 3)
         if not reflex.any():
+            changed = False  # the successors just found are those of the hull
             break
         alive &= ~reflex
-    nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
-    pn = p[rows, nxt]
+    if changed:
+        nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
+        pn = p[rows, nxt]
     cr = p[..., 0] * pn[..., 1] - p[..., 1] * pn[..., 0]
     return 0.5 * np.abs(np.where(alive, cr, 0.0).sum(axis=1))
 
