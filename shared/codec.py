@@ -66,13 +66,25 @@ def encode(message: Message) -> bytes:
     Raises:
         CodecError: when the message holds a value msgpack cannot carry.
     """
-    fields = {name: getattr(message, name) for name in type(message).model_fields}
-    body = _to_wire(_dump(fields))
+    body: dict[str, Any] = {name: getattr(message, name) for name in type(message).model_fields}
     body["type"] = type(message).__name__
     try:
-        return msgpack.packb(body, use_bin_type=True)
+        # msgpack packs the plain values itself (floats, ints, strings, lists, tuples, str / int enums as their
+        # values) and hands everything else to _wire_default: nested models, numpy arrays and scalars.
+        return msgpack.packb(body, use_bin_type=True, default=_wire_default)
     except (TypeError, ValueError, OverflowError) as exc:
         raise CodecError(f"cannot encode {type(message).__name__}: {exc}") from exc
+
+
+def _wire_default(value: Any) -> Any:
+    """The wire form of a value msgpack does not pack itself (the same as ``_to_wire(_dump(value))``)."""
+    if isinstance(value, BaseModel):
+        return {name: getattr(value, name) for name in type(value).model_fields}
+    if isinstance(value, np.ndarray):
+        return _pack_array(value)
+    if isinstance(value, Enum | np.generic):
+        return _to_wire(_dump(value))
+    raise TypeError(f"can not serialize {type(value).__name__!r} object")
 
 
 def _dump(value: Any) -> Any:
