@@ -1,4 +1,5 @@
-"""The TrackFrame encoder packs plain values natively: the bytes must equal the recursive conversion's."""
+"""Building and encoding TrackFrames: the fast paths give the same tracks and bytes as validation and the recursive
+conversion did."""
 
 from __future__ import annotations
 
@@ -6,8 +7,12 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
+from pydantic import ValidationError
 
+from services.tracker.core import TrackOutput
+from services.tracker.output import track_message
 from shared.codec import _dump, _to_wire, decode, encode
 from shared.messages import Message, Track, TrackFrame, TrackState
 from tests.foundation.test_codec import any_message
@@ -43,3 +48,62 @@ def test_numpy_scalars_and_enums_encode_as_before() -> None:
     payload = encode(frame)
     assert payload == _reference_bytes(frame)
     assert decode(payload, TrackFrame) == frame
+
+
+def _output(**over: Any) -> TrackOutput:
+    base: dict[str, Any] = {
+        "id": 7,
+        "state": "lost",
+        "box": (1.0, 2.0, 0.85, 0.5, 0.6, 1.7, -0.3),
+        "velocity_mps": (0.5, -0.25),
+        "acceleration_mps2": (0.0, 0.125),
+        "score": 0.5,
+        "age_s": 4.0,
+        "hits": 12,
+        "since_update_s": 0.2,
+    }
+    return TrackOutput(**{**base, **over})
+
+
+def _validated(o: TrackOutput, sensors: list[str]) -> Track:
+    return Track(
+        id=o.id,
+        state=TrackState(o.state),
+        box=o.box,
+        velocity_mps=o.velocity_mps,
+        acceleration_mps2=o.acceleration_mps2,
+        score=o.score,
+        age_s=max(0.0, o.age_s),
+        hits=o.hits,
+        since_update_s=max(0.0, o.since_update_s),
+        sensors=sensors,
+    )
+
+
+@pytest.mark.parametrize(
+    "over",
+    [{}, {"state": "active"}, {"age_s": -1e-12, "since_update_s": -0.0}, {"score": 1.0}, {"score": 0.0}, {"id": 0}],
+)
+def test_track_message_equals_the_validated_track(over: dict[str, Any]) -> None:
+    o = _output(**over)
+    built, ref = track_message(o, ["lidar1"]), _validated(o, ["lidar1"])
+    assert built == ref
+    assert encode(TrackFrame(site="s", stamp_ns=1, tracks=[built])) == encode(
+        TrackFrame(site="s", stamp_ns=1, tracks=[ref])
+    )
+
+
+@pytest.mark.parametrize(
+    "over",
+    [
+        {"box": (float("nan"), 2.0, 0.85, 0.5, 0.6, 1.7, 0.0)},
+        {"velocity_mps": (float("inf"), 0.0)},
+        {"score": 1.5},
+        {"score": float("nan")},
+        {"id": -1},
+        {"hits": -2},
+    ],
+)
+def test_track_message_refuses_what_the_contract_refuses(over: dict[str, Any]) -> None:
+    with pytest.raises(ValidationError):
+        track_message(_output(**over), [])
