@@ -1,7 +1,8 @@
 """Tracker service compute per slot, in one process (no network, no scheduling of other processes in the path).
 
-Feeds the service's own ``process_slot`` (fuse -> Tracker.step -> TrackFrame -> publish on the in-memory transport)
-with K sensors x N people and prints per-slot wall and CPU time p50/p99/mean. Complements ``site_tracker_bench.py``,
+Decodes each sensor's DetectionFrame (as ``handle_sample`` does) and feeds the service's own ``process_slot`` (fuse ->
+Tracker.step -> TrackFrame -> publish on the in-memory transport) with K sensors x N people; prints per-slot wall and
+CPU time p50/p99/mean, and the CPU of ``process_slot`` alone. Complements ``site_tracker_bench.py``,
 whose figures include the transport and the machine's other load.
 
 The default scene is the fused case the capacity target is about: 8 overlapping sensors around a 20 m x 20 m hall,
@@ -74,8 +75,9 @@ def measure(n_sensors: int, n_people: int, slots: int, warmup: int, seed: int) -
     from services.tracker.fusion import SensorFrame
     from services.tracker.service import TrackerService, TrackerServiceConfig
     from shared import keys
+    from shared.codec import decode, encode
     from shared.config import MetricsConfig, SiteConfig
-    from shared.detections import Detections
+    from shared.messages import DetectionFrame
     from shared.transport_memory import MemoryBus, MemoryTransport
     from tests.synthetic import crowd
 
@@ -106,13 +108,13 @@ def measure(n_sensors: int, n_people: int, slots: int, warmup: int, seed: int) -
     ).start()
     sub = transport.subscribe(keys.tracks_key("bench"), "fifo", 100_000)
     digest = hashlib.sha256()
-    wall, cpu, dets = [], [], []
+    wall, cpu, slot_cpu, dets = [], [], [], []
     period_ns = 100_000_000
     epoch = 1_700_000_000_000_000_000
     try:
         for k in range(slots):
             t_s = k * 0.1
-            frames = []
+            payloads = []
             for i, (sx, sy) in enumerate(xy):
                 rows, feats, offs = [], [], []
                 for w in walkers:
@@ -126,20 +128,34 @@ def measure(n_sensors: int, n_people: int, slots: int, warmup: int, seed: int) -
                     az = math.atan2(p[1] - sy, p[0] - sx) % (2 * math.pi)
                     offs.append(int(az / (2 * math.pi) * period_ns))
                 m = len(rows)
-                det = Detections(
-                    np.array(rows, dtype=np.float32).reshape(m, 7),
-                    np.clip(rng.normal(0.85, 0.05, m), 0.3, 1.0).astype(np.float32),
-                    np.array(feats, dtype=np.float32).reshape(m, FEATURE_DIM),
-                    offsets_ns=np.array(offs, dtype=np.int64),
+                msg = DetectionFrame(
+                    site="bench",
+                    sensor=f"lidar{i}",
+                    seq=k,
+                    stamp_ns=epoch + k * period_ns,
+                    detector="synthetic",
+                    boxes=np.array(rows, dtype=np.float32).reshape(m, 7),
+                    scores=np.clip(rng.normal(0.85, 0.05, m), 0.3, 1.0).astype(np.float32),
+                    features=np.array(feats, dtype=np.float32).reshape(m, FEATURE_DIM),
+                    time_offset_ns=np.array(offs, dtype=np.uint32),
+                    received_ns=epoch + k * period_ns,
+                    inference_ms=0.0,
                 )
-                frames.append(SensorFrame(f"lidar{i}", k, epoch + k * period_ns, epoch + k * period_ns, det))
-            dets.append(sum(len(f.detections) for f in frames))
+                payloads.append(encode(msg))
+            # Measured: what the service does per slot, the decode of each sensor's frame (handle_sample) included.
             w0, c0 = time.perf_counter(), time.process_time()
+            frames = []
+            for payload in payloads:
+                msg = decode(payload, DetectionFrame)
+                frames.append(SensorFrame(msg.sensor, msg.seq, msg.stamp_ns, msg.received_ns, msg.detections(True)))
+            c_decoded = time.process_time()
+            dets.append(sum(len(f.detections) for f in frames))
             svc.process_slot(frames)
             w1, c1 = time.perf_counter(), time.process_time()
             if k >= warmup:
                 wall.append((w1 - w0) * 1e3)
                 cpu.append((c1 - c0) * 1e3)
+                slot_cpu.append((c1 - c_decoded) * 1e3)
             for smp in sub.drain():
                 digest.update(zero_published_ns(bytes(smp.payload)))
         active = svc.m_tracks.labels("bench", "active")._value.get()
@@ -148,6 +164,7 @@ def measure(n_sensors: int, n_people: int, slots: int, warmup: int, seed: int) -
     return {
         "wall_ms": wall,
         "cpu_ms": cpu,
+        "slot_cpu_ms": slot_cpu,
         "boxes": float(np.mean(dets)),
         "active": float(active),
         "sha256": digest.hexdigest(),
@@ -195,22 +212,29 @@ def main() -> int:
             runs[name].append(_run_worker(tree, args))
     first = runs["this tree"][0]
     print(
-        f"process_slot, {args.sensors} sensors x {args.people} people ({first['boxes']:.0f} boxes per slot before "
-        f"merging), {args.slots - args.warmup} slots x {rounds} round(s), {first['active']:.0f} active tracks at "
-        f"the end, load average {os.getloadavg()[0]:.1f}"
+        f"per slot: decode of {args.sensors} DetectionFrames + process_slot; {args.sensors} sensors x {args.people} "
+        f"people ({first['boxes']:.0f} boxes per slot before merging), {args.slots - args.warmup} slots x {rounds} "
+        f"round(s), {first['active']:.0f} active tracks at the end, load average {os.getloadavg()[0]:.1f}"
     )
-    means = {}
+    means: dict[str, tuple[float, float]] = {}
     for name, rs in runs.items():
         cpu = np.concatenate([r["cpu_ms"] for r in rs])
         wall = np.concatenate([r["wall_ms"] for r in rs])
-        means[name] = float(np.mean([np.mean(r["cpu_ms"]) for r in rs]))
+        # The mean of the per-round means: each round counts once, whatever the load did within it.
+        means[name] = (
+            float(np.mean([np.mean(r["cpu_ms"]) for r in rs])),
+            float(np.mean([np.mean(r["slot_cpu_ms"]) for r in rs])),
+        )
         per_round = ", ".join(f"{np.mean(r['cpu_ms']):.3f}" for r in rs)
         print(f"  {name:9s}: {_summary(cpu, wall)}; CPU mean per round {per_round}")
+        print(f"  {'':9s}  of which process_slot (fuse, track, publish): CPU mean {means[name][1]:.3f} ms")
     if args.compare_ref is not None:
         hashes = {r["sha256"] for rs in runs.values() for r in rs}
+        new, ref = means["this tree"], means["reference"]
         print(
-            f"  CPU per slot this tree / reference: {means['this tree'] / means['reference']:.3f}; "
-            f"TrackFrames byte-identical: {'yes' if len(hashes) == 1 else 'NO'} ({sorted(hashes)[0][:16]})"
+            f"  CPU per slot this tree / reference: {new[0] / ref[0]:.3f} with decode, {new[1] / ref[1]:.3f} "
+            f"process_slot alone; TrackFrames byte-identical: {'yes' if len(hashes) == 1 else 'NO'} "
+            f"({sorted(hashes)[0][:16]})"
         )
     return 0
 
