@@ -128,12 +128,13 @@ def fuse(
     if velocity_at is not None and total:
         v_all = np.asarray(velocity_at(np.concatenate([b[:, :2] for b in points])), dtype=np.float64).reshape(-1, 2)
         vel = [part for part in np.split(v_all, np.cumsum(counts)[:-1])]
-    # The fused set so far is the first n rows of buffers sized for every box of the slot.
+    # The fused set so far is the first n rows of buffers sized for every box of the slot. The values merged by
+    # the same score-weighted mean share one table: box centre (x, y, z), position moved to the slot stamp (for the
+    # distance test only) and time seen.
     boxes = np.empty((total, 7))
+    mean = np.empty((total, 6))
     scores = np.empty(total)
     feats = np.empty((total, dim))
-    times = np.empty(total)
-    at_stamp = np.empty((total, 2))  # positions moved to the slot stamp, for the distance test only
     sensor_index = {name: i for i, name in enumerate(sorted({f.sensor for f in frames}))}
     seen_by = np.zeros((total, len(sensor_index)), dtype=bool)  # fused detection x sensor
     sensors: list[list[str]] = []
@@ -149,11 +150,14 @@ def fuse(
         if det.offsets_ns is not None:
             tb += np.asarray(det.offsets_ns, dtype=np.float64)
         taken = np.zeros(b.shape[0], dtype=bool)
-        b_at = b[:, :2].copy()
+        inc = np.empty((b.shape[0], 6))
+        inc[:, :3] = b[:, :3]
+        inc[:, 3:5] = b[:, :2]
+        inc[:, 5] = tb
         if v is not None and b.shape[0]:
-            b_at -= v * ((tb - stamp) * 1e-9)[:, None]
+            inc[:, 3:5] -= v * ((tb - stamp) * 1e-9)[:, None]
         if n and b.shape[0] and merge_distance_m > 0:
-            d = np.hypot(at_stamp[:n, None, 0] - b_at[None, :, 0], at_stamp[:n, None, 1] - b_at[None, :, 1])
+            d = np.hypot(mean[:n, None, 3] - inc[None, :, 3], mean[:n, None, 4] - inc[None, :, 4])
             d[seen_by[:n, si], :] = np.inf
             big = 1e6
             cost = np.where(d <= merge_distance_m, d, big)
@@ -167,13 +171,9 @@ def fuse(
                 s_r, s_c = scores[r], s[c]
                 w0 = np.where(s_r < 1e-6, 1e-6, s_r)[:, None]
                 w1 = np.where(s_c < 1e-6, 1e-6, s_c)[:, None]
-                wsum = w0 + w1
-                centre = (boxes[r, :3] * w0 + b[c, :3] * w1) / wsum
                 better = s_c > s_r
                 boxes[r[better], 3:] = b[c[better], 3:]
-                boxes[r, :3] = centre
-                at_stamp[r] = (at_stamp[r] * w0 + b_at[c] * w1) / wsum
-                times[r] = (times[r] * w0[:, 0] + tb[c] * w1[:, 0]) / wsum[:, 0]
+                mean[r] = (mean[r] * w0 + inc[c] * w1) / (w0 + w1)
                 scores[r] = np.where(better, s_c, s_r)
                 if use_features:
                     mix = feats[r] * w0 + fe[c] * w1
@@ -188,16 +188,17 @@ def fuse(
         keep = ~taken
         m = int(keep.sum())
         boxes[n : n + m] = b[keep]
+        mean[n : n + m] = inc[keep]
         scores[n : n + m] = s[keep]
-        times[n : n + m] = tb[keep]
-        at_stamp[n : n + m] = b_at[keep]
         if use_features:
             fk = fe[keep]
             feats[n : n + m] = fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)
         seen_by[n : n + m, si] = True
         sensors.extend([[f.sensor] for _ in range(m)])
         n += m
-    boxes, scores, feats, times = boxes[:n], scores[:n], feats[:n], times[:n]
+    boxes, scores, feats = boxes[:n], scores[:n], feats[:n]
+    boxes[:, :3] = mean[:n, :3]
+    times = mean[:n, 5]
     fused = Detections(
         boxes,
         scores,
