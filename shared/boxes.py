@@ -34,6 +34,7 @@ _UNIT_CORNERS = np.array([[0.5, -0.5], [0.5, 0.5], [-0.5, 0.5], [-0.5, -0.5]], d
 _NEXT8 = (np.arange(8)[:, None] + np.arange(1, 8)[None, :]) % 8
 _PREV8 = (np.arange(8)[:, None] - np.arange(1, 8)[None, :]) % 8
 _SLOT8 = np.arange(8)[None, :]
+_SLOT16 = np.arange(16)[None, :]
 # Corner i's successor along the quadrilateral (``np.roll(corners, -1, axis=1)`` as an index).
 _NEXT4 = np.array([1, 2, 3, 0])
 _NEXT24 = np.roll(np.arange(24), -1)
@@ -185,13 +186,17 @@ def bev_hull_area(corners_a: npt.ArrayLike, corners_b: npt.ArrayLike) -> FloatAr
     order = np.argsort(np.arctan2(pts[:, :, 1], pts[:, :, 0]), axis=1)
     p = np.take_along_axis(pts, order[:, :, None], axis=1)
     alive = ~np.take_along_axis(dup, order, axis=1)
+    tol = 1e-12 * scale2
+    # Successor and predecessor slots of every slot in one gather: the first live slot forward, then backward.
+    around = np.concatenate([_NEXT8, _PREV8])  # (16, 7)
     changed = True
     for _ in range(8):
-        nxt = _NEXT8[_SLOT8, np.argmax(alive[:, _NEXT8], axis=2)]
-        prv = _PREV8[_SLOT8, np.argmax(alive[:, _PREV8], axis=2)]
-        pn, pp = p[rows, nxt], p[rows, prv]
+        near = around[_SLOT16, np.argmax(alive[:, around], axis=2)]  # (K, 16)
+        nxt = near[:, :8]
+        both = p[rows, near]
+        pn, pp = both[:, :8], both[:, 8:]
         turn = (p[..., 0] - pp[..., 0]) * (pn[..., 1] - p[..., 1]) - (p[..., 1] - pp[..., 1]) * (pn[..., 0] - p[..., 0])
-        reflex = alive & (turn <= 1e-12 * scale2) & (alive.sum(axis=1, keepdims=True) > 3)
+        reflex = alive & (turn <= tol) & (alive.sum(axis=1, keepdims=True) > 3)
         if not reflex.any():
             changed = False  # the successors just found are those of the hull
             break
