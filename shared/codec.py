@@ -9,6 +9,7 @@ extension types are refused. Every failure raises :class:`CodecError`.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import Any, TypeVar
 
@@ -112,7 +113,7 @@ def _unpack_array(obj: dict[str, Any]) -> np.ndarray:
         raise CodecError(f"array shape {shape!r} is invalid")
     if not isinstance(data, bytes):
         raise CodecError("array data must be bytes")
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)  # exact (a product in int64 can wrap around for a forged shape)
     if count > MAX_ARRAY_ELEMENTS:
         raise CodecError(f"array of {count} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     dt = np.dtype(dtype)

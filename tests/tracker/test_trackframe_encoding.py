@@ -13,7 +13,7 @@ from pydantic import ValidationError
 
 from services.tracker.core import TrackOutput
 from services.tracker.output import track_message
-from shared.codec import _dump, _to_wire, decode, encode
+from shared.codec import CodecError, _dump, _to_wire, decode, encode
 from shared.messages import Message, Track, TrackFrame, TrackState
 from tests.foundation.test_codec import any_message
 
@@ -107,3 +107,12 @@ def test_track_message_equals_the_validated_track(over: dict[str, Any]) -> None:
 def test_track_message_refuses_what_the_contract_refuses(over: dict[str, Any]) -> None:
     with pytest.raises(ValidationError):
         track_message(_output(**over), [])
+
+
+def test_a_forged_array_shape_is_a_codec_error() -> None:
+    """2**32 x 2**32 elements wrap to 0 in an int64 product; the element count must not."""
+    frame = TrackFrame(site="s", stamp_ns=1)
+    body = msgpack.unpackb(encode(frame), raw=False)
+    body["tracks"] = {"__nd__": True, "dtype": "<f8", "shape": [2**32, 2**32], "data": b""}
+    with pytest.raises(CodecError, match="exceeds the limit"):
+        decode(msgpack.packb(body, use_bin_type=True), TrackFrame)
