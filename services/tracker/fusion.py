@@ -180,8 +180,10 @@ def fuse(
                     # The norm as np.linalg.norm of one vector computes it (sqrt of its dot product).
                     norm = np.array([math.sqrt(row.dot(row)) for row in mix]).reshape(-1, 1)
                     feats[r] = mix / np.where(norm < 1e-12, 1e-12, norm)
+                # Frames come in sensor order and a detection holding this sensor is never paired with it, so
+                # appending keeps each list sorted and free of repeats.
                 for i in r.tolist():
-                    sensors[i] = sorted({*sensors[i], f.sensor})
+                    sensors[i] = [*sensors[i], f.sensor]
                 seen_by[r, si] = True
                 taken[c] = True
                 merged += int(r.size)
