@@ -9,6 +9,7 @@ extension types are refused. Every failure raises :class:`CodecError`.
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 from typing import Any, TypeVar
 
@@ -66,13 +67,25 @@ def encode(message: Message) -> bytes:
     Raises:
         CodecError: when the message holds a value msgpack cannot carry.
     """
-    fields = {name: getattr(message, name) for name in type(message).model_fields}
-    body = _to_wire(_dump(fields))
+    body: dict[str, Any] = {name: getattr(message, name) for name in type(message).model_fields}
     body["type"] = type(message).__name__
     try:
-        return msgpack.packb(body, use_bin_type=True)
+        # msgpack packs the plain values itself (floats, ints, strings, lists, tuples, str / int enums as their
+        # values) and hands everything else to _wire_default: nested models, numpy arrays and scalars.
+        return msgpack.packb(body, use_bin_type=True, default=_wire_default)
     except (TypeError, ValueError, OverflowError) as exc:
         raise CodecError(f"cannot encode {type(message).__name__}: {exc}") from exc
+
+
+def _wire_default(value: Any) -> Any:
+    """The wire form of a value msgpack does not pack itself (the same as ``_to_wire(_dump(value))``)."""
+    if isinstance(value, BaseModel):
+        return {name: getattr(value, name) for name in type(value).model_fields}
+    if isinstance(value, np.ndarray):
+        return _pack_array(value)
+    if isinstance(value, Enum | np.generic):
+        return _to_wire(_dump(value))
+    raise TypeError(f"can not serialize {type(value).__name__!r} object")
 
 
 def _dump(value: Any) -> Any:
@@ -100,7 +113,7 @@ def _unpack_array(obj: dict[str, Any]) -> np.ndarray:
         raise CodecError(f"array shape {shape!r} is invalid")
     if not isinstance(data, bytes):
         raise CodecError("array data must be bytes")
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)  # exact (a product in int64 can wrap around for a forged shape)
     if count > MAX_ARRAY_ELEMENTS:
         raise CodecError(f"array of {count} elements exceeds the limit of {MAX_ARRAY_ELEMENTS}")
     dt = np.dtype(dtype)

@@ -14,6 +14,7 @@ detection per person and keeps one identity across the overlap.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -119,16 +120,29 @@ def fuse(
     dims = {f.detections.feature_dim for f in frames}
     use_features = bool(frames) and None not in dims and len(dims) == 1
     dim = int(dims.pop() or 0) if use_features else 0
-    boxes = np.zeros((0, 7))
-    scores = np.zeros(0)
-    feats = np.zeros((0, dim))
-    times = np.zeros(0, dtype=np.float64)
-    at_stamp = np.zeros((0, 2))  # positions moved to the slot stamp, for the distance test only
+    # The velocity is asked for once per slot: it is pointwise (the nearest track of each point).
+    points = [np.asarray(f.detections.boxes, dtype=np.float64) for f in frames]
+    counts = [b.shape[0] for b in points]
+    total = sum(counts)
+    vel: list[FloatArray | None] = [None] * len(frames)
+    if velocity_at is not None and total:
+        v_all = np.asarray(velocity_at(np.concatenate([b[:, :2] for b in points])), dtype=np.float64).reshape(-1, 2)
+        vel = [part for part in np.split(v_all, np.cumsum(counts)[:-1])]
+    # The fused set so far is the first n rows of buffers sized for every box of the slot. The values merged by
+    # the same score-weighted mean share one table: box centre (x, y, z), position moved to the slot stamp (for the
+    # distance test only) and time seen.
+    boxes = np.empty((total, 7))
+    mean = np.empty((total, 6))
+    scores = np.empty(total)
+    feats = np.empty((total, dim))
+    sensor_index = {name: i for i, name in enumerate(sorted({f.sensor for f in frames}))}
+    seen_by = np.zeros((total, len(sensor_index)), dtype=bool)  # fused detection x sensor
     sensors: list[list[str]] = []
+    n = 0
     merged = 0
-    for f in frames:
+    for f, b, v in zip(frames, points, vel, strict=True):
         det = f.detections
-        b = np.asarray(det.boxes, dtype=np.float64)
+        si = sensor_index[f.sensor]
         s = np.asarray(det.scores, dtype=np.float64)
         fe = np.asarray(det.features, dtype=np.float64) if use_features and det.features is not None else None
         fe = fe if fe is not None else np.zeros((b.shape[0], dim))
@@ -136,42 +150,57 @@ def fuse(
         if det.offsets_ns is not None:
             tb += np.asarray(det.offsets_ns, dtype=np.float64)
         taken = np.zeros(b.shape[0], dtype=bool)
-        b_at = b[:, :2].copy()
-        if velocity_at is not None and b.shape[0]:
-            b_at -= np.asarray(velocity_at(b[:, :2]), dtype=np.float64).reshape(-1, 2) * ((tb - stamp) * 1e-9)[:, None]
-        if len(boxes) and b.shape[0] and merge_distance_m > 0:
-            d = np.hypot(at_stamp[:, None, 0] - b_at[None, :, 0], at_stamp[:, None, 1] - b_at[None, :, 1])
-            has_sensor = np.array([f.sensor in ss for ss in sensors])
-            d[has_sensor, :] = np.inf
+        inc = np.empty((b.shape[0], 6))
+        inc[:, :3] = b[:, :3]
+        inc[:, 3:5] = b[:, :2]
+        inc[:, 5] = tb
+        if v is not None and b.shape[0]:
+            inc[:, 3:5] -= v * ((tb - stamp) * 1e-9)[:, None]
+        if n and b.shape[0] and merge_distance_m > 0:
+            d = np.hypot(mean[:n, None, 3] - inc[None, :, 3], mean[:n, None, 4] - inc[None, :, 4])
+            d[seen_by[:n, si], :] = np.inf
             big = 1e6
             cost = np.where(d <= merge_distance_m, d, big)
             rows, cols = linear_sum_assignment(cost)
-            for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
-                if cost[r, c] >= big:
-                    continue
-                w0, w1 = max(scores[r], 1e-6), max(s[c], 1e-6)
-                centre = (boxes[r, :3] * w0 + b[c, :3] * w1) / (w0 + w1)
-                if s[c] > scores[r]:
-                    boxes[r, 3:] = b[c, 3:]
-                boxes[r, :3] = centre
-                at_stamp[r] = (at_stamp[r] * w0 + b_at[c] * w1) / (w0 + w1)
-                times[r] = (times[r] * w0 + tb[c] * w1) / (w0 + w1)
-                scores[r] = max(scores[r], s[c])
+            ok = cost[rows, cols] < big
+            r, c = rows[ok], cols[ok]
+            if r.size:
+                # Every fused detection takes at most one box of this sensor and every box goes to at most one
+                # detection, so the pairs merge independently, all at once (each formula as for one pair; the
+                # comparisons written as Python's max() of two floats).
+                s_r, s_c = scores[r], s[c]
+                w0 = np.where(s_r < 1e-6, 1e-6, s_r)[:, None]
+                w1 = np.where(s_c < 1e-6, 1e-6, s_c)[:, None]
+                better = s_c > s_r
+                boxes[r[better], 3:] = b[c[better], 3:]
+                mean[r] = (mean[r] * w0 + inc[c] * w1) / (w0 + w1)
+                scores[r] = np.where(better, s_c, s_r)
                 if use_features:
                     mix = feats[r] * w0 + fe[c] * w1
-                    feats[r] = mix / max(float(np.linalg.norm(mix)), 1e-12)
-                sensors[r] = sorted({*sensors[r], f.sensor})
+                    # The norm as np.linalg.norm of one vector computes it (sqrt of its dot product).
+                    norm = np.array([math.sqrt(row.dot(row)) for row in mix]).reshape(-1, 1)
+                    feats[r] = mix / np.where(norm < 1e-12, 1e-12, norm)
+                # Frames come in sensor order and a detection holding this sensor is never paired with it, so
+                # appending keeps each list sorted and free of repeats.
+                for i in r.tolist():
+                    sensors[i] = [*sensors[i], f.sensor]
+                seen_by[r, si] = True
                 taken[c] = True
-                merged += 1
+                merged += int(r.size)
         keep = ~taken
-        boxes = np.concatenate([boxes, b[keep]])
-        scores = np.concatenate([scores, s[keep]])
-        times = np.concatenate([times, tb[keep]])
-        at_stamp = np.concatenate([at_stamp, b_at[keep]])
+        m = int(keep.sum())
+        boxes[n : n + m] = b[keep]
+        mean[n : n + m] = inc[keep]
+        scores[n : n + m] = s[keep]
         if use_features:
             fk = fe[keep]
-            feats = np.concatenate([feats, fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)])
-        sensors.extend([[f.sensor] for _ in range(int(keep.sum()))])
+            feats[n : n + m] = fk / np.maximum(np.linalg.norm(fk, axis=1, keepdims=True), 1e-12)
+        seen_by[n : n + m, si] = True
+        sensors.extend([[f.sensor] for _ in range(m)])
+        n += m
+    boxes, scores, feats = boxes[:n], scores[:n], feats[:n]
+    boxes[:, :3] = mean[:n, :3]
+    times = mean[:n, 5]
     fused = Detections(
         boxes,
         scores,
