@@ -29,10 +29,12 @@ from pydantic import Field
 
 from services.detector.ownership import owned_by
 from services.detector.presets import backend_options, check_options
+from services.detector.range_image import state_path_for
 from services.detector.registry import BACKENDS
 from services.detector.sensor import SensorDetector
 from services.detector.telemetry import DetectorTelemetry
 from shared import keys
+from shared.atomic import STATE_WRITER
 from shared.clock import StampGuard
 from shared.codec import CodecError, decode, encode
 from shared.config import (
@@ -374,7 +376,10 @@ class DetectorService:
             if not marker.exists():
                 continue
             self._detector(sensor).relearn()
-            background_path(self.cfg.background_dir, self.site.site, sensor).unlink(missing_ok=True)
+            STATE_WRITER.flush()  # a save still on its way would bring the old state back after the unlink
+            voxel_file = background_path(self.cfg.background_dir, self.site.site, sensor)
+            voxel_file.unlink(missing_ok=True)
+            Path(str(state_path_for(str(voxel_file)))).unlink(missing_ok=True)  # the range image's, beside it
             marker.unlink(missing_ok=True)
             self.relearns += 1
             log.info("background of %s: relearning on request", sensor)

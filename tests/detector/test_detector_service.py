@@ -125,6 +125,7 @@ def test_a_joining_worker_takes_its_share_and_an_unknown_backend_is_refused(tmp_
 
 def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
     from services.detector.service import background_path, request_relearn
+    from shared.atomic import STATE_WRITER
 
     bus = MemoryBus()
     bg_dir = tmp_path / "bg"
@@ -154,13 +155,17 @@ def test_relearn_request_restarts_the_owners_background(tmp_path: Path) -> None:
                 service.step()
             det = service._detectors["a"].detector
             assert det.background is not None and det.background.learned  # type: ignore[attr-defined]
-            assert background_path(bg_dir, SITE, "a").exists()  # saved when learning ended
+            assert STATE_WRITER.flush(10.0)  # the state writer's thread saves it when learning ends
+            assert background_path(bg_dir, SITE, "a").exists()
+            range_file = bg_dir / f"{SITE}-a.range.npz"  # the range image's state beside it (none without rings)
+            range_file.write_bytes(b"old")
             request_relearn(bg_dir, SITE, ["a"])
             time.sleep(0.02)
             service.step()
             assert service.relearns == 1
             assert not det.background.learned  # type: ignore[attr-defined]
             assert not background_path(bg_dir, SITE, "a").exists()
+            assert not range_file.exists()
         finally:
             service.close()
 
