@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from services.tracker.core import TrackOutput
 from shared.messages import Track, TrackState
@@ -49,28 +50,16 @@ def track_message(output: TrackOutput, sensors: list[str]) -> Track:
     age_s = max(0.0, output.age_s)
     since_s = max(0.0, output.since_update_s)
     state = _STATES.get(output.state)
+    fields: dict[str, Any] = {
+        "id": output.id,
+        "box": output.box,
+        "velocity_mps": output.velocity_mps,
+        "acceleration_mps2": output.acceleration_mps2,
+        "score": output.score,
+        "age_s": age_s,
+        "hits": output.hits,
+        "since_update_s": since_s,
+    }
     if state is not None and _in_contract(output, age_s, since_s, sensors):
-        return Track.model_construct(
-            id=output.id,
-            state=state,
-            box=output.box,
-            velocity_mps=output.velocity_mps,
-            acceleration_mps2=output.acceleration_mps2,
-            score=output.score,
-            age_s=age_s,
-            hits=output.hits,
-            since_update_s=since_s,
-            sensors=list(sensors),
-        )
-    return Track(
-        id=output.id,
-        state=TrackState(output.state),
-        box=output.box,
-        velocity_mps=output.velocity_mps,
-        acceleration_mps2=output.acceleration_mps2,
-        score=output.score,
-        age_s=age_s,
-        hits=output.hits,
-        since_update_s=since_s,
-        sensors=sensors,
-    )
+        return Track.model_construct(state=state, sensors=list(sensors), **fields)
+    return Track(state=TrackState(output.state), sensors=sensors, **fields)

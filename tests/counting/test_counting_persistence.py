@@ -19,6 +19,7 @@ from shared.codec import encode
 from shared.config import MetricsConfig, SiteConfig
 from shared.messages import Event, EventKind, Track, TrackFrame, TrackState
 from shared.transport_memory import MemoryBus, MemoryTransport
+from tests.counting.test_counting_core import track as core_track
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DT_NS = 100_000_000
@@ -33,17 +34,7 @@ SITE = SiteConfig.model_validate(SITE_DOC)
 
 
 def track(tid: int, x: float, y: float = 0.0, state: TrackState = TrackState.ACTIVE) -> Track:
-    return Track(
-        id=tid,
-        state=state,
-        box=(x, y, 0.85, 0.5, 0.5, 1.7, 0.0),
-        velocity_mps=(0.0, 0.0),
-        acceleration_mps2=(0.0, 0.0),
-        score=0.9,
-        age_s=1.0,
-        hits=5,
-        since_update_s=0.0,
-    )
+    return core_track(tid, x, y, state)
 
 
 def walk(x0: float, x1: float, steps: int = 12) -> list[float]:
