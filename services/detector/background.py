@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,20 @@ class SaveSchedule:
     def saved(self, stamp_ns: int) -> None:
         """The state was written at frame time ``stamp_ns``."""
         self._last_ns = stamp_ns
+
+    def offer(self, stamp_ns: int, submit: Callable[[], None], force: bool = False) -> None:
+        """Call ``submit`` (which hands the state to :data:`~shared.atomic.STATE_WRITER`, so the frame loop does
+        not wait for the disk) when a save is due at frame time ``stamp_ns``, and note it."""
+        if self.due(stamp_ns, force):
+            submit()
+            self.saved(stamp_ns)
+
+
+def save_and_wait(submit: Callable[[], None]) -> None:
+    """Hand a state to the state writer with ``submit`` and wait until it is on disk (a failed write is logged and
+    counted, see :class:`~shared.atomic.StateWriter`)."""
+    submit()
+    STATE_WRITER.flush()
 
 
 class BackgroundConfig(BaseModel):
@@ -347,9 +362,8 @@ class BackgroundModel:
         }
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
-        if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
-            self._submit()  # written by the state writer's thread: the frame loop does not wait for it
-            self._saves.saved(stamp_ns)
+        if self.config.path is not None and self.learned:
+            self._saves.offer(stamp_ns, self._submit, force)
 
     def _submit(self) -> None:
         if self.config.path is None or not self.learned:
@@ -363,9 +377,8 @@ class BackgroundModel:
 
     def save(self) -> None:
         """Write the learned state to ``config.path`` atomically and wait until it is on disk (no-op without a
-        path or before learning; a failed write is logged, see :class:`~shared.atomic.StateWriter`)."""
-        self._submit()
-        STATE_WRITER.flush()
+        path or before learning; see :func:`save_and_wait`)."""
+        save_and_wait(self._submit)
 
     def _load(self, path: Path) -> None:
         if not path.exists():

@@ -37,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.detector.background import SaveSchedule
+from services.detector.background import SaveSchedule, save_and_wait
 from services.detector.ground import GroundModel
 from shared.atomic import STATE_WRITER
 
@@ -290,9 +290,8 @@ class RangeImageBackground:
         }
 
     def _maybe_save(self, stamp_ns: int, force: bool = False) -> None:
-        if self.config.path is not None and self.learned and self._saves.due(stamp_ns, force):
-            self._submit()  # written by the state writer's thread: the frame loop does not wait for it
-            self._saves.saved(stamp_ns)
+        if self.config.path is not None and self.learned:
+            self._saves.offer(stamp_ns, self._submit, force)
 
     def _submit(self) -> None:
         if self.config.path is None or not self.learned:
@@ -309,9 +308,8 @@ class RangeImageBackground:
 
     def save(self) -> None:
         """Write the learned state to ``config.path`` atomically and wait until it is on disk (no-op without a
-        path or before learning; a failed write is logged, see :class:`~shared.atomic.StateWriter`)."""
-        self._submit()
-        STATE_WRITER.flush()
+        path or before learning; see :func:`~services.detector.background.save_and_wait`)."""
+        save_and_wait(self._submit)
 
     def _load(self, path: Path) -> None:
         if not path.exists():
