@@ -15,6 +15,7 @@ import pytest
 import yaml
 from scipy.optimize import linear_sum_assignment
 
+from services.counting.core import ResetSchedule
 from services.counting.service import CountingService, CountingServiceConfig
 from shared import keys
 from shared.codec import decode, encode
@@ -141,6 +142,7 @@ def test_two_sensors_one_identity_and_restart_keeps_ids_and_counts(
                     state_path=tmp_path / "counts.json",
                     history_path=tmp_path / "h.sqlite",
                     metrics=MetricsConfig(enabled=False),
+                    reset=ResetSchedule(period="never"),  # a run across midnight must not zero the totals
                 ),
                 [site],
                 t,
