@@ -1,11 +1,24 @@
 """Multi-sensor fusion ahead of the tracker: slots, a bounded reorder buffer, and cross-sensor duplicate merging.
 
 Pure (numpy and scipy only). The service groups the detections of every sensor of a site into **slots** of one
-output period (``period_ns``, aligned to the epoch): slot ``k`` holds frames with ``k * period_ns <= stamp_ns <
-(k + 1) * period_ns``. A slot is released (fused, tracked, published) as soon as every expected sensor has delivered a
-frame in that slot or a later one, or at the latest ``window_ns`` after a frame of a later slot arrived (the
-bounded reorder window: stragglers get that long; nothing ever waits for a dead sensor). A frame for a slot that
-was already released is **late**: counted and dropped, since the tracker cannot go back in time.
+output period (``period_ns``): slot ``k`` holds frames with ``k * period_ns + phase_ns <= stamp_ns < (k + 1) *
+period_ns + phase_ns``. A slot is released (fused, tracked, published) as soon as every expected sensor has delivered
+a frame in that slot or a later one, or at the latest ``window_ns`` after a frame of a later slot arrived (the
+bounded reorder window: stragglers get that long; nothing ever waits for a dead sensor). A frame older than the end
+of the last released slot is **late**: counted and dropped, since the tracker cannot go back in time.
+
+**Slot phase.** Each sensor sweeps with its own phase (its scan start modulo the period): phase-locked sensors share
+one, unsynchronised sensors or groups spread over the period. With the boundaries at the multiples of the period
+(``phase="epoch"``) a boundary can fall between the scans of one instant (sensors at 99 and 15 ms of a 100 ms
+period: each slot then holds one sensor's scan and the other's of 84 ms later, and waits for the later one; a
+sensor that skips a scan leaves the other's frame waiting a whole period), or right on phase-locked sensors, whose
+stamp jitter then splits one instant over two slots. With ``phase="sensors"`` (the default) the boundary follows the
+expected sensors' phases: it sits in the middle of the largest gap between them on the circle of the period, so a
+slot holds the scans of one instant and is complete once the last of them is in. It moves only when the current
+boundary spreads the phases more than :data:`REPHASE_MARGIN` of a period beyond the best one or lies within
+:data:`REPHASE_EDGE` of a period of a sensor's phase, and at most once every :data:`REPHASE_MIN_SLOTS` released
+slots; buffered frames are re-slotted when it moves, and what was released stays released (the late cut-off is a
+time, not a slot number).
 
 Boxes of the same person seen by two overlapping sensors are merged by BEV centre distance (at most one box per
 sensor in each fused detection, so two people close together seen by one sensor stay two), so the tracker sees one
@@ -211,10 +224,44 @@ def fuse(
     return Fused(stamp_ns=stamp, detections=fused, frames=frames, merged=merged)
 
 
+REPHASE_MARGIN = 0.2
+"""The slot boundary moves when the phases of the expected sensors spread over more than the best boundary's spread
+plus this fraction of a period (hysteresis: stamp jitter never moves it back and forth)."""
+REPHASE_EDGE = 0.1
+"""The boundary also moves when an expected sensor's phase is closer to it than this fraction of a period (its stamp
+jitter would split its frames over two slots) and the best boundary is further from every phase."""
+REPHASE_MIN_SLOTS = 20
+"""Slots released between two moves of the boundary at least (a sensor at another rate than the slots must not
+move it at every frame)."""
+
+
 @dataclass
 class _Slot:
     frames: dict[str, SensorFrame] = field(default_factory=dict)
     first_arrival_ns: int = 0
+
+
+def best_phase_ns(phases_ns: list[int], period_ns: int) -> tuple[int, int]:
+    """The slot boundary (in ``[0, period_ns)``) in the middle of the largest gap between ``phases_ns`` on the circle
+    of the period, and the spread of the phases within one slot with it (``period_ns`` minus that gap); (0, 0)
+    without phases."""
+    ps = sorted(p % period_ns for p in phases_ns)
+    if not ps:
+        return 0, 0
+    gaps = [(ps[(i + 1) % len(ps)] - ps[i]) % period_ns for i in range(len(ps))]
+    if len(ps) == 1 or max(gaps) == 0:
+        gaps = [period_ns, *gaps[1:]]  # every phase equal: the whole circle is the gap
+    i = max(range(len(ps)), key=gaps.__getitem__)
+    return (ps[i] + gaps[i] // 2) % period_ns, period_ns - gaps[i]
+
+
+def phase_spread_ns(phases_ns: list[int], boundary_ns: int, period_ns: int) -> tuple[int, int]:
+    """How far apart ``phases_ns`` are within one slot whose boundary is at ``boundary_ns``, and how close the
+    nearest of them is to the boundary, ns."""
+    rel = [(p - boundary_ns) % period_ns for p in phases_ns]
+    if not rel:
+        return 0, period_ns
+    return max(rel) - min(rel), min(min(rel), period_ns - max(rel))
 
 
 class SlotBuffer:
@@ -224,57 +271,115 @@ class SlotBuffer:
         period_ns: slot length (the output period), ns.
         window_ns: how long stragglers of a slot are waited for once a later slot has begun to arrive, ns.
         max_slots: cap on buffered slots (the oldest is released early when exceeded).
+        phase: ``sensors``: the slot boundary follows the expected sensors' phases; ``epoch``: it stays at the
+            multiples of the period.
+
+    Raises:
+        ValueError: a period, window or cap out of range, or an unknown phase mode.
     """
 
-    def __init__(self, period_ns: int, window_ns: int, max_slots: int = 64) -> None:
+    def __init__(self, period_ns: int, window_ns: int, max_slots: int = 64, phase: str = "sensors") -> None:
         if period_ns <= 0:
             raise ValueError(f"period_ns must be > 0, got {period_ns}")
         if window_ns < 0:
             raise ValueError(f"window_ns must be >= 0, got {window_ns}")
         if max_slots < 1:
             raise ValueError(f"max_slots must be >= 1, got {max_slots}")
+        if phase not in ("sensors", "epoch"):
+            raise ValueError(f"phase must be 'sensors' or 'epoch', got {phase!r}")
         self.period_ns = period_ns
         self.window_ns = window_ns
         self.max_slots = max_slots
-        self._slots: dict[int, _Slot] = {}
-        self.released_slot: int | None = None
+        self.follow_phase = phase == "sensors"
+        self.phase_ns = 0
+        """Where the slot boundaries sit after the multiples of the period, ns."""
+        self.rephased = 0
+        """Times the boundary moved."""
+        self.released_until_ns: int | None = None
+        """Frames stamped before this time are late: the end of the last released slot, ns."""
         self.late = 0
         self.superseded = 0
-        self._latest_slot_of: dict[str, int] = {}
+        self._slots: dict[int, _Slot] = {}
+        self._latest_stamp_of: dict[str, int] = {}
+        self._released_count = 0
+        self._rephase_after = 0
+
+    @property
+    def released_slot(self) -> int | None:
+        """The slot (at the current phase) holding the last released instant; None before any release."""
+        return None if self.released_until_ns is None else self.slot_of(self.released_until_ns - 1)
 
     def slot_of(self, stamp_ns: int) -> int:
         """The slot index of a stamp."""
-        return stamp_ns // self.period_ns
+        return (stamp_ns - self.phase_ns) // self.period_ns
+
+    def slot_end_ns(self, slot: int) -> int:
+        """The first instant after ``slot``, ns."""
+        return (slot + 1) * self.period_ns + self.phase_ns
 
     def __len__(self) -> int:
         return len(self._slots)
 
     def push(self, frame: SensorFrame) -> bool:
-        """Buffer a frame; False (and counted in ``late``) when its slot was already released.
+        """Buffer a frame; False (and counted in ``late``) when it is older than the end of the last released slot.
 
         A second frame of the same sensor in one slot replaces the first (counted in ``superseded``).
         """
-        k = self.slot_of(frame.stamp_ns)
-        if self.released_slot is not None and k <= self.released_slot:
+        if self.released_until_ns is not None and frame.stamp_ns < self.released_until_ns:
             self.late += 1
             return False
+        self._insert(frame)
+        latest = self._latest_stamp_of.get(frame.sensor)
+        if latest is None or frame.stamp_ns > latest:
+            self._latest_stamp_of[frame.sensor] = frame.stamp_ns
+        return True
+
+    def _insert(self, frame: SensorFrame) -> None:
+        k = self.slot_of(frame.stamp_ns)
         slot = self._slots.get(k)
         if slot is None:
             slot = self._slots[k] = _Slot(first_arrival_ns=frame.received_ns)
-        if frame.sensor in slot.frames:
+        old = slot.frames.get(frame.sensor)
+        if old is not None:
             self.superseded += 1
+            if old.stamp_ns > frame.stamp_ns:  # re-slotted frames: the newer one stays
+                return
         slot.frames[frame.sensor] = frame
-        self._latest_slot_of[frame.sensor] = max(k, self._latest_slot_of.get(frame.sensor, k))
-        return True
+
+    def _follow_phase(self, expected: set[str]) -> None:
+        """Move the boundary into the largest gap of the expected sensors' phases when it is far from the best one;
+        the buffered frames are re-slotted (in arrival order, so each slot's first arrival stays its first
+        frame's)."""
+        if not self.follow_phase or self._released_count < self._rephase_after:
+            return
+        phases = [self._latest_stamp_of[s] % self.period_ns for s in expected if s in self._latest_stamp_of]
+        if not phases:
+            return
+        best, best_spread = best_phase_ns(phases, self.period_ns)
+        spread, clearance = phase_spread_ns(phases, self.phase_ns, self.period_ns)
+        edge = REPHASE_EDGE * self.period_ns
+        wide = spread > best_spread + REPHASE_MARGIN * self.period_ns
+        on_edge = clearance < edge < (self.period_ns - best_spread) / 2
+        if not (wide or on_edge):
+            return
+        self.phase_ns = best
+        self.rephased += 1
+        self._rephase_after = self._released_count + REPHASE_MIN_SLOTS
+        frames = sorted((f for slot in self._slots.values() for f in slot.frames.values()), key=lambda f: f.received_ns)
+        self._slots = {}
+        for f in frames:
+            self._insert(f)
 
     def pop_ready(self, now_ns: int, expected: set[str]) -> list[list[SensorFrame]]:
         """Release every slot that is complete or whose reorder window has expired, oldest first."""
+        self._follow_phase(expected)
         out: list[list[SensorFrame]] = []
         while self._slots:
             k = min(self._slots)
             slot = self._slots[k]
             later = [s for kk, s in self._slots.items() if kk > k]
-            complete = bool(expected) and all(self._latest_slot_of.get(s, -1) >= k for s in expected)
+            start = self.slot_end_ns(k) - self.period_ns
+            complete = bool(expected) and all(self._latest_stamp_of.get(s, start - 1) >= start for s in expected)
             window_over = bool(later) and now_ns - min(s.first_arrival_ns for s in later) >= self.window_ns
             # With no later slot yet: give up on missing sensors one period plus the window after the first frame.
             timed_out = now_ns - slot.first_arrival_ns >= self.period_ns + self.window_ns
@@ -282,9 +387,14 @@ class SlotBuffer:
             if not (complete or window_over or timed_out or overflow):
                 break
             del self._slots[k]
-            self.released_slot = k
+            self._release(self.slot_end_ns(k))
             out.append(list(slot.frames.values()))
         return out
+
+    def _release(self, end_ns: int) -> None:
+        if self.released_until_ns is None or end_ns > self.released_until_ns:
+            self.released_until_ns = end_ns
+        self._released_count += 1
 
     def next_deadline_ns(self) -> int | None:
         """The earliest time at which :meth:`pop_ready` may release a slot without new input."""
@@ -300,7 +410,6 @@ class SlotBuffer:
 
     def mark_released(self, slot: int) -> None:
         """Declare every slot up to ``slot`` done (an idle step or a restored checkpoint); their frames are late."""
-        if self.released_slot is None or slot > self.released_slot:
-            self.released_slot = slot
+        self._release(self.slot_end_ns(slot))
         for k in [k for k in self._slots if k <= slot]:
             self.late += len(self._slots.pop(k).frames)

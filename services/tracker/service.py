@@ -74,6 +74,12 @@ class TrackerServiceConfig(ServiceSettings, env_prefix="SPB_TRACK__"):
     reorder_window_ms: float = Field(
         30.0, ge=0.0, le=1000.0, description="How long stragglers of a slot are waited for, milliseconds"
     )
+    slot_phase: Literal["sensors", "epoch"] = Field(
+        "sensors",
+        description="Where slots begin: sensors = in the largest gap between the sensors' scan phases, so one slot "
+        "holds the scans of one instant (phase-locked sensors near a period multiple are not split, groups at other "
+        "phases are not paired with the next scan); epoch = at multiples of the period (services/tracker/fusion.py)",
+    )
     merge_distance_m: float = Field(
         0.6, ge=0.0, le=5.0, description="Boxes of two sensors closer than this (BEV centres) are one person, m"
     )

@@ -49,6 +49,8 @@ class SiteOptions(Protocol):
     def max_buffered_slots(self) -> int: ...
     @property
     def ego_xy_m(self) -> tuple[float, float] | None: ...
+    @property
+    def slot_phase(self) -> str: ...
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,7 @@ class SiteTrackerOptions:
     box_times: bool = True
     max_buffered_slots: int = 64
     ego_xy_m: tuple[float, float] | None = None
+    slot_phase: str = "sensors"
 
 
 @dataclass
@@ -112,7 +115,9 @@ class SiteTracker:
         self.site_id = site if isinstance(site, str) else site.site
         self.options = options
         self.period_ns = round(1e9 / options.rate_hz)
-        self.buffer = SlotBuffer(self.period_ns, int(options.reorder_window_ms * 1e6), options.max_buffered_slots)
+        self.buffer = SlotBuffer(
+            self.period_ns, int(options.reorder_window_ms * 1e6), options.max_buffered_slots, options.slot_phase
+        )
         self.tracker = Tracker(options.tracker)
         self.ego_xy_m: FloatArray | None = (
             ego_point(site, options.ego_xy_m)

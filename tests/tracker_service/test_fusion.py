@@ -15,7 +15,14 @@ from services.tracker.checkpoint import (
     save_checkpoint,
 )
 from services.tracker.core import Tracker
-from services.tracker.fusion import SensorFrame, SlotBuffer, fuse
+from services.tracker.fusion import (
+    REPHASE_MIN_SLOTS,
+    SensorFrame,
+    SlotBuffer,
+    best_phase_ns,
+    fuse,
+    phase_spread_ns,
+)
 from shared.detections import Detections
 
 MS = 1_000_000
@@ -83,11 +90,81 @@ def test_window_bounds_the_wait_and_late_frames_are_counted() -> None:
     assert buf.pop_ready(110 * MS, {"a", "b"}) == []  # b may still come for slot 10
     out = buf.pop_ready(131 * MS, {"a", "b"})  # window over: slot 10 goes without b
     assert len(out) == 1 and [f.sensor for f in out[0]] == ["a"]
-    assert not buf.push(frame("b", [], stamp_ns=1050 * MS, received_ns=140 * MS))
+    assert not buf.push(frame("b", [], stamp_ns=1040 * MS, received_ns=140 * MS))
     assert buf.late == 1
     # A dead sensor never blocks: the lone slot times out after one period plus the window.
     assert buf.pop_ready(229 * MS, {"a", "b"}) == []
     assert len(buf.pop_ready(231 * MS, {"a", "b"})) == 1
+
+
+def test_best_phase_sits_in_the_largest_gap() -> None:
+    assert best_phase_ns([99 * MS, 15 * MS], 100 * MS) == (57 * MS, 16 * MS)
+    assert best_phase_ns([5 * MS], 100 * MS) == (55 * MS, 0)
+    assert best_phase_ns([30 * MS, 30 * MS, 30 * MS], 100 * MS) == (80 * MS, 0)
+    assert best_phase_ns([], 100 * MS) == (0, 0)
+    assert best_phase_ns([10 * MS, 20 * MS, 60 * MS], 100 * MS) == (85 * MS, 50 * MS)
+    # the spread within a slot and the nearest phase's distance to the boundary
+    assert phase_spread_ns([99 * MS, 15 * MS], 0, 100 * MS) == (84 * MS, 1 * MS)
+    assert phase_spread_ns([99 * MS, 15 * MS], 57 * MS, 100 * MS) == (16 * MS, 42 * MS)
+
+
+def released_pairs(buf: SlotBuffer, stamps: list[tuple[str, int]], expected: set[str]) -> list[list[tuple[str, int]]]:
+    """Feed frames (sensor, stamp ms) arriving 50 ms after their stamp, popping after each; the released slots."""
+    out = []
+    for sensor, stamp_ms in stamps:
+        buf.push(frame(sensor, [], stamp_ns=stamp_ms * MS, received_ns=(stamp_ms + 50) * MS))
+        for slot in buf.pop_ready((stamp_ms + 50) * MS, expected):
+            out.append(sorted((f.sensor, f.stamp_ns // MS) for f in slot))
+    return out
+
+
+def test_slots_follow_two_groups_of_sensors_at_other_phases() -> None:
+    # Group a sweeps at 99 ms of each period, group b at 15 ms: the scans of one instant are a's at n*100+99 and
+    # b's 16 ms later, in the next epoch period.
+    stamps = [(s, n * 100 + (99 if s == "a" else 115)) for n in range(10, 40) for s in ("a", "b")]
+    epoch = released_pairs(SlotBuffer(100 * MS, 30 * MS, phase="epoch"), stamps, {"a", "b"})
+    follow_buf = SlotBuffer(100 * MS, 30 * MS)
+    follow = released_pairs(follow_buf, stamps, {"a", "b"})
+    # epoch slots pair b's scan with a's of 84 ms later; following the phases pairs the scans 16 ms apart
+    assert all(b - a == -84 for (_, a), (_, b) in epoch[1:-1])
+    assert follow_buf.rephased == 1 and 15 * MS < follow_buf.phase_ns < 99 * MS  # in the gap between the groups
+    assert all(b - a == 16 for (_, a), (_, b) in follow[1:])
+    assert follow_buf.late == 0 and follow_buf.superseded == 0
+
+
+def test_phase_locked_sensors_on_an_epoch_boundary_stay_in_one_slot() -> None:
+    # two phase-locked sensors whose stamps jitter by +-0.3 ms around a multiple of the period
+    jitter = [0.3, -0.3, 0.1, -0.2, 0.25, -0.1]
+    stamps = [(s, n * 100 + jitter[(n + k) % len(jitter)]) for n in range(10, 40) for k, s in enumerate("ab")]
+    for phase, whole in (("epoch", False), ("sensors", True)):
+        buf = SlotBuffer(100 * MS, 30 * MS, phase=phase)
+        out = []
+        for sensor, stamp_ms in stamps:
+            buf.push(frame(sensor, [], stamp_ns=int(stamp_ms * MS), received_ns=int((stamp_ms + 50) * MS)))
+            out += buf.pop_ready(int((stamp_ms + 50) * MS), {"a", "b"})
+        pairs = [len(slot) == 2 for slot in out[1:]]
+        assert all(pairs) is whole, (phase, pairs)
+        if whole:
+            assert buf.superseded == 0 and buf.late == 0
+
+
+def test_rephasing_keeps_buffered_frames_and_the_late_cut_off() -> None:
+    buf = SlotBuffer(100 * MS, 1000 * MS, phase="sensors")
+    buf.mark_released(9)  # released up to 1000 ms
+    assert buf.released_until_ns == 1000 * MS
+    assert not buf.push(frame("a", [], stamp_ns=999 * MS, received_ns=0))
+    assert buf.push(frame("a", [], stamp_ns=1099 * MS, received_ns=1 * MS))
+    assert buf.push(frame("b", [], stamp_ns=1115 * MS, received_ns=2 * MS))
+    out = buf.pop_ready(3 * MS, {"a", "b"})  # a at 99, b at 15: the boundary moves to 57, one slot holds both
+    assert buf.phase_ns == 57 * MS
+    assert [sorted(f.stamp_ns // MS for f in slot) for slot in out] == [[1099, 1115]]
+    assert buf.released_until_ns == 1157 * MS
+    assert not buf.push(frame("b", [], stamp_ns=1140 * MS, received_ns=4 * MS))  # before the cut-off: late
+    assert buf.late == 2
+    # the boundary stays put for REPHASE_MIN_SLOTS released slots, whatever the phases do meanwhile
+    buf.push(frame("a", [], stamp_ns=1160 * MS, received_ns=5 * MS))
+    buf.pop_ready(5 * MS, {"a"})
+    assert buf.phase_ns == 57 * MS and REPHASE_MIN_SLOTS > 1
 
 
 def test_slot_buffer_is_bounded_and_supersedes() -> None:
