@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import logging
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -42,35 +43,51 @@ _EMA_FLOOR = 1e-3  # long-term occupancy below this is zero (keeps the update sp
 
 class SaveSchedule:
     """When a learned state is written: at once when forced (the end of learning), otherwise every ``interval_s``
-    of frame time, counted from the first frame offered (which is not saved).
+    of frame time.
+
+    The periodic saves of one state are staggered by ``key`` (the state file's path): the first comes
+    ``interval_s * (1 - u)`` after the first frame offered (which is not saved) or after a forced save, with ``u`` in
+    [0, 1) from the key's CRC-32, and every ``interval_s`` after it. Sensors that start or end learning together
+    (phase-locked sensors of one site do both at the same frame) then save at different moments instead of all in
+    one frame period: a save costs each sensor a copy of its state and the writer's compression, and eight of them at
+    once delayed every detection of the site by up to 150 ms (docs/capacity.md).
 
     Args:
         interval_s: the saving period, seconds.
+        key: what staggers the saves (same key, same moments); "" gives ``u`` = 0.
     """
 
-    def __init__(self, interval_s: float) -> None:
+    def __init__(self, interval_s: float, key: str = "") -> None:
         self.interval_s = interval_s
+        self.stagger = (zlib.crc32(key.encode()) / 2**32) if key else 0.0
+        """The fraction ``u`` of an interval by which this state's periodic saves come early, 0-1."""
         self._last_ns: int | None = None
+
+    def _anchor(self, stamp_ns: int) -> None:
+        self._last_ns = stamp_ns - int(self.stagger * self.interval_s * 1e9)
 
     def due(self, stamp_ns: int, force: bool = False) -> bool:
         """True when the state should be written now (then call :meth:`saved`)."""
         if force:
             return True
         if self._last_ns is None:
-            self._last_ns = stamp_ns
+            self._anchor(stamp_ns)
             return False
         return (stamp_ns - self._last_ns) * 1e-9 >= self.interval_s
 
-    def saved(self, stamp_ns: int) -> None:
-        """The state was written at frame time ``stamp_ns``."""
-        self._last_ns = stamp_ns
+    def saved(self, stamp_ns: int, forced: bool = False) -> None:
+        """The state was written at frame time ``stamp_ns`` (``forced``: out of the periodic rhythm)."""
+        if forced:
+            self._anchor(stamp_ns)
+        else:
+            self._last_ns = stamp_ns
 
     def offer(self, stamp_ns: int, submit: Callable[[], None], force: bool = False) -> None:
         """Call ``submit`` (which hands the state to :data:`~shared.atomic.STATE_WRITER`, so the frame loop does
         not wait for the disk) when a save is due at frame time ``stamp_ns``, and note it."""
         if self.due(stamp_ns, force):
             submit()
-            self.saved(stamp_ns)
+            self.saved(stamp_ns, forced=force)
 
 
 def save_and_wait(submit: Callable[[], None]) -> None:
@@ -183,7 +200,7 @@ class BackgroundModel:
         self._col_bin = (np.floor((azimuth + np.pi) / self._bin_rad).astype(np.int64)) % n_bins
         self._shadow_start = np.zeros(n_bins, dtype=np.float32)
         self._reset()
-        self._saves = SaveSchedule(self.config.save_interval_s)
+        self._saves = SaveSchedule(self.config.save_interval_s, str(config.path or ""))
         if config.path is not None:
             self._load(Path(config.path))
 

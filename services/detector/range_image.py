@@ -143,7 +143,7 @@ class RangeImageBackground:
         self.pose_key = tuple(round(float(v), 6) for v in pose_key)
         self.n_cells = config.channels * config.azimuth_bins
         self._reset()
-        self._saves = SaveSchedule(config.save_interval_s)
+        self._saves = SaveSchedule(config.save_interval_s, str(config.path or ""))
         if config.path is not None:
             self._load(Path(config.path))
 

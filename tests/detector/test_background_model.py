@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -140,3 +141,28 @@ def test_a_gap_in_time_is_no_evidence_and_the_clock_may_go_back() -> None:
     for i in range(4):
         det.detect(room.scan([]), pose, i * DT_NS)
     assert bg.learned
+
+
+def test_periodic_saves_of_different_states_are_staggered() -> None:
+    from services.detector.background import SaveSchedule
+
+    s_ns = 1_000_000_000
+
+    def saves(key: str, forced_at_s: float | None = None) -> list[float]:
+        sched, out = SaveSchedule(60.0, key), []
+        for k in range(0, 2000):  # 200 s of frames at 10 Hz
+            t = k * s_ns // 10
+            force = forced_at_s is not None and k == int(forced_at_s * 10)
+            if sched.due(t, force):
+                sched.saved(t, forced=force)
+                out.append(t / s_ns)
+        return out
+
+    a, b = saves("bg/site-s00.npz"), saves("bg/site-s01.npz")
+    assert a == saves("bg/site-s00.npz")  # the same state saves at the same moments
+    assert a[0] != b[0] and 0 < a[0] <= 60 and 0 < b[0] <= 60
+    assert all(abs(y - x - 60) < 0.2 for x, y in itertools.pairwise(a))  # every interval after the first
+    # a forced save (the end of learning) re-anchors the stagger
+    f = saves("bg/site-s00.npz", forced_at_s=30.0)
+    assert f[0] == 30.0 and abs(f[1] - (30.0 + 60 * (1 - SaveSchedule(60.0, "bg/site-s00.npz").stagger))) < 0.2
+    assert SaveSchedule(60.0).stagger == 0.0 and 0.0 <= SaveSchedule(60.0, "x").stagger < 1.0

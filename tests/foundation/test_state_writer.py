@@ -58,3 +58,35 @@ def test_a_failed_write_is_counted_and_the_writer_goes_on(tmp_path: Path, caplog
     assert writer.failures == 1 and writer.writes == 1
     assert "not written" in caplog.text
     assert (tmp_path / "ok.npz").is_file()
+
+
+def test_savez_round_trip_keeps_every_dtype_and_shape(tmp_path: Path) -> None:
+    import json
+
+    arrays = {
+        "meta": np.array(json.dumps({"k": 1, "name": "s00"})),
+        "ema": np.linspace(0, 1, 334 * 22, dtype=np.float32).astype(np.float16).reshape(334, 22),
+        "bits": np.packbits(np.arange(1000) % 3 == 0),
+        "empty": np.zeros((0, 3), np.float64),
+    }
+    atomic_savez(tmp_path / "state.npz", **arrays)
+    with np.load(tmp_path / "state.npz", allow_pickle=False) as data:
+        assert sorted(data.files) == sorted(arrays)
+        for name, value in arrays.items():
+            assert data[name].dtype == value.dtype and data[name].shape == value.shape
+            np.testing.assert_array_equal(data[name], value)
+        assert json.loads(str(data["meta"]))["name"] == "s00"
+
+
+def test_the_writer_thread_runs_below_the_frame_loops_priority(tmp_path: Path) -> None:
+    import os
+
+    import shared.atomic as atomic
+
+    writer = StateWriter()
+    writer.submit(tmp_path / "s.npz", a=np.zeros(4))
+    assert writer.flush(10.0)
+    thread = writer._thread
+    assert thread is not None and thread.is_alive() and thread.native_id is not None
+    own = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    assert os.getpriority(os.PRIO_PROCESS, thread.native_id) == min(19, own + atomic.WRITER_NICE)
