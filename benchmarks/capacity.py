@@ -169,7 +169,7 @@ def cpu_s(pid: int) -> float | None:
 class Service:
     """One ``python -m services <argv>`` process with its log in ``folder/<name>.log``."""
 
-    def __init__(self, name: str, argv: list[str], folder: Path, env: dict[str, str]) -> None:
+    def __init__(self, name: str, argv: list[str], folder: Path, env: dict[str, str], nice: int = 0) -> None:
         self.name = name
         self.log_path = folder / f"{name}.log"
         with open(self.log_path, "wb") as logf:
@@ -180,6 +180,7 @@ class Service:
                 stdin=subprocess.DEVNULL,
                 stdout=logf,
                 stderr=subprocess.STDOUT,
+                preexec_fn=(lambda: os.nice(nice) and None) if nice else None,
             )
         self._port: int | None = None
 
@@ -342,6 +343,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
     services: list[Service] = []
     latencies: list[float] = []
     det_latencies: list[float] = []
+    trace: list[tuple[int, str, str, int, float]] = []  # (receipt ns, kind, sensor, seq, latency ms)
     measuring = threading.Event()
     done = threading.Event()
     try:
@@ -372,7 +374,11 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                         frame = decode(s.payload, model)
                     except CodecError:
                         continue
-                    out.append((now_ns - frame.stamp_ns) / 1e6)
+                    latency_ms = (now_ns - frame.stamp_ns) / 1e6
+                    out.append(latency_ms)
+                    if args.trace:
+                        sensor = frame.sensor if isinstance(frame, DetectionFrame) else "site"
+                        trace.append((now_ns, model.__name__, sensor, frame.seq, latency_ms))
 
             collectors = [
                 threading.Thread(target=collect, args=(sub, TrackFrame, latencies), daemon=True),
@@ -392,7 +398,9 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             track.update(reorder_window_ms=args.reorder_window_ms, idle_step_s=1.5)
             services.append(Service("tracker", ["track", "--config", cfg("track", track)], run, env))
             count = {"sites": [str(site)], "state_path": str(run / "count.json"), "history_path": str(run / "h.db")}
-            services.append(Service("counting", ["count", "--config", cfg("count", count)], run, env))
+            services.append(
+                Service("counting", ["count", "--config", cfg("count", count)], run, env, nice=args.nice.get("count", 0))
+            )
             deadline = time.monotonic() + args.start_timeout_s
             while True:
                 up = {key.split("/")[3] for key in watch.alive()}
@@ -406,7 +414,8 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             ids = [f"s{i:02d}" for i in range(k)]
             for i in range(procs):  # sensors dealt round-robin: one Python process runs on one core at a time
                 ing = {"site": str(site), "sensors": ids[i::procs]}
-                services.append(Service(f"ingestor-{i}", ["ingest", "--config", cfg(f"ingest{i}", ing)], run, env))
+                services.append(Service(f"ingestor-{i}", ["ingest", "--config", cfg(f"ingest{i}", ing)], run, env,
+                                        nice=args.nice.get("ingest", 0)))
             time.sleep(args.warmup_s)
             dead = [s.name for s in services if not s.alive()]
             if dead:
@@ -451,6 +460,9 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                     row.frames_out = after_ctr[s.name].get("spb_tracker_frames_published_total", 0.0) - before_ctr[
                         s.name
                     ].get("spb_tracker_frames_published_total", 0.0)
+            if args.trace:
+                with open(args.trace, "a", encoding="utf-8") as f:
+                    f.writelines(f"{label} {k} {t} {kind} {sensor} {seq} {ms:.2f}\n" for t, kind, sensor, seq, ms in trace)
             if latencies:
                 row.p50_ms = float(np.percentile(latencies, 50))
                 row.p99_ms = float(np.percentile(latencies, 99))
@@ -524,9 +536,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--compare-ref", type=Path, help="another checkout: run each K with its code first")
     ap.add_argument("--keep-going", action="store_true", help="run every K even after one with drops")
+    ap.add_argument(
+        "--trace", help="append every latency sample of the window to this file: label K receipt_ns kind sensor seq ms"
+    )
+    ap.add_argument("--nice", default="", help="niceness per stage, e.g. ingest=5,count=5 (default none)")
     ap.add_argument("--keep-runs", action="store_true", help="keep each run's folder (configs, logs)")
     ap.add_argument("--start-timeout-s", type=float, default=120.0, help="how long services may take to start, s")
     args = ap.parse_args(argv)
+    args.nice = {k: int(v) for k, v in (item.split("=", 1) for item in args.nice.split(",") if item)}
     ks = [int(x) for x in args.k.split(",") if x.strip()]
     print(
         f"capacity: K {ks}, backend {args.backend}, workers {args.workers}, window {args.duration_s:g} s after "
