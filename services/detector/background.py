@@ -49,8 +49,8 @@ class SaveSchedule:
     ``interval_s * (1 - u)`` after the first frame offered (which is not saved) or after a forced save, with ``u`` in
     [0, 1) from the key's CRC-32, and every ``interval_s`` after it. Sensors that start or end learning together
     (phase-locked sensors of one site do both at the same frame) then save at different moments instead of all in
-    one frame period: a save costs each sensor a copy of its state and the writer's compression, and eight of them at
-    once delayed every detection of the site by up to 150 ms (docs/capacity.md).
+    one frame period: a save costs each sensor a copy of its state and 21-29 ms of the writer's compression, sixteen
+    of them (eight voxel and eight range-image states) in one period at K = 8 (docs/capacity.md).
 
     Args:
         interval_s: the saving period, seconds.
