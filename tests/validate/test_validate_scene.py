@@ -29,7 +29,7 @@ BUSY = WalkerOptions(stand_range_s=(0.5, 2.0), respawn_range_s=(0.2, 1.0))
 
 @pytest.fixture(scope="module")
 def office(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """10 s of the office with 5 door crossings (the pipeline misses one with the default rules)."""
+    """10 s of the office with 5 door crossings (the pipeline counts all of them with the default rules)."""
     out = tmp_path_factory.mktemp("validate-office")
     generate(SimulationOptions(scene="office", people=8, duration_s=10.0, seed=19, walkers=BUSY), out, None, 1)
     return out
@@ -57,11 +57,15 @@ def _eval_offline(scene: Path, cache: Path, out: Path, *extra: str) -> dict[str,
 
 
 def test_validate_agrees_with_eval_scene_on_an_office_scene(office: Path, cache: Path, tmp_path: Path) -> None:
-    # The default counting rules, and a wide line band that loses most crossings: two different errors.
-    wide = tmp_path / "wide-band.yaml"
-    wide.write_text("counting:\n  line_band_m: 1.5\n", encoding="utf-8")
+    # Two line bands wider than the default, which lose some crossings: two different non-zero errors (the default
+    # rules count all five crossings of this scene).
+    variants = []
+    for name, band_m in (("wider", 0.8), ("wide", 1.5)):
+        path = tmp_path / f"{name}-band.yaml"
+        path.write_text(f"counting:\n  line_band_m: {band_m}\n", encoding="utf-8")
+        variants.append((name, ["--count-config", str(path)]))
     errors = []
-    for name, extra in (("default", []), ("wide", ["--count-config", str(wide)])):
+    for name, extra in variants:
         fig = _eval_offline(office, cache, tmp_path / f"eval-{name}.json", *extra)
         code = spbtrack(
             ["validate", str(office), "--cache-dir", str(cache), "--json", str(tmp_path / f"{name}.json"), *extra]
