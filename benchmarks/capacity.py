@@ -166,6 +166,11 @@ def cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def _lower_priority(increment: int) -> None:
+    """In a child before it runs the service: raise its niceness by ``increment``."""
+    os.nice(increment)
+
+
 class Service:
     """One ``python -m services <argv>`` process with its log in ``folder/<name>.log``."""
 
@@ -180,7 +185,7 @@ class Service:
                 stdin=subprocess.DEVNULL,
                 stdout=logf,
                 stderr=subprocess.STDOUT,
-                preexec_fn=(lambda: os.nice(nice) and None) if nice else None,
+                preexec_fn=(lambda: _lower_priority(nice)) if nice else None,
             )
         self._port: int | None = None
 
@@ -398,9 +403,8 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             track.update(reorder_window_ms=args.reorder_window_ms, idle_step_s=1.5)
             services.append(Service("tracker", ["track", "--config", cfg("track", track)], run, env))
             count = {"sites": [str(site)], "state_path": str(run / "count.json"), "history_path": str(run / "h.db")}
-            services.append(
-                Service("counting", ["count", "--config", cfg("count", count)], run, env, nice=args.nice.get("count", 0))
-            )
+            count_argv = ["count", "--config", cfg("count", count)]
+            services.append(Service("counting", count_argv, run, env, nice=args.nice.get("count", 0)))
             deadline = time.monotonic() + args.start_timeout_s
             while True:
                 up = {key.split("/")[3] for key in watch.alive()}
@@ -414,8 +418,15 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
             ids = [f"s{i:02d}" for i in range(k)]
             for i in range(procs):  # sensors dealt round-robin: one Python process runs on one core at a time
                 ing = {"site": str(site), "sensors": ids[i::procs]}
-                services.append(Service(f"ingestor-{i}", ["ingest", "--config", cfg(f"ingest{i}", ing)], run, env,
-                                        nice=args.nice.get("ingest", 0)))
+                services.append(
+                    Service(
+                        f"ingestor-{i}",
+                        ["ingest", "--config", cfg(f"ingest{i}", ing)],
+                        run,
+                        env,
+                        nice=args.nice.get("ingest", 0),
+                    )
+                )
             time.sleep(args.warmup_s)
             dead = [s.name for s in services if not s.alive()]
             if dead:
@@ -462,7 +473,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                     ].get("spb_tracker_frames_published_total", 0.0)
             if args.trace:
                 with open(args.trace, "a", encoding="utf-8") as f:
-                    f.writelines(f"{label} {k} {t} {kind} {sensor} {seq} {ms:.2f}\n" for t, kind, sensor, seq, ms in trace)
+                    f.writelines(f"{label} {k} {t} {kind} {s} {seq} {ms:.2f}\n" for t, kind, s, seq, ms in trace)
             if latencies:
                 row.p50_ms = float(np.percentile(latencies, 50))
                 row.p99_ms = float(np.percentile(latencies, 99))
