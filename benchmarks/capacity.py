@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import math
 import os
@@ -166,11 +167,6 @@ def cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
-def _lower_priority(increment: int) -> None:
-    """In a child before it runs the service: raise its niceness by ``increment``."""
-    os.nice(increment)
-
-
 class Service:
     """One ``python -m services <argv>`` process with its log in ``folder/<name>.log``."""
 
@@ -185,7 +181,7 @@ class Service:
                 stdin=subprocess.DEVNULL,
                 stdout=logf,
                 stderr=subprocess.STDOUT,
-                preexec_fn=(lambda: _lower_priority(nice)) if nice else None,
+                preexec_fn=functools.partial(os.nice, nice) if nice else None,  # in the child, before the service
             )
         self._port: int | None = None
 

@@ -339,17 +339,14 @@ class SlotBuffer:
         slot = self._slots.get(k)
         if slot is None:
             slot = self._slots[k] = _Slot(first_arrival_ns=frame.received_ns)
-        old = slot.frames.get(frame.sensor)
-        if old is not None:
+        if frame.sensor in slot.frames:
             self.superseded += 1
-            if old.stamp_ns > frame.stamp_ns:  # re-slotted frames: the newer one stays
-                return
         slot.frames[frame.sensor] = frame
 
     def _follow_phase(self, expected: set[str]) -> None:
         """Move the boundary into the largest gap of the expected sensors' phases when it is far from the best one;
-        the buffered frames are re-slotted (in arrival order, so each slot's first arrival stays its first
-        frame's)."""
+        the buffered frames are re-slotted in arrival order, so each slot's first arrival is its first frame's and,
+        as in :meth:`push`, a sensor's later frame replaces an earlier one that now shares its slot."""
         if not self.follow_phase or self._released_count < self._rephase_after:
             return
         phases = [self._latest_stamp_of[s] % self.period_ns for s in expected if s in self._latest_stamp_of]
