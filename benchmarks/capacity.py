@@ -412,8 +412,11 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 watch.wait_change(watch.version, 0.2)
             procs = row.ingest_procs = resolve_ingest_procs(args.ingest_procs, k)
             ids = [f"s{i:02d}" for i in range(k)]
+            shared_base: dict[str, Any] = {}
+            if args.replay_base == "shared" and supports_replay_base(code):
+                shared_base["replay_start_unix_s"] = time.time() + REPLAY_START_DELAY_S
             for i in range(procs):  # sensors dealt round-robin: one Python process runs on one core at a time
-                ing = {"site": str(site), "sensors": ids[i::procs]}
+                ing = {"site": str(site), "sensors": ids[i::procs], **shared_base}
                 services.append(
                     Service(
                         f"ingestor-{i}",
@@ -495,6 +498,17 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
+REPLAY_START_DELAY_S = 3.0
+"""The shared replay time base starts this long after the ingest processes are launched (their start-up and the
+reading of their recordings' spans); a process that is later joins the pass under way."""
+
+
+def supports_replay_base(code: Path) -> bool:
+    """Whether the checkout's ingest service takes ``replay_start_unix_s`` (older code rejects the key)."""
+    service = code / "services" / "ingestor" / "service.py"
+    return service.is_file() and "replay_start_unix_s" in service.read_text()
+
+
 def resolve_ingest_procs(spec: str, k: int) -> int:
     """Ingest processes for ``k`` replayed sensors: a number, or ``auto``: enough that none needs more than one
     core (``INGEST_CORES_PER_SENSOR``), at most one per core and one per sensor."""
@@ -531,6 +545,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--ingest-procs", default="1", help="ingest processes, the sensors dealt among them: a number or auto"
+    )
+    ap.add_argument(
+        "--replay-base",
+        choices=("shared", "own"),
+        default="shared",
+        help="shared (default): the ingest processes replay on one time base (one site's recordings, played and "
+        "wrapped together); own: each process starts its own replay (code without the option always does)",
     )
     ap.add_argument("--people", type=int, default=12, help="people in each generated scene (default 12)")
     ap.add_argument("--scene-s", type=float, default=20.0, help="length of each looped recording, s (default 20)")

@@ -17,6 +17,14 @@ gives that in two parts:
   behind (CPU load, a slow consumer, flow control) never moves it. A new epoch's offset is raised if needed so
   that its stamps start after every stamp already handed out, so stamps never go backwards across a loop.
 
+A clock is private to its process. Ingest processes that replay the sensors of one site side by side share one
+**time base** (:class:`TimeBase`: a start time on the host's real-time clock, the recorded origin of the whole
+site and the recorded span): pass ``k`` then starts at ``start + k * (span + gap) / speed`` in every process, so the
+processes play the same recorded instant at the same moment and wrap together, and the stamps of one recorded
+instant agree across them (each epoch's offset is anchored on a datagram's due time, which the time base fixes).
+A process that starts (or restarts) after the time base's start joins the pass under way: the records due more
+than :data:`JOIN_TOLERANCE_NS` before it started are skipped (:meth:`ReplayClock.joined_ns`), not sent late.
+
 Pure Python (threading + time); safe to share between the threads of the sensors.
 """
 
@@ -25,9 +33,33 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 Epoch = tuple[int, int]
 """(replay pass, recorded-time discontinuities seen within the pass)."""
+
+JOIN_TOLERANCE_NS = 100_000_000
+"""A process whose first record is due at most this long before it starts plays the pass from there (the records
+come out late, in a burst); one further behind skips what fell due before it started."""
+
+
+@dataclass(frozen=True)
+class TimeBase:
+    """A replay time base shared by ingest processes (see the module docstring).
+
+    Attributes:
+        start_unix_ns: host real time at which pass 0 plays the record at ``origin_ns``, ns since the epoch.
+        origin_ns: recorded time of the site's earliest first record (over every process's files), ns.
+        span_ns: recorded time from ``origin_ns`` to the latest record of the files (a pass's length at speed 1
+            before the re-anchor gap), ns; processes whose files end together loop together.
+        loop: the recordings are replayed in a loop (a process starting late joins the current pass); without,
+            there is one pass, and a process starting after it has ended plays nothing.
+    """
+
+    start_unix_ns: int
+    origin_ns: int
+    span_ns: int
+    loop: bool = True
 
 
 class ReplayClock:
@@ -37,9 +69,12 @@ class ReplayClock:
         speed: replay speed factor (1 = recorded rate, k = k times faster, 0 = as fast as possible).
         reanchor_gap_s: a new epoch's first stamp comes at least this long after the latest stamp handed out, s.
         monotonic_ns: the monotonic clock used for pacing (tests may pass a fake).
+        base: a time base shared with other processes (ignored at speed 0); None: this clock's own, started by
+            the first record asked for.
+        wall_ns: the real-time clock ``base`` is given on (tests may pass a fake).
 
     Raises:
-        ValueError: a negative speed or gap.
+        ValueError: a negative speed or gap, or a base with a negative span.
     """
 
     def __init__(
@@ -47,14 +82,32 @@ class ReplayClock:
         speed: float = 1.0,
         reanchor_gap_s: float = 0.1,
         monotonic_ns: Callable[[], int] = time.monotonic_ns,
+        base: TimeBase | None = None,
+        wall_ns: Callable[[], int] = time.time_ns,
     ) -> None:
         if speed < 0 or reanchor_gap_s < 0:
             raise ValueError(f"speed ({speed}) and reanchor_gap_s ({reanchor_gap_s}) must be >= 0")
+        if base is not None and base.span_ns < 0:
+            raise ValueError(f"the time base's span must be >= 0, got {base.span_ns} ns")
         self.speed = float(speed)
         self._gap_ns = int(reanchor_gap_s * 1e9)
         self._mono = monotonic_ns
+        self._wall = wall_ns
         self._lock = threading.Lock()
         self._origin_ns: int | None = None
+        self.base = base if speed > 0 else None
+        """The shared time base, if any."""
+        self._base_mono_ns = 0
+        self._period_ns = 1
+        self._grid_shift: int | None = None  # grid pass of this clock's pass 0, fixed by the first record asked for
+        self._join: tuple[int, int] | None = None  # (pass, monotonic start of this process) when joined mid-pass
+        self.joined_late = False
+        """This process started after its first pass had begun and skips what fell due before (see the module
+        docstring)."""
+        if self.base is not None:
+            self._origin_ns = self.base.origin_ns
+            self._base_mono_ns = self.base.start_unix_ns - self.wall_minus_monotonic_ns()
+            self._period_ns = max(1, int((self.base.span_ns + self._gap_ns) / self.speed))
         self._pass_start_ns: dict[int, int] = {}
         self._offsets: dict[Epoch, int] = {}
         self._max_stamp_ns: int | None = None
@@ -64,9 +117,10 @@ class ReplayClock:
 
     # ------------------------------------------------------------------ pacing
     def add_recording(self, first_recorded_ns: int) -> None:
-        """Register a file's first record time before the replay starts (the pacing origin is the earliest)."""
+        """Register a file's first record time before the replay starts (the pacing origin is the earliest; a
+        shared time base keeps its own origin)."""
         with self._lock:
-            if self._origin_ns is None or first_recorded_ns < self._origin_ns:
+            if self.base is None and (self._origin_ns is None or first_recorded_ns < self._origin_ns):
                 self._origin_ns = int(first_recorded_ns)
 
     def due_monotonic_ns(self, pass_index: int, recorded_ns: int) -> int | None:
@@ -87,6 +141,8 @@ class ReplayClock:
                 self._origin_ns = int(recorded_ns[0])
             origin = self._origin_ns
             start = self._pass_start_ns.get(pass_index)
+            if start is None and self.base is not None:
+                start = self._pass_start_on_base(pass_index)
             if start is None:
                 start = self._mono()
                 before = self._pass_start_ns.get(pass_index - 1)
@@ -102,6 +158,34 @@ class ReplayClock:
             shift = start - origin
             return [ts + shift if ts > origin else start for ts in recorded_ns]
         return [start + int(max(0, ts - origin) / speed) for ts in recorded_ns]
+
+    def wall_minus_monotonic_ns(self) -> int:
+        """The host's real time minus this clock's monotonic time now, ns (turns a due time into a host time)."""
+        return self._wall() - self._mono()
+
+    def _pass_start_on_base(self, pass_index: int) -> int:
+        """Monotonic start of ``pass_index`` on the shared base (under the lock); the first call places this
+        process's passes on the base's grid: the pass under way now, or pass 0 if the base has not started."""
+        assert self.base is not None
+        if self._grid_shift is None:
+            now = self._mono()
+            behind = now - self._base_mono_ns
+            grid = behind // self._period_ns if behind > 0 and self.base.loop else 0
+            self._grid_shift = int(grid) - pass_index
+            if behind - grid * self._period_ns > JOIN_TOLERANCE_NS:
+                self._join = (pass_index, now)
+                self.joined_late = True
+        start = self._base_mono_ns + (pass_index + self._grid_shift) * self._period_ns
+        self._pass_start_ns[pass_index] = start
+        return start
+
+    def joined_ns(self, pass_index: int) -> int | None:
+        """Monotonic time before which the records of ``pass_index`` are skipped: the moment this process joined
+        the shared time base mid-pass, for the pass it joined; None for every other pass and without a base."""
+        with self._lock:
+            if self._join is not None and self._join[0] == pass_index:
+                return self._join[1]
+            return None
 
     # ------------------------------------------------------------------ stamps
     def offset_ns(self, epoch: Epoch, first_recv_ns: int, first_sensor_ns: int) -> int:

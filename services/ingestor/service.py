@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from services.ingestor.flow import FlowControlOptions, FlowGate, FlowLedger
 from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
-from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.replay_clock import ReplayClock, TimeBase
 from services.ingestor.sources import (
     WAKE_INTERVAL_S,
     DatagramBurst,
@@ -36,6 +36,7 @@ from services.ingestor.sources import (
     UdpReceiver,
     check_recording,
     first_record_ns,
+    record_span_ns,
     replay_kitti,
     replay_pcap_bursts,
     replay_pcap_merged,
@@ -139,6 +140,16 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         5.0, gt=0.0, le=3600.0, description="Declare a publisher afresh after no subscriber matched it this long, s"
     )
     exit_at_end: bool = Field(False, description="Stop once every finite source (non-looping replay) has ended")
+    replay_start_unix_s: float | None = Field(
+        None,
+        ge=0.0,
+        description="A replay time base shared by the ingest processes of one site, s since the Unix epoch: the "
+        "site's earliest recorded record plays at this host time and each looped pass one span plus 0.1 s later, "
+        "in every process given the same value, so sensors replayed by different processes play one recorded "
+        "instant together, carry one stamp for it and wrap together (recordings of one length); a process that "
+        "starts later joins the pass under way and skips what fell due before. None: each process starts its own "
+        "replay when it starts (docs/ingestor.md)",
+    )
     replay_threads: Literal["one", "per_sensor"] = Field(
         "per_sensor",
         description="per_sensor: a thread per replayed sensor (their wake-ups take the interpreter lock from each "
@@ -232,7 +243,7 @@ class IngestService:
     def __init__(self, cfg: IngestServiceConfig, site: SiteConfig, transport: Transport) -> None:
         chosen = chosen_sensors(cfg, site)
         self._udp_groups = udp_groups(chosen)
-        self.replay_clocks = replay_clocks(chosen)
+        self.replay_clocks = replay_clocks(chosen, site.sensors, cfg.replay_start_unix_s)
         pipelines = {
             s.id: Ingestor(ingestor_config(s, cfg.pipeline), replay_clock=self.replay_clocks.get(s.id))
             for s in chosen
@@ -869,30 +880,83 @@ def chosen_sensors(cfg: IngestServiceConfig, site: SiteConfig) -> list[SensorCon
     return chosen
 
 
-def replay_clocks(sensors: list[SensorConfig]) -> dict[str, ReplayClock]:
+def replay_clocks(
+    sensors: list[SensorConfig],
+    site_sensors: list[SensorConfig] | None = None,
+    start_unix_s: float | None = None,
+) -> dict[str, ReplayClock]:
     """One shared :class:`ReplayClock` for the pcap sensors replayed at the same speed, by sensor id.
 
     Every file's first record is registered, so the earliest one sets the pacing origin of all of them. (The
     recordings of one site are normally replayed at one speed, hence one clock; files at other speeds cannot
     keep a common timing and get a clock per speed.) A file that cannot be read is left to its sensor thread,
     which reports the error.
+
+    With ``start_unix_s`` the clocks run on a :class:`TimeBase` shared with the site's other ingest processes:
+    its origin is the earliest first record of every pcap sensor of the site at that speed (``site_sensors``,
+    this process's ``sensors`` when None; another process's file that cannot be read is left out), its span runs
+    to the latest record of this process's files (read in full once, at start), and a clock per speed and loop
+    flag.
     """
-    by_speed: dict[float, ReplayClock] = {}
-    out: dict[str, ReplayClock] = {}
+    groups: dict[tuple[float, bool], list[SensorConfig]] = {}
     for s in sensors:
         src = s.source
-        if not isinstance(src, PcapSource):
-            continue
-        clock = by_speed.setdefault(src.speed, ReplayClock(src.speed))
-        out[s.id] = clock
-        try:
-            first = first_record_ns(src.path, src.udp_port, src.source_ip)
-        except (OSError, ValueError) as exc:
-            log.debug("sensor %s: no first record time from %s: %s", s.id, src.path, exc)
-            continue
-        if first is not None:
-            clock.add_recording(first)
+        if isinstance(src, PcapSource):
+            key = (src.speed, src.loop if start_unix_s is not None else True)
+            groups.setdefault(key, []).append(s)
+    out: dict[str, ReplayClock] = {}
+    for (speed, loop), members in groups.items():
+        if start_unix_s is None or speed <= 0:
+            clock = ReplayClock(speed)
+            for s in members:
+                first = _first_record(s)
+                if first is not None:
+                    clock.add_recording(first)
+        else:
+            clock = ReplayClock(speed, base=_time_base(members, site_sensors or sensors, speed, loop, start_unix_s))
+        out.update({s.id: clock for s in members})
     return out
+
+
+def _first_record(sensor: SensorConfig) -> int | None:
+    """The first record time of a pcap sensor's file; None when it has none or cannot be read (logged)."""
+    src = sensor.source
+    assert isinstance(src, PcapSource)
+    try:
+        return first_record_ns(src.path, src.udp_port, src.source_ip)
+    except (OSError, ValueError) as exc:
+        log.debug("sensor %s: no first record time from %s: %s", sensor.id, src.path, exc)
+        return None
+
+
+def _time_base(
+    members: list[SensorConfig], site_sensors: list[SensorConfig], speed: float, loop: bool, start_unix_s: float
+) -> TimeBase | None:
+    """The shared time base of this process's pcap sensors ``members`` (see :func:`replay_clocks`); None when
+    none of their files has a record (their threads report it)."""
+    firsts = [
+        f
+        for s in site_sensors
+        if isinstance(s.source, PcapSource) and s.source.speed == speed
+        for f in [_first_record(s)]
+        if f is not None
+    ]
+    lasts = []
+    for s in members:
+        src = s.source
+        assert isinstance(src, PcapSource)
+        try:
+            span = record_span_ns(src.path, src.udp_port, src.source_ip)
+        except (OSError, ValueError) as exc:
+            log.debug("sensor %s: no recorded span from %s: %s", s.id, src.path, exc)
+            continue
+        if span is not None:
+            firsts.append(span[0])
+            lasts.append(span[1])
+    if not lasts:
+        return None
+    origin = min(firsts)
+    return TimeBase(int(start_unix_s * 1e9), origin, max(lasts) - origin, loop)
 
 
 def udp_groups(sensors: list[SensorConfig]) -> list[list[str]]:

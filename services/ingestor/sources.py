@@ -13,7 +13,9 @@ in bursts (those due together, one receive time each), as a socket read returns 
 
 from __future__ import annotations
 
+import bisect
 import ipaddress
+import logging
 import select
 import socket
 import struct
@@ -28,9 +30,11 @@ from types import TracebackType
 import numpy as np
 import numpy.typing as npt
 
-from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.replay_clock import JOIN_TOLERANCE_NS, ReplayClock
 from shared.config import KittiSource, PcapSource, SourceConfig
 from shared.hesai.pcap import PcapError, PcapReader
+
+log = logging.getLogger(__name__)
 
 
 class RecordingError(ValueError):
@@ -312,6 +316,8 @@ class PcapReplay:
         """The current pass (0 = the first)."""
         self.over = False
         """No record left (the last pass ended, or :meth:`abandon` was called)."""
+        self.skipped = 0
+        """Records not handed out because they fell due before this process joined a shared time base."""
         self._blocks: Iterator[tuple[list[int], list[bytes], object]] | None = None
         self._ahead: tuple[list[int], list[bytes], object] | None = None
         self._seen = False
@@ -343,6 +349,13 @@ class PcapReplay:
             stamps, self._payloads, _ = block
             self._dues = self._pacer.due_many(self.passes, stamps)
             self._i = 0
+            joined = self._pacer.joined_ns(self.passes)
+            if joined is not None and self._dues is not None:  # joining a shared time base mid-pass
+                self._i = bisect.bisect_left(self._dues, joined - JOIN_TOLERANCE_NS)
+                if self._i and not self.skipped:
+                    msg = "%s: joining the shared replay time base mid-pass, skipping what fell due before"
+                    log.info(msg, self._args[0])
+                self.skipped += self._i
         return not self.over
 
     def next_due_ns(self) -> int | None:
@@ -372,7 +385,7 @@ class PcapReplay:
         wall_ns = time.time_ns()
         arrival: list[int] | None = None
         if dues is not None and now_ns - dues[i] <= ON_SCHEDULE_NS:
-            shift = wall_ns - time.monotonic_ns()
+            shift = self._pacer.wall_minus_monotonic_ns()
             arrival = [d + shift for d in dues[i:j]]
         return DatagramBurst(self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival)
 
@@ -510,6 +523,20 @@ def first_record_ns(path: str | Path, udp_port: int | None = None, source_ip: st
     for stamps, _payloads, _ in PcapReader(path, udp_port, source_ip).blocks():
         return stamps[0]
     return None
+
+
+def record_span_ns(
+    path: str | Path, udp_port: int | None = None, source_ip: str | None = None
+) -> tuple[int, int] | None:
+    """Recorded times of a capture's first and last kept UDP records, ns (None if it has none); reads the whole
+    file (about 0.4 s of CPU for 20 s of a dual-return QT128)."""
+    first: int | None = None
+    last = 0
+    for stamps, _payloads, _ in PcapReader(path, udp_port, source_ip).blocks():
+        if first is None:
+            first = stamps[0]
+        last = max(last, max(stamps))
+    return None if first is None else (first, last)
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,141 @@
+"""A replay time base shared across ingest processes: one recorded instant plays, wraps and is stamped alike in
+every process given the same start time, whenever each process started."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
+from services.ingestor.replay_clock import JOIN_TOLERANCE_NS, ReplayClock, TimeBase
+from services.ingestor.service import replay_clocks
+from services.ingestor.sources import PcapReplay, first_record_ns, record_span_ns
+from shared.config import PcapSource, SensorConfig
+
+QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
+S = 1_000_000_000
+
+
+class Host:
+    """A fake host: one monotonic clock the test moves, real time a fixed shift from it (as on one machine)."""
+
+    def __init__(self, mono_ns: int, wall_minus_mono_ns: int) -> None:
+        self.now = mono_ns
+        self.shift = wall_minus_mono_ns
+
+    def mono(self) -> int:
+        return self.now
+
+    def wall(self) -> int:
+        return self.now + self.shift
+
+
+def _clock(host: Host, base: TimeBase, speed: float = 1.0) -> ReplayClock:
+    return ReplayClock(speed, monotonic_ns=host.mono, base=base, wall_ns=host.wall)
+
+
+def test_processes_on_one_base_play_each_record_at_the_same_host_time() -> None:
+    host_a = Host(50 * S, 1_700_000_000 * S)
+    host_b = Host(900 * S, 1_700_000_000 * S - 850 * S)  # another process: another monotonic origin, same real time
+    base = TimeBase(start_unix_ns=1_700_000_050 * S + S, origin_ns=10 * S, span_ns=20 * S)
+    a, b = _clock(host_a, base), _clock(host_b, base)
+    host_b.now += int(0.05 * S)  # b asks 50 ms later, before the base starts
+    for k in (0, 1, 3):
+        due_a = a.due_many(k, [10 * S, 15 * S, 30 * S])
+        due_b = b.due_many(k, [10 * S, 15 * S, 30 * S])
+        assert due_a is not None and due_b is not None
+        wall_a = [d + host_a.shift for d in due_a]
+        assert wall_a == [d + host_b.shift for d in due_b]
+        # pass k starts k spans plus the 0.1 s gap after the base's start
+        assert wall_a[0] == base.start_unix_ns + k * int(20.1 * S)
+        assert wall_a[1] - wall_a[0] == 5 * S
+    assert a.joined_ns(0) is None and b.joined_ns(0) is None and not a.joined_late
+
+
+def test_a_late_process_joins_the_pass_under_way_and_skips_what_fell_due() -> None:
+    base = TimeBase(start_unix_ns=1000 * S, origin_ns=0, span_ns=2 * S)  # period 2.1 s at speed 1
+    host = Host(1000 * S + int(5.05 * S), 0)  # 5.05 s after the start: pass 2 began at 4.2 s
+    clock = _clock(host, base)
+    due = clock.due_many(0, [0, 1 * S])
+    assert due == [1000 * S + int(4.2 * S), 1000 * S + int(5.2 * S)]  # this process's pass 0 is the base's pass 2
+    assert clock.joined_late and clock.joined_ns(0) == host.now and clock.joined_ns(1) is None
+    due1 = clock.due_many(1, [0])
+    assert due1 == [1000 * S + int(6.3 * S)]
+    # within the tolerance of a pass's start nothing is skipped (the records come out late instead)
+    near = Host(1000 * S + int(4.2 * S) + JOIN_TOLERANCE_NS // 2, 0)
+    clock2 = _clock(near, base)
+    assert clock2.due_many(0, [0]) == [1000 * S + int(4.2 * S)] and clock2.joined_ns(0) is None
+    # without a loop there is one pass: a process starting after it joins it (and may find nothing left)
+    once = _clock(Host(1000 * S + int(5.05 * S), 0), TimeBase(1000 * S, 0, 2 * S, loop=False))
+    assert once.due_many(0, [0]) == [1000 * S] and once.joined_ns(0) is not None
+    # speed 0 has no pacing and ignores a base
+    assert ReplayClock(0.0, base=base).due_many(0, [0]) is None
+    with pytest.raises(ValueError):
+        ReplayClock(1.0, base=TimeBase(0, 0, -1))
+
+
+def _drain(replay: PcapReplay, host: Host) -> tuple[list[bytes], list[int]]:
+    """Every record of a replay, each taken at its due time (as a replay on schedule)."""
+    payloads: list[bytes] = []
+    arrivals: list[int] = []
+    while True:
+        due = replay.next_due_ns()
+        if replay.over:
+            return payloads, arrivals
+        assert due is not None
+        host.now = max(host.now, due)
+        burst = replay.take(host.now)
+        payloads += burst.payloads
+        assert burst.arrival_ns is not None  # on schedule: each record's due time on the (fake) host's real time
+        arrivals += burst.arrival_ns
+
+
+def _frames(payloads: list[bytes], arrivals: list[int], clock: ReplayClock) -> list[IngestFrame]:
+    ing = Ingestor(IngestorConfig(clock="sensor", replay=True), replay_clock=clock)
+    return ing.feed_many(payloads, arrivals) + ing.flush()
+
+
+def test_two_processes_replaying_one_file_hand_out_the_same_records_with_the_same_stamps() -> None:
+    span = record_span_ns(QT128)
+    assert span is not None
+    first, last = span
+    assert first == first_record_ns(QT128) and last > first
+    # the 0.2 s recording (two scans); process b starts 0.15 s after the base's start
+    base = TimeBase(start_unix_ns=2000 * S, origin_ns=first, span_ns=last - first, loop=False)
+    host_a, host_b = Host(2000 * S, 0), Host(2000 * S + int(0.15 * S), 0)
+    clock_a, clock_b = _clock(host_a, base), _clock(host_b, base)
+    replay_a, replay_b = PcapReplay(QT128, clock=clock_a), PcapReplay(QT128, clock=clock_b)
+    pay_a, arr_a = _drain(replay_a, host_a)
+    pay_b, arr_b = _drain(replay_b, host_b)
+    assert replay_a.skipped == 0 and len(pay_a) == 1800
+    assert clock_b.joined_late and 0 < replay_b.skipped < 1800
+    # b hands out the tail of a's records, each at the same host time
+    assert pay_b == pay_a[replay_b.skipped :] and arr_b == arr_a[replay_b.skipped :]
+    assert 2000 * S + int(0.05 * S) <= arr_b[0] < 2000 * S + int(0.051 * S)  # from 0.1 s before b joined
+    # the scans both processes replayed carry one stamp in both, to within the capture's jitter (each process
+    # anchors its offset on the first packet it stamps: record time minus sensor time varies by tens of us)
+    frames_a, frames_b = _frames(pay_a, arr_a, clock_a), _frames(pay_b, arr_b, clock_b)
+    stamps_a = {f.sensor_stamp_ns: f.stamp_ns for f in frames_a}
+    common = [f for f in frames_b if f.sensor_stamp_ns in stamps_a]
+    assert any(f.complete for f in common)
+    assert all(abs(f.stamp_ns - stamps_a[f.sensor_stamp_ns]) < 1_000_000 for f in common)
+
+
+def test_service_clocks_share_the_site_origin_and_group_by_loop(tmp_path: Path) -> None:
+    site = [
+        SensorConfig(id="a", model="qt128", clock="sensor", source=PcapSource(path=QT128, loop=True)),
+        SensorConfig(id="b", model="qt128", clock="sensor", source=PcapSource(path=QT128, loop=True)),
+        SensorConfig(id="c", model="qt128", clock="sensor", source=PcapSource(path=QT128, loop=False)),
+        SensorConfig(id="gone", model="qt128", clock="sensor", source=PcapSource(path=tmp_path / "missing.pcap")),
+    ]
+    span = record_span_ns(QT128)
+    assert span is not None
+    clocks = replay_clocks(site[:3], site, 1_800_000_000.5)
+    assert clocks["a"] is clocks["b"] and clocks["c"] is not clocks["a"]
+    base = clocks["a"].base
+    assert base == TimeBase(1_800_000_000_500_000_000, span[0], span[1] - span[0], loop=True)
+    assert clocks["c"].base is not None and not clocks["c"].base.loop
+    # without a start time: one private clock per speed, as before
+    own = replay_clocks(site[:3])
+    assert own["a"] is own["c"] and own["a"].base is None
