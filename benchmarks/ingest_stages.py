@@ -225,10 +225,10 @@ def _thread_stats(tid: int) -> tuple[float, int] | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), switches
 
 
-def measure_sensors(pcaps: list[Path], mode: str, wake_ms: float | None = None) -> dict[str, float]:
+def measure_sensors(pcaps: list[Path], mode: str, options: dict[str, Any] | None = None) -> dict[str, float]:
     """One ingest service replaying every file of ``pcaps`` at real time, one pass, with ``replay_threads`` ``mode``
-    (and ``wake_interval_ms``, the service default when None): the process CPU and the replay threads' CPU, ms per
-    frame published."""
+    (and other service ``options``, e.g. ``wake_interval_ms``; the service defaults when None): the process CPU and
+    the replay threads' CPU, ms per frame published."""
     from services.ingestor.service import IngestService, IngestServiceConfig
     from shared.config import MetricsConfig, PcapSource, SensorConfig, SiteConfig
     from shared.transport_memory import MemoryBus, MemoryTransport
@@ -236,9 +236,8 @@ def measure_sensors(pcaps: list[Path], mode: str, wake_ms: float | None = None) 
     sensors = [SensorConfig(id=f"qt{k}", model="qt128", clock="sensor", source=PcapSource(path=p, speed=1.0))
                for k, p in enumerate(pcaps)]  # fmt: skip
     site = SiteConfig(site="bench", sensors=sensors)
-    wake = {} if wake_ms is None else {"wake_interval_ms": wake_ms}
     scfg = IngestServiceConfig(
-        metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True, replay_threads=mode, **wake
+        metrics=MetricsConfig(enabled=False), instance="bench", exit_at_end=True, replay_threads=mode, **(options or {})
     )
     bus = MemoryBus()
     with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
@@ -280,9 +279,12 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
             head = src
         heads.append(head)
     measure(heads[0], 1)  # warm the decoder and imports outside the timed runs
-    variants: dict[str, tuple[str, float | None]] = {"per_sensor": ("per_sensor", None), "one": ("one", None)}
+    variants: dict[str, tuple[str, dict[str, Any] | None]] = {"per_sensor": ("per_sensor", None), "one": ("one", None)}
     if args.wake_ms:
-        variants = {f"wake {w:g} ms": ("per_sensor", w) for w in (float(x) for x in args.wake_ms.split(","))}
+        wakes = (float(x) for x in args.wake_ms.split(","))
+        variants = {f"wake {w:g} ms": ("per_sensor", {"wake_interval_ms": w}) for w in wakes}
+    if args.frame_end_wake:
+        variants = {f"frame end {on}": ("per_sensor", {"wake_at_frame_end": on == "on"}) for on in ("off", "on")}
     names = list(variants)
     runs: dict[str, list[dict[str, float]]] = {m: [] for m in names}
     loads = [_load()]
@@ -333,6 +335,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compare-ref", type=Path, default=None, metavar="DIR", help="also run the code of DIR, in turn")
     p.add_argument("--rounds", type=int, default=3, help="with --compare-ref: runs of each checkout")
     p.add_argument("--sensors", type=int, default=0, help="N recordings at real time in one process (see above)")
+    p.add_argument(
+        "--frame-end-wake",
+        action="store_true",
+        help="with --sensors: compare the service's wake_at_frame_end off and on instead of the thread layouts",
+    )
     p.add_argument(
         "--wake-ms",
         default=None,

@@ -42,6 +42,12 @@ _U32 = 1 << 32
 LOOP_FRAGMENT_FRACTION = 0.5
 #: Datagrams over which :meth:`Ingestor.feed_many` searches for a frame's end (fewer than any model's frame holds).
 FRAME_END_RUN = 64
+FRAME_PERIOD_RANGE_NS = (20_000_000, 250_000_000)
+"""Intervals between two frame ends (the datagrams past the frame-end angle) taken as a scan period, ns: 4-50 Hz
+covers every rotating Hesai mode; anything else (a gap, a replay pass's restart) predicts nothing."""
+FRAME_PERIOD_TOLERANCE = 0.25
+"""An interval further than this fraction from the last period is an outlier (a lost frame end, a pause): it
+keeps the last period and predicts from the new end."""
 _MAX_FAULT_CODES = 64
 
 
@@ -168,6 +174,30 @@ class Ingestor:
         margin_deg = self.decoder.max_azimuth_term_deg() + 1.0 if cut.cut == "channel" else 0.0
         self._frame_end_cdeg = round((cut.cut_angle_deg + margin_deg) * 100) % 36000
         self._last_rel_cdeg = -1
+        self._last_end_ns: int | None = None  # host arrival of the last datagram past the frame-end angle
+        self._period_ns: int | None = None  # the interval between the last two such arrivals, when plausible
+
+    @property
+    def next_frame_end_ns(self) -> int | None:
+        """Host time the datagram that ends the open frame is expected, ns since the epoch: the last frame end's
+        arrival plus the scan period seen between frame ends (see :data:`FRAME_PERIOD_RANGE_NS`); None until two
+        frame ends a plausible period apart were fed, after a replay pass restarts, or without
+        ``decode_at_frame_end``. A receiver can sleep until then instead of waking every few milliseconds."""
+        if self._last_end_ns is None or self._period_ns is None:
+            return None
+        return self._last_end_ns + self._period_ns
+
+    def _note_frame_end(self, recv_ns: int) -> None:
+        """A datagram past the frame-end angle arrived at host time ``recv_ns``: update the period estimate."""
+        last, self._last_end_ns = self._last_end_ns, int(recv_ns)
+        if last is None:
+            return
+        gap = int(recv_ns) - last
+        lo, hi = FRAME_PERIOD_RANGE_NS
+        if not lo <= gap <= hi:
+            self._period_ns = None
+        elif self._period_ns is None or abs(gap - self._period_ns) <= FRAME_PERIOD_TOLERANCE * self._period_ns:
+            self._period_ns = gap
 
     # ------------------------------------------------------------------ input
     def feed(self, payload: bytes, recv_ns: int) -> list[IngestFrame]:
@@ -176,7 +206,10 @@ class Ingestor:
         self._buf_recv.append(recv_ns)
         self.counters.datagrams += 1
         self.counters.last_datagram_ns = recv_ns
-        if len(self._buf) >= self.config.batch_packets or self._past_frame_end(payload):
+        if len(self._buf) >= self.config.batch_packets:
+            return self._process()
+        if self._past_frame_end(payload):
+            self._note_frame_end(recv_ns)
             return self._process()
         return []
 
@@ -195,6 +228,7 @@ class Ingestor:
             if end < 0:
                 out += self._fill(payloads, recv, start, stop)
             else:  # decode right after the datagram past the frame's end, as feed() would
+                self._note_frame_end(recv[end])
                 out += self._fill(payloads, recv, start, end + 1)
                 if self._buf:
                     out += self._process()
@@ -287,6 +321,7 @@ class Ingestor:
         looped capture restarts)."""
         out = self._flush(trim=True)
         self._trim_leading = True
+        self._last_end_ns = self._period_ns = None
         self._last_seq = None
         self._pass += 1
         self._discontinuities = 0

@@ -159,6 +159,10 @@ class ReplayClock:
             return [ts + shift if ts > origin else start for ts in recorded_ns]
         return [start + int(max(0, ts - origin) / speed) for ts in recorded_ns]
 
+    def monotonic_ns(self) -> int:
+        """This clock's monotonic time now, ns (what its due times are on)."""
+        return self._mono()
+
     def wall_minus_monotonic_ns(self) -> int:
         """The host's real time minus this clock's monotonic time now, ns (turns a due time into a host time)."""
         return self._wall() - self._mono()

@@ -13,6 +13,7 @@ health says ``down``, the token goes away.
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 import time
@@ -29,6 +30,7 @@ from services.ingestor.frames import AssemblerConfig
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock, TimeBase
 from services.ingestor.sources import (
+    MAX_HOLD_NS,
     WAKE_INTERVAL_S,
     DatagramBurst,
     KittiFrame,
@@ -99,6 +101,11 @@ UDP_BUFFER_FILL_BYTES_PER_S = 24_000_000
 sends 9,000 datagrams a second of about 1.1 kB, each charged to the buffer at about 2.3-2.6 kB with its overhead."""
 
 
+FRAME_END_MARGIN_NS = 1_000_000
+"""A thread sleeping until its frame's end wakes this long after the end's expected arrival (datagrams come about
+every 0.1 ms; a wake-up a little early finds the frame open and waits ``wake_interval_ms`` more)."""
+
+
 def udp_wake_interval_s(wake_interval_s: float, buffer_bytes: int, sensors: int) -> float:
     """How long a UDP receiver may sleep after draining its socket, s: ``wake_interval_s``, shortened so that the
     ``sensors`` sending to it fill at most a quarter of the granted receive buffer meanwhile (a kernel that caps
@@ -164,6 +171,13 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         description="A sensor's thread wakes at most this often to take the datagrams that arrived (live: the kernel "
         "holds them, with their arrival times) or fell due (replay), ms. A QT128 sends 9,000 datagrams a second: a "
         "wake-up every 2 ms cost 3-6 ms of CPU a frame; a frame comes out at most this much later (docs/ingestor.md)",
+    )
+    wake_at_frame_end: bool = Field(
+        True,
+        description="A sensor's thread, once it has seen two frame ends, sleeps until the next frame's end is due "
+        "(plus 1 ms) instead of waking every wake_interval_ms while the frame gathers: about one wake-up a frame "
+        "instead of ten, and the frame comes out as soon as its last datagram is in. Replays always; live UDP as "
+        "far as the granted receive buffer holds the datagrams meanwhile (docs/ingestor.md)",
     )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
@@ -605,6 +619,7 @@ class IngestService:
             log.info("sensors %s: UDP %s:%d (buffer %d B)", ids, first.bind_host, rx.port, rx.buffer_bytes)
             next_sync = time.monotonic() + 0.5
             wake_s = udp_wake_interval_s(self.cfg.wake_interval_ms / 1e3, rx.buffer_bytes, len(group))
+            hold_s = udp_wake_interval_s(MAX_HOLD_NS / 1e9, rx.buffer_bytes, len(group))
             if wake_s < self.cfg.wake_interval_ms / 1e3:
                 msg = "sensors %s: a %d B receive buffer holds little; waking every %.1f ms (raise net.core.rmem_max)"
                 log.warning(msg, ids, rx.buffer_bytes, wake_s * 1e3)
@@ -630,9 +645,23 @@ class IngestService:
                 if now >= next_sync:
                     next_sync = now + 0.5
                 if batch and len(batch) < UDP_MAX_DRAIN:  # drained: let the kernel gather the next datagrams
-                    rest_s = woke + wake_s - time.monotonic()
+                    now = time.monotonic()
+                    rest_s = woke + wake_s - now
+                    ends = [self._frame_end_monotonic_ns(st) for st in group] if self.cfg.wake_at_frame_end else []
+                    if ends and None not in ends:  # sleep until the first frame's end, as the buffer allows
+                        first_end_s = min(e for e in ends if e is not None) / 1e9
+                        rest_s = max(rest_s, min(first_end_s, woke + hold_s) - now)
                     if rest_s > 0:
                         time.sleep(rest_s)
+
+    @staticmethod
+    def _frame_end_monotonic_ns(st: _SensorState) -> int | None:
+        """Monotonic time (ns) a sensor's thread may sleep until: its open frame's expected end plus
+        :data:`FRAME_END_MARGIN_NS`; None while its pipeline predicts no end."""
+        end = st.ingestor.next_frame_end_ns if st.ingestor is not None else None
+        if end is None:
+            return None
+        return end - time.time_ns() + time.monotonic_ns() + FRAME_END_MARGIN_NS
 
     def _run_pcap(self, st: _SensorState, src: PcapSource, stop: threading.Event) -> None:
         assert st.ingestor is not None
@@ -641,7 +670,15 @@ class IngestService:
         clock = self.replay_clocks.get(st.sensor.id)
         wake_s = self.cfg.wake_interval_ms / 1e3
         bursts = replay_pcap_bursts(
-            src.path, src.udp_port, src.source_ip, src.speed, src.loop, stop=stop, clock=clock, wake_interval_s=wake_s
+            src.path,
+            src.udp_port,
+            src.source_ip,
+            src.speed,
+            src.loop,
+            stop=stop,
+            clock=clock,
+            wake_interval_s=wake_s,
+            wake_at=functools.partial(self._frame_end_monotonic_ns, st) if self.cfg.wake_at_frame_end else None,
         )
         for burst in bursts:
             self._pcap_burst(st, src, run, burst)

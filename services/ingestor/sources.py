@@ -275,6 +275,11 @@ def _pause(delay_s: float, stop: threading.Event | None, sleep: Callable[[float]
     return stop.is_set()
 
 
+MAX_HOLD_NS = 250_000_000
+"""The longest a replay holds records that are due because its consumer said it has no use for them yet
+(``wake_at`` of :func:`replay_pcap_bursts`): a little over two scans at 10 Hz, so a wrong hint delays, never stalls."""
+
+
 REPLAY_MAX_BURST = 128
 """Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
 
@@ -325,6 +330,10 @@ class PcapReplay:
         self._dues: list[int] | None = None
         self._i = 0
 
+    def monotonic_ns(self) -> int:
+        """The monotonic time its pacing runs on, ns (the clock's; a test's clock may be a fake)."""
+        return self._pacer.monotonic_ns()
+
     def abandon(self) -> None:
         """Hand out nothing more."""
         self.over = True
@@ -368,9 +377,10 @@ class PcapReplay:
             return None
         return self._dues[self._i]
 
-    def take(self, now_ns: int) -> DatagramBurst:
+    def take(self, now_ns: int, held_until_ns: int = 0) -> DatagramBurst:
         """The next record and those after it due by monotonic ``now_ns`` (at most ``max_burst``); call only while
-        not :attr:`over`, after :meth:`next_due_ns`."""
+        not :attr:`over`, after :meth:`next_due_ns`. ``held_until_ns``: the consumer chose to leave the records due
+        until this monotonic time (waiting for a frame's end), so their lateness counts from then."""
         if not self._ready():
             raise RuntimeError("the replay is over")
         i, n, dues = self._i, len(self._payloads), self._dues
@@ -384,7 +394,7 @@ class PcapReplay:
         end = self._ahead is None and j == n
         wall_ns = time.time_ns()
         arrival: list[int] | None = None
-        if dues is not None and now_ns - dues[i] <= ON_SCHEDULE_NS:
+        if dues is not None and now_ns - max(dues[i], held_until_ns) <= ON_SCHEDULE_NS:
             shift = self._pacer.wall_minus_monotonic_ns()
             arrival = [d + shift for d in dues[i:j]]
         return DatagramBurst(self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival)
@@ -402,6 +412,7 @@ def replay_pcap_bursts(
     clock: ReplayClock | None = None,
     max_burst: int = REPLAY_MAX_BURST,
     wake_interval_s: float = WAKE_INTERVAL_S,
+    wake_at: Callable[[], int | None] | None = None,
 ) -> Iterator[DatagramBurst]:
     """Replay a capture's UDP payloads with pacing, in bursts: each burst holds the records due by the time it is
     handed out (at most ``max_burst``; a wait lasts until ``wake_interval_s`` after the next record's due time, see
@@ -409,24 +420,37 @@ def replay_pcap_bursts(
     (:meth:`~shared.hesai.pcap.PcapReader.blocks`), so a datagram costs no Python object of its own until it
     reaches the consumer. Arguments as :func:`replay_pcap`.
 
+    ``wake_at``: asked before each wait, the monotonic time (ns) until which the consumer has no use for more
+    records (the end of the frame it is gathering), or None; the wait then lasts until that time, holding the
+    records due meanwhile (at most :data:`MAX_HOLD_NS`), as a live receiver that sleeps until a frame's end
+    finds them in its socket with their arrival times.
+
     Raises:
         ValueError: ``max_burst`` below 1 or a negative ``wake_interval_s``.
     """
     if wake_interval_s < 0:
         raise ValueError(f"wake_interval_s must be >= 0, got {wake_interval_s}")
     replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst)
+    wake_ns = int(wake_interval_s * 1e9)
+    mono = replay.monotonic_ns
+    held_until = 0
     while True:
         if stop is not None and stop.is_set():
             return
         due = replay.next_due_ns()
         if replay.over:
             return
-        now = time.monotonic_ns()
-        if due is not None and due > now:
-            if _pause((due - now) / 1e9 + wake_interval_s, stop, sleep):
+        now = mono()
+        until = due + wake_ns if due is not None and due > now else now
+        hint = wake_at() if wake_at is not None and due is not None else None
+        if hint is not None and due is not None and hint > until:
+            until = max(until, min(hint, due + MAX_HOLD_NS))  # held at most MAX_HOLD_NS past its due time
+            held_until = until
+        if until > now:
+            if _pause((until - now) / 1e9, stop, sleep):
                 return
-            now = time.monotonic_ns()
-        yield replay.take(now)
+            now = mono()
+        yield replay.take(now, held_until)
 
 
 ReplayEvent = tuple[int, DatagramBurst | None, Exception | None]

@@ -1,0 +1,168 @@
+"""Waking at a frame's end: the pipeline predicts when the datagram that ends the open frame arrives, and a replay
+told so holds the records due meanwhile (at most MAX_HOLD_NS), handing them out with their own due times."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.ingestor.pipeline import Ingestor, IngestorConfig
+from services.ingestor.replay_clock import ReplayClock
+from services.ingestor.service import IngestService, IngestServiceConfig
+from services.ingestor.sources import MAX_HOLD_NS, DatagramBurst, replay_pcap_bursts
+from services.simulator.generate import SimulationOptions, generate
+from shared.codec import decode
+from shared.config import MetricsConfig, SiteConfig, load_site
+from shared.hesai.pcap import read_udp_payloads
+from shared.messages import PointFrame
+from shared.transport_memory import MemoryBus, MemoryTransport
+
+QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
+MS = 1_000_000
+
+
+def test_the_pipeline_predicts_the_next_frame_end_one_period_after_the_last() -> None:
+    payloads, stamps = read_udp_payloads(QT128)
+    one = Ingestor(IngestorConfig(clock="sensor"))
+    assert one.next_frame_end_ns is None
+    ends = [k for k, (p, s) in enumerate(zip(payloads, stamps, strict=True)) if one.feed(p, s)]
+    assert len(ends) == 1  # the datagram past the first whole scan's end
+    predicted = one.next_frame_end_ns
+    assert predicted is not None
+    # one scan period (about 100 ms at 600 rpm) after that datagram, as seen between the fixture's two cut crossings
+    assert 95 * MS < predicted - stamps[ends[0]] < 105 * MS
+    many = Ingestor(IngestorConfig(clock="sensor"))
+    many.feed_many(payloads[:2], stamps[:2])  # (a bulk feed watches from its first run's last datagram on)
+    many.feed_many(payloads[2:], stamps[2:])
+    assert many.next_frame_end_ns == predicted  # feeding in bulk finds the same ends
+    many.restart()
+    assert many.next_frame_end_ns is None  # a new pass starts a new estimate
+    # the two crossings 1.5 s apart in host time (a pause, a lost stretch): no period, no prediction
+    paused = Ingestor(IngestorConfig(clock="sensor"))
+    half = len(payloads) // 4
+    paused.feed_many(payloads[:half], stamps[:half])
+    paused.feed_many(payloads[half:], [s + 1500 * MS for s in stamps[half:]])
+    assert paused.next_frame_end_ns is None
+    # without the frame-end watch nothing is predicted
+    blind = Ingestor(IngestorConfig(clock="sensor", decode_at_frame_end=False))
+    blind.feed_many(payloads, stamps)
+    assert blind.next_frame_end_ns is None
+
+
+class FakeTime:
+    """A monotonic clock that only a sleep moves, and the real-time clock a fixed shift from it."""
+
+    def __init__(self) -> None:
+        self.now = 10_000 * MS
+        self.sleeps: list[int] = []
+
+    def mono(self) -> int:
+        return self.now
+
+    def wall(self) -> int:
+        return self.now + 1_000_000 * MS
+
+    def sleep(self, seconds: float) -> None:
+        self.sleeps.append(int(seconds * 1e9))
+        self.now += int(seconds * 1e9)
+
+
+def _replay(hint_after_ms: float | None) -> tuple[list[DatagramBurst], list[int], FakeTime]:
+    """The fixture replayed at speed 1 on a fake clock; with ``hint_after_ms`` the consumer says every time that it
+    needs nothing before that long after the replay's start. Returns the bursts, their hand-out times, the clock."""
+    fake = FakeTime()
+    clock = ReplayClock(1.0, monotonic_ns=fake.mono, wall_ns=fake.wall)
+    start = fake.now
+    hint = None if hint_after_ms is None else (lambda: start + int(hint_after_ms * MS))
+    bursts, handed = [], []
+    for burst in replay_pcap_bursts(QT128, clock=clock, sleep=fake.sleep, wake_at=hint):
+        bursts.append(burst)
+        handed.append(fake.now)
+    return bursts, handed, fake
+
+
+def test_a_replay_holds_the_records_until_the_frame_end_with_their_due_times() -> None:
+    plain, _, plain_time = _replay(None)
+    held, handed, fake = _replay(150.0)
+    payloads = [p for b in plain for p in b.payloads]
+    assert [p for b in held for p in b.payloads] == payloads  # every record once, in order
+    # nothing before the hinted moment: the first wait lasts the 150 ms, then the records come in large takes
+    assert handed[0] == fake.sleeps[0] + 10_000 * MS and fake.sleeps[0] == 150 * MS
+    assert len(held) < len(plain) and len(fake.sleeps) < len(plain_time.sleeps)
+    # held on purpose is not late: each record keeps its due time as its arrival, as without the hint
+    assert all(b.arrival_ns is not None for b in held)
+    assert [a for b in held for a in b.arrivals()] == [a for b in plain for a in b.arrivals()]
+
+
+def test_a_wrong_hint_delays_a_record_by_at_most_max_hold() -> None:
+    held, handed, _ = _replay(10_000.0)  # "nothing needed for 10 s": a prediction gone wrong
+    assert sum(len(b.payloads) for b in held) == 1800
+    wall_minus_mono = 1_000_000 * MS
+    for burst, at in zip(held, handed, strict=True):
+        assert burst.arrival_ns is not None
+        due = burst.arrival_ns[0] - wall_minus_mono
+        assert at - due <= MAX_HOLD_NS  # never held longer than MAX_HOLD_NS past its due time
+    assert handed[-1] - handed[0] < 2 * MAX_HOLD_NS + 200 * MS  # the 0.2 s recording is not slowed down
+
+
+@pytest.mark.parametrize("hint_after_ms", [-50.0, 0.0])
+def test_a_hint_in_the_past_changes_nothing(hint_after_ms: float) -> None:
+    plain, plain_at, _ = _replay(None)
+    past, past_at, _ = _replay(hint_after_ms)
+    assert [b.payloads for b in past] == [b.payloads for b in plain] and past_at == plain_at
+
+
+@pytest.fixture(scope="module")
+def office(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A simulated 1.5 s office recording (two QT128 sensors, 10 Hz): enough frame ends to predict from."""
+    out = tmp_path_factory.mktemp("office")
+    generate(SimulationOptions(scene="office", people=2, duration_s=1.5, seed=5), out, progress=None, workers=1)
+    return out
+
+
+def _service_frames(office: Path, on: bool, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int]:
+    """One sensor of the recording replayed at real time by the ingest service: its PointFrames and the waits."""
+    from services.ingestor import sources
+
+    waits = [0]
+    pause = sources._pause
+
+    def counted(delay_s: float, stop: threading.Event | None, sleep: Callable[[float], None]) -> bool:
+        waits[0] += 1
+        return pause(delay_s, stop, sleep)
+
+    monkeypatch.setattr(sources, "_pause", counted)
+    sensor = load_site(office / "site.yaml").sensors[0]
+    site = SiteConfig(site="lab", sensors=[sensor.model_copy(update={"clock": "sensor"})])
+    cfg = IngestServiceConfig(
+        metrics=MetricsConfig(enabled=False), instance="ing", exit_at_end=True, wake_at_frame_end=on
+    )
+    bus = MemoryBus()
+    with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
+        sub = sub_t.subscribe(f"spb/lab/{sensor.id}/points", "fifo", 64)
+        service = IngestService(cfg, site, pub_t)
+        runner = threading.Thread(target=service.run)
+        runner.start()
+        runner.join(timeout=60)
+        assert not runner.is_alive()
+        got = [decode(s.payload, PointFrame) for s in sub.drain()]
+        service.close()
+    monkeypatch.setattr(sources, "_pause", pause)
+    return got, waits[0]
+
+
+def test_the_service_waking_at_frame_ends_publishes_the_same_frames_with_fewer_waits(
+    office: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    on, waits_on = _service_frames(office, True, monkeypatch)
+    off, waits_off = _service_frames(office, False, monkeypatch)
+    assert len(on) == len(off) >= 14
+    for a, b in zip(on, off, strict=True):
+        assert a.seq == b.seq
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.time_offset_ns, b.time_offset_ns)
+    assert 2 * waits_on < waits_off  # about one wait a frame against one every 10 ms
