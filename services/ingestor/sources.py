@@ -434,11 +434,14 @@ def replay_pcap_bursts(
     wake_ns = int(wake_interval_s * 1e9)
     mono = replay.monotonic_ns
     held_until = 0
+    handed = False
     while True:
         if stop is not None and stop.is_set():
             return
         due = replay.next_due_ns()
         if replay.over:
+            if replay.skipped and not handed:
+                log.warning("%s: the shared replay time base had passed the whole recording; nothing replayed", path)
             return
         now = mono()
         until = due + wake_ns if due is not None and due > now else now
@@ -450,6 +453,7 @@ def replay_pcap_bursts(
             if _pause((until - now) / 1e9, stop, sleep):
                 return
             now = mono()
+        handed = True
         yield replay.take(now, held_until)
 
 

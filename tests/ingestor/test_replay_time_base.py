@@ -10,7 +10,7 @@ import pytest
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import JOIN_TOLERANCE_NS, ReplayClock, TimeBase
 from services.ingestor.service import replay_clocks
-from services.ingestor.sources import PcapReplay, first_record_ns, record_span_ns
+from services.ingestor.sources import PcapReplay, first_record_ns, record_span_ns, replay_pcap_bursts
 from shared.config import PcapSource, SensorConfig
 
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
@@ -139,3 +139,17 @@ def test_service_clocks_share_the_site_origin_and_group_by_loop(tmp_path: Path) 
     # without a start time: one private clock per speed, as before
     own = replay_clocks(site[:3])
     assert own["a"] is own["c"] and own["a"].base is None
+
+
+def test_a_process_starting_after_a_single_pass_ended_replays_nothing_and_says_so(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    span = record_span_ns(QT128)
+    assert span is not None
+    base = TimeBase(start_unix_ns=3000 * S, origin_ns=span[0], span_ns=span[1] - span[0], loop=False)
+    host = Host(3000 * S + 10 * S, 0)  # 10 s after the start of a 0.2 s recording played once
+    clock = _clock(host, base)
+    with caplog.at_level("WARNING", logger="services.ingestor.sources"):
+        got = list(replay_pcap_bursts(QT128, clock=clock, sleep=lambda _s: None))
+    assert got == [] and clock.joined_late
+    assert "nothing replayed" in caplog.text
