@@ -284,7 +284,7 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
         wakes = (float(x) for x in args.wake_ms.split(","))
         variants = {f"wake {w:g} ms": ("per_sensor", {"wake_interval_ms": w}) for w in wakes}
     if args.frame_end_wake:
-        variants = {f"frame end {on}": ("per_sensor", {"wake_at_frame_end": on == "on"}) for on in ("off", "on")}
+        variants = {f"frame end {on}": ("per_sensor", {"wake_at_frame_end": on}) for on in ("off", "on")}
     names = list(variants)
     runs: dict[str, list[dict[str, float]]] = {m: [] for m in names}
     loads = [_load()]

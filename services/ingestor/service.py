@@ -172,12 +172,15 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         "holds them, with their arrival times) or fell due (replay), ms. A QT128 sends 9,000 datagrams a second: a "
         "wake-up every 2 ms cost 3-6 ms of CPU a frame; a frame comes out at most this much later (docs/ingestor.md)",
     )
-    wake_at_frame_end: bool = Field(
-        True,
-        description="A sensor's thread, once it has seen two frame ends, sleeps until the next frame's end is due "
-        "(plus 1 ms) instead of waking every wake_interval_ms while the frame gathers: about one wake-up a frame "
-        "instead of ten, and the frame comes out as soon as its last datagram is in. Replays always; live UDP as "
-        "far as the granted receive buffer holds the datagrams meanwhile (docs/ingestor.md)",
+    wake_at_frame_end: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="on: a sensor's thread, once it has seen two frame ends, sleeps until the next frame's end is "
+        "due (plus 1 ms) instead of waking every wake_interval_ms while the frame gathers: about one wake-up a "
+        "frame instead of ten, and the frame out as soon as its last datagram is in (replays always; live UDP as "
+        "far as the granted receive buffer holds the datagrams meanwhile). With one sensor thread in the process "
+        "that is 4-13 % less CPU a frame; with four, whose frames end together, the threads then wake together and "
+        "hand the interpreter lock to each other through their decodes, 0.92-1.37 times the CPU of the 10 ms "
+        "wake-ups. auto (default): on when the process runs one sensor thread, else off (docs/ingestor.md)",
     )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
@@ -292,6 +295,7 @@ class IngestService:
             st.publisher = transport.publisher(keys.points_key(site.site, st.sensor.id), congestion)
         self._setup_metrics()
         self._threads: list[threading.Thread] = []
+        self._frame_end_wake = False  # wake_at_frame_end as resolved for this process's threads (in start)
         self._health_at = time.monotonic()
         self._closing = False
         self.udp_unknown_source = 0
@@ -647,7 +651,7 @@ class IngestService:
                 if batch and len(batch) < UDP_MAX_DRAIN:  # drained: let the kernel gather the next datagrams
                     now = time.monotonic()
                     rest_s = woke + wake_s - now
-                    ends = [self._frame_end_monotonic_ns(st) for st in group] if self.cfg.wake_at_frame_end else []
+                    ends = [self._frame_end_monotonic_ns(st) for st in group] if self._frame_end_wake else []
                     if ends and None not in ends:  # sleep until the first frame's end, as the buffer allows
                         first_end_s = min(e for e in ends if e is not None) / 1e9
                         rest_s = max(rest_s, min(first_end_s, woke + hold_s) - now)
@@ -678,7 +682,7 @@ class IngestService:
             stop=stop,
             clock=clock,
             wake_interval_s=wake_s,
-            wake_at=functools.partial(self._frame_end_monotonic_ns, st) if self.cfg.wake_at_frame_end else None,
+            wake_at=functools.partial(self._frame_end_monotonic_ns, st) if self._frame_end_wake else None,
         )
         for burst in bursts:
             self._pcap_burst(st, src, run, burst)
@@ -869,6 +873,8 @@ class IngestService:
                 groups.append(merged)
                 grouped |= {st.sensor.id for st in merged}
         groups += [[st] for sid, st in self.states.items() if sid not in grouped]
+        mode = self.cfg.wake_at_frame_end
+        self._frame_end_wake = mode == "on" or (mode == "auto" and len(groups) == 1)
         for group in groups:
             name = "ingest-" + "+".join(st.sensor.id for st in group)
             t = threading.Thread(target=self._run_sensors, args=(group,), name=name, daemon=True)

@@ -124,7 +124,7 @@ def office(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _service_frames(office: Path, on: bool, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int]:
+def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int]:
     """One sensor of the recording replayed at real time by the ingest service: its PointFrames and the waits."""
     from services.ingestor import sources
 
@@ -158,11 +158,35 @@ def _service_frames(office: Path, on: bool, monkeypatch: pytest.MonkeyPatch) -> 
 def test_the_service_waking_at_frame_ends_publishes_the_same_frames_with_fewer_waits(
     office: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    on, waits_on = _service_frames(office, True, monkeypatch)
-    off, waits_off = _service_frames(office, False, monkeypatch)
+    on, waits_on = _service_frames(office, "auto", monkeypatch)  # one sensor thread: on
+    off, waits_off = _service_frames(office, "off", monkeypatch)
     assert len(on) == len(off) >= 14
     for a, b in zip(on, off, strict=True):
         assert a.seq == b.seq
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.time_offset_ns, b.time_offset_ns)
     assert 2 * waits_on < waits_off  # about one wait a frame against one every 10 ms
+
+
+def test_auto_wakes_at_frame_ends_only_with_one_sensor_thread() -> None:
+    from shared.config import PcapSource, SensorConfig
+
+    def resolved(n: int, mode: str) -> bool:
+        sensors = [
+            SensorConfig(id=f"qt{k}", model="qt128", clock="sensor", source=PcapSource(path=QT128, speed=0.0))
+            for k in range(n)
+        ]
+        cfg = IngestServiceConfig(
+            metrics=MetricsConfig(enabled=False), instance="ing", exit_at_end=True, wake_at_frame_end=mode
+        )
+        with MemoryTransport(MemoryBus()) as pub_t:
+            service = IngestService(cfg, SiteConfig(site="lab", sensors=sensors), pub_t)
+            runner = threading.Thread(target=service.run)
+            runner.start()
+            runner.join(timeout=60)
+            assert not runner.is_alive()
+            service.close()
+        return service._frame_end_wake
+
+    assert resolved(1, "auto") and not resolved(3, "auto")
+    assert resolved(3, "on") and not resolved(1, "off")
