@@ -176,7 +176,7 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         "auto",
         description="on: a sensor's thread, once it has seen two frame ends, sleeps until the next frame's end is "
         "due (plus 1 ms) instead of waking every wake_interval_ms while the frame gathers: about one wake-up a "
-        "frame instead of ten, and the frame out as soon as its last datagram is in (replays always; live UDP as "
+        "frame instead of ten, the frame coming out as soon as its last datagram is in (replays always; live UDP as "
         "far as the granted receive buffer holds the datagrams meanwhile). With one sensor thread in the process "
         "that is 4-13 % less CPU a frame; with four, whose frames end together, the threads then wake together and "
         "hand the interpreter lock to each other through their decodes, 0.92-1.37 times the CPU of the 10 ms "
