@@ -976,11 +976,13 @@ def _time_base(
     members: list[SensorConfig], site_sensors: list[SensorConfig], speed: float, loop: bool, start_unix_s: float
 ) -> TimeBase | None:
     """The shared time base of this process's pcap sensors ``members`` (see :func:`replay_clocks`); None when
-    none of their files has a record (their threads report it)."""
+    none of their files has a record (their threads report it). The other processes' files give their first
+    record only; this process's own files are read once, for both ends."""
+    own = {s.id for s in members}
     firsts = [
         f
         for s in site_sensors
-        if isinstance(s.source, PcapSource) and s.source.speed == speed
+        if s.id not in own and isinstance(s.source, PcapSource) and s.source.speed == speed
         for f in [_first_record(s)]
         if f is not None
     ]
