@@ -4,14 +4,14 @@
 vectorised decoder runs over many packets at once; with ``decode_at_frame_end`` it also decodes as soon as a
 datagram's raw azimuth shows the frame cut was passed (every channel of the frame is then in), so a frame comes out
 at once and a batch can be as long as a frame (a batch's fixed cost is about a millisecond: a QT128 frame decoded in
-one batch costs half what it costs in batches of 128). ``poll(now_ns)`` decodes a partial batch once it is
-``batch_max_delay_s`` old and flushes the pending frames after ``idle_flush_s`` without packets, so a
-stalled sensor never holds a frame back. Stamps follow the Contracts: ``clock="sensor"`` uses the scan's
-sensor time, ``clock="host"`` maps it onto the host receive time of its first packet; with ``replay=True``
-sensor stamps are shifted to the present by the offset of a :class:`~services.ingestor.replay_clock.ReplayClock`
-(pass one clock to every sensor of a recording so they share it): one constant per replay pass, moved only
-when the recording loops (``restart()``) or its sensor time goes backwards, never because pacing lags.
-Packet loss is counted from the u32 UDP sequence, which wraps.
+one batch costs half what it costs in batches of 128). ``poll(now_ns)`` decodes a partial batch once the sensor has
+been quiet for ``batch_max_delay_s`` (once the batch is that old, without ``decode_at_frame_end``) and flushes the
+pending frames after ``idle_flush_s`` without packets, so a stalled sensor never holds a frame back. Stamps follow
+the Contracts: ``clock="sensor"`` uses the scan's sensor time, ``clock="host"`` maps it onto the host receive time
+of its first packet; with ``replay=True`` sensor stamps are shifted to the present by the offset of a
+:class:`~services.ingestor.replay_clock.ReplayClock` (pass one clock to every sensor of a recording so they share
+it): one constant per replay pass, moved only when the recording loops (``restart()``) or its sensor time goes
+backwards, never because pacing lags. Packet loss is counted from the u32 UDP sequence, which wraps.
 
 A looped recording rarely starts and ends at a cut: its last pass ends with the first packets of a scan and the
 next pass begins with the last packets of another. ``end_pass()`` (at a pass's last datagram) and ``restart()``
@@ -64,7 +64,11 @@ class IngestorConfig(BaseModel):
     replay: bool = Field(False, description="Input is a recording: shift sensor stamps to the present.")
     batch_packets: int = Field(256, ge=1, le=8192, description="Datagrams decoded together (latency vs. cost).")
     batch_max_delay_s: float = Field(
-        0.02, gt=0.0, le=1.0, description="poll() decodes a partial batch once its oldest datagram is this old, s."
+        0.02,
+        gt=0.0,
+        le=1.0,
+        description="poll() decodes a partial batch once its newest datagram (its oldest, without "
+        "decode_at_frame_end) is this old, s.",
     )
     decode_at_frame_end: bool = Field(
         True,
@@ -131,6 +135,7 @@ class IngestCounters:
     time_jumps: int = 0
     decode_s_total: float = 0.0
     decode_ms_last_batch: float = 0.0
+    decode_batches: int = 0
     lidar_state: int = -1
     fault_packets: int = 0
     fault_codes: Counter[int] = field(default_factory=Counter)
@@ -297,11 +302,21 @@ class Ingestor:
         return lo
 
     def poll(self, now_ns: int | None = None) -> list[IngestFrame]:
-        """Decode a stale partial batch and flush frames after an idle period; call regularly when live."""
+        """Decode a stale partial batch and flush frames after an idle period; call regularly when live.
+
+        With ``decode_at_frame_end`` a partial batch is stale once its *newest* datagram is ``batch_max_delay_s``
+        old: the sensor went quiet mid-frame. While datagrams flow, the frame's end decodes the batch as soon as
+        it comes, and a receiver that reads a whole frame at once (waking at the frame's end, or behind) feeds
+        datagrams up to a period old without splitting the frame's decode in two (a batch's fixed cost is about a
+        millisecond, see the module docstring). Without the watch it is stale once its *oldest* datagram is that
+        old, which bounds the wait for a frame.
+        """
         now = time.time_ns() if now_ns is None else now_ns
         out: list[IngestFrame] = []
-        if self._buf and now - self._buf_recv[0] >= self.config.batch_max_delay_s * 1e9:
-            out.extend(self._process())
+        if self._buf:
+            since = self._buf_recv[-1] if self.config.decode_at_frame_end else self._buf_recv[0]
+            if now - since >= self.config.batch_max_delay_s * 1e9:
+                out.extend(self._process())
         last = self.counters.last_datagram_ns
         if last and now - last >= self.config.idle_flush_s * 1e9 and not self._buf:
             out.extend(self._stamp_all(self.assembler.flush()))
@@ -339,6 +354,7 @@ class Ingestor:
         c = self.counters
         c.decode_s_total += elapsed
         c.decode_ms_last_batch = elapsed * 1e3
+        c.decode_batches += 1
         c.drops.update(batch.drops)
         c.packets += batch.packets.count
         self._track_sequence(batch)

@@ -700,7 +700,7 @@ class IngestService:
         if burst.end_of_pass and src.loop:  # the pass's last scan goes out now, not when the next pass begins
             frames += st.ingestor.end_pass()
         now = time.monotonic()
-        if now - run.last_poll > 0.01:
+        if not burst.more_due and now - run.last_poll > 0.01:  # a poll sees only what has "arrived" fed
             frames += st.ingestor.poll(burst.recv_ns)
             run.last_poll = now
         if frames or now >= run.next_sync:

@@ -244,6 +244,9 @@ class DatagramBurst:
         arrival_ns: host time each datagram "arrived", ns since the epoch: its due time when the replay is paced
             and on schedule (as a socket's kernel receive time, not the later moment it was read), else ``recv_ns``
             (see :meth:`arrivals`).
+        more_due: the records after this burst were due too when it was handed out (a backlog, a frame held to
+            its end, a replay without pacing): the next burst follows at once, so a consumer that has fed this one
+            has not yet fed everything that "arrived".
     """
 
     payloads: list[bytes]
@@ -251,6 +254,7 @@ class DatagramBurst:
     loop: int = 0
     end_of_pass: bool = False
     arrival_ns: list[int] | None = None
+    more_due: bool = False
 
     def arrivals(self) -> list[int]:
         """The arrival time of each datagram, ns since the epoch (``recv_ns`` for each without ``arrival_ns``)."""
@@ -324,7 +328,7 @@ class PcapReplay:
         self.skipped = 0
         """Records not handed out because they fell due before this process joined a shared time base."""
         self._blocks: Iterator[tuple[list[int], list[bytes], object]] | None = None
-        self._ahead: tuple[list[int], list[bytes], object] | None = None
+        self._ahead: tuple[list[bytes], list[int] | None] | None = None  # the next block: payloads, due times
         self._seen = False
         self._payloads: list[bytes] = []
         self._dues: list[int] | None = None
@@ -345,7 +349,7 @@ class PcapReplay:
             if self._blocks is None:
                 self._blocks = iter(PcapReader(*self._args).blocks())  # never an empty block
                 self._seen = False
-                self._ahead = next(self._blocks, None)
+                self._read_ahead()
             block = self._ahead
             if block is None:  # end of the pass
                 self._blocks = None
@@ -353,10 +357,9 @@ class PcapReplay:
                 if not self._loop or not self._seen or (self._max_loops is not None and self.passes >= self._max_loops):
                     self.over = True
                 continue
-            self._ahead = next(self._blocks, None)  # one block ahead: the pass's last burst says so
+            self._read_ahead()  # one block ahead: the pass's last burst says so, and whether more is due
             self._seen = True
-            stamps, self._payloads, _ = block
-            self._dues = self._pacer.due_many(self.passes, stamps)
+            self._payloads, self._dues = block
             self._i = 0
             joined = self._pacer.joined_ns(self.passes)
             if joined is not None and self._dues is not None:  # joining a shared time base mid-pass
@@ -366,6 +369,12 @@ class PcapReplay:
                     log.info(msg, self._args[0])
                 self.skipped += self._i
         return not self.over
+
+    def _read_ahead(self) -> None:
+        """Read the next block of the pass (None at its end) and give its records their due times."""
+        assert self._blocks is not None
+        block = next(self._blocks, None)
+        self._ahead = None if block is None else (block[1], self._pacer.due_many(self.passes, block[0]))
 
     def next_due_ns(self) -> int | None:
         """Monotonic time the next record is due, ns; None when it is due at once (no pacing) or :attr:`over`.
@@ -392,12 +401,19 @@ class PcapReplay:
                 j += 1
         self._i = j
         end = self._ahead is None and j == n
+        if j < n:
+            more = dues is None or dues[j] <= now_ns
+        else:
+            ahead_dues = self._ahead[1] if self._ahead is not None else []
+            more = self._ahead is not None and (ahead_dues is None or ahead_dues[0] <= now_ns)
         wall_ns = time.time_ns()
         arrival: list[int] | None = None
         if dues is not None and now_ns - max(dues[i], held_until_ns) <= ON_SCHEDULE_NS:
             shift = self._pacer.wall_minus_monotonic_ns()
             arrival = [d + shift for d in dues[i:j]]
-        return DatagramBurst(self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival)
+        return DatagramBurst(
+            self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival, more_due=more
+        )
 
 
 def replay_pcap_bursts(

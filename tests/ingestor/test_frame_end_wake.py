@@ -53,6 +53,39 @@ def test_the_pipeline_predicts_the_next_frame_end_one_period_after_the_last() ->
     assert blind.next_frame_end_ns is None
 
 
+def test_a_poll_decodes_a_partial_batch_only_for_a_sensor_gone_quiet() -> None:
+    """A receiver waking every 10 ms feeds a frame in pieces with a poll after each. The poll decodes a partial
+    batch only once the sensor has been quiet for ``batch_max_delay_s`` (its newest datagram that old), so a frame
+    longer than that delay is still decoded in one batch, as in bulk, not split by its age."""
+    payloads, stamps = read_udp_payloads(QT128)
+    cfg = IngestorConfig(clock="sensor", batch_packets=1024, batch_max_delay_s=0.05)
+    bulk = Ingestor(cfg)
+    bulk_frames = bulk.feed_many(payloads, stamps) + bulk.flush()
+    woken = Ingestor(cfg)
+    frames, i = [], 0
+    for now in range(stamps[0] + 10 * MS, stamps[-1] + 20 * MS, 10 * MS):
+        j = i
+        while j < len(payloads) and stamps[j] <= now:
+            j += 1
+        frames += woken.feed_many(payloads[i:j], stamps[i:j]) + woken.poll(now)
+        i = j
+    frames += woken.flush()
+    assert woken.counters.decode_batches == bulk.counters.decode_batches
+    assert [f.sensor_stamp_ns for f in frames] == [f.sensor_stamp_ns for f in bulk_frames]
+    # a sensor gone quiet mid-frame: its partial batch is decoded once the newest datagram is 50 ms old
+    quiet = Ingestor(cfg)
+    quiet.feed_many(payloads[:300], stamps[:300])
+    quiet.poll(stamps[299] + 49 * MS)
+    assert quiet.counters.decode_batches == 0
+    quiet.poll(stamps[299] + 50 * MS)
+    assert quiet.counters.decode_batches == 1
+    # without the frame-end watch a partial batch is decoded once its oldest datagram is that old
+    blind = Ingestor(cfg.model_copy(update={"decode_at_frame_end": False}))
+    blind.feed_many(payloads[:300], stamps[:300])
+    blind.poll(stamps[0] + 50 * MS)
+    assert blind.counters.decode_batches == 1
+
+
 class FakeTime:
     """A monotonic clock that only a sleep moves, and the real-time clock a fixed shift from it."""
 
@@ -98,6 +131,15 @@ def test_a_replay_holds_the_records_until_the_frame_end_with_their_due_times() -
     assert [a for b in held for a in b.arrivals()] == [a for b in plain for a in b.arrivals()]
 
 
+def test_a_burst_says_whether_more_records_were_due_when_it_was_handed_out() -> None:
+    for bursts, handed in (_replay(150.0)[:2], _replay(None)[:2]):
+        later = [*handed[1:], None]
+        # more was due exactly when the next burst came at the same moment, with no wait between
+        assert [b.more_due for b in bursts] == [at == nxt for at, nxt in zip(handed, later, strict=True)]
+    held = _replay(150.0)[0]
+    assert sum(b.more_due for b in held) > len(held) // 2  # a held frame comes in several bursts at once
+
+
 def test_a_wrong_hint_delays_a_record_by_at_most_max_hold() -> None:
     held, handed, _ = _replay(10_000.0)  # "nothing needed for 10 s": a prediction gone wrong
     assert sum(len(b.payloads) for b in held) == 1800
@@ -124,8 +166,9 @@ def office(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int]:
-    """One sensor of the recording replayed at real time by the ingest service: its PointFrames and the waits."""
+def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int, int]:
+    """One sensor of the recording replayed at real time by the ingest service: its PointFrames, the waits and the
+    decode batches."""
     from services.ingestor import sources
 
     waits = [0]
@@ -150,22 +193,28 @@ def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> t
         runner.join(timeout=60)
         assert not runner.is_alive()
         got = [decode(s.payload, PointFrame) for s in sub.drain()]
+        ingestor = service.states[sensor.id].ingestor
+        assert ingestor is not None
+        batches = ingestor.counters.decode_batches
         service.close()
     monkeypatch.setattr(sources, "_pause", pause)
-    return got, waits[0]
+    return got, waits[0], batches
 
 
 def test_the_service_waking_at_frame_ends_publishes_the_same_frames_with_fewer_waits(
     office: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    on, waits_on = _service_frames(office, "auto", monkeypatch)  # one sensor thread: on
-    off, waits_off = _service_frames(office, "off", monkeypatch)
+    on, waits_on, batches_on = _service_frames(office, "auto", monkeypatch)  # one sensor thread: on
+    off, waits_off, batches_off = _service_frames(office, "off", monkeypatch)
     assert len(on) == len(off) >= 14
     for a, b in zip(on, off, strict=True):
         assert a.seq == b.seq
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.time_offset_ns, b.time_offset_ns)
     assert 2 * waits_on < waits_off  # about one wait a frame against one every 10 ms
+    # either way each frame is decoded in one batch (plus the last datagrams at the end), never split by a poll
+    # that finds a frame's first datagrams a period old
+    assert batches_on <= len(on) + 1 and batches_off <= len(off) + 1
 
 
 def test_auto_wakes_at_frame_ends_only_with_one_sensor_thread() -> None:
