@@ -284,7 +284,11 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
         wakes = (float(x) for x in args.wake_ms.split(","))
         variants = {f"wake {w:g} ms": ("per_sensor", {"wake_interval_ms": w}) for w in wakes}
     if args.frame_end_wake:
-        variants = {f"frame end {on}": ("per_sensor", {"wake_at_frame_end": on}) for on in ("off", "on")}
+        variants = {
+            f"{layout}, frame end {on}": (layout, {"wake_at_frame_end": on})
+            for layout in ("per_sensor", "one")
+            for on in ("off", "on")
+        }
     names = list(variants)
     runs: dict[str, list[dict[str, float]]] = {m: [] for m in names}
     loads = [_load()]
@@ -338,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--frame-end-wake",
         action="store_true",
-        help="with --sensors: compare the service's wake_at_frame_end off and on instead of the thread layouts",
+        help="with --sensors: compare wake_at_frame_end off and on, with either thread layout",
     )
     p.add_argument(
         "--wake-ms",

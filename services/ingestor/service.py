@@ -733,7 +733,9 @@ class IngestService:
             clock = self.replay_clocks.get(st.sensor.id)
             replays.append(PcapReplay(src.path, src.udp_port, src.source_ip, src.speed, src.loop, clock=clock))
             runs.append(_PcapRun())
-        for k, burst, error in replay_pcap_merged(replays, stop, wake_interval_s=self.cfg.wake_interval_ms / 1e3):
+        hints = [functools.partial(self._frame_end_monotonic_ns, st) for st in group] if self._frame_end_wake else None
+        wake_s = self.cfg.wake_interval_ms / 1e3
+        for k, burst, error in replay_pcap_merged(replays, stop, wake_interval_s=wake_s, wake_at=hints):
             st = group[k]
             src = st.sensor.source
             assert isinstance(src, PcapSource)

@@ -22,7 +22,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -482,17 +482,30 @@ def replay_pcap_merged(
     stop: threading.Event | None = None,
     sleep: Callable[[float], None] = time.sleep,
     wake_interval_s: float = WAKE_INTERVAL_S,
+    wake_at: Sequence[Callable[[], int | None] | None] | None = None,
 ) -> Iterator[ReplayEvent]:
     """Several replays paced by one thread: one sleep until the earliest record due (plus ``wake_interval_s``),
     then a burst of every replay that has records due, earliest first. A replay that cannot be read on is reported
     once with its error and left out, as is one that ends (``(k, None, None)``); the others go on. A replay
     :meth:`~PcapReplay.abandon`-ed by the consumer is left out silently. Ends when every replay is over.
+
+    ``wake_at[k]``: as ``wake_at`` of :func:`replay_pcap_bursts`, for replay ``k``: until then its due records are
+    held (at most :data:`MAX_HOLD_NS` past their due time) and the thread does not wake for them, so sensors whose
+    frames end together cost one wake-up a frame between them. The thread paces on the first replay's monotonic
+    clock (:meth:`PcapReplay.monotonic_ns`): give the replays one :class:`ReplayClock`, or clocks on one time.
     """
     live = list(range(len(replays)))
+    mono = replays[0].monotonic_ns if replays else time.monotonic_ns
+    wake_ns = int(wake_interval_s * 1e9)
+    hints = list(wake_at) if wake_at is not None else [None] * len(replays)
+    if len(hints) != len(replays):
+        raise ValueError(f"{len(replays)} replays but {len(hints)} wake_at hints")
+    held_until = [0] * len(replays)  # the last time each replay's records were held until (their lateness starts)
     while live:
         if stop is not None and stop.is_set():
             return
-        due: list[tuple[int, int]] = []
+        ready: list[tuple[int, int, int, int]] = []  # (due, hand out from, held until, k)
+        now = mono()
         for k in list(live):
             r = replays[k]
             gone = r.over
@@ -508,21 +521,30 @@ def replay_pcap_merged(
                 if not gone:
                     yield k, None, None
                 continue
-            due.append((-1 if d is None else d, k))
-        if not due:
-            continue
-        due.sort()
-        now = time.monotonic_ns()
-        if due[0][0] > now and _pause((due[0][0] - now) / 1e9 + wake_interval_s, stop, sleep):
-            return
-        for d, k in due:
-            now = time.monotonic_ns()
-            if d > now:
-                break
-            r = replays[k]
-            if r.over:  # abandoned while the others' bursts were handled
+            if d is None:  # no pacing: at once
+                ready.append((-1, -1, 0, k))
                 continue
-            yield k, r.take(now), None
+            hint = hints[k]
+            until = hint() if hint is not None else None
+            wake = d + wake_ns if d > now else now
+            if until is not None and until > wake:  # held for its consumer, at most MAX_HOLD_NS past due
+                held = held_until[k] = max(wake, min(until, d + MAX_HOLD_NS))
+                ready.append((d, held, held, k))
+            else:
+                ready.append((d, d, 0, k))
+        if not ready:
+            continue
+        ready.sort()
+        first_wake = min(held if held else due + wake_ns for due, _, held, _ in ready)
+        now = mono()
+        if min(start for _, start, _, _ in ready) > now and _pause((first_wake - now) / 1e9, stop, sleep):
+            return
+        for _, start, _, k in ready:
+            now = mono()
+            r = replays[k]
+            if start > now or r.over:  # not yet (held, or due later), or abandoned meanwhile
+                continue
+            yield k, r.take(now, held_until[k]), None
 
 
 def replay_pcap(

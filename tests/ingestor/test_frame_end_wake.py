@@ -13,7 +13,7 @@ import pytest
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.service import IngestService, IngestServiceConfig
-from services.ingestor.sources import MAX_HOLD_NS, DatagramBurst, replay_pcap_bursts
+from services.ingestor.sources import MAX_HOLD_NS, DatagramBurst, PcapReplay, replay_pcap_bursts, replay_pcap_merged
 from services.simulator.generate import SimulationOptions, generate
 from shared.codec import decode
 from shared.config import MetricsConfig, SiteConfig, load_site
@@ -166,9 +166,12 @@ def office(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> tuple[list[PointFrame], int, int]:
+def _service_frames(
+    office: Path, on: str, monkeypatch: pytest.MonkeyPatch, threads: str | None = None
+) -> tuple[list[PointFrame], int, int]:
     """One sensor of the recording replayed at real time by the ingest service: its PointFrames, the waits and the
-    decode batches."""
+    decode batches. With ``threads`` both sensors are replayed, with that ``replay_threads``; the figures are then
+    the first sensor's frames and both sensors' decode batches."""
     from services.ingestor import sources
 
     waits = [0]
@@ -179,10 +182,16 @@ def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> t
         return pause(delay_s, stop, sleep)
 
     monkeypatch.setattr(sources, "_pause", counted)
-    sensor = load_site(office / "site.yaml").sensors[0]
-    site = SiteConfig(site="lab", sensors=[sensor.model_copy(update={"clock": "sensor"})])
+    sensors = [s.model_copy(update={"clock": "sensor"}) for s in load_site(office / "site.yaml").sensors]
+    sensors = sensors if threads is not None else sensors[:1]
+    sensor = sensors[0]
+    site = SiteConfig(site="lab", sensors=sensors)
     cfg = IngestServiceConfig(
-        metrics=MetricsConfig(enabled=False), instance="ing", exit_at_end=True, wake_at_frame_end=on
+        metrics=MetricsConfig(enabled=False),
+        instance="ing",
+        exit_at_end=True,
+        wake_at_frame_end=on,
+        replay_threads=threads or "per_sensor",
     )
     bus = MemoryBus()
     with MemoryTransport(bus) as sub_t, MemoryTransport(bus) as pub_t:
@@ -193,9 +202,7 @@ def _service_frames(office: Path, on: str, monkeypatch: pytest.MonkeyPatch) -> t
         runner.join(timeout=60)
         assert not runner.is_alive()
         got = [decode(s.payload, PointFrame) for s in sub.drain()]
-        ingestor = service.states[sensor.id].ingestor
-        assert ingestor is not None
-        batches = ingestor.counters.decode_batches
+        batches = sum(st.ingestor.counters.decode_batches for st in service.states.values() if st.ingestor)
         service.close()
     monkeypatch.setattr(sources, "_pause", pause)
     return got, waits[0], batches
@@ -215,6 +222,63 @@ def test_the_service_waking_at_frame_ends_publishes_the_same_frames_with_fewer_w
     # either way each frame is decoded in one batch (plus the last datagrams at the end), never split by a poll
     # that finds a frame's first datagrams a period old
     assert batches_on <= len(on) + 1 and batches_off <= len(off) + 1
+
+
+def test_one_thread_replaying_two_sensors_wakes_at_their_frame_ends(
+    office: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both sensors of the recording in one replay thread (their scans end together): ``auto`` wakes at the frame
+    ends (one thread), with the same frames as waking every 10 ms and far fewer waits."""
+    on, waits_on, batches_on = _service_frames(office, "auto", monkeypatch, threads="one")
+    off, waits_off, batches_off = _service_frames(office, "off", monkeypatch, threads="one")
+    assert len(on) == len(off) >= 14
+    for a, b in zip(on, off, strict=True):
+        assert a.seq == b.seq
+        np.testing.assert_array_equal(a.points, b.points)
+    assert 2 * waits_on < waits_off
+    assert batches_on <= 2 * (len(on) + 1) and batches_off <= 2 * (len(off) + 1)
+
+
+def _merged(hints_after_ms: list[float | None]) -> tuple[list[tuple[int, DatagramBurst, int]], FakeTime]:
+    """The fixture replayed twice by one thread at speed 1 on a fake clock, replay k hinted as in :func:`_replay`
+    with ``hints_after_ms[k]``; returns (replay, burst, hand-out time) of every burst, and the clock."""
+    fake = FakeTime()
+    clock = ReplayClock(1.0, monotonic_ns=fake.mono, wall_ns=fake.wall)
+    start = fake.now
+
+    def hint(after_ms: float | None) -> Callable[[], int | None] | None:
+        return None if after_ms is None else (lambda: start + int(after_ms * MS))
+
+    replays = [PcapReplay(QT128, clock=clock) for _ in hints_after_ms]
+    out = []
+    for k, burst, error in replay_pcap_merged(replays, sleep=fake.sleep, wake_at=[hint(h) for h in hints_after_ms]):
+        assert error is None
+        if burst is not None:
+            out.append((k, burst, fake.now))
+    return out, fake
+
+
+def test_one_thread_holds_each_replay_until_its_hint() -> None:
+    payloads, _ = read_udp_payloads(QT128)
+    plain, plain_time = _merged([None, None])
+    held, fake = _merged([150.0, 150.0])
+    for k in (0, 1):
+        mine = [b for j, b, _ in held if j == k]
+        assert [p for b in mine for p in b.payloads] == payloads  # every record once, in order
+        # held on purpose is not late: the same arrival times as without the hint
+        assert [a for b in mine for a in b.arrivals()] == [a for j, b, _ in plain if j == k for a in b.arrivals()]
+    assert held[0][2] == 10_000 * MS + 150 * MS  # nothing before the hinted moment, one wait for both
+    assert len(fake.sleeps) * 3 < len(plain_time.sleeps)
+    # a wrong hint for replay 0 holds its records at most MAX_HOLD_NS; replay 1, unhinted, keeps its 10 ms wake-ups
+    mixed, _ = _merged([10_000.0, None])
+    wall_minus_mono = 1_000_000 * MS
+    for k, burst, at in mixed:
+        assert burst.arrival_ns is not None
+        late = at - (burst.arrival_ns[0] - wall_minus_mono)
+        assert late <= (MAX_HOLD_NS if k == 0 else 10 * MS)
+    assert sum(len(b.payloads) for k, b, _ in mixed if k == 1) == len(payloads)
+    with pytest.raises(ValueError, match="hints"):
+        list(replay_pcap_merged([PcapReplay(QT128)], wake_at=[]))
 
 
 def test_auto_wakes_at_frame_ends_only_with_one_sensor_thread() -> None:
