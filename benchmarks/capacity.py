@@ -417,6 +417,7 @@ def run_k(args: argparse.Namespace, k: int, code: Path, label: str) -> Row:
                 shared_base["replay_start_unix_s"] = time.time() + REPLAY_START_DELAY_S
             for i in range(procs):  # sensors dealt round-robin: one Python process runs on one core at a time
                 ing = {"site": str(site), "sensors": ids[i::procs], **shared_base}
+                ing.update(args.ingest_option)
                 services.append(
                     Service(
                         f"ingestor-{i}",
@@ -527,6 +528,16 @@ def resolve_workers(spec: str, k: int, backend: str) -> int:
     return auto_workers(k, backend)
 
 
+def _option_value(text: str) -> int | float | str:
+    """A ``--ingest-option`` value: an int or float when it reads as one, else the string (``off`` stays ``off``)."""
+    for kind in (int, float):
+        try:
+            return kind(text)
+        except ValueError:
+            pass
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; prints one row per K (and per checkout), then the largest K with zero drops."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -553,6 +564,14 @@ def main(argv: list[str] | None = None) -> int:
         help="shared (default): the ingest processes replay on one time base (one site's recordings, played and "
         "wrapped together); own: each process starts its own replay (code without the option always does)",
     )
+    ap.add_argument(
+        "--ingest-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an ingest service option for every ingest process, e.g. replay_threads=one (repeatable; numbers are "
+        "numbers, anything else a string)",
+    )
     ap.add_argument("--people", type=int, default=12, help="people in each generated scene (default 12)")
     ap.add_argument("--scene-s", type=float, default=20.0, help="length of each looped recording, s (default 20)")
     ap.add_argument("--reorder-window-ms", type=float, default=300.0, help="tracker's reorder window, ms")
@@ -572,6 +591,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-timeout-s", type=float, default=120.0, help="how long services may take to start, s")
     args = ap.parse_args(argv)
     args.nice = {k: int(v) for k, v in (item.split("=", 1) for item in args.nice.split(",") if item)}
+    if any("=" not in o for o in args.ingest_option):
+        ap.error("--ingest-option takes KEY=VALUE")
+    args.ingest_option = {k: _option_value(v) for k, v in (o.split("=", 1) for o in args.ingest_option)}
     ks = [int(x) for x in args.k.split(",") if x.strip()]
     print(
         f"capacity: K {ks}, backend {args.backend}, workers {args.workers}, window {args.duration_s:g} s after "
