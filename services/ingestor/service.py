@@ -177,10 +177,12 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         description="on: a sensor's thread, once it has seen two frame ends, sleeps until the next frame's end is "
         "due (plus 1 ms) instead of waking every wake_interval_ms while the frame gathers: about one wake-up a "
         "frame instead of ten, the frame coming out as soon as its last datagram is in (replays always; live UDP as "
-        "far as the granted receive buffer holds the datagrams meanwhile). With one sensor thread in the process "
-        "that is 4-13 % less CPU a frame; with four, whose frames end together, the threads then wake together and "
-        "hand the interpreter lock to each other through their decodes, 0.92-1.37 times the CPU of the 10 ms "
-        "wake-ups. auto (default): on when the process runs one sensor thread, else off (docs/ingestor.md)",
+        "far as the granted receive buffer holds the datagrams meanwhile). For a process of one sensor that is "
+        "4-13 % less CPU a frame. With several sensors whose frames end together it did not pay: a thread each "
+        "then hand the interpreter lock to each other through their decodes (0.92-1.37 times the CPU), and one "
+        "thread (replay_threads: one) does all the process's work at the frames' end at once, which gave the "
+        "capacity benchmark more drops and a higher p99 than its 10 ms wake-ups. auto (default): on for a process "
+        "of one sensor, else off (docs/ingestor.md)",
     )
     flow_control: FlowControlOptions = Field(
         default_factory=FlowControlOptions,
@@ -876,7 +878,7 @@ class IngestService:
                 grouped |= {st.sensor.id for st in merged}
         groups += [[st] for sid, st in self.states.items() if sid not in grouped]
         mode = self.cfg.wake_at_frame_end
-        self._frame_end_wake = mode == "on" or (mode == "auto" and len(groups) == 1)
+        self._frame_end_wake = mode == "on" or (mode == "auto" and len(self.states) == 1)
         for group in groups:
             name = "ingest-" + "+".join(st.sensor.id for st in group)
             t = threading.Thread(target=self._run_sensors, args=(group,), name=name, daemon=True)

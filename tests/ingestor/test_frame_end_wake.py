@@ -227,9 +227,9 @@ def test_the_service_waking_at_frame_ends_publishes_the_same_frames_with_fewer_w
 def test_one_thread_replaying_two_sensors_wakes_at_their_frame_ends(
     office: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Both sensors of the recording in one replay thread (their scans end together): ``auto`` wakes at the frame
-    ends (one thread), with the same frames as waking every 10 ms and far fewer waits."""
-    on, waits_on, batches_on = _service_frames(office, "auto", monkeypatch, threads="one")
+    """Both sensors of the recording in one replay thread (their scans end together), waking at their frame ends:
+    the same frames as waking every 10 ms, with far fewer waits."""
+    on, waits_on, batches_on = _service_frames(office, "on", monkeypatch, threads="one")
     off, waits_off, batches_off = _service_frames(office, "off", monkeypatch, threads="one")
     assert len(on) == len(off) >= 14
     for a, b in zip(on, off, strict=True):
@@ -281,16 +281,20 @@ def test_one_thread_holds_each_replay_until_its_hint() -> None:
         list(replay_pcap_merged([PcapReplay(QT128)], wake_at=[]))
 
 
-def test_auto_wakes_at_frame_ends_only_with_one_sensor_thread() -> None:
+def test_auto_wakes_at_frame_ends_only_in_a_process_of_one_sensor() -> None:
     from shared.config import PcapSource, SensorConfig
 
-    def resolved(n: int, mode: str) -> bool:
+    def resolved(n: int, mode: str, threads: str = "per_sensor") -> bool:
         sensors = [
             SensorConfig(id=f"qt{k}", model="qt128", clock="sensor", source=PcapSource(path=QT128, speed=0.0))
             for k in range(n)
         ]
         cfg = IngestServiceConfig(
-            metrics=MetricsConfig(enabled=False), instance="ing", exit_at_end=True, wake_at_frame_end=mode
+            metrics=MetricsConfig(enabled=False),
+            instance="ing",
+            exit_at_end=True,
+            wake_at_frame_end=mode,
+            replay_threads=threads,
         )
         with MemoryTransport(MemoryBus()) as pub_t:
             service = IngestService(cfg, SiteConfig(site="lab", sensors=sensors), pub_t)
@@ -302,4 +306,5 @@ def test_auto_wakes_at_frame_ends_only_with_one_sensor_thread() -> None:
         return service._frame_end_wake
 
     assert resolved(1, "auto") and not resolved(3, "auto")
-    assert resolved(3, "on") and not resolved(1, "off")
+    assert not resolved(3, "auto", threads="one")  # one thread, but the frames of three sensors end together
+    assert resolved(3, "on") and resolved(3, "on", threads="one") and not resolved(1, "off")
