@@ -416,6 +416,17 @@ class PcapReplay:
         )
 
 
+def _wake_ns(due_ns: int, now_ns: int, wake_ns: int, hint_ns: int | None) -> tuple[int, bool]:
+    """When a paced replay whose next record is due at monotonic ``due_ns`` hands out its next burst: ``wake_ns``
+    after that record's due time (at once if it is already due), or, when the consumer has no use for records before
+    a later ``hint_ns``, then, at most :data:`MAX_HOLD_NS` past the due time. Returns (that time, whether the
+    records are held for the hint)."""
+    until = due_ns + wake_ns if due_ns > now_ns else now_ns
+    if hint_ns is not None and hint_ns > until:
+        return max(until, min(hint_ns, due_ns + MAX_HOLD_NS)), True
+    return until, False
+
+
 def replay_pcap_bursts(
     path: str | Path,
     udp_port: int | None = None,
@@ -460,11 +471,11 @@ def replay_pcap_bursts(
                 log.warning("%s: the shared replay time base had passed the whole recording; nothing replayed", path)
             return
         now = mono()
-        until = due + wake_ns if due is not None and due > now else now
-        hint = wake_at() if wake_at is not None and due is not None else None
-        if hint is not None and due is not None and hint > until:
-            until = max(until, min(hint, due + MAX_HOLD_NS))  # held at most MAX_HOLD_NS past its due time
-            held_until = until
+        until = now
+        if due is not None:
+            until, held = _wake_ns(due, now, wake_ns, wake_at() if wake_at is not None else None)
+            if held:
+                held_until = until
         if until > now:
             if _pause((until - now) / 1e9, stop, sleep):
                 return
@@ -504,7 +515,7 @@ def replay_pcap_merged(
     while live:
         if stop is not None and stop.is_set():
             return
-        ready: list[tuple[int, int, int, int]] = []  # (due, hand out from, held until, k)
+        ready: list[tuple[int, int, int, int]] = []  # (due, hand out from, wake up at, k)
         now = mono()
         for k in list(live):
             r = replays[k]
@@ -522,23 +533,21 @@ def replay_pcap_merged(
                     yield k, None, None
                 continue
             if d is None:  # no pacing: at once
-                ready.append((-1, -1, 0, k))
+                ready.append((-1, -1, now, k))
                 continue
             hint = hints[k]
-            until = hint() if hint is not None else None
-            wake = d + wake_ns if d > now else now
-            if until is not None and until > wake:  # held for its consumer, at most MAX_HOLD_NS past due
-                held = held_until[k] = max(wake, min(until, d + MAX_HOLD_NS))
-                ready.append((d, held, held, k))
-            else:
-                ready.append((d, d, 0, k))
+            wake, held = _wake_ns(d, now, wake_ns, hint() if hint is not None else None)
+            if held:
+                held_until[k] = wake
+            ready.append((d, wake if held else d, wake, k))
         if not ready:
             continue
         ready.sort()
-        first_wake = min(held if held else due + wake_ns for due, _, held, _ in ready)
         now = mono()
-        if min(start for _, start, _, _ in ready) > now and _pause((first_wake - now) / 1e9, stop, sleep):
-            return
+        if min(start for _, start, _, _ in ready) > now:
+            first_wake = min(wake for _, _, wake, _ in ready)
+            if _pause((first_wake - now) / 1e9, stop, sleep):
+                return
         for _, start, _, k in ready:
             now = mono()
             r = replays[k]
