@@ -163,6 +163,10 @@ class ReplayClock:
         """This clock's monotonic time now, ns (what its due times are on)."""
         return self._mono()
 
+    def wall_ns(self) -> int:
+        """The host's real time now on this clock's real-time clock, ns since the epoch (tests may pass a fake)."""
+        return self._wall()
+
     def wall_minus_monotonic_ns(self) -> int:
         """The host's real time minus this clock's monotonic time now, ns (turns a due time into a host time)."""
         return self._wall() - self._mono()

@@ -695,6 +695,8 @@ class IngestService:
         """Feed one replayed burst to the sensor's pipeline and publish the frames it completes."""
         assert st.ingestor is not None
         frames: list[IngestFrame] = []
+        if burst.skipped_behind:  # the replay was too far behind its schedule (a stall): as a socket overflowing
+            st.ingestor.counters.drops["replay_behind"] += burst.skipped_behind
         if burst.loop != run.current:
             frames += st.ingestor.restart()
             run.current = burst.loop

@@ -242,11 +242,13 @@ class DatagramBurst:
         loop: replay pass.
         end_of_pass: the burst ends with the pass's last datagram (of every pass, looped or not).
         arrival_ns: host time each datagram "arrived", ns since the epoch: its due time when the replay is paced
-            and on schedule (as a socket's kernel receive time, not the later moment it was read), else ``recv_ns``
-            (see :meth:`arrivals`).
+            (as a socket's kernel receive time, not the later moment it was read, however late that is), else
+            ``recv_ns`` (see :meth:`arrivals`).
         more_due: the records after this burst were due too when it was handed out (a backlog, a frame held to
             its end, a replay without pacing): the next burst follows at once, so a consumer that has fed this one
             has not yet fed everything that "arrived".
+        skipped_behind: records skipped just before this burst because the replay was more than
+            :data:`REPLAY_MAX_BEHIND_NS` behind its schedule.
     """
 
     payloads: list[bytes]
@@ -255,6 +257,7 @@ class DatagramBurst:
     end_of_pass: bool = False
     arrival_ns: list[int] | None = None
     more_due: bool = False
+    skipped_behind: int = 0
 
     def arrivals(self) -> list[int]:
         """The arrival time of each datagram, ns since the epoch (``recv_ns`` for each without ``arrival_ns``)."""
@@ -288,10 +291,12 @@ REPLAY_MAX_BURST = 128
 """Most datagrams handed out in one burst (a replay behind its schedule releases everything due at once)."""
 
 
-ON_SCHEDULE_NS = 100_000_000
-"""A paced burst whose first record is due at most this long before it is handed out carries each record's due
-time as its arrival time (:attr:`DatagramBurst.arrival_ns`); a replay further behind its schedule gives the hand-out
-time instead, so a backlog is never stamped as older than it looks to the rest of the service."""
+REPLAY_MAX_BEHIND_NS = 2_000_000_000
+"""A paced replay further behind its schedule than this skips the records due before (counted in
+:attr:`PcapReplay.skipped_behind`), as a live receiver that far behind finds them gone from its socket (a buffer of a
+few MB holds well under a second of a QT128). Below it every record is handed out, late, with its due time as its
+arrival time, so what it is stamped with says how late it is; beyond it the staleness stays bounded however long the
+process stalled or the host was overloaded."""
 
 
 class PcapReplay:
@@ -327,6 +332,9 @@ class PcapReplay:
         """No record left (the last pass ended, or :meth:`abandon` was called)."""
         self.skipped = 0
         """Records not handed out because they fell due before this process joined a shared time base."""
+        self.skipped_behind = 0
+        """Records not handed out because the replay was more than :data:`REPLAY_MAX_BEHIND_NS` behind (a stall)."""
+        self._unreported_behind = 0  # skipped since the last burst
         self._blocks: Iterator[tuple[list[int], list[bytes], object]] | None = None
         self._ahead: tuple[list[bytes], list[int] | None] | None = None  # the next block: payloads, due times
         self._seen = False
@@ -384,14 +392,37 @@ class PcapReplay:
         """
         if not self._ready() or self._dues is None:
             return None
+        if self._pacer.monotonic_ns() - self._dues[self._i] > REPLAY_MAX_BEHIND_NS:
+            self._skip_behind(self._pacer.monotonic_ns())
+            if self.over or self._dues is None:
+                return None
         return self._dues[self._i]
 
-    def take(self, now_ns: int, held_until_ns: int = 0) -> DatagramBurst:
+    def _skip_behind(self, now_ns: int) -> None:
+        """Skip every record due more than :data:`REPLAY_MAX_BEHIND_NS` before ``now_ns``, across blocks and passes."""
+        limit = now_ns - REPLAY_MAX_BEHIND_NS
+        before = self.skipped_behind
+        while self._ready() and self._dues is not None and self._dues[self._i] < limit:
+            j = bisect.bisect_left(self._dues, limit, self._i)
+            self.skipped_behind += j - self._i
+            self._i = j
+        n = self.skipped_behind - before
+        self._unreported_behind += n
+        if n and self.skipped_behind == n:  # the first time only: the count and the health tell the rest
+            msg = "%s: the replay fell more than %.1f s behind its schedule; skipping the records due before"
+            log.warning(msg, self._args[0], REPLAY_MAX_BEHIND_NS / 1e9)
+
+    def take(self, now_ns: int) -> DatagramBurst:
         """The next record and those after it due by monotonic ``now_ns`` (at most ``max_burst``); call only while
-        not :attr:`over`, after :meth:`next_due_ns`. ``held_until_ns``: the consumer chose to leave the records due
-        until this monotonic time (waiting for a frame's end), so their lateness counts from then."""
+        not :attr:`over`, after :meth:`next_due_ns`. Records due more than :data:`REPLAY_MAX_BEHIND_NS` before
+        ``now_ns`` are skipped first (the burst is empty, with ``end_of_pass``, if that ends the replay)."""
         if not self._ready():
             raise RuntimeError("the replay is over")
+        if self._dues is not None and now_ns - self._dues[self._i] > REPLAY_MAX_BEHIND_NS:
+            self._skip_behind(now_ns)
+            if self.over:
+                skipped, self._unreported_behind = self._unreported_behind, 0
+                return DatagramBurst([], self._pacer.wall_ns(), self.passes, True, [], skipped_behind=skipped)
         i, n, dues = self._i, len(self._payloads), self._dues
         limit = min(n, i + self._max_burst)
         j = limit
@@ -406,13 +437,20 @@ class PcapReplay:
         else:
             ahead_dues = self._ahead[1] if self._ahead is not None else []
             more = self._ahead is not None and (ahead_dues is None or ahead_dues[0] <= now_ns)
-        wall_ns = time.time_ns()
+        wall_ns = self._pacer.wall_ns()
         arrival: list[int] | None = None
-        if dues is not None and now_ns - max(dues[i], held_until_ns) <= ON_SCHEDULE_NS:
+        if dues is not None:
             shift = self._pacer.wall_minus_monotonic_ns()
             arrival = [d + shift for d in dues[i:j]]
+        skipped, self._unreported_behind = self._unreported_behind, 0
         return DatagramBurst(
-            self._payloads[i:j], wall_ns, self.passes, end_of_pass=end, arrival_ns=arrival, more_due=more
+            self._payloads[i:j],
+            wall_ns,
+            self.passes,
+            end_of_pass=end,
+            arrival_ns=arrival,
+            more_due=more,
+            skipped_behind=skipped,
         )
 
 
@@ -460,7 +498,6 @@ def replay_pcap_bursts(
     replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst)
     wake_ns = int(wake_interval_s * 1e9)
     mono = replay.monotonic_ns
-    held_until = 0
     handed = False
     while True:
         if stop is not None and stop.is_set():
@@ -473,15 +510,13 @@ def replay_pcap_bursts(
         now = mono()
         until = now
         if due is not None:
-            until, held = _wake_ns(due, now, wake_ns, wake_at() if wake_at is not None else None)
-            if held:
-                held_until = until
+            until, _ = _wake_ns(due, now, wake_ns, wake_at() if wake_at is not None else None)
         if until > now:
             if _pause((until - now) / 1e9, stop, sleep):
                 return
             now = mono()
         handed = True
-        yield replay.take(now, held_until)
+        yield replay.take(now)
 
 
 ReplayEvent = tuple[int, DatagramBurst | None, Exception | None]
@@ -511,7 +546,6 @@ def replay_pcap_merged(
     hints = list(wake_at) if wake_at is not None else [None] * len(replays)
     if len(hints) != len(replays):
         raise ValueError(f"{len(replays)} replays but {len(hints)} wake_at hints")
-    held_until = [0] * len(replays)  # the last time each replay's records were held until (their lateness starts)
     while live:
         if stop is not None and stop.is_set():
             return
@@ -537,8 +571,6 @@ def replay_pcap_merged(
                 continue
             hint = hints[k]
             wake, held = _wake_ns(d, now, wake_ns, hint() if hint is not None else None)
-            if held:
-                held_until[k] = wake
             ready.append((d, wake if held else d, wake, k))
         if not ready:
             continue
@@ -553,7 +585,7 @@ def replay_pcap_merged(
             r = replays[k]
             if start > now or r.over:  # not yet (held, or due later), or abandoned meanwhile
                 continue
-            yield k, r.take(now, held_until[k]), None
+            yield k, r.take(now), None
 
 
 def replay_pcap(

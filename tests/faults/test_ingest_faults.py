@@ -189,3 +189,90 @@ def test_ingest_sigkill_and_restart_and_sigstop_sigcont(
     assert published(ingest) > before
     # the signed stamp age is exported (never clipped at 0)
     assert ingest.metric("spb_ingest_stamp_age_seconds_count") > 0
+
+
+STAMPS = r"""
+import json, sys, time
+from shared.codec import decode
+from shared.config import TransportConfig
+from shared.messages import PointFrame
+from shared.transport import open_transport
+
+site, endpoint, out = sys.argv[1], sys.argv[2], sys.argv[3]
+cfg = TransportConfig(mode="client", connect=[endpoint], connect_timeout_ms=10000, lease_ms=1000)
+with open_transport(cfg) as t, open(out, "w", buffering=1) as fh:
+    points = t.subscribe(f"spb/{site}/*/points", "fifo", 4096)
+    while True:
+        got = points.drain()
+        for s in got:
+            f = decode(s.payload, PointFrame)
+            fh.write(json.dumps({"sensor": f.sensor, "stamp": f.stamp_ns, "t": time.time_ns()}) + "\n")
+        if not got:
+            time.sleep(0.002)
+"""
+
+QT128 = REPO_ROOT / "tests" / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
+
+
+def test_a_stopped_pcap_replay_skips_what_it_missed_and_never_stamps_ahead(
+    tmp_path: Path, router_proc: RouterProc, procs: list[Proc]
+) -> None:
+    """Two looped QT128 replays on a shared time base, the ingest SIGSTOPped for 4 s (twice the bound a replay may
+    fall behind): after SIGCONT the records due more than 2 s before are skipped and counted, the rest come out
+    late with their due times as stamps, and no frame is ever stamped ahead of the host clock (a replay pass
+    anchored on a late hand-out stamped every later pass seconds ahead, and the tracker drops frames 2 s ahead)."""
+    import json
+    import os
+
+    sensors = ["qt-a", "qt-b"]
+    source = {"kind": "pcap", "path": str(QT128), "udp_port": 2368, "speed": 1.0, "loop": True}
+    site = {
+        "site": "faultsite",
+        "sensors": [{"id": s, "model": "qt128", "clock": "sensor", "source": source} for s in sensors],
+    }
+    doc = {
+        "site": str(write_yaml(tmp_path / "site.yaml", site)),
+        "transport": transport_doc(router_proc.endpoint),
+        "log": {"level": "INFO", "format": "json"},
+        "replay_start_unix_s": time.time() + 3.0,
+    }
+    ingest = Proc("ingest", ["ingest", "--config", str(write_yaml(tmp_path / "ingest.yaml", doc))], tmp_path)
+    procs.append(ingest.start())
+    out = tmp_path / "stamps.jsonl"
+    with open(tmp_path / "stamps.log", "wb") as log:
+        sub = subprocess.Popen(
+            [sys.executable, "-c", STAMPS, "faultsite", router_proc.endpoint, str(out)],
+            cwd=tmp_path,
+            env={**os.environ, "PYTHONPATH": str(REPO_ROOT)},
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+
+            def rows(since_ns: int = 0) -> list[dict[str, int]]:
+                got = [json.loads(line) for line in out.read_text().splitlines()] if out.exists() else []
+                return [r for r in got if r["t"] > since_ns]
+
+            wait_until(lambda: {r["sensor"] for r in rows()} == set(sensors), 60.0, "first points of both sensors")
+            time.sleep(2.0)
+            ingest.signal(signal.SIGSTOP)
+            time.sleep(4.0)
+            t_cont = time.time_ns()
+            ingest.signal(signal.SIGCONT)
+            wait_until(lambda: {r["sensor"] for r in rows(t_cont + int(2e9))} == set(sensors), 20.0, "points again")
+            time.sleep(3.0)
+            skipped = ingest.metric("spb_ingest_drops_total", reason="replay_behind")
+            every = rows()
+        finally:
+            sub.kill()
+            sub.wait(timeout=10)
+    ahead_s = max((r["stamp"] - r["t"]) / 1e9 for r in every)
+    print(f"\n{len(every)} frames, at most {ahead_s * 1e3:.0f} ms ahead; {skipped:.0f} records skipped behind")
+    assert ahead_s <= 0.5, f"a frame stamped {ahead_s:.2f} s ahead of the host clock"
+    assert skipped > 0
+    # caught up: a few seconds after the resume the frames are fresh again (the backlog took well under a second)
+    late = [(r["t"] - r["stamp"]) / 1e9 for r in rows(t_cont + int(3e9))]
+    assert late and max(late) <= 1.0, f"still {max(late):.2f} s behind after the resume"
+    for s in sensors:
+        stamps = [r["stamp"] for r in every if r["sensor"] == s]
+        assert stamps == sorted(stamps), f"{s}: stamps went backwards"

@@ -12,7 +12,6 @@ import pytest
 from services.ingestor.pipeline import Ingestor, IngestorConfig
 from services.ingestor.replay_clock import ReplayClock
 from services.ingestor.sources import (
-    ON_SCHEDULE_NS,
     SHORT_PAUSE_S,
     PcapReplay,
     _pause,
@@ -102,8 +101,8 @@ def test_short_pauses_sleep_and_long_ones_wait_on_the_stop_flag() -> None:
 
 
 def test_paced_burst_carries_each_record_due_time_as_its_arrival() -> None:
-    """A burst handed out on schedule gives every datagram its own due time (as the kernel stamps a datagram when it
-    arrives, not when the receiver wakes); a burst far behind its schedule gives the hand-out time to all."""
+    """A paced burst gives every datagram its own due time (as the kernel stamps a datagram when it arrives, not
+    when the receiver wakes), on schedule or behind it."""
     clock = ReplayClock(1.0)
     replay = PcapReplay(QT128, clock=clock)
     due = replay.next_due_ns()
@@ -117,8 +116,11 @@ def test_paced_burst_carries_each_record_due_time_as_its_arrival() -> None:
     got = np.array(burst.arrivals()) - np.array(dues)
     assert np.all(np.abs(got - wall_minus_mono) < 5_000_000)  # the two clocks' offset, read at two moments
     assert burst.arrivals() == sorted(burst.arrivals())
-    late = replay.take(due + 10 * ON_SCHEDULE_NS)
-    assert late.arrival_ns is None and late.arrivals() == [late.recv_ns] * len(late.payloads)
+    # a burst a second behind its schedule still gives each record its due time: its lateness shows in its stamps
+    late = replay.take(due + 1_000_000_000)
+    late_dues = clock.due_many(0, stamps[len(burst.payloads) : len(burst.payloads) + len(late.payloads)])
+    assert late.arrival_ns is not None and late_dues is not None
+    assert np.all(np.abs(np.array(late.arrival_ns) - np.array(late_dues) - wall_minus_mono) < 5_000_000)
     unpaced = PcapReplay(QT128, speed=0.0)
     assert unpaced.next_due_ns() is None
     assert unpaced.take(0).arrival_ns is None

@@ -10,8 +10,15 @@ import pytest
 from services.ingestor.pipeline import IngestFrame, Ingestor, IngestorConfig
 from services.ingestor.replay_clock import JOIN_TOLERANCE_NS, ReplayClock, TimeBase
 from services.ingestor.service import replay_clocks
-from services.ingestor.sources import PcapReplay, first_record_ns, record_span_ns, replay_pcap_bursts
+from services.ingestor.sources import (
+    REPLAY_MAX_BEHIND_NS,
+    PcapReplay,
+    first_record_ns,
+    record_span_ns,
+    replay_pcap_bursts,
+)
 from shared.config import PcapSource, SensorConfig
+from shared.hesai.pcap import read_udp_payloads
 
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
 S = 1_000_000_000
@@ -153,3 +160,75 @@ def test_a_process_starting_after_a_single_pass_ended_replays_nothing_and_says_s
         got = list(replay_pcap_bursts(QT128, clock=clock, sleep=lambda _s: None))
     assert got == [] and clock.joined_late
     assert "nothing replayed" in caplog.text
+
+
+def _stalled_replay(stall_s: float, passes: int, shared: bool) -> tuple[list[tuple[int, int, int]], PcapReplay, int]:
+    """A looped replay (on a shared time base, or on its own clock) whose process stops for ``stall_s`` just as pass
+    1's first record falls due (a SIGSTOP, a host that stalls), then runs on schedule. Returns (pass, frame stamp,
+    fake host real time when the frame came out) for every frame, the replay (fed to a pipeline as the ingest service
+    feeds it), and the records it handed out (the skips its bursts reported checked against its count)."""
+    host = Host(50 * S, 1_700_000_000 * S)
+    span = record_span_ns(QT128)
+    assert span is not None
+    base = TimeBase(host.wall() + S // 10, span[0], span[1] - span[0]) if shared else None
+    clock = ReplayClock(1.0, monotonic_ns=host.mono, base=base, wall_ns=host.wall)
+    replay = PcapReplay(QT128, loop=True, max_loops=passes, clock=clock)
+    ing = Ingestor(IngestorConfig(clock="sensor", replay=True), replay_clock=clock)
+    out: list[tuple[int, int, int]] = []
+    current = handed = reported = 0
+    stalled = False
+    while True:
+        due = replay.next_due_ns()
+        if replay.over:
+            break
+        assert due is not None
+        if replay.passes == 1 and not stalled:
+            host.now = due + int(stall_s * S)
+            stalled = True
+        host.now = max(host.now, due + 10_000_000)  # a 10 ms wake-up after the due time when on schedule
+        burst = replay.take(host.now)
+        handed += len(burst.payloads)
+        reported += burst.skipped_behind
+        frames = ing.restart() if burst.loop != current else []
+        current = burst.loop
+        frames += ing.feed_many(burst.payloads, burst.arrivals())
+        if burst.end_of_pass:  # as the service: a pass's last scan goes out at once
+            frames += ing.end_pass()
+        frames += ing.poll(host.wall())
+        out += [(current, f.stamp_ns, host.wall()) for f in frames]
+    assert reported == replay.skipped_behind
+    return out, replay, handed
+
+
+@pytest.mark.parametrize("shared", [True, False], ids=["time-base", "own-clock"])
+def test_a_pass_that_starts_late_is_stamped_on_schedule_and_never_ahead_of_the_host(shared: bool) -> None:
+    """A pass whose first frame comes out 1.5 s late is stamped at its records' due times: once the replay has caught
+    up, its frames are not ahead of the host clock (a pass anchored on the late hand-out stamped every frame after
+    the catch-up 1.5 s ahead, and every later pass too, kept so by the stamps' order across loops; the tracker drops
+    frames more than 2 s ahead)."""
+    out, replay, _ = _stalled_replay(1.5, passes=4, shared=shared)
+    assert replay.skipped == replay.skipped_behind == 0  # 1.5 s behind: every record is still handed out
+    assert {p for p, _, _ in out} == {0, 1, 2, 3}
+    ahead_ms = {p: max((stamp - t) / 1e6 for q, stamp, t in out if q == p) for p in range(4)}
+    assert all(ms <= 1.0 for ms in ahead_ms.values()), f"frames stamped ahead of the host, ms by pass: {ahead_ms}"
+    # the late pass's frames carry their lateness in their stamps' age, not a shifted clock
+    assert min((t - stamp) / 1e6 for q, stamp, t in out if q == 1) > 1000.0
+    stamps = [stamp for _, stamp, _ in out]
+    assert stamps == sorted(stamps)  # never backwards across the loops
+
+
+@pytest.mark.parametrize("shared", [True, False], ids=["time-base", "own-clock"])
+def test_a_replay_far_behind_skips_what_fell_due_and_counts_it(shared: bool) -> None:
+    """Stalled 5 s (more than REPLAY_MAX_BEHIND_NS): what fell due more than that long ago is skipped and counted on
+    the next burst, as a live socket's buffer overflows; the rest comes out late with its due times, and nothing is
+    stamped ahead of the host. Below the bound nothing is skipped (the 1.5 s stall of the test above)."""
+    out, replay, handed = _stalled_replay(5.0, passes=30, shared=shared)
+    assert replay.skipped_behind > 0
+    assert replay.skipped == 0  # not a late join: the process started on time
+    ahead_ms = max((stamp - t) / 1e6 for _, stamp, t in out)
+    oldest_ms = max((t - stamp) / 1e6 for _, stamp, t in out)
+    assert ahead_ms <= 1.0
+    assert oldest_ms <= REPLAY_MAX_BEHIND_NS / 1e6 + 300.0  # the bound, plus a frame's span and the wake-up
+    # every record is either handed out or counted
+    per_pass = len(read_udp_payloads(QT128)[0])
+    assert replay.skipped_behind + handed == 30 * per_pass
