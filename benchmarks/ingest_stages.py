@@ -16,9 +16,9 @@ machine inflates it as little as possible), best of ``--passes``:
 With ``--sensors N`` it measures instead N recordings replayed at real time by one ingest service (the first
 ``--seconds`` of N distinct capacity recordings, one pass, in-memory transport): the process's CPU per frame
 published, and the CPU and context switches (voluntary + involuntary, from /proc) of the replay threads per frame,
-with the pcap sensors on one thread (``replay_threads: one``) and on a thread each (``per_sensor``), alternately
-for ``--rounds`` rounds, so both see the same load; ``wall_s`` is how long the replay took (the recording's span
-when the service keeps up).
+with the pcap sensors on a thread each (``replay_threads: per_sensor``) and on one thread (``one``), or the
+``replay_threads`` values of ``--layouts`` (e.g. ``per_sensor,one,2``), alternately for ``--rounds`` rounds, so all
+see the same load; ``wall_s`` is how long the replay took (the recording's span when the service keeps up).
 
 Figures are milliseconds of CPU per frame (the stage's time over the frames the recording yields). With
 ``--compare-ref DIR`` the script runs itself ``--rounds`` times with the code of DIR (``PYTHONPATH=DIR``) and with
@@ -225,7 +225,7 @@ def _thread_stats(tid: int) -> tuple[float, int] | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), switches
 
 
-def measure_sensors(pcaps: list[Path], mode: str, options: dict[str, Any] | None = None) -> dict[str, float]:
+def measure_sensors(pcaps: list[Path], mode: str | int, options: dict[str, Any] | None = None) -> dict[str, float]:
     """One ingest service replaying every file of ``pcaps`` at real time, one pass, with ``replay_threads`` ``mode``
     (and other service ``options``, e.g. ``wake_interval_ms``; the service defaults when None): the process CPU and
     the replay threads' CPU, ms per frame published."""
@@ -279,7 +279,10 @@ def main_sensors(args: argparse.Namespace, tmp: Path) -> int:
             head = src
         heads.append(head)
     measure(heads[0], 1)  # warm the decoder and imports outside the timed runs
-    variants: dict[str, tuple[str, dict[str, Any] | None]] = {"per_sensor": ("per_sensor", None), "one": ("one", None)}
+    layouts: list[str | int] = [int(x) if x.isdigit() else x for x in args.layouts.split(",")]
+    variants: dict[str, tuple[str | int, dict[str, Any] | None]] = {
+        (f"{x} threads" if isinstance(x, int) else x): (x, None) for x in layouts
+    }
     if args.wake_ms:
         wakes = (float(x) for x in args.wake_ms.split(","))
         variants = {f"wake {w:g} ms": ("per_sensor", {"wake_interval_ms": w}) for w in wakes}
@@ -343,6 +346,12 @@ def main(argv: list[str] | None = None) -> int:
         "--frame-end-wake",
         action="store_true",
         help="with --sensors: compare wake_at_frame_end off and on, with either thread layout",
+    )
+    p.add_argument(
+        "--layouts",
+        default="per_sensor,one",
+        metavar="LIST",
+        help="with --sensors: the replay_threads values to compare (comma-separated: per_sensor, one or a number)",
     )
     p.add_argument(
         "--wake-ms",

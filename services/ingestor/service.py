@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from prometheus_client import Counter, Gauge, Histogram
@@ -101,6 +101,12 @@ UDP_BUFFER_FILL_BYTES_PER_S = 24_000_000
 sends 9,000 datagrams a second of about 1.1 kB, each charged to the buffer at about 2.3-2.6 kB with its overhead."""
 
 
+SENSORS_PER_REPLAY_THREAD = 2
+"""``replay_threads: auto`` replays this many pcap sensors on each thread: few enough that a thread's share of an
+oversubscribed machine still keeps their pace, enough to save most of the interpreter-lock hand-offs of a thread
+each (docs/ingestor.md, "Replay threads")."""
+
+
 FRAME_END_MARGIN_NS = 1_000_000
 """A thread sleeping until its frame's end wakes this long after the end's expected arrival (datagrams come about
 every 0.1 ms; a wake-up a little early finds the frame open and waits ``wake_interval_ms`` more)."""
@@ -157,12 +163,15 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         "starts later joins the pass under way and skips what fell due before. None: each process starts its own "
         "replay when it starts (docs/ingestor.md)",
     )
-    replay_threads: Literal["one", "per_sensor"] = Field(
-        "per_sensor",
-        description="per_sensor: a thread per replayed sensor (their wake-ups take the interpreter lock from each "
-        "other); one: the pcap sensors of the process (without flow control) are replayed by one thread, their "
-        "bursts in due order: 19-39 % less CPU a frame on a quiet machine, but that thread gets one thread's share "
-        "of an oversubscribed machine and falls behind the recording where a thread each keeps up (docs/ingestor.md)",
+    replay_threads: Literal["auto", "one", "per_sensor"] | Annotated[int, Field(ge=1, le=256)] = Field(
+        "auto",
+        description="How many threads replay the pcap sensors of the process (flow-controlled ones keep a thread "
+        "each). per_sensor: a thread each (their wake-ups take the interpreter lock from each other); one: one "
+        "thread, their bursts in due order: 19-39 % less CPU a frame on a quiet machine, but that thread gets one "
+        "thread's share of an oversubscribed machine and falls behind the recording where a thread each keeps up; "
+        "a number N: the sensors dealt in turn among N threads (1 = one); auto (default): a thread per two sensors, "
+        "which kept both: 4 sensors on 2 threads took 0.82-0.93 of a thread each's CPU and kept the recording's "
+        "pace beside 7 busy processes, where one thread fell 15 % behind (docs/ingestor.md)",
     )
     wake_interval_ms: float = Field(
         WAKE_INTERVAL_S * 1e3,
@@ -869,15 +878,17 @@ class IngestService:
 
     # ------------------------------------------------------------------ life cycle
     def start(self) -> None:
-        """Start one thread per UDP port, one for the pcap sensors with ``replay_threads: one`` (flow-controlled
-        ones keep a thread each, as they wait for their detections) and one per other replayed sensor."""
+        """Start one thread per UDP port, the pcap sensors dealt among ``replay_threads`` threads (``auto``: one per
+        :data:`SENSORS_PER_REPLAY_THREAD`; flow-controlled ones keep a thread each, as they wait for their
+        detections) and one per other replayed sensor."""
         groups: list[list[_SensorState]] = [[self.states[i] for i in ids] for ids in self._udp_groups]
         grouped = {i for ids in self._udp_groups for i in ids}
-        if self.cfg.replay_threads == "one":
-            merged = [st for st in self.states.values() if isinstance(st.sensor.source, PcapSource) and st.gate is None]
-            if len(merged) > 1:
-                groups.append(merged)
-                grouped |= {st.sensor.id for st in merged}
+        merged = [st for st in self.states.values() if isinstance(st.sensor.source, PcapSource) and st.gate is None]
+        n_threads = replay_thread_count(self.cfg.replay_threads, len(merged))
+        if n_threads < len(merged):
+            for k in range(n_threads):
+                groups.append(merged[k::n_threads])  # in turn: each thread gets every n-th sensor
+                grouped |= {st.sensor.id for st in merged[k::n_threads]}
         groups += [[st] for sid, st in self.states.items() if sid not in grouped]
         mode = self.cfg.wake_at_frame_end
         self._frame_end_wake = mode == "on" or (mode == "auto" and len(self.states) == 1)
@@ -910,6 +921,19 @@ class IngestService:
         for st in self.states.values():
             if st.gate is not None:
                 st.gate.close()
+
+
+def replay_thread_count(replay_threads: str | int, sensors: int) -> int:
+    """How many threads replay ``sensors`` pcap sensors under the ``replay_threads`` setting (at most one each)."""
+    if replay_threads == "per_sensor":
+        return sensors
+    if replay_threads == "one":
+        wanted = 1
+    elif replay_threads == "auto":
+        wanted = -(-sensors // SENSORS_PER_REPLAY_THREAD)
+    else:
+        wanted = int(replay_threads)
+    return max(0, min(wanted, sensors))
 
 
 def chosen_sensors(cfg: IngestServiceConfig, site: SiteConfig) -> list[SensorConfig]:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from services.ingestor.replay_clock import ReplayClock
-from services.ingestor.service import IngestService, IngestServiceConfig
+from services.ingestor.service import IngestService, IngestServiceConfig, replay_thread_count
 from services.ingestor.sources import DatagramBurst, PcapReplay, replay_pcap_merged
 from shared.codec import decode
 from shared.config import MetricsConfig, PcapSource, SensorConfig, SiteConfig
@@ -67,7 +67,7 @@ def test_a_replay_that_cannot_be_read_ends_alone(tmp_path: Path) -> None:
     assert [p for k, b, _, _ in events if k == 1 and b is not None for p in b.payloads] == payloads
 
 
-def _run_service(mode: str, break_sensor: str | None = None) -> tuple[IngestService, dict[str, list[PointFrame]]]:
+def _run_service(mode: str | int, break_sensor: str | None = None) -> tuple[IngestService, dict[str, list[PointFrame]]]:
     sensors = [
         SensorConfig(id=sid, model="qt128", clock="sensor", source=PcapSource(path=QT128, speed=0.0))
         for sid in ("qt-a", "qt-b", "qt-c")
@@ -107,6 +107,32 @@ def test_one_thread_publishes_the_frames_of_a_thread_each() -> None:
             np.testing.assert_array_equal(a.points, b.points)
         st = one.states[sid]
         assert st.ended and not st.error and st.frames == 3 and st.datagrams == 1800
+
+
+def test_replayed_sensors_dealt_among_n_threads_publish_the_same_frames() -> None:
+    """``replay_threads: 2`` with three sensors: two threads (the first and third sensor on one, the second alone),
+    the same frames as a thread each; more threads than sensors is a thread each."""
+    two, got_two = _run_service(2)
+    _, got_each = _run_service("per_sensor")
+    assert sorted(t.name for t in two._threads) == ["ingest-qt-a+qt-c", "ingest-qt-b"]
+    for sid in ("qt-a", "qt-b", "qt-c"):
+        assert [f.seq for f in got_two[sid]] == [0, 1, 2]
+        for a, b in zip(got_two[sid], got_each[sid], strict=True):
+            np.testing.assert_array_equal(a.points, b.points)
+    many, _ = _run_service(8)
+    assert len(many._threads) == 3
+    with pytest.raises(ValueError):
+        IngestServiceConfig(replay_threads=0)
+
+
+def test_auto_replays_two_sensors_a_thread_and_is_the_default() -> None:
+    assert IngestServiceConfig().replay_threads == "auto"
+    auto, got = _run_service("auto")
+    assert sorted(t.name for t in auto._threads) == ["ingest-qt-a+qt-c", "ingest-qt-b"]
+    assert all([f.seq for f in frames] == [0, 1, 2] for frames in got.values())
+    counts = {n: replay_thread_count("auto", n) for n in range(6)}
+    assert counts == {0: 0, 1: 1, 2: 1, 3: 2, 4: 2, 5: 3}
+    assert [replay_thread_count(m, 4) for m in ("one", "per_sensor", 3, 9)] == [1, 4, 3, 4]
 
 
 def test_a_sensor_failing_in_the_shared_thread_stops_alone() -> None:
