@@ -170,7 +170,7 @@ class IngestServiceConfig(ServiceSettings, env_prefix="SPB_INGEST__"):
         "thread, their bursts in due order: 19-39 % less CPU a frame on a quiet machine, but that thread gets one "
         "thread's share of an oversubscribed machine and falls behind the recording where a thread each keeps up; "
         "a number N: the sensors dealt in turn among N threads (1 = one); auto (default): a thread per two sensors, "
-        "which kept both: 4 sensors on 2 threads took 0.82-0.93 of a thread each's CPU and kept the recording's "
+        "which kept both: 4 sensors on 2 threads took 0.80-0.93 of a thread each's CPU and kept the recording's "
         "pace beside 7 busy processes, where one thread fell 15 % behind (docs/ingestor.md)",
     )
     wake_interval_ms: float = Field(
