@@ -415,14 +415,15 @@ class PcapReplay:
     def take(self, now_ns: int) -> DatagramBurst:
         """The next record and those after it due by monotonic ``now_ns`` (at most ``max_burst``); call only while
         not :attr:`over`, after :meth:`next_due_ns`. Records due more than :data:`REPLAY_MAX_BEHIND_NS` before
-        ``now_ns`` are skipped first (the burst is empty, with ``end_of_pass``, if that ends the replay)."""
+        ``now_ns`` are skipped first; the burst is empty if nothing is left due by then (with ``end_of_pass`` if the
+        skip ended the replay)."""
         if not self._ready():
             raise RuntimeError("the replay is over")
         if self._dues is not None and now_ns - self._dues[self._i] > REPLAY_MAX_BEHIND_NS:
             self._skip_behind(now_ns)
-            if self.over:
+            if self.over or (self._dues is not None and self._dues[self._i] > now_ns):  # ended, or a gap follows
                 skipped, self._unreported_behind = self._unreported_behind, 0
-                return DatagramBurst([], self._pacer.wall_ns(), self.passes, True, [], skipped_behind=skipped)
+                return DatagramBurst([], self._pacer.wall_ns(), self.passes, self.over, [], skipped_behind=skipped)
         i, n, dues = self._i, len(self._payloads), self._dues
         limit = min(n, i + self._max_burst)
         j = limit

@@ -18,8 +18,9 @@ from services.ingestor.sources import (
     replay_pcap,
     replay_pcap_bursts,
 )
-from shared.hesai.pcap import read_udp_payloads
+from shared.hesai.pcap import PcapWriter, read_udp_payloads
 
+S = 1_000_000_000
 QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "qt128_dual_2scans.pcap"
 
 
@@ -136,3 +137,31 @@ def test_wake_interval_sets_the_bursts_and_is_checked() -> None:
     assert sizes[0.02] < sizes[0.002]
     with pytest.raises(ValueError, match="wake_interval_s"):
         next(replay_pcap_bursts(QT128, wake_interval_s=-1.0))
+
+
+def test_a_skip_behind_never_hands_out_a_record_before_its_due_time(tmp_path: Path) -> None:
+    """Stalled 3 s just after the first record of a capture with a 5 s gap in it: the records due more than 2 s
+    before are skipped and counted, and since the next one (after the gap) is not due yet, the burst is empty
+    rather than early; that record then comes out at its due time with its due time as its arrival."""
+    path = tmp_path / "gap.pcap"
+    with PcapWriter(path) as w:
+        for k in range(100):
+            w.write_udp(bytes([k % 256]) * 64, 1_000_000_000 + k * 1_000_000)
+        for k in range(100):
+            w.write_udp(bytes([k % 256]) * 64, 6_100_000_000 + k * 1_000_000)
+    now = [7 * S]
+    clock = ReplayClock(1.0, monotonic_ns=lambda: now[0], wall_ns=lambda: now[0] + 1_700_000_000 * S)
+    replay = PcapReplay(path, clock=clock)
+    first_due = replay.next_due_ns()
+    assert first_due == 7 * S
+    assert len(replay.take(first_due).payloads) == 1
+    now[0] = first_due + 3 * S  # stopped for 3 s
+    burst = replay.take(now[0])
+    assert burst.payloads == [] and burst.skipped_behind == 99 and not burst.end_of_pass
+    after_gap = replay.next_due_ns()
+    assert after_gap == first_due + int(5.1 * S) and after_gap > now[0]
+    now[0] = after_gap
+    burst = replay.take(now[0])
+    assert burst.skipped_behind == 0 and burst.arrival_ns is not None
+    assert burst.arrival_ns[0] == after_gap + 1_700_000_000 * S
+    assert replay.skipped_behind == 99
