@@ -694,6 +694,7 @@ class IngestService:
             clock=clock,
             wake_interval_s=wake_s,
             wake_at=functools.partial(self._frame_end_monotonic_ns, st) if self._frame_end_wake else None,
+            skip_behind=st.gate is None,  # flow control holds the replay back on purpose and must lose nothing
         )
         for burst in bursts:
             self._pcap_burst(st, src, run, burst)

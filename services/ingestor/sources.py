@@ -318,9 +318,11 @@ class PcapReplay:
         max_loops: int | None = None,
         clock: ReplayClock | None = None,
         max_burst: int = REPLAY_MAX_BURST,
+        skip_behind: bool = True,
     ) -> None:
         if max_burst < 1:
             raise ValueError(f"max_burst must be >= 1, got {max_burst}")
+        self._max_behind_ns = REPLAY_MAX_BEHIND_NS if skip_behind else None
         self._args = (path, udp_port, source_ip)
         self._loop = loop
         self._max_loops = max_loops
@@ -392,7 +394,7 @@ class PcapReplay:
         """
         if not self._ready() or self._dues is None:
             return None
-        if self._pacer.monotonic_ns() - self._dues[self._i] > REPLAY_MAX_BEHIND_NS:
+        if self._max_behind_ns is not None and self._pacer.monotonic_ns() - self._dues[self._i] > self._max_behind_ns:
             self._skip_behind(self._pacer.monotonic_ns())
             if self.over or self._dues is None:
                 return None
@@ -419,7 +421,8 @@ class PcapReplay:
         skip ended the replay)."""
         if not self._ready():
             raise RuntimeError("the replay is over")
-        if self._dues is not None and now_ns - self._dues[self._i] > REPLAY_MAX_BEHIND_NS:
+        behind = self._max_behind_ns
+        if behind is not None and self._dues is not None and now_ns - self._dues[self._i] > behind:
             self._skip_behind(now_ns)
             if self.over or (self._dues is not None and self._dues[self._i] > now_ns):  # ended, or a gap follows
                 skipped, self._unreported_behind = self._unreported_behind, 0
@@ -479,6 +482,7 @@ def replay_pcap_bursts(
     max_burst: int = REPLAY_MAX_BURST,
     wake_interval_s: float = WAKE_INTERVAL_S,
     wake_at: Callable[[], int | None] | None = None,
+    skip_behind: bool = True,
 ) -> Iterator[DatagramBurst]:
     """Replay a capture's UDP payloads with pacing, in bursts: each burst holds the records due by the time it is
     handed out (at most ``max_burst``; a wait lasts until ``wake_interval_s`` after the next record's due time, see
@@ -491,12 +495,15 @@ def replay_pcap_bursts(
     records due meanwhile (at most :data:`MAX_HOLD_NS`), as a live receiver that sleeps until a frame's end
     finds them in its socket with their arrival times.
 
+    ``skip_behind``: skip what is due more than :data:`REPLAY_MAX_BEHIND_NS` before (a stall); False for a
+    consumer that holds the replay back on purpose (flow control), which must lose nothing however far behind.
+
     Raises:
         ValueError: ``max_burst`` below 1 or a negative ``wake_interval_s``.
     """
     if wake_interval_s < 0:
         raise ValueError(f"wake_interval_s must be >= 0, got {wake_interval_s}")
-    replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst)
+    replay = PcapReplay(path, udp_port, source_ip, speed, loop, max_loops, clock, max_burst, skip_behind)
     wake_ns = int(wake_interval_s * 1e9)
     mono = replay.monotonic_ns
     handed = False

@@ -20,6 +20,7 @@ from services.ingestor.service import IngestService, IngestServiceConfig
 from shared import keys
 from shared.codec import decode, encode
 from shared.config import MetricsConfig, load_site
+from shared.hesai.pcap import PcapWriter, read_udp_payloads
 from shared.messages import DetectionFrame, Health, PointFrame
 from shared.transport import Publisher, Transport, open_transport
 from tests.conftest import client_config
@@ -30,7 +31,7 @@ QT128 = Path(__file__).resolve().parents[1] / "fixtures" / "hesai" / "qt128" / "
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _site(tmp_path: Path, sensors: tuple[str, ...], loop: bool) -> Path:
+def _site(tmp_path: Path, sensors: tuple[str, ...], loop: bool, speed: float = 0.0) -> Path:
     site = {
         "site": "lab",
         "sensors": [
@@ -38,7 +39,7 @@ def _site(tmp_path: Path, sensors: tuple[str, ...], loop: bool) -> Path:
                 "id": sid,
                 "model": "qt128",
                 "clock": "sensor",
-                "source": {"kind": "pcap", "path": str(QT128), "udp_port": 2368, "speed": 0.0, "loop": loop},
+                "source": {"kind": "pcap", "path": str(QT128), "udp_port": 2368, "speed": speed, "loop": loop},
             }
             for sid in sensors
         ],
@@ -139,6 +140,46 @@ def test_an_ingest_process_waits_for_slow_detections(router: str, tmp_path: Path
     assert max(consumer.ahead) == n  # ... and the window is used (no stricter lock-step than asked)
     stamps = [f.stamp_ns for f in consumer.frames]
     assert stamps == sorted(stamps)  # across the loops too
+
+
+def test_a_real_time_replay_held_far_behind_by_flow_control_loses_nothing(router: str, tmp_path: Path) -> None:
+    """At speed 1 with a detector far slower than the sensor, flow control holds the replay more than 2 s behind
+    its schedule; unlike a stalled replay it skips nothing (the hold is on purpose): every frame once, in order."""
+    payloads, stamps = read_udp_payloads(QT128)
+    span_ns = stamps[-1] - stamps[0] + 1_000_000
+    capture = tmp_path / "long.pcap"
+    with PcapWriter(capture) as w:  # the fixture six times over: 1.2 s at the recorded rate
+        for k in range(6):
+            for payload, ts in zip(payloads, stamps, strict=True):
+                w.write_udp(payload, ts + k * span_ns)
+    site = {
+        "site": "lab",
+        "sensors": [{"id": "qt-a", "model": "qt128", "clock": "host",
+                     "source": {"kind": "pcap", "path": str(capture), "udp_port": 2368, "speed": 1.0}}],
+    }  # fmt: skip
+    site_file = tmp_path / "site.yaml"
+    site_file.write_text(yaml.safe_dump(site))
+    config = tmp_path / "ingest.yaml"
+    config.write_text(yaml.safe_dump({"flow_control": {"max_in_flight_frames": 1, "timeout_s": 10.0}}))
+    with open_transport(client_config(router)) as t:
+        consumer = SlowDetector(t, {"qt-a": 0.5})  # 0.4 s more than the scan period a frame: 3.2 s behind at 8
+        time.sleep(0.3)
+        env = {**os.environ, "SPB_INGEST__METRICS__ENABLED": "false"}
+        cmd = [sys.executable, "-m", "services", "ingest", "--site", str(site_file), "--config", str(config)]
+        proc = subprocess.Popen([*cmd, "--connect", router], cwd=REPO, env=env, stderr=subprocess.PIPE)
+        try:
+            consumer.run(threading.Event(), n_frames=9, timeout_s=40.0)
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=15)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        assert code == 0, err
+    assert [f.seq for f in consumer.frames] == list(range(len(consumer.frames))), err
+    assert len(consumer.frames) >= 9
+    assert "behind its schedule" not in err  # nothing skipped
 
 
 def test_a_missing_detection_times_out_and_is_counted(router: str, tmp_path: Path) -> None:
