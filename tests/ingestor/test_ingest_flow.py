@@ -112,27 +112,37 @@ def _service_config(router: str, **flow: object) -> IngestServiceConfig:
     )
 
 
-def test_an_ingest_process_waits_for_slow_detections(router: str, tmp_path: Path) -> None:
-    """`spbtrack ingest` with flow control: every frame once, in order, never more than N ahead of detections."""
-    n = 2
-    config = tmp_path / "ingest.yaml"
-    config.write_text(yaml.safe_dump({"flow_control": {"max_in_flight_frames": n, "timeout_s": 10.0}}))
-    site = _site(tmp_path, ("qt-a",), loop=True)  # 3 frames per pass, replayed as fast as possible
+def _ingest_against(
+    router: str, site: Path, config: Path, delay_s: float, n_frames: int, timeout_s: float = 30.0
+) -> tuple[SlowDetector, str]:
+    """`spbtrack ingest` of sensor qt-a against a :class:`SlowDetector` answering after ``delay_s``, until it has
+    ``n_frames`` frames; the consumer and the ingest's stderr (the process must exit 0 on SIGTERM)."""
     with open_transport(client_config(router)) as t:
-        consumer = SlowDetector(t, {"qt-a": 0.03})
+        consumer = SlowDetector(t, {"qt-a": delay_s})
         time.sleep(0.3)
         env = {**os.environ, "SPB_INGEST__METRICS__ENABLED": "false"}
         cmd = [sys.executable, "-m", "services", "ingest", "--site", str(site), "--config", str(config)]
         proc = subprocess.Popen([*cmd, "--connect", router], cwd=REPO, env=env, stderr=subprocess.PIPE)
         try:
-            consumer.run(threading.Event(), n_frames=15)
+            consumer.run(threading.Event(), n_frames=n_frames, timeout_s=timeout_s)
             proc.send_signal(signal.SIGTERM)
             code = proc.wait(timeout=15)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-        assert code == 0, proc.stderr.read().decode() if proc.stderr else ""
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        assert code == 0, err
+    return consumer, err
+
+
+def test_an_ingest_process_waits_for_slow_detections(router: str, tmp_path: Path) -> None:
+    """`spbtrack ingest` with flow control: every frame once, in order, never more than N ahead of detections."""
+    n = 2
+    config = tmp_path / "ingest.yaml"
+    config.write_text(yaml.safe_dump({"flow_control": {"max_in_flight_frames": n, "timeout_s": 10.0}}))
+    site = _site(tmp_path, ("qt-a",), loop=True)  # 3 frames per pass, replayed as fast as possible
+    consumer, _ = _ingest_against(router, site, config, delay_s=0.03, n_frames=15)
     seqs = [f.seq for f in consumer.frames]
     assert len(seqs) >= 15
     assert seqs == list(range(len(seqs)))  # each published once, in order, none skipped
@@ -161,22 +171,8 @@ def test_a_real_time_replay_held_far_behind_by_flow_control_loses_nothing(router
     site_file.write_text(yaml.safe_dump(site))
     config = tmp_path / "ingest.yaml"
     config.write_text(yaml.safe_dump({"flow_control": {"max_in_flight_frames": 1, "timeout_s": 10.0}}))
-    with open_transport(client_config(router)) as t:
-        consumer = SlowDetector(t, {"qt-a": 0.5})  # 0.4 s more than the scan period a frame: 3.2 s behind at 8
-        time.sleep(0.3)
-        env = {**os.environ, "SPB_INGEST__METRICS__ENABLED": "false"}
-        cmd = [sys.executable, "-m", "services", "ingest", "--site", str(site_file), "--config", str(config)]
-        proc = subprocess.Popen([*cmd, "--connect", router], cwd=REPO, env=env, stderr=subprocess.PIPE)
-        try:
-            consumer.run(threading.Event(), n_frames=9, timeout_s=40.0)
-            proc.send_signal(signal.SIGTERM)
-            code = proc.wait(timeout=15)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-        err = proc.stderr.read().decode() if proc.stderr else ""
-        assert code == 0, err
+    # 0.4 s more than the scan period a frame: 3.2 s behind the recording by the eighth
+    consumer, err = _ingest_against(router, site_file, config, delay_s=0.5, n_frames=9, timeout_s=40.0)
     assert [f.seq for f in consumer.frames] == list(range(len(consumer.frames))), err
     assert len(consumer.frames) >= 9
     assert "behind its schedule" not in err  # nothing skipped
