@@ -394,15 +394,16 @@ class PcapReplay:
         """
         if not self._ready() or self._dues is None:
             return None
-        if self._max_behind_ns is not None and self._pacer.monotonic_ns() - self._dues[self._i] > self._max_behind_ns:
-            self._skip_behind(self._pacer.monotonic_ns())
-            if self.over or self._dues is None:
-                return None
+        if self._skip_behind(self._pacer.monotonic_ns()) and (self.over or self._dues is None):
+            return None
         return self._dues[self._i]
 
-    def _skip_behind(self, now_ns: int) -> None:
-        """Skip every record due more than :data:`REPLAY_MAX_BEHIND_NS` before ``now_ns``, across blocks and passes."""
-        limit = now_ns - REPLAY_MAX_BEHIND_NS
+    def _skip_behind(self, now_ns: int) -> int:
+        """Skip every record due more than :data:`REPLAY_MAX_BEHIND_NS` before ``now_ns``, across blocks and passes
+        (nothing with ``skip_behind`` off); returns how many."""
+        if self._max_behind_ns is None:
+            return 0
+        limit = now_ns - self._max_behind_ns
         before = self.skipped_behind
         while self._ready() and self._dues is not None and self._dues[self._i] < limit:
             j = bisect.bisect_left(self._dues, limit, self._i)
@@ -412,7 +413,8 @@ class PcapReplay:
         self._unreported_behind += n
         if n and self.skipped_behind == n:  # the first time only: the count and the health tell the rest
             msg = "%s: the replay fell more than %.1f s behind its schedule; skipping the records due before"
-            log.warning(msg, self._args[0], REPLAY_MAX_BEHIND_NS / 1e9)
+            log.warning(msg, self._args[0], self._max_behind_ns / 1e9)
+        return n
 
     def take(self, now_ns: int) -> DatagramBurst:
         """The next record and those after it due by monotonic ``now_ns`` (at most ``max_burst``); call only while
@@ -421,12 +423,9 @@ class PcapReplay:
         skip ended the replay)."""
         if not self._ready():
             raise RuntimeError("the replay is over")
-        behind = self._max_behind_ns
-        if behind is not None and self._dues is not None and now_ns - self._dues[self._i] > behind:
-            self._skip_behind(now_ns)
-            if self.over or (self._dues is not None and self._dues[self._i] > now_ns):  # ended, or a gap follows
-                skipped, self._unreported_behind = self._unreported_behind, 0
-                return DatagramBurst([], self._pacer.wall_ns(), self.passes, self.over, [], skipped_behind=skipped)
+        if self._skip_behind(now_ns) and (self.over or (self._dues is not None and self._dues[self._i] > now_ns)):
+            skipped, self._unreported_behind = self._unreported_behind, 0  # ended, or a gap follows: nothing due
+            return DatagramBurst([], self._pacer.wall_ns(), self.passes, self.over, [], skipped_behind=skipped)
         i, n, dues = self._i, len(self._payloads), self._dues
         limit = min(n, i + self._max_burst)
         j = limit
