@@ -34,8 +34,10 @@ broker:
 	  else echo "mosquitto not found: the MQTT tests will be skipped (install Debian's mosquitto)"; fi; \
 	fi
 
+# Tests run in parallel, one worker per core (at most 4), each test file on one worker: a file's tests share its
+# fixtures and caches (the KITTI runs, the brokers), and every test takes its own ports and folders.
 test: $(STAMP) browser broker
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -q -p no:cacheprovider -n auto --maxprocesses 4 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
