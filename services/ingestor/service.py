@@ -888,8 +888,9 @@ class IngestService:
         n_threads = replay_thread_count(self.cfg.replay_threads, len(merged))
         if n_threads < len(merged):
             for k in range(n_threads):
-                groups.append(merged[k::n_threads])  # in turn: each thread gets every n-th sensor
-                grouped |= {st.sensor.id for st in merged[k::n_threads]}
+                part = merged[k::n_threads]  # in turn: each thread gets every n-th sensor
+                groups.append(part)
+                grouped |= {st.sensor.id for st in part}
         groups += [[st] for sid, st in self.states.items() if sid not in grouped]
         mode = self.cfg.wake_at_frame_end
         self._frame_end_wake = mode == "on" or (mode == "auto" and len(self.states) == 1)
